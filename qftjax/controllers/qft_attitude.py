@@ -1,0 +1,308 @@
+"""QFT roll/pitch attitude controller (2-DOF: prefilter + feedback) with a PID yaw-rate loop.
+
+Roll and pitch share one design (the paper's): controller IC(s) and prefilter IPF(s), given as
+continuous coefficients in descending powers. IC must have the paper's structure "integrator plus
+up to two zeros", ``IC(s) = (a2·s² + a1·s + a0)/(c·s)``, i.e. the PID form
+
+    IC(s) = Kp + Ki/s + Kd·s,   Kp = a1/c, Ki = a0/c, Kd = a2/c
+
+(default [RECON] hand design of NOTES.md: 0.38·(s+1)²/s → Kp 0.76, Ki 0.38, Kd 0.38). The pure
+derivative makes IC improper, which is why the paper low-passes the angle error at 20 Hz,
+F(s) = ω_f/(s+ω_f), before differentiating. Realised continuous controller (``realised_tf``):
+
+* ``filter_mode="error"`` (default; the whole error is filtered, as the paper words it)
+  C(s) = IC(s)·F(s) = (Kd·s² + Kp·s + Ki)·ω_f / (s·(s + ω_f))
+* ``filter_mode="derivative"`` (only the derivative term is filtered)
+  C(s) = Kp + Ki/s + Kd·s·ω_f/(s + ω_f)
+
+Discretisation: each parallel branch is mapped by Tustin s = c(z-1)/(z+1), c = 2/T (or prewarped,
+c = ω_p/tan(ω_pT/2)); the map is a ring homomorphism, so the sum of the mapped branches *is* the
+Tustin image of C(s) (``discrete_tf`` returns it as one biquad). The branches are first-order
+recurrences (a = ω_f/c):
+
+    filtered error   e_f[k] = ((1-a)·e_f[k-1] + a·(e[k] + e[k-1]))/(1+a)     Tustin(F)
+    filtered deriv.  d[k]   = (ω_f·(e[k]-e[k-1]) + (1-a)·d[k-1])/(1+a)       Tustin(s·F)
+    integrator       I[k]   = I[k-1] + (Ki/c)·(x[k] + x[k-1])                 Tustin(Ki/s)
+
+(the (z+1) factor of the Tustin differentiator cancels against Tustin(F), so the derivative branch
+has no pole at z = -1). This parallel form of first-order sections is numerically robust at 400 Hz
+and lets the integrator be clamped on its own.
+
+Anti-windup: conditional integration (the integrator holds while the output is saturated and the
+increment would push it further) plus a clamp ``|I| ≤ integrator_max_nm``; outputs clipped to
+``torque_max_nm``. The prefilter IPF (order ≤ 2, Tustin, direct form II transposed) shapes the
+roll/pitch setpoint; it starts at steady state on the first tick, so a non-zero initial setpoint
+gives no step. The error uses ``obs.euler`` (the controller owns its 20 Hz filter; the sensor's
+``euler_filt`` is not used, to avoid filtering twice).
+
+Yaw: ArduCopter-like AC_PID on the body yaw rate r with setpoint ``sp.yaw_rate`` (0 in the paper):
+P 0.18, I 0.018, D 0, IMAX 0.5, error filter 2.5 Hz, target filter 20 Hz; its normalised output
+times the frame's full-yaw torque (see :mod:`qftjax.controllers.limits`) is the yaw torque.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from qftjax.controllers.ac_pid import PIDGains, PIDState, pid_init, pid_step
+from qftjax.controllers.base import AttitudeSetpoint, Observation
+from qftjax.controllers.discrete import tustin, tustin_constant
+from qftjax.controllers.limits import max_torques_nm
+from qftjax.errors import QFTInputError
+
+_TAU_MAX = max_torques_nm()                 # [RECON] vehicle, ArduPilot-style authority
+
+DEFAULT_IC = ((0.38, 0.76, 0.38), (1.0, 0.0))   # [RECON] 0.38·(s+1)²/s, N·m/rad
+DEFAULT_IPF = ((3.0,), (1.0, 3.0))              # [RECON] 3/(s+3)
+FILTER_MODES = ("error", "derivative")
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class QFTAttitudeController:
+    """QFT roll/pitch + PID yaw-rate controller. Every number is a pytree leaf.
+
+    kp, ki, kd:        PID form of IC (N·m/rad, N·m/(rad·s), N·m·s/rad)
+    pf_num, pf_den:    prefilter IPF(s), descending powers, order ≤ 2
+    filter_hz:         error low-pass before derivative action (Hz)
+    prewarp_rad_s:     Tustin prewarp frequency (0 = plain Tustin)
+    torque_max_nm:     (3,) output limits roll, pitch, yaw
+    integrator_max_nm: clamp of the roll/pitch integrators
+    yaw:               AC_PID gains of the yaw-rate loop (normalised units)
+    yaw_torque_nm:     torque at a normalised yaw command of 1
+    filter_mode:       static, "error" or "derivative"
+    """
+
+    kp: jax.Array
+    ki: jax.Array
+    kd: jax.Array
+    pf_num: jax.Array
+    pf_den: jax.Array
+    filter_hz: jax.Array
+    prewarp_rad_s: jax.Array
+    torque_max_nm: jax.Array
+    integrator_max_nm: jax.Array
+    yaw: PIDGains
+    yaw_torque_nm: jax.Array
+    filter_mode: str = field(default="error", metadata=dict(static=True))
+
+    # ---------------------------------------------------------------- construction
+    @staticmethod
+    def from_design(controller=DEFAULT_IC, prefilter=DEFAULT_IPF, *, filter_hz=20.0,
+                    filter_mode="error", prewarp_rad_s=0.0, torque_max_nm=_TAU_MAX,
+                    integrator_max_nm=None, yaw=None, yaw_torque_nm=None
+                    ) -> "QFTAttitudeController":
+        """Build from continuous (num, den) pairs; raises QFTInputError on a wrong structure."""
+        kp, ki, kd = pid_form(*controller)
+        pf_num, pf_den = _check_prefilter(*prefilter)
+        if filter_mode not in FILTER_MODES:
+            raise QFTInputError("attitude.filter_mode", filter_mode, f"one of {FILTER_MODES}")
+        _positive("attitude.filter_hz", filter_hz)
+        if not (np.isfinite(prewarp_rad_s) and prewarp_rad_s >= 0):
+            raise QFTInputError("attitude.prewarp_rad_s", prewarp_rad_s, "a number ≥ 0 (0 = off)")
+        tau = np.asarray(torque_max_nm, dtype=float)
+        if tau.shape != (3,) or not np.all(tau > 0):
+            raise QFTInputError("attitude.torque_max_nm", torque_max_nm, "three positive numbers")
+        imax = 0.5 * float(min(tau[0], tau[1])) if integrator_max_nm is None else integrator_max_nm
+        _positive("attitude.integrator_max_nm", imax)
+        yaw = PIDGains.make(0.18, 0.018, 0.0, 0.5, fltt_hz=20.0, flte_hz=2.5, fltd_hz=0.0) \
+            if yaw is None else yaw
+        ytq = tau[2] if yaw_torque_nm is None else yaw_torque_nm
+        f = lambda v: jnp.asarray(v, dtype=float)
+        return QFTAttitudeController(f(kp), f(ki), f(kd), f(pf_num), f(pf_den), f(filter_hz),
+                                     f(prewarp_rad_s), f(tau), f(imax), yaw, f(ytq), filter_mode)
+
+    # ---------------------------------------------------------------- interface
+    def init(self):
+        z2 = jnp.zeros(2)
+        n_pf = self.pf_den.shape[0] - 1
+        return dict(pf=jnp.zeros((2, n_pf)), e_prev=z2, ef_prev=z2, d=z2, integ=z2,
+                    sat=jnp.zeros(2, dtype=bool), started=jnp.zeros((), dtype=bool),
+                    yaw=pid_init(), yaw_sat=jnp.zeros((), dtype=bool))
+
+    def step(self, state, obs: Observation, sp: AttitudeSetpoint, dt: float):
+        """One control tick: torques (3,) N·m and the new state."""
+        dtype = jnp.result_type(obs.euler)
+        c = _tustin_c(dt, self.prewarp_rad_s)
+        wf = 2.0 * jnp.pi * self.filter_hz
+        a = wf / c
+        ref_in = jnp.stack([sp.roll, sp.pitch]).astype(float)
+        bz, az = tustin(self.pf_num, self.pf_den, dt, self.prewarp_rad_s)
+        pf = jnp.where(state["started"], state["pf"], _df2t_steady(bz, az, ref_in))
+        r, pf = _df2t_step(bz, az, pf, ref_in)
+        e = r - obs.euler[:2]
+        e_prev = jnp.where(state["started"], state["e_prev"], e)
+        ef_prev = jnp.where(state["started"], state["ef_prev"], e)
+        e_f = ((1 - a) * ef_prev + a * (e + e_prev)) / (1 + a)
+        d = ((wf * (e - e_prev) + (1 - a) * state["d"]) / (1 + a))
+        x, x_prev = (e_f, ef_prev) if self.filter_mode == "error" else (e, e_prev)
+        di = self.ki / c * (x + x_prev)
+        u_lin = self.kp * x + self.kd * d
+        tau = self.torque_max_nm[:2]
+        u_try = u_lin + state["integ"] + di
+        hold = (jnp.abs(u_try) > tau) & (jnp.sign(di) == jnp.sign(u_try))
+        integ = jnp.clip(jnp.where(hold, state["integ"], state["integ"] + di),
+                         -self.integrator_max_nm, self.integrator_max_nm)
+        u_rp_raw = u_lin + integ
+        u_rp = jnp.clip(u_rp_raw, -tau, tau)
+        y_out, ystate = pid_step(self.yaw, state["yaw"], sp.yaw_rate, obs.rates[2], dt,
+                                 limit=state["yaw_sat"])
+        u_y_raw = y_out * self.yaw_torque_nm
+        u_y = jnp.clip(u_y_raw, -self.torque_max_nm[2], self.torque_max_nm[2])
+        torques = jnp.concatenate([u_rp, u_y[None]]).astype(dtype)
+        new = dict(pf=pf, e_prev=e, ef_prev=e_f, d=d, integ=integ,
+                   sat=jnp.abs(u_rp_raw) >= tau, started=jnp.ones((), dtype=bool),
+                   yaw=ystate, yaw_sat=jnp.abs(u_y_raw) >= self.torque_max_nm[2])
+        return torques, new
+
+    # ---------------------------------------------------------------- analysis
+    def realised_tf(self):
+        """Continuous (num, den) of the realised roll/pitch controller (with the filter), numpy."""
+        kp, ki, kd = float(self.kp), float(self.ki), float(self.kd)
+        wf = 2 * np.pi * float(self.filter_hz)
+        if self.filter_mode == "error":
+            return np.array([kd * wf, kp * wf, ki * wf]), np.array([1.0, wf, 0.0])
+        # Kp + Ki/s + Kd s wf/(s+wf) over s(s+wf)
+        num = np.polyadd(np.polyadd(kp * np.array([1.0, wf, 0.0]), ki * np.array([1.0, wf])),
+                         kd * wf * np.array([1.0, 0.0, 0.0]))
+        return num, np.array([1.0, wf, 0.0])
+
+    def discrete_tf(self, dt: float):
+        """Discrete (num_z, den_z) of the realised controller, assembled from the branch maps."""
+        c = float(_tustin_c(dt, self.prewarp_rad_s))
+        wf = 2 * np.pi * float(self.filter_hz)
+        a = wf / c
+        kp, ki, kd = float(self.kp), float(self.ki), float(self.kd)
+        den_f = np.array([1 + a, -(1 - a)])               # (1+a) z - (1-a)
+        f_num = a * np.array([1.0, 1.0])                   # Tustin(F) = a(z+1)/den_f
+        d_num = wf * np.array([1.0, -1.0])                 # Tustin(sF) = wf(z-1)/den_f
+        i_num, i_den = np.array([1.0, 1.0]) / c, np.array([1.0, -1.0])   # Tustin(1/s)
+        den = np.polymul(den_f, i_den)
+        if self.filter_mode == "error":
+            p_part = kp * np.polymul(f_num, i_den)
+            i_part = ki * np.polymul(f_num, i_num)
+        else:
+            p_part = kp * den
+            i_part = ki * np.polymul(i_num, den_f)
+        num = np.polyadd(np.polyadd(p_part, i_part), kd * np.polymul(d_num, i_den))
+        return num / den[0], den / den[0]
+
+    def prefilter_discrete(self, dt: float):
+        bz, az = tustin(self.pf_num, self.pf_den, dt, self.prewarp_rad_s)
+        return np.asarray(bz), np.asarray(az)
+
+    # ---------------------------------------------------------------- config
+    @staticmethod
+    def from_config(attitude: dict | None = None, design: dict | None = None
+                    ) -> "QFTAttitudeController":
+        """Build from the ``[attitude]`` section and the ``[design]`` section (coefficients)."""
+        att = dict(attitude or {})
+        allowed = {"filter_hz", "filter_mode", "prewarp_rad_s", "torque_max_nm",
+                   "integrator_max_nm", "yaw_rate_p", "yaw_rate_i", "yaw_rate_d",
+                   "yaw_rate_imax", "yaw_rate_fltt_hz", "yaw_rate_flte_hz", "yaw_rate_fltd_hz",
+                   "yaw_torque_nm"}
+        for k in att:
+            if k not in allowed:
+                raise QFTInputError(f"attitude.{k}", att[k], f"one of {sorted(allowed)}")
+        for k, v in att.items():
+            if k != "filter_mode" and not _is_numberlike(v):
+                raise QFTInputError(f"attitude.{k}", v, "a number (torque_max_nm: 3 numbers)")
+        des = dict(design or {})
+        ctrl = _tf_from(des.get("controller"), DEFAULT_IC, "design.controller")
+        pf = _tf_from(des.get("prefilter"), DEFAULT_IPF, "design.prefilter")
+        y = {k: float(att.get(f"yaw_rate_{k}", v)) for k, v in
+             dict(p=0.18, i=0.018, d=0.0, imax=0.5, fltt_hz=20.0, flte_hz=2.5, fltd_hz=0.0).items()}
+        for k, v in y.items():
+            if v < 0:
+                raise QFTInputError(f"attitude.yaw_rate_{k}", v, "a number ≥ 0")
+        yaw = PIDGains.make(y["p"], y["i"], y["d"], y["imax"], y["fltt_hz"], y["flte_hz"],
+                            y["fltd_hz"])
+        return QFTAttitudeController.from_design(
+            ctrl, pf, filter_hz=float(att.get("filter_hz", 20.0)),
+            filter_mode=att.get("filter_mode", "error"),
+            prewarp_rad_s=float(att.get("prewarp_rad_s", 0.0)),
+            torque_max_nm=att.get("torque_max_nm", _TAU_MAX),
+            integrator_max_nm=att.get("integrator_max_nm"), yaw=yaw,
+            yaw_torque_nm=att.get("yaw_torque_nm"))
+
+
+# -------------------------------------------------------------------- helpers
+def pid_form(num, den):
+    """(Kp, Ki, Kd) of IC(s) = (a2 s² + a1 s + a0)/(c s); QFTInputError for other structures."""
+    num = np.atleast_1d(np.asarray(num, dtype=float))
+    den = np.atleast_1d(np.asarray(den, dtype=float))
+    if not (np.all(np.isfinite(num)) and np.all(np.isfinite(den))):
+        raise QFTInputError("design.controller", (num.tolist(), den.tolist()), "finite numbers")
+    if den.shape != (2,) or den[1] != 0.0 or den[0] == 0.0 or num.shape[0] > 3:
+        raise QFTInputError("design.controller", (num.tolist(), den.tolist()),
+                            "integrator plus up to two zeros: num=[a2,a1,a0], den=[c,0]")
+    a = np.concatenate([np.zeros(3 - num.shape[0]), num]) / den[0]
+    return a[1], a[2], a[0]
+
+
+def _check_prefilter(num, den):
+    num = np.atleast_1d(np.asarray(num, dtype=float))
+    den = np.atleast_1d(np.asarray(den, dtype=float))
+    ok = (np.all(np.isfinite(num)) and np.all(np.isfinite(den)) and 2 <= den.shape[0] <= 3
+          and num.shape[0] <= den.shape[0] and den[0] != 0
+          and np.all(np.real(np.roots(den)) < 0))
+    if not ok:
+        raise QFTInputError("design.prefilter", (num.tolist(), den.tolist()),
+                            "a stable proper transfer function of order 1 or 2")
+    num = np.concatenate([np.zeros(den.shape[0] - num.shape[0]), num])
+    return num, den
+
+
+def _tf_from(val, default, field_name):
+    if val is None:
+        return default
+    if not isinstance(val, dict) or set(val) - {"num", "den"} or not {"num", "den"} <= set(val):
+        raise QFTInputError(field_name, val, "a table {num=[...], den=[...]}")
+    try:
+        return (np.asarray(val["num"], dtype=float), np.asarray(val["den"], dtype=float))
+    except (TypeError, ValueError):
+        raise QFTInputError(field_name, val, "numeric coefficient lists") from None
+
+
+def _is_numberlike(v):
+    try:
+        arr = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        return False
+    return bool(np.all(np.isfinite(arr)))
+
+
+def _positive(name, v):
+    if not (np.isfinite(v) and v > 0):
+        raise QFTInputError(name, v, "a positive number")
+
+
+def _tustin_c(dt, prewarp):
+    return tustin_constant(dt, prewarp)
+
+
+def _df2t_step(b, a, s, x):
+    """Direct form II transposed, vectorised over the leading axis of s (shape (m, n))."""
+    y = b[0] * x + (s[:, 0] if s.shape[1] else 0.0)
+    cols = []
+    n = s.shape[1]
+    for i in range(n):
+        nxt = s[:, i + 1] if i + 1 < n else 0.0
+        cols.append(nxt + b[i + 1] * x - a[i + 1] * y)
+    return y, (jnp.stack(cols, axis=1) if n else s)
+
+
+def _df2t_steady(b, a, x):
+    """DF2T state that outputs G(1)·x for a constant input x."""
+    g = jnp.sum(b) / jnp.sum(a)
+    y = g * x
+    n = b.shape[0] - 1
+    cols = [None] * n
+    nxt = 0.0
+    for i in reversed(range(n)):
+        nxt = nxt + b[i + 1] * x - a[i + 1] * y
+        cols[i] = nxt
+    return jnp.stack(cols, axis=1) if n else jnp.zeros((x.shape[0], 0))
