@@ -1,0 +1,347 @@
+"""QFT bounds on the nominal loop L0 = G·P0 in the Nichols plane.
+
+At each design frequency ω_k and nominal-loop phase φ on a grid, the bound is the set of nominal
+loop magnitudes |L0| (dB) for which a spec holds for *every* template point. Each set is stored as
+
+    allowed = [lo_db, hi_db]  minus the open forbidden band (band_lo_db, band_hi_db)
+
+which covers upper bounds, lower bounds, two-piece bounds (a forbidden band) and empty sets
+(lo > hi: no nominal magnitude works at that phase). ``±BIG_DB`` marks "no bound".
+
+Per-point specs (stability, output/input disturbance, control effort) are exact: with
+x = |L0|·ρ_i and ψ = φ + θ_i for template point P_i/P_0 = ρ_i·e^{jθ_i}, each spec is a quadratic
+inequality a·x² + b·x + c ≤ 0 solved in closed form. The per-point forbidden bands are merged into
+one band per phase (their hull: conservative, and exact whenever they overlap, as they do for
+templates of connected parameter boxes). Tracking bounds the spread max_i|T_i| / min_i|T_i| by
+|TU|/|TL|; it is found by a scan over |L0| on ``tracking_grid_db`` refined by bisection, on the
+template reduced to its per-phase-column magnitude extremes when it has more than
+``max_tracking_points`` points.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from qftjax.errors import QFTInputError
+from qftjax.specs import Spec
+from qftjax.templates import Template
+
+BIG_DB = 1000.0
+LOG10 = np.log(10.0)
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """Per-spec and composite bounds. Arrays are (S, K, P): spec, frequency, phase."""
+
+    omegas: np.ndarray
+    phases_deg: np.ndarray
+    spec_names: tuple[str, ...]
+    lo_db: np.ndarray
+    hi_db: np.ndarray
+    band_lo_db: np.ndarray
+    band_hi_db: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    # --------------------------------------------------------------- composite view
+    @property
+    def composite_lo_db(self) -> np.ndarray:
+        return np.max(self.lo_db, axis=0)
+
+    @property
+    def composite_hi_db(self) -> np.ndarray:
+        return np.min(self.hi_db, axis=0)
+
+    def allowed(self, k: int, phase_deg, mag_db, spec: int | None = None) -> np.ndarray:
+        """Whether nominal-loop points (phase on the grid, any magnitude) are inside the bound."""
+        p = np.searchsorted(self.phases_deg, phase_deg)
+        sl = slice(None) if spec is None else slice(spec, spec + 1)
+        m = np.asarray(mag_db)[..., None]
+        lo, hi = self.lo_db[sl, k, p], self.hi_db[sl, k, p]
+        blo, bhi = self.band_lo_db[sl, k, p], self.band_hi_db[sl, k, p]
+        ok = (m >= lo.T) & (m <= hi.T) & ~((m > blo.T) & (m < bhi.T))
+        return np.all(ok, axis=-1)
+
+    def infeasible(self) -> list[dict]:
+        """Frequencies where no nominal magnitude works at some (or every) phase."""
+        out = []
+        lo, hi = self.composite_lo_db, self.composite_hi_db
+        band_cover = np.any((self.band_lo_db <= lo[None]) & (self.band_hi_db >= hi[None]), axis=0)
+        empty = (lo > hi) | band_cover
+        for k, w in enumerate(self.omegas):
+            if np.any(empty[k]):
+                out.append({"omega_rad_s": float(w), "n_empty_phases": int(empty[k].sum()),
+                            "all_phases_empty": bool(np.all(empty[k])),
+                            "blocking_specs": [self.spec_names[s] for s in range(len(self.spec_names))
+                                               if np.any(self.lo_db[s, k] > self.hi_db[s, k])]})
+        return out
+
+    def to_json(self) -> dict:
+        def clean(a):
+            a = np.asarray(a, float)
+            return np.where(np.abs(a) >= BIG_DB, np.nan, a).round(6).tolist()
+
+        freqs = []
+        for k, w in enumerate(self.omegas):
+            freqs.append({
+                "omega_rad_s": float(w),
+                "composite": {"lo_db": clean(self.composite_lo_db[k]), "hi_db": clean(self.composite_hi_db[k])},
+                "specs": {n: {"lo_db": clean(self.lo_db[s, k]), "hi_db": clean(self.hi_db[s, k]),
+                              "band_lo_db": clean(self.band_lo_db[s, k]), "band_hi_db": clean(self.band_hi_db[s, k])}
+                          for s, n in enumerate(self.spec_names)},
+            })
+        return {"phases_deg": np.asarray(self.phases_deg).tolist(), "spec_names": list(self.spec_names),
+                "null_means": "no bound on that side (lo: none below, hi: none above, band: no forbidden band)",
+                "allowed_set": "lo_db <= |L0| <= hi_db and not band_lo_db < |L0| < band_hi_db",
+                "frequencies": freqs, "infeasible": self.infeasible(), **self.meta}
+
+
+def phase_grid(step_deg: float = 1.0, lo_deg: float = -360.0, hi_deg: float = 0.0) -> np.ndarray:
+    if not (step_deg > 0 and np.isfinite(step_deg)):
+        raise QFTInputError("design.phase_step_deg", step_deg, "a step > 0 degrees")
+    n = int(round((hi_deg - lo_deg) / step_deg)) + 1
+    return np.linspace(lo_deg, hi_deg, n)
+
+
+# ------------------------------------------------------------------- per-point kernels
+def _quadratic_allowed(a, b, c):
+    """Allowed x > 0 of a·x² + b·x + c <= 0, as (lo, hi, band_lo, band_hi) in x (0/inf open)."""
+    inf = jnp.inf
+    disc = b * b - 4.0 * a * c
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    q = -0.5 * (b + jnp.where(b >= 0, sq, -sq))
+    q = jnp.where(q == 0, -1e-300, q)
+    safe_a = jnp.where(a == 0, 1.0, a)
+    r_a = jnp.where(a == 0, jnp.where(b != 0, -c / jnp.where(b == 0, 1.0, b), inf), q / safe_a)
+    r_b = c / q
+    r1 = jnp.where(a == 0, r_a, jnp.minimum(r_a, r_b))
+    r2 = jnp.where(a == 0, r_a, jnp.maximum(r_a, r_b))
+    pos = a > 0
+    neg = a < 0
+    lin = a == 0
+    # a > 0: allowed [r1, r2] if disc >= 0
+    none_pos = pos & ((disc < 0) | (r2 <= 0))
+    lo = jnp.where(pos, jnp.maximum(r1, 0.0), 0.0)
+    hi = jnp.where(pos, r2, inf)
+    # a < 0: forbidden (r1, r2) if disc > 0
+    has_band = neg & (disc > 0) & (r2 > 0)
+    blo = jnp.where(has_band, jnp.maximum(r1, 0.0), 0.0)
+    bhi = jnp.where(has_band, r2, 0.0)
+    # a == 0: b x + c <= 0
+    lin_lo = jnp.where(b < 0, jnp.maximum(r_a, 0.0), 0.0)
+    lin_hi = jnp.where(b > 0, r_a, inf)
+    lin_none = (b == 0) & (c > 0)
+    lo = jnp.where(lin, lin_lo, lo)
+    hi = jnp.where(lin, lin_hi, hi)
+    empty = none_pos | (lin & (lin_none | (lin_hi <= 0)))
+    return lo, hi, blo, bhi, empty
+
+
+def _db(x):
+    return 20.0 * jnp.log10(x)
+
+
+def _point_coeffs(kind: str, W, xc, pim):
+    """Coefficients (a, b, c) in x = |L0|·ρ_i; ``xc`` = cos ψ; ``pim`` = |P_i|."""
+    W2 = W * W
+    if kind == "stability":
+        return 1.0 - W2, -2.0 * W2 * xc, -W2 + 0.0 * xc
+    if kind == "output_disturbance":
+        return -W2 + 0.0 * xc, -2.0 * W2 * xc, 1.0 - W2 + 0.0 * xc
+    if kind == "input_disturbance":
+        return -W2 + 0.0 * xc, -2.0 * W2 * xc, pim * pim - W2 + 0.0 * xc
+    if kind == "control_effort":
+        return 1.0 / (pim * pim) - W2 + 0.0 * xc, -2.0 * W2 * xc, -W2 + 0.0 * xc
+    raise AssertionError(kind)
+
+
+@partial(jax.jit, static_argnames=("kind",))
+def point_spec_bounds(kind: str, rho, theta, pim, W, applies, phases_rad):
+    """Bounds of one per-point spec. rho, theta, pim: (K, N); W, applies: (K,); phases: (P,).
+
+    Returns lo, hi, band_lo, band_hi in dB, each (K, P).
+    """
+    psi = phases_rad[None, :, None] + theta[:, None, :]               # (K, P, N)
+    Wk = W[:, None, None]
+    a, b, c = _point_coeffs(kind, Wk, jnp.cos(psi), pim[:, None, :])
+    lo, hi, blo, bhi, empty = _quadratic_allowed(a, b, c)
+    rdb = _db(rho)[:, None, :]
+    lo_db = jnp.where(lo > 0, _db(jnp.where(lo > 0, lo, 1.0)) - rdb, -BIG_DB)
+    hi_db = jnp.where(jnp.isfinite(hi), _db(jnp.where(jnp.isfinite(hi) & (hi > 0), hi, 1.0)) - rdb, BIG_DB)
+    lo_db = jnp.where(empty, BIG_DB, lo_db)
+    hi_db = jnp.where(empty, -BIG_DB, hi_db)
+    has_band = bhi > 0
+    blo_db = jnp.where(has_band, jnp.where(blo > 0, _db(jnp.where(blo > 0, blo, 1.0)) - rdb, -BIG_DB), BIG_DB)
+    bhi_db = jnp.where(has_band, _db(jnp.where(has_band, bhi, 1.0)) - rdb, -BIG_DB)
+    LO, HI = jnp.max(lo_db, -1), jnp.min(hi_db, -1)
+    BLO, BHI = jnp.min(blo_db, -1), jnp.max(bhi_db, -1)
+    no_band = BLO >= BHI
+    BLO = jnp.where(no_band, -BIG_DB, BLO)
+    BHI = jnp.where(no_band, -BIG_DB, BHI)
+    ap = applies[:, None]
+    return (jnp.where(ap, LO, -BIG_DB), jnp.where(ap, HI, BIG_DB),
+            jnp.where(ap, BLO, -BIG_DB), jnp.where(ap, BHI, -BIG_DB))
+
+
+# ------------------------------------------------------------------- tracking
+def reduce_template(rel: np.ndarray, max_points: int) -> np.ndarray:
+    """Indices of template points kept for the tracking scan: per phase column (max_points//2
+    columns over each frequency's phase spread) the points of lowest and highest magnitude."""
+    K, N = rel.shape
+    if N <= max_points:
+        return np.tile(np.arange(N), (K, 1))
+    ncol = max(max_points // 2, 1)
+    ph = np.angle(rel)
+    mg = np.log(np.abs(rel))
+    out = np.zeros((K, 2 * ncol), int)
+    for k in range(K):
+        p = ph[k]
+        span = p.max() - p.min()
+        col = np.minimum(((p - p.min()) / (span if span > 0 else 1.0) * ncol).astype(int), ncol - 1)
+        order = np.lexsort((mg[k], col))
+        c_sorted = col[order]
+        first = order[np.searchsorted(c_sorted, np.arange(ncol), side="left").clip(0, N - 1)]
+        last = order[(np.searchsorted(c_sorted, np.arange(ncol), side="right") - 1).clip(0, N - 1)]
+        out[k] = np.concatenate([first, last])
+    return out
+
+
+def _spread_db(rel_mag_db, theta, phase, mag_db):
+    """max_i - min_i of 20log|T_i| for L0 = 10^(mag/20)·e^{j·phase}; shapes broadcast over a
+    leading batch and the trailing point axis."""
+    x_db = mag_db[..., None] + rel_mag_db
+    x = jnp.power(10.0, x_db / 20.0)
+    c = jnp.cos(phase[..., None] + theta)
+    t_db = x_db - 10.0 * jnp.log10(jnp.maximum(1.0 + 2.0 * x * c + x * x, 1e-300))
+    return jnp.max(t_db, -1) - jnp.min(t_db, -1)
+
+
+@partial(jax.jit, static_argnames=("n_bisect",))
+def tracking_bounds(rel_mag_db, theta, delta_db, applies, phases_rad, grid_db, n_bisect: int = 40):
+    """Tracking bounds (K, P) from reduced template points (K, R) and allowed spread (K,) dB."""
+    K, P, G = rel_mag_db.shape[0], phases_rad.shape[0], grid_db.shape[0]
+    rm = rel_mag_db[:, None, None, :]
+    th = theta[:, None, None, :]
+    spread = _spread_db(rm, th, phases_rad[None, :, None], grid_db[None, None, :])  # (K, P, G)
+    ok = spread <= delta_db[:, None, None]
+    any_ok = jnp.any(ok, -1)
+    first = jnp.argmax(ok, -1)
+    last = G - 1 - jnp.argmax(ok[..., ::-1], -1)
+    idx = jnp.arange(G)
+    inside = (idx >= first[..., None]) & (idx <= last[..., None])
+    bad_inside = inside & ~ok
+    has_band = jnp.any(bad_inside, -1)
+    band_first = jnp.argmax(bad_inside, -1)
+    band_last = G - 1 - jnp.argmax(bad_inside[..., ::-1], -1)
+
+    def f(m_db):  # > 0 means violating
+        return _spread_db(rel_mag_db[:, None, :], theta[:, None, :], phases_rad[None, :], m_db) - delta_db[:, None]
+
+    def bisect(a, b, a_bad):
+        # a, b grid magnitudes with f(a) and f(b) on opposite sides; a_bad: f(a) > 0
+        def body(_, ab):
+            lo_, hi_ = ab
+            mid = 0.5 * (lo_ + hi_)
+            bad = f(mid) > 0
+            move_lo = bad == a_bad
+            return jnp.where(move_lo, mid, lo_), jnp.where(move_lo, hi_, mid)
+        lo_, hi_ = jax.lax.fori_loop(0, n_bisect, body, (a, b))
+        return jnp.where(a_bad, hi_, lo_)  # the allowed side
+
+    g = grid_db
+    lo = jnp.where(first > 0, bisect(g[jnp.maximum(first - 1, 0)], g[first], jnp.ones_like(any_ok)), -BIG_DB)
+    hi = jnp.where(last < G - 1, bisect(g[last], g[jnp.minimum(last + 1, G - 1)], jnp.zeros_like(any_ok)), BIG_DB)
+    blo = bisect(g[jnp.maximum(band_first - 1, 0)], g[band_first], jnp.zeros_like(any_ok))
+    bhi = bisect(g[band_last], g[jnp.minimum(band_last + 1, G - 1)], jnp.ones_like(any_ok))
+    lo = jnp.where(any_ok, lo, BIG_DB)
+    hi = jnp.where(any_ok, hi, -BIG_DB)
+    blo = jnp.where(has_band & any_ok, blo, -BIG_DB)
+    bhi = jnp.where(has_band & any_ok, bhi, -BIG_DB)
+    ap = applies[:, None]
+    return (jnp.where(ap, lo, -BIG_DB), jnp.where(ap, hi, BIG_DB),
+            jnp.where(ap, blo, -BIG_DB), jnp.where(ap, bhi, -BIG_DB))
+
+
+# ------------------------------------------------------------------- driver
+def compute_bounds(template: Template, specs: list[Spec], phases_deg=None,
+                   tracking_grid_db=None, max_tracking_points: int = 256) -> Bounds:
+    """Bounds of every spec at every template frequency on the nominal-phase grid (deg)."""
+    if not specs:
+        raise QFTInputError("specs", [], "give at least one specification")
+    phases = phase_grid() if phases_deg is None else np.asarray(phases_deg, float)
+    if phases.ndim != 1 or phases.size < 2 or not np.all(np.diff(phases) > 0):
+        raise QFTInputError("phases_deg", phases.tolist()[:5], "an increasing grid of at least 2 phases")
+    w = template.omegas
+    rel = template.relative
+    rho, theta = np.abs(rel), np.angle(rel)
+    pim = np.abs(template.points)
+    ph_rad = jnp.asarray(np.radians(phases))
+    grid = np.arange(-80.0, 120.0 + 1e-9, 1.0) if tracking_grid_db is None else np.asarray(tracking_grid_db, float)
+    parts = []
+    for spec in specs:
+        applies = jnp.asarray(spec.applies(w))
+        if spec.kind == "tracking":
+            delta = 20.0 * np.log10(spec.weight_at(w))
+            keep = reduce_template(rel, max_tracking_points)
+            rm = np.take_along_axis(_np_db(rho), keep, 1)
+            th = np.take_along_axis(theta, keep, 1)
+            out = tracking_bounds(jnp.asarray(rm), jnp.asarray(th), jnp.asarray(delta), applies, ph_rad,
+                                  jnp.asarray(grid))
+        else:
+            W = jnp.asarray(spec.weight_at(w))
+            out = point_spec_bounds(spec.kind, jnp.asarray(rho), jnp.asarray(theta), jnp.asarray(pim), W,
+                                    applies, ph_rad)
+        parts.append([np.asarray(o) for o in out])
+    lo, hi, blo, bhi = (np.stack([p[i] for p in parts]) for i in range(4))
+    return Bounds(np.asarray(w), phases, tuple(s.name for s in specs), lo, hi, blo, bhi,
+                  meta={"n_template_points": int(rel.shape[1])})
+
+
+def _np_db(x):
+    return 20.0 * np.log10(x)
+
+
+# ------------------------------------------------------------------- distance for tuners
+def _interp_phase(arr, phases_deg, phi_deg):
+    """Linear interpolation along the last (phase) axis, periodic with 360 deg."""
+    p0, p1 = phases_deg[0], phases_deg[-1]
+    span = p1 - p0
+    phi = p0 + jnp.mod(phi_deg - p0, 360.0) if span >= 360.0 - 1e-9 else phi_deg
+    step = (p1 - p0) / (phases_deg.shape[0] - 1)
+    x = jnp.clip((phi - p0) / step, 0.0, phases_deg.shape[0] - 1.000001)
+    i = jnp.floor(x).astype(int)
+    t = x - i
+    take = lambda a, j: jnp.take_along_axis(a, j[..., None], axis=-1)[..., 0]
+    return take(arr, i) * (1 - t) + take(arr, i + 1) * t
+
+
+def loop_margins_db(bounds_arrays, phases_deg, L0, tau_db: float | None = None):
+    """Signed distance (dB) of each nominal loop value L0[k] from the allowed region at ω_k,
+    per spec: positive inside, negative outside. ``bounds_arrays`` = (lo, hi, band_lo, band_hi),
+    each (S, K, P). With ``tau_db`` the min/max are smoothed (log-sum-exp at temperature tau)."""
+    lo, hi, blo, bhi = bounds_arrays
+    phases_deg = jnp.asarray(phases_deg)
+    m = 20.0 * jnp.log10(jnp.abs(L0))
+    phi = jnp.degrees(jnp.angle(L0))
+    vals = [_interp_phase(jnp.asarray(a), phases_deg, phi[None, :]) for a in (lo, hi, blo, bhi)]
+    LO, HI, BLO, BHI = vals
+    terms_band = jnp.stack([BLO - m, m - BHI])
+    if tau_db is None:
+        band = jnp.max(terms_band, 0)
+        return jnp.min(jnp.stack([m - LO, HI - m, band]), 0)
+    band = tau_db * jax.nn.logsumexp(terms_band / tau_db, axis=0)
+    return -tau_db * jax.nn.logsumexp(-jnp.stack([m - LO, HI - m, band]) / tau_db, axis=0)
+
+
+def signed_distance_db(bounds: Bounds, L0, tau_db: float | None = 0.25):
+    """Smooth signed distance (dB) of nominal loop values L0 (K,) from the composite allowed
+    region at each design frequency (positive inside). Differentiable in L0."""
+    arrs = tuple(jnp.asarray(a) for a in (bounds.lo_db, bounds.hi_db, bounds.band_lo_db, bounds.band_hi_db))
+    per_spec = loop_margins_db(arrs, bounds.phases_deg, jnp.asarray(L0), tau_db)
+    if tau_db is None:
+        return jnp.min(per_spec, 0)
+    return -tau_db * jax.nn.logsumexp(-per_spec / tau_db, axis=0)

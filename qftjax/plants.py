@@ -1,0 +1,171 @@
+"""Uncertain plants: transfer functions whose coefficients depend on named uncertain parameters.
+
+Two forms: coefficient *expressions* (``num = ["k*a"]``, ``den = ["1", "a", "0"]``), parsed
+safely into an arithmetic tree (numbers, parameter names, ``+ - * / **`` and unary minus; nothing
+else, never ``eval``), or a Python *callable* ``params -> TransferFunction``. Either way the plant
+is evaluated for a whole batch of parameter samples in one vectorised call.
+"""
+from __future__ import annotations
+
+import ast
+import operator
+from dataclasses import dataclass, field
+from typing import Callable
+
+import jax.numpy as jnp
+import numpy as np
+
+from qftjax.errors import QFTInputError
+from qftjax.lti import TransferFunction
+from qftjax.uncertainty import ParameterBox, n_samples
+
+_BINOPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
+           ast.Div: operator.truediv, ast.Pow: operator.pow}
+_UNOPS = {ast.USub: operator.neg, ast.UAdd: operator.pos}
+
+
+@dataclass(frozen=True)
+class Expression:
+    """A parsed arithmetic expression in named parameters."""
+
+    text: str
+    tree: ast.AST = field(repr=False)
+    names: frozenset[str]
+
+    def __call__(self, params: dict):
+        return _eval(self.tree, params)
+
+
+def parse_expression(text, allowed_names, field_name: str = "expression") -> Expression:
+    """Parse ``text`` (or a number) into an :class:`Expression`; reject anything but arithmetic."""
+    if isinstance(text, bool):
+        raise QFTInputError(field_name, text, "a number or an arithmetic expression string")
+    if isinstance(text, (int, float)):
+        if not np.isfinite(text):
+            raise QFTInputError(field_name, text, "coefficients must be finite")
+        text = repr(float(text))
+    if not isinstance(text, str) or not text.strip():
+        raise QFTInputError(field_name, text, "a number or an arithmetic expression string")
+    try:
+        tree = ast.parse(text.strip(), mode="eval").body
+    except SyntaxError as exc:
+        raise QFTInputError(field_name, text, f"not a valid arithmetic expression ({exc.msg})") from None
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Name):
+            if node.id not in allowed_names:
+                raise QFTInputError(field_name, text, f"unknown parameter {node.id!r}; known: {sorted(allowed_names)}")
+            names.add(node.id)
+        elif isinstance(node, ast.Constant):
+            if not isinstance(node.value, (int, float)) or isinstance(node.value, bool):
+                raise QFTInputError(field_name, text, f"only numeric constants are allowed, not {node.value!r}")
+        elif isinstance(node, ast.BinOp):
+            if type(node.op) not in _BINOPS:
+                raise QFTInputError(field_name, text, "allowed operators: + - * / ** and unary -")
+        elif isinstance(node, ast.UnaryOp):
+            if type(node.op) not in _UNOPS:
+                raise QFTInputError(field_name, text, "allowed operators: + - * / ** and unary -")
+        elif isinstance(node, (ast.operator, ast.unaryop, ast.Load)):
+            continue
+        else:
+            raise QFTInputError(field_name, text, f"{type(node).__name__} is not allowed: use numbers, "
+                                "parameter names, + - * / ** and parentheses only")
+    return Expression(text, tree, frozenset(names))
+
+
+def _eval(node, params):
+    if isinstance(node, ast.Constant):
+        return float(node.value)
+    if isinstance(node, ast.Name):
+        return params[node.id]
+    if isinstance(node, ast.BinOp):
+        return _BINOPS[type(node.op)](_eval(node.left, params), _eval(node.right, params))
+    if isinstance(node, ast.UnaryOp):
+        return _UNOPS[type(node.op)](_eval(node.operand, params))
+    raise AssertionError("unreachable: parse_expression validated the tree")
+
+
+@dataclass(frozen=True)
+class UncertainPlant:
+    """A SISO plant family over a :class:`ParameterBox`.
+
+    ``radius`` is an optional multiplicative unstructured uncertainty: P·(1 + Δ), |Δ(jω)| <= radius
+    (a constant or a :class:`TransferFunction` magnitude weight).
+    """
+
+    box: ParameterBox
+    fn: Callable[[dict], TransferFunction] = field(repr=False)
+    description: str = "callable"
+    radius: float | TransferFunction = 0.0
+
+    @classmethod
+    def from_expressions(cls, num, den, box: ParameterBox, delay=0.0, radius=0.0,
+                         field_name: str = "plant") -> "UncertainPlant":
+        names = set(box.names)
+        if not isinstance(num, (list, tuple)) or not num:
+            raise QFTInputError(f"{field_name}.num", num, "a non-empty list of coefficients (descending powers)")
+        if not isinstance(den, (list, tuple)) or not den:
+            raise QFTInputError(f"{field_name}.den", den, "a non-empty list of coefficients (descending powers)")
+        num_e = [parse_expression(c, names, f"{field_name}.num[{i}]") for i, c in enumerate(num)]
+        den_e = [parse_expression(c, names, f"{field_name}.den[{i}]") for i, c in enumerate(den)]
+        delay_e = parse_expression(delay, names, f"{field_name}.delay")
+
+        def fn(p):
+            ref = p[box.names[0]]
+            one = jnp.ones_like(jnp.asarray(ref, dtype=float))
+            nn = jnp.stack([e(p) * one for e in num_e], axis=-1)
+            dd = jnp.stack([e(p) * one for e in den_e], axis=-1)
+            return TransferFunction(nn, dd, delay_e(p) * one)
+
+        plant = cls(box, fn, f"num={list(num)}, den={list(den)}, delay={delay}", radius)
+        plant._validate(field_name)
+        return plant
+
+    @classmethod
+    def from_callable(cls, fn: Callable[[dict], TransferFunction], box: ParameterBox, radius=0.0,
+                      description: str = "callable") -> "UncertainPlant":
+        plant = cls(box, fn, description, radius)
+        plant._validate("plant")
+        return plant
+
+    def _validate(self, field_name: str):
+        if isinstance(self.radius, (int, float)) and not (np.isfinite(self.radius) and self.radius >= 0):
+            raise QFTInputError(f"{field_name}.uncertainty_radius", self.radius, "a finite number >= 0")
+        nominal = self.tf({k: np.array([v]) for k, v in self.box.nominal_dict().items()})
+        nominal.require_proper(f"{field_name} (at the nominal parameters)")
+        den = np.asarray(nominal.den)
+        if np.all(den[..., 0] == 0):
+            raise QFTInputError(f"{field_name}.den[0]", 0.0, "the leading denominator coefficient is zero "
+                                "at the nominal parameters; drop it")
+        if np.any(np.asarray(nominal.delay) < 0):
+            raise QFTInputError(f"{field_name}.delay", np.asarray(nominal.delay).tolist(), "delay must be >= 0 s")
+        # corners of the box too: a coefficient expression may go non-finite there
+        corners = self.tf(self.box.sample(method="vertices"))
+        if not (np.all(np.isfinite(np.asarray(corners.num))) and np.all(np.isfinite(np.asarray(corners.den)))):
+            raise QFTInputError(field_name, self.description, "coefficients are not finite at some corner "
+                                "of the parameter box (division by zero?)")
+
+    def tf(self, params: dict) -> TransferFunction:
+        """Batched transfer function for a sample dict (arrays of shape (n,))."""
+        p = {k: jnp.asarray(v, dtype=float) for k, v in params.items()}
+        return self.fn(p)
+
+    def nominal(self) -> TransferFunction:
+        return self.tf({k: np.array([v]) for k, v in self.box.nominal_dict().items()})[0]
+
+    def freqresp(self, params: dict, w_rad_s) -> jnp.ndarray:
+        """(n, len(w)) complex responses."""
+        return self.tf(params).freqresp(jnp.asarray(w_rad_s, dtype=float))
+
+    def radius_at(self, w_rad_s) -> np.ndarray:
+        w = np.asarray(w_rad_s, float)
+        if isinstance(self.radius, TransferFunction):
+            return np.abs(np.asarray(self.radius.freqresp(w)))
+        return np.full(w.shape, float(self.radius))
+
+
+def sample_plants(plant: UncertainPlant, n: int, method: str = "uniform", seed: int = 0) -> dict:
+    """Parameter samples with the nominal first."""
+    s = plant.box.sample(n, method, seed, include_nominal=True)
+    assert n_samples(s) >= 1
+    return s
