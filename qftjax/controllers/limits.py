@@ -1,47 +1,40 @@
-"""Actuator authority of the reconstructed vehicle, shared by every controller stack.
+"""Actuator authority of a vehicle, shared by every controller stack.
 
 Both stacks (QFT and the ArduCopter baseline) clip torques at the same limits, so a comparison is
-fair. The model is ArduPilot's: rotor thrust linear in throttle (MOT_THST_EXPO ignored), hover at
-throttle ``thr_hover`` (MOT_THST_HOVER, default 0.35), hence per-rotor maximum thrust
-``f_max = m·g / (4·thr_hover)``. For the "+" frame a full roll command raises one side rotor by
-``f_max/2`` and lowers the opposite one by ``f_max/2`` (ArduPilot normalises roll/pitch/yaw
-factors to ±0.5), so the roll/pitch torque at command 1 is ``arm·f_max``; a full yaw command
-changes all four rotors by ``f_max/2`` with alternating sign, giving ``2·(d/b)·f_max``.
-For the "x" frame the roll/pitch arms are ``arm/√2`` per rotor with all four rotors acting:
-``4·(f_max/2)·arm/√2 = √2·arm·f_max``.
+fair. The model is ArduPilot's: rotor thrust linear in throttle (MOT_THST_EXPO ignored), full
+throttle = every rotor at ``omega_max``, so per-rotor maximum thrust ``f_max = b·omega_max²`` and
+the (learned, MOT_HOVER_LEARN) hover throttle ``thr_hover = m·g/(4·f_max)``. ArduPilot normalises
+the roll/pitch/yaw motor factors to ±0.5, so for the "+" frame a full roll command (1.0) raises one
+side rotor by ``f_max/2`` and lowers the opposite one by ``f_max/2``: torque ``arm·f_max``. A full yaw
+command changes all four rotors by ``f_max/2`` with alternating sign: ``2·(d/b)·f_max``. For the "x"
+frame all four rotors act on roll/pitch with lever ``arm/√2``: ``√2·arm·f_max``.
 """
 from __future__ import annotations
 
 import math
 
+from qftjax.errors import QFTInputError
+
 GRAVITY_MSS = 9.80665
 
-# [RECON] vehicle of NOTES.md: 1.5 kg, arm 0.25 m, b = 1.4e-5 N·s², d = 2.35e-7 N·m·s².
-RECON_MASS_KG = 1.5
-RECON_ARM_M = 0.25
-RECON_YAW_MOMENT_ARM_M = 2.35e-7 / 1.4e-5       # d/b, m
-ARDUCOPTER_THR_HOVER = 0.35                     # MOT_THST_HOVER default
+# [RECON] vehicle of NOTES.md (as qftjax.quadrotor.params.RECON_VEHICLE nominal values).
+RECON = dict(mass=1.5, arm=0.25, b=1.4e-5, d=2.35e-7, omega_max=838.0, frame="+")
 
 
-def rotor_max_thrust_n(mass_kg=RECON_MASS_KG, thr_hover=ARDUCOPTER_THR_HOVER) -> float:
-    """Per-rotor maximum thrust (N) implied by the hover throttle."""
-    return mass_kg * GRAVITY_MSS / (4.0 * thr_hover)
-
-
-def max_torques_nm(mass_kg=RECON_MASS_KG, arm_m=RECON_ARM_M, yaw_arm_m=RECON_YAW_MOMENT_ARM_M,
-                   thr_hover=ARDUCOPTER_THR_HOVER, frame: str = "+") -> tuple[float, float, float]:
-    """Torques (N·m) at a full normalised roll, pitch, yaw command (ArduPilot motor-mix units)."""
-    f_max = rotor_max_thrust_n(mass_kg, thr_hover)
+def authority(mass=RECON["mass"], arm=RECON["arm"], b=RECON["b"], d=RECON["d"],
+              omega_max=RECON["omega_max"], frame: str = "+") -> dict:
+    """Per-rotor max thrust (N), hover throttle, and torques (N·m) at a full normalised command."""
+    f_max = b * omega_max ** 2
     if frame == "+":
-        rp = arm_m * f_max
+        rp = arm * f_max
     elif frame == "x":
-        rp = math.sqrt(2.0) * arm_m * f_max
+        rp = math.sqrt(2.0) * arm * f_max
     else:
-        from qftjax.errors import QFTInputError
         raise QFTInputError("frame", frame, "one of '+', 'x'")
-    return (rp, rp, 2.0 * yaw_arm_m * f_max)
+    return dict(f_max_n=f_max, thr_hover=mass * GRAVITY_MSS / (4.0 * f_max),
+                thrust_max_n=4.0 * f_max, torque_max_nm=(rp, rp, 2.0 * (d / b) * f_max))
 
 
-def max_collective_thrust_n(mass_kg=RECON_MASS_KG, thr_hover=ARDUCOPTER_THR_HOVER) -> float:
-    """Collective thrust (N) at full throttle."""
-    return 4.0 * rotor_max_thrust_n(mass_kg, thr_hover)
+def max_torques_nm(**vehicle) -> tuple[float, float, float]:
+    """Torques (N·m) at a full normalised roll, pitch, yaw command (ArduPilot motor-mix units)."""
+    return authority(**vehicle)["torque_max_nm"]
