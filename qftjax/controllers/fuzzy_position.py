@@ -1,0 +1,196 @@
+"""Fuzzy position controllers (paper: three Mamdani controllers x → pitch, y → roll, z → thrust).
+
+Inputs per axis: position error ``e = ref.pos − obs.pos`` and velocity error
+``ė = ref.vel − obs.vel``. The horizontal errors are rotated from the world frame into the
+heading frame by the measured yaw ψ (``e_b = R_z(ψ)ᵀ e_w``), so the x controller acts along the
+body's forward axis and the y controller along its left axis.
+
+Sign convention (world "z up", x forward, y left; body FLU; Z-Y-X Euler angles, as in
+:mod:`qftjax.controllers.base` and the mixer in :mod:`qftjax.quadrotor`): near hover the body
+acceleration is ``a_x ≈ +g·θ`` and ``a_y ≈ −g·φ``. Hence ``pitch = +u_x`` (a positive error
+ahead gives positive pitch, accelerating toward +x) and ``roll = −u_y`` (a positive error to the
+left gives negative roll, accelerating toward +y). Thrust is the z controller's output in N (its
+universe is m·g·[0.7, 1.3] by default, no tilt compensation).
+
+Yaw: ``yaw_rate = yaw_p · wrap(ref.yaw − ψ)``; the default ``yaw_p = 0`` is the paper's yaw-rate
+setpoint 0 [PAPER]. In attitude-reference mode (``ref.use_attitude_ref``, gimbal tests) roll and
+pitch come from ``ref.euler`` and thrust still from the z controller.
+
+Defaults are the NOTES.md reconstruction [RECON], not the paper's numbers: universes x/y error
+±4 m, z ±2 m, x/y velocity error ±2 m/s, z ±1 m/s, angle outputs ±15°, thrust m·g·[0.7, 1.3]
+(m = 1.5 kg nominal), five evenly spaced MFs, rule output = round((e+ė)/2), centroid.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from qftjax.controllers.base import AttitudeSetpoint, Observation, Reference
+from qftjax.errors import QFTInputError, require
+from qftjax.fuzzy import (DEFUZZ_METHODS, FuzzyController, N_LABELS, make_controller,
+                          recon_rules, validate_breakpoints, validate_rules)
+
+GRAVITY = 9.80665  # m/s^2
+_EVEN = (-1.0, -0.5, 0.0, 0.5, 1.0)
+
+
+@dataclass(frozen=True)
+class FuzzyAxisConfig:
+    """One axis. Ranges are physical; breakpoints normalised (inputs: ±1 = ±range)."""
+
+    error_range_m: float = 4.0                 # [RECON] error universe ±, m
+    rate_range_m_s: float = 2.0                # [RECON] velocity-error universe ±, m/s
+    output_range: tuple = (-15.0, 15.0)        # [RECON] deg (x, y) or fraction of m·g (z)
+    error_breakpoints: tuple = _EVEN
+    rate_breakpoints: tuple = _EVEN
+    output_breakpoints: tuple = _EVEN
+    rules: tuple = field(default_factory=recon_rules)
+    defuzz: str = "centroid"
+
+    @classmethod
+    def from_dict(cls, d: dict, axis: str) -> "FuzzyAxisConfig":
+        prefix = f"fuzzy.{axis}"
+        require(isinstance(d, dict), prefix, d, "a table")
+        out_key = "output_range_hover" if axis == "z" else "output_range_deg"
+        base = cls.default(axis)
+        allowed = ("error_range_m", "rate_range_m_s", out_key, "error_breakpoints",
+                   "rate_breakpoints", "output_breakpoints", "rules", "defuzz")
+        for k in d:
+            require(k in allowed, f"{prefix}.{k}", d[k], f"one of {allowed}")
+        kw = {}
+        for k in ("error_range_m", "rate_range_m_s"):
+            v = d.get(k, getattr(base, k))
+            require(_is_num(v) and math.isfinite(v) and v > 0, f"{prefix}.{k}", v,
+                    "a finite number > 0")
+            kw[k] = float(v)
+        rng = d.get(out_key, base.output_range)
+        require(isinstance(rng, (list, tuple)) and len(rng) == 2 and all(_is_num(v) for v in rng)
+                and all(math.isfinite(v) for v in rng) and rng[0] < rng[1], f"{prefix}.{out_key}",
+                rng, "[lo, hi] with lo < hi")
+        if axis == "z":
+            require(rng[0] > 0, f"{prefix}.{out_key}", rng, "fractions of m·g with lo > 0")
+        kw["output_range"] = (float(rng[0]), float(rng[1]))
+        for k in ("error_breakpoints", "rate_breakpoints", "output_breakpoints"):
+            v = d.get(k, getattr(base, k))
+            require(isinstance(v, (list, tuple)) and all(_is_num(x) for x in v), f"{prefix}.{k}",
+                    v, f"{N_LABELS} numbers")
+            validate_breakpoints(np.asarray(v, dtype=float), f"{prefix}.{k}")
+            kw[k] = tuple(float(x) for x in v)
+        kw["rules"] = validate_rules(d.get("rules", base.rules), f"{prefix}.rules")
+        kw["defuzz"] = d.get("defuzz", base.defuzz)
+        require(kw["defuzz"] in DEFUZZ_METHODS, f"{prefix}.defuzz", kw["defuzz"],
+                f"one of {DEFUZZ_METHODS}")
+        return cls(**kw)
+
+    @classmethod
+    def default(cls, axis: str) -> "FuzzyAxisConfig":
+        if axis == "z":
+            return cls(error_range_m=2.0, rate_range_m_s=1.0, output_range=(0.7, 1.3))
+        return cls()
+
+    def build(self, axis: str, mass_kg: float) -> FuzzyController:
+        lo, hi = self.output_range
+        if axis == "z":
+            scale = mass_kg * GRAVITY
+        else:
+            scale = math.pi / 180.0
+        return make_controller(self.error_breakpoints, self.rate_breakpoints,
+                               self.output_breakpoints, err_gain=1.0 / self.error_range_m,
+                               rate_gain=1.0 / self.rate_range_m_s,
+                               out_gain=scale * (hi - lo) / 2.0, out_offset=scale * (hi + lo) / 2.0,
+                               rules=self.rules, defuzz=self.defuzz, field_prefix=f"fuzzy.{axis}")
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+@dataclass(frozen=True)
+class FuzzyPositionConfig:
+    """The ``[fuzzy]`` config table: ``yaw_p``, ``mass_kg`` and sub-tables ``x``, ``y``, ``z``."""
+
+    x: FuzzyAxisConfig = field(default_factory=lambda: FuzzyAxisConfig.default("x"))
+    y: FuzzyAxisConfig = field(default_factory=lambda: FuzzyAxisConfig.default("y"))
+    z: FuzzyAxisConfig = field(default_factory=lambda: FuzzyAxisConfig.default("z"))
+    yaw_p: float = 0.0         # 1/s; 0 = yaw-rate setpoint 0 [PAPER]
+    mass_kg: float = 1.5       # [RECON] nominal mass for the thrust universe m·g·[lo, hi]
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "FuzzyPositionConfig":
+        d = {} if d is None else d
+        require(isinstance(d, dict), "fuzzy", d, "a table")
+        allowed = ("x", "y", "z", "yaw_p", "mass_kg")
+        for k in d:
+            require(k in allowed, f"fuzzy.{k}", d[k], f"one of {allowed}")
+        kw = {a: FuzzyAxisConfig.from_dict(d.get(a, {}), a) for a in ("x", "y", "z")}
+        yaw_p = d.get("yaw_p", 0.0)
+        require(_is_num(yaw_p) and math.isfinite(yaw_p) and yaw_p >= 0, "fuzzy.yaw_p", yaw_p,
+                "a finite number >= 0 (1/s)")
+        mass = d.get("mass_kg", 1.5)
+        require(_is_num(mass) and math.isfinite(mass) and mass > 0, "fuzzy.mass_kg", mass,
+                "a finite number > 0 (kg)")
+        return cls(yaw_p=float(yaw_p), mass_kg=float(mass), **kw)
+
+    def build(self, mass_kg: float | None = None) -> "FuzzyPositionController":
+        """The controller; ``mass_kg`` overrides the nominal mass used for the thrust universe."""
+        m = self.mass_kg if mass_kg is None else float(mass_kg)
+        require(math.isfinite(m) and m > 0, "fuzzy.mass_kg", m, "a finite number > 0 (kg)")
+        return FuzzyPositionController(self.x.build("x", m), self.y.build("y", m),
+                                       self.z.build("z", m), jnp.asarray(self.yaw_p, jnp.float64))
+
+
+def wrap_angle(a):
+    """Wrap an angle to [−π, π)."""
+    return (a + jnp.pi) % (2.0 * jnp.pi) - jnp.pi
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class FuzzyPositionController:
+    """PositionController: x → pitch (rad), y → roll (rad), z → thrust (N); stateless."""
+
+    x: FuzzyController
+    y: FuzzyController
+    z: FuzzyController
+    yaw_p: jax.Array           # 1/s
+
+    def init(self):
+        return ()
+
+    def commands(self, obs: Observation, ref: Reference):
+        """(roll rad, pitch rad, thrust N) from the position loop alone."""
+        e = ref.pos - obs.pos
+        v = ref.vel - obs.vel
+        c, s = jnp.cos(obs.euler[2]), jnp.sin(obs.euler[2])
+        ex, ey = c * e[0] + s * e[1], -s * e[0] + c * e[1]
+        vx, vy = c * v[0] + s * v[1], -s * v[0] + c * v[1]
+        return -self.y(ey, vy), self.x(ex, vx), self.z(e[2], v[2])
+
+    def step(self, state, obs: Observation, ref: Reference, dt: float):
+        roll, pitch, thrust = self.commands(obs, ref)
+        att = ref.use_attitude_ref
+        roll = jnp.where(att, ref.euler[0], roll)
+        pitch = jnp.where(att, ref.euler[1], pitch)
+        yaw_rate = self.yaw_p * wrap_angle(ref.yaw - obs.euler[2])
+        dtype = jnp.result_type(obs.pos)
+        sp = AttitudeSetpoint(roll=roll.astype(dtype), pitch=pitch.astype(dtype),
+                              yaw_rate=jnp.asarray(yaw_rate).astype(dtype),
+                              thrust=thrust.astype(dtype))
+        return sp, state
+
+    def astype(self, dtype) -> "FuzzyPositionController":
+        """Same controller with every leaf cast to ``dtype`` (e.g. float32 for the simulator)."""
+        return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), self)
+
+
+def default_controller(mass_kg: float | None = None) -> FuzzyPositionController:
+    """The [RECON] default fuzzy position controller."""
+    return FuzzyPositionConfig().build(mass_kg)
+
+
+__all__ = ["FuzzyAxisConfig", "FuzzyPositionConfig", "FuzzyPositionController",
+           "default_controller", "wrap_angle", "QFTInputError"]

@@ -1,0 +1,133 @@
+"""Fuzzy position controllers: sign conventions against the 6-DOF model, config parsing, JAX contract."""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import qftjax  # noqa: F401
+from qftjax.controllers.base import Observation, Reference
+from qftjax.controllers.fuzzy_position import (GRAVITY, FuzzyPositionConfig,
+                                               FuzzyPositionController, default_controller)
+from qftjax.errors import QFTInputError
+from qftjax.fuzzy import recon_rules
+from qftjax.quadrotor import dynamics as D
+from qftjax.quadrotor.params import make_params
+
+Z3 = jnp.zeros(3)
+
+
+def _obs(pos=Z3, vel=Z3, yaw=0.0, dtype=jnp.float64):
+    a = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    return Observation(pos=a(pos), vel=a(vel), euler=a([0.0, 0.0, yaw]), rates=a(Z3),
+                       euler_filt=a(Z3))
+
+
+def _ref(pos=Z3, vel=Z3, yaw=0.0, euler=Z3, att=False, dtype=jnp.float64):
+    a = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    return Reference(pos=a(pos), vel=a(vel), acc=a(Z3), yaw=a(yaw), euler=a(euler),
+                     use_attitude_ref=jnp.asarray(att))
+
+
+_step = jax.jit(lambda c, o, r: c.step(c.init(), o, r, 0.01)[0])
+
+
+def test_commands_accelerate_toward_the_reference_in_the_6dof_model():
+    """Fly the commanded attitude and thrust in qftjax.quadrotor: acceleration reduces the error."""
+    ctrl = default_controller()
+    p = make_params()
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        yaw = rng.uniform(-math.pi, math.pi)
+        err = rng.uniform(-3, 3, 3)
+        sp = _step(ctrl, _obs(yaw=yaw), _ref(pos=err, yaw=yaw))
+        om = jnp.sqrt(sp.thrust / (4 * p.b))
+        x = D.PlantState((0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
+                         D.quat_from_euler(sp.roll, sp.pitch, jnp.asarray(yaw)), (0.0, 0.0, 0.0),
+                         (om, om, om, om))
+        acc = np.array(D.derivative(p, x, (om,) * 4, D.Env.zero(jnp.float64)).vel)
+        assert acc[:2] @ err[:2] > 0, (yaw, err, acc)
+        assert np.sign(acc[2]) == np.sign(err[2])
+        # the horizontal acceleration points roughly along the horizontal error
+        cosang = acc[:2] @ err[:2] / np.linalg.norm(acc[:2]) / np.linalg.norm(err[:2])
+        assert cosang > 0.7
+
+
+def test_defaults_are_the_recon_universes():
+    ctrl = default_controller()
+    assert float(ctrl.x.err_gain) == pytest.approx(1 / 4) and float(ctrl.z.err_gain) == 0.5
+    assert float(ctrl.y.rate_gain) == pytest.approx(1 / 2) and float(ctrl.z.rate_gain) == 1.0
+    assert float(ctrl.x.out_gain) == pytest.approx(math.radians(15))
+    mg = 1.5 * GRAVITY
+    assert float(ctrl.z.out_offset) == pytest.approx(mg)
+    assert float(ctrl.z.out_gain) == pytest.approx(0.3 * mg)
+    assert ctrl.x.rules == recon_rules() and ctrl.x.defuzz == "centroid"
+    # zero error: level, hover thrust, yaw-rate setpoint 0
+    sp = _step(ctrl, _obs(yaw=0.3), _ref(yaw=1.0))
+    assert abs(float(sp.roll)) < 1e-12 and abs(float(sp.pitch)) < 1e-12
+    assert float(sp.thrust) == pytest.approx(mg) and float(sp.yaw_rate) == 0.0
+    # saturation far away stays inside the output universes
+    sp = _step(ctrl, _obs(), _ref(pos=[100.0, -100.0, 100.0], vel=[5.0, -5.0, 5.0]))
+    assert 0 < float(sp.pitch) < math.radians(15) and 0 < float(sp.roll) < math.radians(15)
+    assert mg < float(sp.thrust) < 1.3 * mg
+
+
+def test_attitude_reference_mode_and_yaw_hold():
+    ctrl = FuzzyPositionConfig.from_dict({"yaw_p": 2.0}).build()
+    sp = _step(ctrl, _obs(yaw=3.0), _ref(pos=[1.0, 1.0, 0.0], yaw=-3.0, euler=[0.1, -0.2, 0.0],
+                                         att=True))
+    assert float(sp.roll) == pytest.approx(0.1) and float(sp.pitch) == pytest.approx(-0.2)
+    assert float(sp.yaw_rate) == pytest.approx(2.0 * (2 * math.pi - 6.0))   # wrapped
+
+
+def test_float32_simulation_path_and_gradients():
+    ctrl = default_controller()
+    sp = _step(ctrl.astype(jnp.float32), _obs(dtype=jnp.float32),
+               _ref(pos=[1.0, 0.5, 0.2], dtype=jnp.float32))
+    assert sp.pitch.dtype == jnp.float32 and sp.thrust.dtype == jnp.float32
+
+    # (inputs avoid midpoints between breakpoints: equal clip levels there are a true kink)
+    def loss(c):
+        sp = c.step((), _obs(vel=[0.3, -0.1, 0.07]), _ref(pos=[1.3, 0.7, 0.3]), 0.01)[0]
+        return sp.pitch ** 2 + sp.roll ** 2 + (sp.thrust / 10) ** 2
+    g = jax.jit(jax.grad(loss))(ctrl)
+    leaves = jax.tree_util.tree_leaves(g)
+    assert all(np.all(np.isfinite(v)) for v in leaves)
+    for axis in (g.x, g.y, g.z):
+        assert np.any(np.asarray(axis.err_bp) != 0) and float(axis.out_gain) != 0
+    # central finite difference on one gain
+    eps = 1e-6
+    bump = lambda d: FuzzyPositionController(  # noqa: E731
+        ctrl.x.__class__(ctrl.x.err_bp, ctrl.x.rate_bp, ctrl.x.out_bp, ctrl.x.err_gain + d,
+                         ctrl.x.rate_gain, ctrl.x.out_gain, ctrl.x.out_offset, ctrl.x.rules,
+                         ctrl.x.defuzz, ctrl.x.out_range), ctrl.y, ctrl.z, ctrl.yaw_p)
+    fd = (loss(bump(eps)) - loss(bump(-eps))) / (2 * eps)
+    assert float(g.x.err_gain) == pytest.approx(float(fd), rel=1e-5, abs=1e-9)
+
+
+def test_config_parsing_and_errors():
+    cfg = FuzzyPositionConfig.from_dict({
+        "mass_kg": 2.0,
+        "x": {"error_range_m": 3.0, "output_range_deg": [-10, 10], "defuzz": "bisector",
+              "error_breakpoints": [-1, -0.3, 0, 0.3, 1]},
+        "z": {"output_range_hover": [0.8, 1.2]}})
+    c = cfg.build()
+    assert float(c.x.err_gain) == pytest.approx(1 / 3) and c.x.defuzz == "bisector"
+    assert float(c.z.out_offset) == pytest.approx(2.0 * GRAVITY)
+    assert float(c.z.out_gain) == pytest.approx(0.2 * 2.0 * GRAVITY)
+    assert float(cfg.build(mass_kg=1.0).z.out_offset) == pytest.approx(GRAVITY)
+    bad = [({"q": 1}, "fuzzy.q"), ({"x": {"error_range": 4}}, "fuzzy.x.error_range"),
+           ({"z": {"output_range_deg": [-1, 1]}}, "fuzzy.z.output_range_deg"),
+           ({"y": {"rate_range_m_s": -1}}, "fuzzy.y.rate_range_m_s"),
+           ({"x": {"rules": [[0] * 5] * 4}}, "fuzzy.x.rules"),
+           ({"x": {"output_breakpoints": [0, 1, 2, 3, 3]}}, "fuzzy.x.output_breakpoints"),
+           ({"z": {"output_range_hover": [0.0, 1.2]}}, "fuzzy.z.output_range_hover"),
+           ({"x": {"defuzz": "mom"}}, "fuzzy.x.defuzz"), ({"yaw_p": "a"}, "fuzzy.yaw_p"),
+           ({"mass_kg": 0}, "fuzzy.mass_kg")]
+    for d, name in bad:
+        with pytest.raises(QFTInputError) as exc:
+            FuzzyPositionConfig.from_dict(d)
+        assert exc.value.field == name
