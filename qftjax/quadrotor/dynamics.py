@@ -178,11 +178,19 @@ def normalise_quat(x: PlantState) -> PlantState:
 
 
 def integrate_tick(p: VehicleParams, x: PlantState, cmd, env: Env, dt, substeps: int,
-                   gimbal: bool = False, gimbal_friction=0.0, normalise: bool = True):
-    """Advance one control tick of length ``dt`` with ``substeps`` RK4 steps (static, unrolled)."""
+                   gimbal: bool = False, gimbal_friction=0.0, normalise: bool = True,
+                   unroll: bool = True):
+    """Advance one control tick of length ``dt`` with ``substeps`` RK4 steps (static count).
+
+    ``unroll``: True = Python-unrolled (fastest run, slower compile), False = ``fori_loop``.
+    """
     h = dt / substeps
-    for _ in range(substeps):
-        x = rk4_step(p, x, cmd, env, h, gimbal, gimbal_friction)
+    if unroll:
+        for _ in range(substeps):
+            x = rk4_step(p, x, cmd, env, h, gimbal, gimbal_friction)
+    else:
+        x = jax.lax.fori_loop(0, substeps,
+                              lambda i, s: rk4_step(p, s, cmd, env, h, gimbal, gimbal_friction), x)
     return normalise_quat(x) if normalise else x
 
 

@@ -1,0 +1,409 @@
+"""Multi-rate closed-loop quadrotor simulation in ``lax.scan``, vectorised over plants x wind cases.
+
+How to plug controllers in
+--------------------------
+Controllers follow :mod:`qftjax.controllers.base`: a *position* controller
+``step(state, obs, ref, dt) -> (AttitudeSetpoint, state)`` at ``SimConfig.pos_rate_hz`` (100 Hz)
+and an *attitude* controller ``step(state, obs, setpoint, dt) -> (torques (3,) N m, state)`` at
+``SimConfig.att_rate_hz`` (400 Hz); yaw is handled inside the attitude controller (from
+``setpoint.yaw_rate``). Both must be pytrees (``jax.tree_util.register_dataclass``) with their
+tunable numbers as leaves, so ``jax.grad`` reaches them. They see one plant (unbatched
+``Observation``); the simulator vmaps. Pass them as ``ControllerStack(position, attitude)``.
+Per tick: sensors -> (every pos tick) position controller -> setpoint; if
+``Reference.use_attitude_ref`` the setpoint is (ref.euler roll, pitch, yaw_rate 0, thrust = m g of
+the true plant) instead -> attitude controller -> torques -> mixer (+ clipping) -> rotor commands,
+held for ``substeps`` RK4 steps. Conventions: world z up, x forward, y left; positive pitch
+accelerates +x, positive roll accelerates -y (see quadrotor/dynamics.py).
+
+Example::
+
+    res = simulate(params, wind, ControllerStack(PIDPosition(), PIDAttitude()), traj.at,
+                   Disturbance(), SimConfig(duration_s=10.0), key=jax.random.key(0))
+    res.status, res.metrics["pos_mae_m"]
+
+``params`` (VehicleParams) and ``wind`` (WindCases) carry the same leading batch size B (use
+:func:`cross` for every plant x every wind case); the controller stack, reference and disturbance
+are shared by the batch. ``rollout`` is the pure differentiable core (``jax.grad`` through it;
+``SimConfig.remat_segment_s`` sets the ``jax.checkpoint`` segment length); ``simulate_chunked``
+runs any number of samples in bounded memory. Samples never raise: each carries a status code
+(STATUS_*), its state is frozen at the first failure so no NaN leaks into the metrics.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from qftjax.controllers.base import AttitudeSetpoint, Reference
+from qftjax.disturbances import Disturbance
+from qftjax.errors import require
+from qftjax.quadrotor.dynamics import Env, PlantState, euler_from_quat, hover_state, integrate_tick
+from qftjax.quadrotor.mixer import mix
+from qftjax.quadrotor.params import GRAVITY, VehicleParams, validate_params
+from qftjax.sensors import N_NOISE, SensorConfig, sense
+from qftjax.wind import N_DRYDEN, WindCases, dryden_step, wind_at
+
+STATUS_OK, STATUS_ATTITUDE, STATUS_POSITION, STATUS_NONFINITE, STATUS_SATURATED = 0, 1, 2, 3, 4
+STATUS_NAMES = {0: "ok", 1: "diverged_attitude", 2: "diverged_position", 3: "non_finite",
+                4: "saturated"}
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class ControllerStack:
+    position: object
+    attitude: object
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """[sim] section (static structure of a rollout). Defaults: 400 Hz attitude, 100 Hz position,
+    4 RK4 substeps per attitude tick [PAPER rates; RECON limits]."""
+
+    att_rate_hz: float = 400.0
+    pos_rate_hz: float = 100.0
+    substeps: int = 4
+    duration_s: float = 10.0
+    dtype: str = "float32"
+    mode: str = "free"                 # "free" | "gimbal"
+    gimbal_friction: float = 0.002     # N m s/rad [RECON]
+    max_tilt_deg: float = 75.0         # attitude divergence limit
+    max_pos_err_m: float = 25.0        # position divergence limit (free mode)
+    max_sat_fraction: float = 0.2      # rotor saturated in more than this fraction of ticks
+    turbulence: bool = True            # run the Dryden filters (False: mean wind/gusts/series only)
+    sensor_noise: bool = True
+    record_every: int = 0              # record a time series every k position ticks (0 = off)
+    remat_segment_s: float = 0.0       # jax.checkpoint segment length (0 = no remat)
+    chunk_size: int = 4096
+    unroll: bool = False               # unroll substeps and attitude ticks (faster run, slow compile)
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "SimConfig":
+        d = dict(d or {})
+        names = set(cls.__dataclass_fields__)
+        for k, v in d.items():
+            require(k in names, f"sim.{k}", v, f"one of {sorted(names)}")
+        cfg = cls(**d)
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> "SimConfig":
+        def num(k, lo=0.0, strict=True):
+            v = getattr(self, k)
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            require(ok and (v > lo if strict else v >= lo), f"sim.{k}", v,
+                    f"a finite number {'>' if strict else '>='} {lo}")
+        for k in ("att_rate_hz", "pos_rate_hz", "duration_s", "max_tilt_deg", "max_pos_err_m"):
+            num(k)
+        for k in ("gimbal_friction", "max_sat_fraction", "remat_segment_s"):
+            num(k, strict=False)
+        for k in ("substeps", "chunk_size", "record_every"):
+            v = getattr(self, k)
+            require(isinstance(v, int) and not isinstance(v, bool) and v >= (0 if k == "record_every" else 1),
+                    f"sim.{k}", v, "an integer >= " + ("0" if k == "record_every" else "1"))
+        r = self.att_rate_hz / self.pos_rate_hz
+        require(abs(r - round(r)) < 1e-9 and round(r) >= 1, "sim.pos_rate_hz", self.pos_rate_hz,
+                f"a divisor of att_rate_hz = {self.att_rate_hz} (integer ratio)")
+        n = self.duration_s * self.pos_rate_hz
+        require(abs(n - round(n)) < 1e-6 and round(n) >= 1, "sim.duration_s", self.duration_s,
+                "a whole number of position periods")
+        if self.remat_segment_s > 0:
+            s = self.remat_segment_s * self.pos_rate_hz
+            require(abs(s - round(s)) < 1e-6 and round(n) % round(s) == 0, "sim.remat_segment_s",
+                    self.remat_segment_s, "a whole number of position periods dividing duration_s")
+        require(self.dtype in ("float32", "float64"), "sim.dtype", self.dtype, '"float32" or "float64"')
+        require(self.mode in ("free", "gimbal"), "sim.mode", self.mode, '"free" or "gimbal"')
+        require(self.max_tilt_deg <= 180, "sim.max_tilt_deg", self.max_tilt_deg, "<= 180")
+        return self
+
+    @property
+    def ratio(self) -> int:
+        return int(round(self.att_rate_hz / self.pos_rate_hz))
+
+    @property
+    def dt_att(self) -> float:
+        return 1.0 / self.att_rate_hz
+
+    @property
+    def n_pos(self) -> int:
+        return int(round(self.duration_s * self.pos_rate_hz))
+
+    @property
+    def seg_len(self) -> int:
+        return int(round(self.remat_segment_s * self.pos_rate_hz)) if self.remat_segment_s > 0 else self.n_pos
+
+    @property
+    def jdtype(self):
+        return jnp.float32 if self.dtype == "float32" else jnp.float64
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class RolloutResult:
+    """Per-sample outputs (leading axis B). ``metrics`` holds means over the ticks before failure:
+    att_mae_rad (B, 2) |roll, pitch - setpoint|, att_mse_rad2 (B, 2), pos_mae_m (B, 3) |pos - ref|,
+    pos_mse_m2 (B, 3), sat_fraction (B,), ticks (B,) ticks counted. ``series`` (dict or None):
+    arrays (B, T, ...) recorded every ``record_every`` position ticks (t, pos, vel, euler, rates,
+    rotor, sp = (roll, pitch, yaw_rate, thrust), ref_pos)."""
+
+    status: jax.Array
+    fail_time_s: jax.Array
+    metrics: dict
+    final_state: PlantState
+    series: dict | None
+
+
+def cross(params: VehicleParams, wind: WindCases):
+    """Every plant with every wind case: batches of size P*W (plant-major)."""
+    P = params.batch_size or 1
+    W = wind.size
+    p = jax.tree_util.tree_map(lambda a: jnp.repeat(jnp.broadcast_to(a, (P,)), W), params)
+    w = jax.tree_util.tree_map(lambda a: jnp.tile(a, (P,) + (1,) * (a.ndim - 1)), wind)
+    return p, w
+
+
+def reference_table(reference, cfg: SimConfig) -> Reference:
+    """Evaluate a reference function of t (or an object with ``.at``) on the attitude-tick grid."""
+    fn = reference.at if hasattr(reference, "at") else reference
+    n = cfg.n_pos * cfg.ratio
+    t = jnp.arange(n, dtype=cfg.jdtype) * jnp.asarray(cfg.dt_att, cfg.jdtype)
+    tab = jax.vmap(fn)(t)
+    return jax.tree_util.tree_map(
+        lambda a: jnp.asarray(a, cfg.jdtype if jnp.issubdtype(a.dtype, jnp.floating) else a.dtype),
+        tab)
+
+
+def _select(ok, new, old):
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
+
+
+def _single(cfg: SimConfig, scfg: SensorConfig, p: VehicleParams, wc: WindCases,
+            ctrl: ControllerStack, ref_tab: Reference, dist: Disturbance, key, x0: PlantState):
+    """Rollout of one plant/wind sample (vmapped by ``rollout``)."""
+    dt = cfg.dt_att
+    dtp = dt * cfg.ratio
+    dtype = cfg.jdtype
+    gimbal = cfg.mode == "gimbal"
+    noisy = cfg.sensor_noise and scfg.noisy
+    turb = cfg.turbulence
+    n_rand = (N_NOISE if noisy else 0) + (N_DRYDEN if turb else 0)
+    max_tilt = math.radians(cfg.max_tilt_deg)
+    zero = jnp.zeros((), dtype)
+
+    def att_tick(c, k, ref, sp_pos, obs, filt):
+        x = c["x"]
+        t = k.astype(dtype) * dt
+        sp_att = AttitudeSetpoint(roll=ref.euler[0], pitch=ref.euler[1], yaw_rate=zero,
+                                  thrust=p.mass * GRAVITY)
+        sp = _select(ref.use_attitude_ref, sp_att, sp_pos)
+        tau, att_s = ctrl.attitude.step(c["att_s"], obs, sp, dt)
+        cmd, sat = mix(p, sp.thrust, (tau[0], tau[1], tau[2]))
+        wind = wind_at(wc, c["dry"], t, x.pos[2], turbulence=turb)
+        fw, tb, pfw, pb = dist.terms(t)
+        env = Env(wind, fw, tb, pfw, pb)
+        xn = integrate_tick(p, x, cmd, env, dt, cfg.substeps, gimbal, cfg.gimbal_friction,
+                            unroll=cfg.unroll)
+        # status / metrics on the new state
+        eu = euler_from_quat(xn.quat)
+        finite = jnp.all(jnp.isfinite(jnp.stack([*xn.pos, *xn.vel, *xn.quat, *xn.omega, *xn.rotor])))
+        tilt_bad = (jnp.abs(eu[0]) > max_tilt) | (jnp.abs(eu[1]) > max_tilt)
+        pe = tuple(xn.pos[i] - ref.pos[i] for i in range(3))
+        pos_bad = (pe[0] ** 2 + pe[1] ** 2 + pe[2] ** 2 > cfg.max_pos_err_m ** 2) & (not gimbal) \
+            & ~ref.use_attitude_ref
+        code = jnp.where(~finite, STATUS_NONFINITE, jnp.where(tilt_bad, STATUS_ATTITUDE,
+                                                              jnp.where(pos_bad, STATUS_POSITION, 0)))
+        alive = c["status"] == 0
+        fails = alive & (code != 0)
+        live = alive & ~fails
+        lf = live.astype(dtype)
+        ea = (eu[0] - sp.roll, eu[1] - sp.pitch)
+        m = c["m"]
+        m = dict(att_abs=m["att_abs"] + lf * jnp.stack([jnp.abs(e) for e in ea]),
+                 att_sq=m["att_sq"] + lf * jnp.stack([e * e for e in ea]),
+                 pos_abs=m["pos_abs"] + lf * jnp.stack([jnp.abs(e) for e in pe]),
+                 pos_sq=m["pos_sq"] + lf * jnp.stack([e * e for e in pe]),
+                 sat=m["sat"] + lf * sat.astype(dtype), ticks=m["ticks"] + lf)
+        out = dict(x=_select(live, xn, x), dry=c["dry"], filt=_select(live, filt, c["filt"]),
+                   att_s=_select(live, att_s, c["att_s"]), pos_s=c["pos_s"], sp=c["sp"],
+                   status=jnp.where(fails, code, c["status"]),
+                   fail_t=jnp.where(fails, t + dt, c["fail_t"]), m=m)
+        return out, sp
+
+    def observe(c, k):
+        x = c["x"]
+        r = jax.random.normal(jax.random.fold_in(key, k), (n_rand,), dtype) if n_rand else None
+        noise = tuple(r[i] for i in range(N_NOISE)) if noisy else None
+        if turb:
+            dn = tuple(r[(N_NOISE if noisy else 0) + i] for i in range(N_DRYDEN))
+            c = dict(c, dry=dryden_step(wc, c["dry"], dn))
+        obs, filt = sense(scfg, dt, x.pos, x.vel, euler_from_quat(x.quat), x.omega, c["filt"], noise)
+        return c, obs, filt
+
+    def pos_tick(c, xs):
+        kp, refs = xs                       # kp: position-tick index, refs: (ratio,) references
+        k0 = kp * cfg.ratio
+        ref = jax.tree_util.tree_map(lambda a: a[0], refs)
+        c, obs, filt = observe(c, k0)
+        sp_new, pos_s = ctrl.position.step(c["pos_s"], obs, ref, dtp)
+        live = c["status"] == 0
+        c = dict(c, sp=_select(live, sp_new, c["sp"]), pos_s=_select(live, pos_s, c["pos_s"]))
+        c, sp_out = att_tick(c, k0, ref, c["sp"], obs, filt)
+
+        def inner(c, j):
+            ref = jax.tree_util.tree_map(lambda a: a[j], refs)
+            c, obs, filt = observe(c, k0 + j)
+            c, sp = att_tick(c, k0 + j, ref, c["sp"], obs, filt)
+            return c, sp
+        if cfg.ratio > 1:
+            if cfg.unroll:
+                for j in range(1, cfg.ratio):
+                    c, sp_out = inner(c, j)
+            else:
+                c, sps = jax.lax.scan(inner, c, jnp.arange(1, cfg.ratio))
+                sp_out = jax.tree_util.tree_map(lambda a: a[-1], sps)
+        rec = None
+        if cfg.record_every:
+            x = c["x"]
+            rec = dict(pos=jnp.stack(x.pos), vel=jnp.stack(x.vel),
+                       euler=jnp.stack(euler_from_quat(x.quat)), rates=jnp.stack(x.omega),
+                       rotor=jnp.stack(x.rotor),
+                       sp=jnp.stack([sp_out.roll, sp_out.pitch, sp_out.yaw_rate, sp_out.thrust]),
+                       ref_pos=refs.pos[-1])
+        return c, rec
+
+    z2, z3 = jnp.zeros(2, dtype), jnp.zeros(3, dtype)
+    eu0 = euler_from_quat(x0.quat)
+    sp0 = AttitudeSetpoint(roll=zero, pitch=zero, yaw_rate=zero, thrust=p.mass * GRAVITY)
+    carry = dict(x=x0, dry=tuple(wc.x0[i] for i in range(N_DRYDEN)), filt=tuple(eu0),
+                 att_s=ctrl.attitude.init(), pos_s=ctrl.position.init(), sp=sp0,
+                 status=jnp.zeros((), jnp.int32), fail_t=jnp.asarray(jnp.inf, dtype),
+                 m=dict(att_abs=z2, att_sq=z2, pos_abs=z3, pos_sq=z3, sat=zero, ticks=zero))
+    carry = jax.tree_util.tree_map(
+        lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a,
+        carry)
+    n_pos, seg = cfg.n_pos, cfg.seg_len
+    refs = jax.tree_util.tree_map(lambda a: a.reshape((n_pos // seg, seg, cfg.ratio) + a.shape[1:]),
+                                  ref_tab)
+    kps = jnp.arange(n_pos, dtype=jnp.int32).reshape(n_pos // seg, seg)
+
+    def segment(c, xs):
+        return jax.lax.scan(pos_tick, c, xs)
+    if cfg.remat_segment_s > 0:
+        segment = jax.checkpoint(segment)
+    carry, rec = jax.lax.scan(segment, carry, (kps, refs))
+    if rec is not None:
+        rec = jax.tree_util.tree_map(
+            lambda a: a.reshape((n_pos,) + a.shape[2:])[cfg.record_every - 1::cfg.record_every], rec)
+        rec["t"] = (jnp.arange(n_pos, dtype=dtype)[cfg.record_every - 1::cfg.record_every] + 1) * dtp
+    m = carry["m"]
+    nt = jnp.maximum(m["ticks"], 1.0)
+    metrics = dict(att_mae_rad=m["att_abs"] / nt, att_mse_rad2=m["att_sq"] / nt,
+                   pos_mae_m=m["pos_abs"] / nt, pos_mse_m2=m["pos_sq"] / nt,
+                   sat_fraction=m["sat"] / nt, ticks=m["ticks"])
+    status = jnp.where((carry["status"] == 0) & (metrics["sat_fraction"] > cfg.max_sat_fraction),
+                       STATUS_SATURATED, carry["status"])
+    return status, carry["fail_t"], metrics, carry["x"], rec
+
+
+def rollout(params: VehicleParams, wind: WindCases, ctrl: ControllerStack, ref_tab: Reference,
+            dist: Disturbance, cfg: SimConfig, key, sensors: SensorConfig = SensorConfig(),
+            x0: PlantState | None = None, sample_ids=None, controller_batched: bool = False
+            ) -> RolloutResult:
+    """Pure, differentiable batched rollout (no validation; call inside jit/grad).
+
+    ``ref_tab`` from :func:`reference_table`; ``key`` a PRNG key; sample ``i`` uses
+    ``fold_in(key, sample_ids[i])`` so results do not depend on chunking. ``x0`` defaults to hover
+    at the first reference position.
+    """
+    dtype = cfg.jdtype
+    params = params.astype(dtype)
+    cast = lambda t: jax.tree_util.tree_map(  # noqa: E731
+        lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, t)
+    ctrl, dist, wind, ref_tab = cast(ctrl), cast(dist), cast(wind), cast(ref_tab)
+    B = params.batch_size
+    if x0 is None:
+        pos0 = tuple(ref_tab.pos[0, i] for i in range(3))
+        x0 = jax.vmap(lambda pp: hover_state(pp, pos=pos0, yaw=ref_tab.yaw[0], dtype=dtype))(params)
+    ids = jnp.arange(B) if sample_ids is None else sample_ids
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(ids)
+    f = lambda p, w, c, k, x: _single(cfg, sensors, p, w, c, ref_tab, dist, k, x)  # noqa: E731
+    out = jax.vmap(f, in_axes=(0, 0, 0 if controller_batched else None, 0, 0))(
+        params, wind, ctrl, keys, x0)
+    return RolloutResult(*out)
+
+
+def check_inputs(params: VehicleParams, wind: WindCases, cfg: SimConfig, dist: Disturbance):
+    """Host-side validation before any simulation (raises QFTInputError)."""
+    cfg.validate()
+    validate_params(params)
+    require(params.batch_size is not None, "params", "unbatched", "a leading batch axis (use make_params "
+            "with arrays, or jax.tree_util.tree_map(lambda a: a[None], p))")
+    require(wind.size == params.batch_size, "wind", wind.size,
+            f"the same batch size as params ({params.batch_size}); use cross(params, wind)")
+    for k, v in vars(wind).items():
+        require(bool(np.all(np.isfinite(np.asarray(v)))), f"wind.{k}", "non-finite", "finite values")
+    dist.validate()
+
+
+_JIT_CACHE: dict = {}
+
+
+def simulate(params: VehicleParams, wind: WindCases, ctrl: ControllerStack, reference,
+             dist: Disturbance | None = None, cfg: SimConfig = SimConfig(), key=None,
+             sensors: SensorConfig = SensorConfig(), controller_batched: bool = False
+             ) -> RolloutResult:
+    """Validate, then run one jitted batched rollout (see module docstring)."""
+    dist = Disturbance() if dist is None else dist
+    check_inputs(params, wind, cfg, dist)
+    key = jax.random.key(0) if key is None else key
+    tab = reference_table(reference, cfg)
+    fn = _JIT_CACHE.get((cfg, sensors, controller_batched))
+    if fn is None:
+        fn = jax.jit(lambda p, w, c, r, d, k, ids: rollout(p, w, c, r, d, cfg, k, sensors, None, ids,
+                                                           controller_batched))
+        _JIT_CACHE[(cfg, sensors, controller_batched)] = fn
+    return fn(params, wind, ctrl, tab, dist, key, jnp.arange(params.batch_size))
+
+
+def simulate_chunked(params: VehicleParams, wind: WindCases, ctrl: ControllerStack, reference,
+                     dist: Disturbance | None = None, cfg: SimConfig = SimConfig(), key=None,
+                     sensors: SensorConfig = SensorConfig(), progress=None) -> RolloutResult:
+    """Run B samples in chunks of ``cfg.chunk_size`` (last chunk padded, one compilation), returning
+    numpy results; memory is bounded by the chunk. Time series are not kept (record_every = 0)."""
+    dist = Disturbance() if dist is None else dist
+    cfg = replace(cfg, record_every=0)
+    check_inputs(params, wind, cfg, dist)
+    key = jax.random.key(0) if key is None else key
+    tab = reference_table(reference, cfg)
+    B, C = params.batch_size, min(cfg.chunk_size, params.batch_size)
+    fn = _JIT_CACHE.get(("chunk", cfg, sensors))
+    if fn is None:
+        fn = jax.jit(lambda p, w, c, r, d, k, ids: rollout(p, w, c, r, d, cfg, k, sensors, None, ids))
+        _JIT_CACHE[("chunk", cfg, sensors)] = fn
+    parts = []
+    for s in range(0, B, C):
+        idx = np.minimum(np.arange(s, s + C), B - 1)
+        take = lambda a: a[idx]  # noqa: E731
+        r = fn(jax.tree_util.tree_map(take, params), jax.tree_util.tree_map(take, wind), ctrl, tab,
+               dist, key, jnp.asarray(idx))
+        r = jax.tree_util.tree_map(lambda a: np.asarray(a)[: min(C, B - s)], r)
+        parts.append(r)
+        if progress is not None:
+            progress(min(s + C, B), B)
+    return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
+
+
+def status_counts(status) -> dict:
+    s = np.asarray(status)
+    return {name: int(np.sum(s == code)) for code, name in STATUS_NAMES.items()}
+
+
+def masked_mean(values, status):
+    """Mean over samples with status ok (NaN-free by construction); returns (mean, n_ok)."""
+    ok = np.asarray(status) == STATUS_OK
+    v = np.asarray(values)
+    n = int(ok.sum())
+    return (v[ok].mean(axis=0) if n else np.full(v.shape[1:], np.nan)), n

@@ -1,0 +1,82 @@
+"""Sensor model: additive Gaussian noise on attitude, rates, position, velocity, and a first-order
+low-pass (20 Hz default [PAPER]: the paper filters the Euler-angle errors before differentiating)
+on the Euler angles that feed derivative action.
+
+Noise levels are [RECON] defaults (not from the paper).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+
+from qftjax.controllers.base import Observation
+from qftjax.errors import require
+
+N_NOISE = 12  # euler 3, rates 3, pos 3, vel 3
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """[sensors] section. Noise standard deviations per axis (scalars broadcast to 3 axes)."""
+
+    euler_noise_deg: float = 0.1       # [RECON]
+    rate_noise_rad_s: float = 0.01     # [RECON]
+    pos_noise_m: float = 0.1           # [RECON]
+    vel_noise_m_s: float = 0.05        # [RECON]
+    lowpass_hz: float = 20.0           # [PAPER] 20 Hz filter before the derivatives
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "SensorConfig":
+        d = dict(d or {})
+        names = set(cls.__dataclass_fields__)
+        for k, v in d.items():
+            require(k in names, f"sensors.{k}", v, f"one of {sorted(names)}")
+        cfg = cls(**d)
+        cfg.validate()
+        return cfg
+
+    def validate(self):
+        for k in self.__dataclass_fields__:
+            v = getattr(self, k)
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            ok = ok and (v > 0 if k == "lowpass_hz" else v >= 0)
+            require(ok, f"sensors.{k}", v, "a finite number " + ("> 0" if k == "lowpass_hz" else ">= 0"))
+
+    @property
+    def noisy(self) -> bool:
+        return any(getattr(self, k) > 0 for k in ("euler_noise_deg", "rate_noise_rad_s",
+                                                   "pos_noise_m", "vel_noise_m_s"))
+
+    def sigmas(self):
+        """(12,) noise standard deviations in SI, order euler, rates, pos, vel."""
+        return [math.radians(self.euler_noise_deg)] * 3 + [self.rate_noise_rad_s] * 3 + \
+            [self.pos_noise_m] * 3 + [self.vel_noise_m_s] * 3
+
+    def lowpass_alpha(self, dt: float) -> float:
+        """Exact discretisation of 1/(tau s + 1): y += alpha (x - y), alpha = 1 - exp(-2 pi f dt)."""
+        return 1.0 - math.exp(-2 * math.pi * self.lowpass_hz * dt)
+
+
+def _wrap(a):
+    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+
+
+def sense(cfg: SensorConfig, dt: float, pos, vel, euler, rates, filt, noise=None):
+    """Observation and the new filter state (3-tuple). ``noise``: 12 standard normals or None.
+
+    The low-pass runs on the (noisy) Euler angles; the yaw difference is wrapped to (-pi, pi].
+    """
+    if noise is not None and cfg.noisy:
+        s = cfg.sigmas()
+        euler = tuple(euler[i] + s[i] * noise[i] for i in range(3))
+        rates = tuple(rates[i] + s[3 + i] * noise[3 + i] for i in range(3))
+        pos = tuple(pos[i] + s[6 + i] * noise[6 + i] for i in range(3))
+        vel = tuple(vel[i] + s[9 + i] * noise[9 + i] for i in range(3))
+    a = cfg.lowpass_alpha(dt)
+    filt = tuple(filt[i] + a * (_wrap(euler[i] - filt[i]) if i == 2 else euler[i] - filt[i])
+                 for i in range(3))
+    obs = Observation(pos=jnp.stack(pos), vel=jnp.stack(vel), euler=jnp.stack(euler),
+                      rates=jnp.stack(rates), euler_filt=jnp.stack(filt))
+    return obs, filt

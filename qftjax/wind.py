@@ -1,0 +1,300 @@
+"""Wind: mean wind (with optional power-law altitude profile), Dryden turbulence, 1-cosine gusts,
+user-supplied series. One :class:`WindCases` pytree holds a batch of cases (leading axis).
+
+Dryden (MIL-F-8785C, low altitude, h in ft): L_w = h, L_u = L_v = h/(0.177+0.000823h)^1.2,
+sigma_w = 0.1 W20, sigma_u = sigma_v = sigma_w/(0.177+0.000823h)^0.4. Forming filters
+H_u = sigma_u sqrt(2L_u/(pi V))/(1 + (L_u/V)s), H_v = sigma_v sqrt(L_v/(pi V))(1+sqrt3 (L_v/V)s)/(1+(L_v/V)s)^2
+(H_w alike with L_w, sigma_w). Those spectra are one-sided in omega (integral over [0, inf) of
+|H|^2 d omega = sigma^2), i.e. the filters expect white noise of intensity pi. We realise them
+driven by unit-intensity noise with the gain multiplied by sqrt(pi), discretised *exactly*
+(Van Loan: A_d = e^{A dt}, Q_d = int e^{A s} B B^T e^{A^T s} ds), start from the stationary
+covariance, so the realised RMS equals sigma for any dt. V is the frozen-field speed, floored.
+The turbulence u, v axes are along and across the mean-wind direction, w vertical.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from qftjax.errors import require
+
+FT = 0.3048
+KT = 0.514444
+INTENSITY_W20_KT = {"none": 0.0, "light": 15.0, "moderate": 30.0, "severe": 45.0}
+N_DRYDEN = 5  # states: u (1), v (2), w (2)
+
+
+def dryden_sigma_length(h_m: float, w20_m_s: float):
+    """(sigma_u, sigma_v, sigma_w) m/s and (L_u, L_v, L_w) m at altitude h_m (MIL-F-8785C low alt)."""
+    h = max(h_m, 10 * FT) / FT  # ft; the low-altitude forms are for 10 ft < h < 1000 ft
+    h = min(h, 1000.0)
+    s_w = 0.1 * w20_m_s
+    s_uv = s_w / (0.177 + 0.000823 * h) ** 0.4
+    L_uv = h / (0.177 + 0.000823 * h) ** 1.2 * FT
+    return (s_uv, s_uv, s_w), (L_uv, L_uv, h * FT)
+
+
+def dryden_tf(sigma: float, L: float, V: float, axis: str):
+    """Continuous forming filter (num, den), descending powers, for unit-intensity white noise."""
+    a = L / V
+    if axis == "u":
+        return np.array([sigma * math.sqrt(2 * a)]), np.array([a, 1.0])
+    k = sigma * math.sqrt(a)
+    return np.array([k * math.sqrt(3) * a, k]), np.array([a * a, 2 * a, 1.0])
+
+
+def dryden_psd(f_hz, sigma, L, V, axis):
+    """Analytic one-sided PSD per Hz ((m/s)^2/Hz) of the Dryden component."""
+    num, den = dryden_tf(sigma, L, V, axis)
+    s = 2j * np.pi * np.asarray(f_hz)
+    return 2 * np.abs(np.polyval(num, s) / np.polyval(den, s)) ** 2
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class WindCases:
+    """A batch of wind cases (leading axis on every leaf).
+
+    mean_speed (m/s) and mean_dir (rad, direction the wind blows toward, from +x) at height
+    shear_href; profile U(z) = U (max(z, 0.5)/shear_href)^shear_exp. Dryden: exact discrete
+    filters ``ad_*`` / noise Cholesky ``ld_*`` / output rows ``c_*``, initial states ``x0``.
+    gust_amp (3,) m/s world, 1-cosine from gust_t0 over gust_dur s. series_v (K, 3) m/s world,
+    linearly interpolated on series_t (K,) s (held constant outside).
+    """
+
+    mean_speed: jax.Array
+    mean_dir: jax.Array
+    shear_exp: jax.Array
+    shear_href: jax.Array
+    ad_u: jax.Array
+    ld_u: jax.Array
+    ad_v: jax.Array    # (2, 2)
+    ld_v: jax.Array    # (2, 2)
+    c_v: jax.Array     # (2,)
+    ad_w: jax.Array
+    ld_w: jax.Array
+    c_w: jax.Array
+    x0: jax.Array      # (5,)
+    gust_amp: jax.Array
+    gust_t0: jax.Array
+    gust_dur: jax.Array
+    series_v: jax.Array
+    series_t: jax.Array
+
+    @property
+    def size(self) -> int:
+        return int(np.shape(self.mean_speed)[0])
+
+    def index(self, i):
+        return jax.tree_util.tree_map(lambda a: a[i], self)
+
+
+def _ctrb_canon(num, den):
+    """Observable-free controllable canonical (A, B, C) of a strictly proper SISO TF."""
+    den = np.asarray(den, float)
+    num = np.asarray(num, float) / den[0]
+    den = den / den[0]
+    n = len(den) - 1
+    A = np.zeros((n, n))
+    A[:-1, 1:] = np.eye(n - 1)
+    A[-1, :] = -den[1:][::-1]
+    B = np.zeros((n, 1))
+    B[-1, 0] = 1.0
+    C = np.zeros(n)
+    C[: len(num)] = num[::-1]
+    return A, B, C
+
+
+@jax.jit
+def _van_loan(A, B, dt):
+    n = A.shape[-1]
+    Q = B @ jnp.swapaxes(B, -1, -2)
+    top = jnp.concatenate([-A, Q], -1)
+    bot = jnp.concatenate([jnp.zeros_like(A), jnp.swapaxes(A, -1, -2)], -1)
+    F = jax.scipy.linalg.expm(jnp.concatenate([top, bot], -2) * dt[..., None, None])
+    Ad = jnp.swapaxes(F[..., n:, n:], -1, -2)
+    Qd = Ad @ F[..., :n, n:]
+    Qd = 0.5 * (Qd + jnp.swapaxes(Qd, -1, -2))
+    return Ad, jnp.linalg.cholesky(Qd)
+
+
+def _stationary_cov(A, B):
+    """Solve A P + P A^T + B B^T = 0 (small dense)."""
+    n = A.shape[0]
+    K = np.kron(np.eye(n), A) + np.kron(A, np.eye(n))
+    return np.linalg.solve(K, -(B @ B.T).reshape(-1)).reshape(n, n)
+
+
+@dataclass(frozen=True)
+class WindConfig:
+    """[wind] section. Defaults [RECON]: mean speed uniform in 15 +- 5 km/h, direction uniform,
+    light Dryden turbulence (W20 = 15 kt) at 5 m, frozen-field speed floored at 1 m/s, no shear."""
+
+    mean_speed_kmh: float = 15.0
+    mean_speed_spread_kmh: float = 5.0
+    direction_deg: float | str = "uniform"
+    shear_exponent: float = 0.0
+    shear_ref_height_m: float = 5.0
+    turbulence: str = "light"
+    w20_m_s: float | None = None       # overrides `turbulence`
+    sigma_m_s: tuple | None = None     # (sigma_u, sigma_v, sigma_w) given directly; overrides W20
+    altitude_m: float = 5.0            # altitude for the Dryden scale lengths
+    airspeed_m_s: float | None = None  # frozen-field speed; None = mean wind speed
+    v_floor_m_s: float = 1.0
+    gust_amplitude_m_s: tuple = (0.0, 0.0, 0.0)
+    gust_start_s: float = 0.0
+    gust_duration_s: float = 1.0
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "WindConfig":
+        d = dict(d or {})
+        names = set(cls.__dataclass_fields__)
+        for k in d:
+            require(k in names, f"wind.{k}", d[k], f"one of {sorted(names)}")
+        for k in ("sigma_m_s", "gust_amplitude_m_s"):
+            if d.get(k) is not None:
+                v = d[k]
+                d[k] = tuple(float(x) for x in (v if isinstance(v, (list, tuple)) else [v] * 3))
+                require(len(d[k]) == 3, f"wind.{k}", v, "3 numbers (m/s)")
+        cfg = cls(**d)
+        cfg.validate()
+        return cfg
+
+    def validate(self):
+        def fin(name, v, lo=None, strict=False):
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            if ok and lo is not None:
+                ok = v > lo if strict else v >= lo
+            require(ok, f"wind.{name}", v, "a finite number" + (f" {'>' if strict else '>='} {lo}"
+                                                                  if lo is not None else ""))
+        fin("mean_speed_kmh", self.mean_speed_kmh, 0.0)
+        fin("mean_speed_spread_kmh", self.mean_speed_spread_kmh, 0.0)
+        require(self.mean_speed_spread_kmh <= self.mean_speed_kmh, "wind.mean_speed_spread_kmh",
+                self.mean_speed_spread_kmh, "<= mean_speed_kmh (speeds stay >= 0)")
+        if self.direction_deg != "uniform":
+            fin("direction_deg", self.direction_deg)
+        fin("shear_exponent", self.shear_exponent, 0.0)
+        fin("shear_ref_height_m", self.shear_ref_height_m, 0.0, True)
+        require(self.turbulence in INTENSITY_W20_KT, "wind.turbulence", self.turbulence,
+                f"one of {list(INTENSITY_W20_KT)}")
+        if self.w20_m_s is not None:
+            fin("w20_m_s", self.w20_m_s, 0.0)
+        if self.sigma_m_s is not None:
+            for s in self.sigma_m_s:
+                fin("sigma_m_s", s, 0.0)
+        fin("altitude_m", self.altitude_m, 0.0, True)
+        if self.airspeed_m_s is not None:
+            fin("airspeed_m_s", self.airspeed_m_s, 0.0)
+        fin("v_floor_m_s", self.v_floor_m_s, 0.0, True)
+        for g in self.gust_amplitude_m_s:
+            fin("gust_amplitude_m_s", g)
+        fin("gust_start_s", self.gust_start_s, 0.0)
+        fin("gust_duration_s", self.gust_duration_s, 0.0, True)
+
+    def sigmas_lengths(self):
+        w20 = self.w20_m_s if self.w20_m_s is not None else INTENSITY_W20_KT[self.turbulence] * KT
+        sig, L = dryden_sigma_length(self.altitude_m, w20)
+        if self.sigma_m_s is not None:
+            sig = tuple(self.sigma_m_s)
+        return sig, L
+
+    @property
+    def turbulent(self) -> bool:
+        return max(self.sigmas_lengths()[0]) > 0
+
+
+def make_wind_cases(cfg: WindConfig, n: int, dt: float, seed: int = 0, dtype=jnp.float32,
+                    mean_speed_m_s=None, mean_dir_rad=None, series=None) -> WindCases:
+    """Draw ``n`` wind cases for control period ``dt`` (s). ``mean_speed_m_s`` / ``mean_dir_rad``
+    (arrays (n,)) override the draws; ``series = (t (K,), v (K, 3) or (n, K, 3))`` adds a user wind."""
+    require(isinstance(n, int) and n > 0, "n", n, "a positive integer")
+    require(dt > 0 and math.isfinite(dt), "dt", dt, "> 0 s")
+    cfg.validate()
+    rng = np.random.default_rng(seed)
+    u0 = cfg.mean_speed_kmh / 3.6
+    du = cfg.mean_speed_spread_kmh / 3.6
+    spd = rng.uniform(u0 - du, u0 + du, n) if mean_speed_m_s is None else np.broadcast_to(
+        np.asarray(mean_speed_m_s, float), (n,)).copy()
+    if mean_dir_rad is not None:
+        dirn = np.broadcast_to(np.asarray(mean_dir_rad, float), (n,)).copy()
+    elif cfg.direction_deg == "uniform":
+        dirn = rng.uniform(-np.pi, np.pi, n)
+    else:
+        dirn = np.full(n, math.radians(cfg.direction_deg))
+    require(bool(np.all(np.isfinite(spd)) and np.all(spd >= 0)), "wind.mean_speed_m_s", spd, ">= 0")
+    sig, L = cfg.sigmas_lengths()
+    V = np.maximum(spd if cfg.airspeed_m_s is None else np.full(n, cfg.airspeed_m_s), cfg.v_floor_m_s)
+    mats = {}
+    x0 = np.zeros((n, N_DRYDEN))
+    for j, ax in enumerate("uvw"):
+        As, Bs, Cs = [], [], []
+        for i in range(n):
+            A, B, C = _ctrb_canon(*dryden_tf(max(sig[j], 1e-12), L[j], V[i], ax))
+            As.append(A), Bs.append(B), Cs.append(C)
+        A, B, C = np.array(As), np.array(Bs), np.array(Cs)
+        Ad, Ld = _van_loan(jnp.asarray(A), jnp.asarray(B), jnp.full(n, float(dt)))
+        Ad, Ld = np.asarray(Ad), np.asarray(Ld)
+        if sig[j] == 0:
+            Ld = np.zeros_like(Ld)
+        P = np.array([_stationary_cov(A[i], B[i]) for i in range(n)]) if sig[j] > 0 else None
+        sl = slice(0, 1) if ax == "u" else (slice(1, 3) if ax == "v" else slice(3, 5))
+        if P is not None:
+            Lp = np.linalg.cholesky(P + 1e-30 * np.eye(P.shape[-1]))
+            x0[:, sl] = np.einsum("nij,nj->ni", Lp, rng.standard_normal((n, P.shape[-1])))
+        if ax == "u":
+            # the u state is kept in output units: x_u' = ad x_u + (C ld) n
+            mats["ad_u"], mats["ld_u"] = Ad[:, 0, 0], Ld[:, 0, 0] * C[:, 0]
+            x0[:, 0] *= C[:, 0]
+        else:
+            mats[f"ad_{ax}"], mats[f"ld_{ax}"], mats[f"c_{ax}"] = Ad, Ld, C
+    if series is None:
+        st, sv = np.array([0.0, 1.0]), np.zeros((n, 2, 3))
+    else:
+        st, sv = np.asarray(series[0], float), np.asarray(series[1], float)
+        sv = np.broadcast_to(sv, (n,) + sv.shape[-2:]).copy()
+        require(st.ndim == 1 and st.size >= 2 and np.all(np.diff(st) > 0), "wind.series.t", st,
+                "increasing times (K >= 2)")
+        require(sv.shape[1:] == (st.size, 3) and np.all(np.isfinite(sv)), "wind.series.v",
+                sv.shape, f"(K, 3) or (n, K, 3) finite values, K = {st.size}")
+    out = dict(mean_speed=spd, mean_dir=dirn, shear_exp=np.full(n, cfg.shear_exponent),
+               shear_href=np.full(n, cfg.shear_ref_height_m), x0=x0,
+               gust_amp=np.tile(np.asarray(cfg.gust_amplitude_m_s, float), (n, 1)),
+               gust_t0=np.full(n, cfg.gust_start_s), gust_dur=np.full(n, cfg.gust_duration_s),
+               series_v=sv, **mats)
+    out = {k: jnp.asarray(v, dtype) for k, v in out.items()}
+    return WindCases(**out, series_t=jnp.asarray(np.tile(st, (n, 1)), dtype))
+
+
+def dryden_step(c: WindCases, x, noise):
+    """Advance the Dryden state (5-tuple) one control tick with standard normals ``noise`` (5)."""
+    u = c.ad_u * x[0] + c.ld_u * noise[0]
+    v = tuple(c.ad_v[i, 0] * x[1] + c.ad_v[i, 1] * x[2] + c.ld_v[i, 0] * noise[1]
+              + c.ld_v[i, 1] * noise[2] for i in range(2))
+    w = tuple(c.ad_w[i, 0] * x[3] + c.ad_w[i, 1] * x[4] + c.ld_w[i, 0] * noise[3]
+              + c.ld_w[i, 1] * noise[4] for i in range(2))
+    return (u, v[0], v[1], w[0], w[1])
+
+
+def turbulence_uvw(c: WindCases, x):
+    """Turbulence (u, v, w) m/s in mean-wind axes from the Dryden state."""
+    return (x[0], c.c_v[0] * x[1] + c.c_v[1] * x[2], c.c_w[0] * x[3] + c.c_w[1] * x[4])
+
+
+def wind_at(c: WindCases, x, t, z, turbulence: bool = True):
+    """World wind velocity (3-tuple, m/s) for one case at time t (s) and altitude z (m)."""
+    cs, sn = jnp.cos(c.mean_dir), jnp.sin(c.mean_dir)
+    U = c.mean_speed * jnp.where(c.shear_exp > 0,
+                                 (jnp.maximum(z, 0.5) / c.shear_href) ** c.shear_exp, 1.0)
+    wx, wy, wz = U * cs, U * sn, jnp.zeros_like(U)
+    if turbulence:
+        tu, tv, tw = turbulence_uvw(c, x)
+        wx, wy, wz = wx + tu * cs - tv * sn, wy + tu * sn + tv * cs, wz + tw
+    tau = jnp.clip((t - c.gust_t0) / c.gust_dur, 0.0, 1.0)
+    shape = 0.5 * (1 - jnp.cos(2 * jnp.pi * tau))
+    sv = tuple(jnp.interp(t, c.series_t, c.series_v[:, i]) for i in range(3))
+    return (wx + shape * c.gust_amp[0] + sv[0], wy + shape * c.gust_amp[1] + sv[1],
+            wz + shape * c.gust_amp[2] + sv[2])
