@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from qftjax.controllers.discrete import lowpass_alpha
+from qftjax.controllers.discrete import lowpass_alpha, match_dtypes
 
 
 def _pytree(cls):
@@ -62,8 +62,8 @@ def pid_init(shape=()) -> PIDState:
 
 def pid_step(g: PIDGains, s: PIDState, target, meas, dt: float, limit=False):
     """One AC_PID ``update_all``; returns (output, new state). Broadcasts over array inputs."""
-    target = jnp.asarray(target, dtype=float)
-    meas = jnp.asarray(meas, dtype=float)
+    target = jnp.asarray(target)
+    meas = jnp.asarray(meas)
     a_t = lowpass_alpha(dt, g.fltt_hz)
     a_e = lowpass_alpha(dt, g.flte_hz)
     a_d = lowpass_alpha(dt, g.fltd_hz)
@@ -78,4 +78,5 @@ def pid_step(g: PIDGains, s: PIDState, target, meas, dt: float, limit=False):
     i_new = jnp.clip(i_new, -g.imax, g.imax)
     i_new = jnp.where(g.ki != 0, i_new, 0.0)
     out = g.kp * e_f + i_new + g.kd * d_f + g.ff * t_f
-    return out, PIDState(t_f, e_f, d_f, i_new, jnp.ones((), dtype=bool))
+    new = PIDState(t_f, e_f, d_f, i_new, jnp.ones((), dtype=bool))
+    return out, match_dtypes(new, s)

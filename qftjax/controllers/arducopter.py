@@ -47,11 +47,14 @@ import jax.numpy as jnp
 
 from qftjax.controllers.ac_pid import PIDGains, pid_init, pid_step
 from qftjax.controllers.base import AttitudeSetpoint, Observation, Reference
-from qftjax.controllers.discrete import lowpass_alpha, sqrt_controller
+from qftjax.controllers.discrete import lowpass_alpha, match_dtypes, sqrt_controller
 from qftjax.controllers.limits import GRAVITY_MSS, RECON, authority
 from qftjax.errors import QFTInputError
 
 CDEG = math.pi / 18000.0       # centi-degree → rad
+# AC_ATTITUDE_ACCEL_{RP,Y}_CONTROLLER_{MIN,MAX}_RADSS (40°/720° roll/pitch, 10°/120° yaw per s²)
+_ACC_CTRL_MIN = tuple(math.radians(v) for v in (40.0, 40.0, 10.0))
+_ACC_CTRL_MAX = tuple(math.radians(v) for v in (720.0, 720.0, 120.0))
 
 # ArduCopter 4.x library defaults (NOTES.md "Baseline: ArduCopter as shipped").
 ARDUCOPTER_DEFAULT = {
@@ -159,24 +162,24 @@ class ArduAttitudeController:
     def step(self, state, obs: Observation, sp: AttitudeSetpoint, dt: float):
         P = self.params
         dtype = jnp.result_type(obs.euler)
-        att = obs.euler.astype(float)
+        att = obs.euler
         started = state["started"]
         tgt = jnp.where(started, state["att_target"], att)
-        rate_ff = jnp.where(started, state["rate_ff"], jnp.zeros(3))
+        rate_ff = jnp.where(started, state["rate_ff"], jnp.zeros_like(state["rate_ff"]))
         acc = jnp.stack([P["ATC_ACCEL_R_MAX"], P["ATC_ACCEL_P_MAX"], P["ATC_ACCEL_Y_MAX"]]) * CDEG
         tc = jnp.maximum(P["ATC_INPUT_TC"], 0.01)
         ff_on = P["ATC_RATE_FF_ENAB"] > 0.5
         # input shaping (roll, pitch: angle; yaw: rate)
-        sp_rp = jnp.stack([sp.roll, sp.pitch]).astype(float)
+        sp_rp = jnp.stack([sp.roll, sp.pitch])
         want = sqrt_controller(_wrap_pi(sp_rp - tgt[:2]), 1.0 / tc, acc[:2], dt)
-        want = jnp.concatenate([want, jnp.asarray(sp.yaw_rate, float)[None]])
+        want = jnp.concatenate([want, jnp.asarray(sp.yaw_rate)[None]])
         shaped = jnp.where(acc > 0, jnp.clip(want, rate_ff - acc * dt, rate_ff + acc * dt), want)
         new_ff = jnp.where(ff_on, shaped, 0.0)
         # angle loop (on the target before this tick's update, as attitude_controller_run_quat):
         # sqrt controller on the attitude error, plus the shaped rate feed-forward
         angp = jnp.stack([P["ATC_ANG_RLL_P"], P["ATC_ANG_PIT_P"], P["ATC_ANG_YAW_P"]])
-        lim = jnp.clip(acc / 2, jnp.radians(jnp.array([40.0, 40.0, 10.0])),
-                       jnp.radians(jnp.array([720.0, 720.0, 120.0])))
+        lim = jnp.clip(acc / 2, jnp.asarray(_ACC_CTRL_MIN, acc.dtype),
+                       jnp.asarray(_ACC_CTRL_MAX, acc.dtype))
         lim = jnp.where(acc > 0, lim, 0.0)
         err = _wrap_pi(tgt - att)
         rate_target = sqrt_controller(err, angp, lim, dt) + _euler_rates_to_body(tgt, new_ff)
@@ -195,7 +198,7 @@ class ArduAttitudeController:
         torques = jnp.clip(out, -1.0, 1.0) * self.torque_max_nm
         new = dict(att_target=tgt, rate_ff=new_ff, started=jnp.ones((), bool), pids=tuple(pids),
                    sat=jnp.abs(out) >= 1.0)
-        return torques.astype(dtype), new
+        return torques.astype(dtype), match_dtypes(new, state)
 
 
 def _euler_rates_to_body(eu, de):
@@ -255,8 +258,8 @@ class ArduPositionController:
 
     def step(self, state, obs: Observation, ref: Reference, dt: float):
         P = self.params
-        pos, vel = obs.pos.astype(float), obs.vel.astype(float)
-        rpos, rvel, racc = ref.pos.astype(float), ref.vel.astype(float), ref.acc.astype(float)
+        pos, vel = obs.pos, obs.vel
+        rpos, rvel, racc = ref.pos, ref.vel, ref.acc
         started = state["started"]
         # --- horizontal: P (sqrt) -> velocity PID_2D -> acceleration -> lean angles
         vcorr = _sqrt_controller_vec(rpos[:2] - pos[:2], P["PSC_POSXY_P"],
@@ -269,7 +272,7 @@ class ArduPositionController:
         a_d = lowpass_alpha(dt, P["PSC_VELXY_FLTD"])
         err = jnp.where(started, state["err"] + a_e * (verr_raw - state["err"]), verr_raw)
         deriv = jnp.where(started, state["deriv"] + a_d * ((err - state["err"]) / dt - state["deriv"]),
-                          jnp.zeros(2))
+                          jnp.zeros_like(state["deriv"]))
         delta = err * P["PSC_VELXY_I"] * dt
         integ_prev = state["integ"]
         # integrator held when the lean limit is active and the step would grow the integrator
@@ -279,7 +282,7 @@ class ArduPositionController:
         inorm = jnp.sqrt(jnp.sum(integ ** 2) + 1e-30)
         integ = integ * jnp.minimum(1.0, imax / inorm)
         acc_xy = P["PSC_VELXY_P"] * err + integ + P["PSC_VELXY_D"] * deriv + racc[:2]
-        roll, pitch, limited = accel_to_lean(acc_xy, obs.euler[2].astype(float),
+        roll, pitch, limited = accel_to_lean(acc_xy, obs.euler[2],
                                              P["ANGLE_MAX"] * CDEG)
         # --- vertical: P (sqrt) -> velocity P -> acceleration PID -> throttle
         vz_t = sqrt_controller(rpos[2] - pos[2], P["PSC_POSZ_P"], P["WPNAV_ACCEL_Z"] / 100.0, dt)
@@ -289,7 +292,7 @@ class ArduPositionController:
         # AC_PID_ACCZ works in cm/s² with output ×0.001: in m/s² the gains scale by 0.1
         g = PIDGains(P["PSC_ACCZ_P"] * 0.1, P["PSC_ACCZ_I"] * 0.1, P["PSC_ACCZ_D"] * 0.1,
                      P["PSC_ACCZ_IMAX"] * 0.001, P["PSC_ACCZ_FLTT"], P["PSC_ACCZ_FLTE"],
-                     P["PSC_ACCZ_FLTD"], jnp.zeros(()))
+                     P["PSC_ACCZ_FLTD"], jnp.zeros_like(P["PSC_ACCZ_P"]))
         thr_pid, accz = pid_step(g, state["accz"], az_t, az_meas, dt, limit=state["thr_limit"])
         thr = thr_pid + self.thr_hover
         cos_tilt = jnp.cos(obs.euler[0]) * jnp.cos(obs.euler[1])
@@ -304,7 +307,7 @@ class ArduPositionController:
                               thrust=(thr_out * self.thrust_max_n).astype(dtype))
         new = dict(err=err, deriv=deriv, integ=integ, started=jnp.ones((), bool), limited=limited,
                    vz_prev=vel[2], accz=accz, thr_limit=(thr_f >= 1.0) | (thr_f <= 0.0), thr_f=thr_f)
-        return sp, new
+        return sp, match_dtypes(new, state)
 
 
 def from_config(section: dict | None = None, vehicle: dict | None = None, param_values=None):

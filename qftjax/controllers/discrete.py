@@ -21,13 +21,25 @@ def tustin_constant(dt: float, prewarp_rad_s=None):
     """The constant c of the bilinear map s = c·(z-1)/(z+1) (2/dt, or prewarped; ω_p ≤ 0 = off)."""
     if prewarp_rad_s is None:
         return 2.0 / dt
-    w = jnp.asarray(prewarp_rad_s, dtype=float)
+    w = _float(prewarp_rad_s)
     ws = jnp.where(w > 0, w, 1.0)
     return jnp.where(w > 0, ws / jnp.tan(ws * dt / 2.0), 2.0 / dt)
 
 
+def match_dtypes(new, old):
+    """Cast every leaf of ``new`` to the dtype of the matching leaf of ``old`` (scan carries)."""
+    import jax
+    return jax.tree_util.tree_map(lambda n, o: jnp.asarray(n).astype(jnp.asarray(o).dtype),
+                                  new, old)
+
+
+def _float(x):
+    x = jnp.asarray(x)
+    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(float)
+
+
 def _polypow(p, n: int):
-    out = jnp.ones(1)
+    out = jnp.ones(1, p.dtype)
     for _ in range(n):
         out = jnp.convolve(out, p)
     return out
@@ -40,16 +52,17 @@ def tustin(num, den, dt: float, prewarp_rad_s=None):
     have length ``max(len(num), len(den))`` (the discrete TF is proper even when the continuous one
     has equal degrees). Requires deg(num) ≤ deg(den).
     """
-    num = jnp.atleast_1d(jnp.asarray(num, dtype=float))
-    den = jnp.atleast_1d(jnp.asarray(den, dtype=float))
+    num = jnp.atleast_1d(_float(num))
+    den = jnp.atleast_1d(_float(den))
+    dtype = jnp.result_type(num, den)
     n = max(num.shape[0], den.shape[0]) - 1
     c = tustin_constant(dt, prewarp_rad_s)
-    zm1 = jnp.array([1.0, -1.0])
-    zp1 = jnp.array([1.0, 1.0])
+    zm1 = jnp.array([1.0, -1.0], dtype)
+    zp1 = jnp.array([1.0, 1.0], dtype)
 
     def mapped(p):
         deg = p.shape[0] - 1
-        acc = jnp.zeros(n + 1)
+        acc = jnp.zeros(n + 1, dtype)
         for i in range(deg + 1):           # coefficient p[deg - i] multiplies s^i
             term = p[deg - i] * c ** i * jnp.convolve(_polypow(zm1, i), _polypow(zp1, n - i))
             acc = acc + term
@@ -61,7 +74,7 @@ def tustin(num, den, dt: float, prewarp_rad_s=None):
 
 def lowpass_alpha(dt: float, cutoff_hz):
     """ArduPilot ``calc_lowpass_alpha_dt``: dt/(dt + 1/(2π f_c)); 1 (pass-through) for f_c ≤ 0."""
-    fc = jnp.asarray(cutoff_hz, dtype=float)
+    fc = _float(cutoff_hz)
     rc = 1.0 / (2.0 * math.pi * jnp.where(fc > 0, fc, 1.0))
     return jnp.where(fc > 0, dt / (dt + rc), 1.0)
 
@@ -77,9 +90,9 @@ def sqrt_controller(error, p, second_ord_lim, dt: float | None):
     Linear ``p·error`` near zero, ``sqrt(2·lim·(|e| - lim/(2p²)))`` beyond ``lim/p²``; no limit
     when ``second_ord_lim ≤ 0``; finally clipped to ``|error|/dt`` so one step never overshoots.
     """
-    error = jnp.asarray(error, dtype=float)
-    p = jnp.asarray(p, dtype=float)
-    lim = jnp.asarray(second_ord_lim, dtype=float)
+    error = _float(error)
+    p = _float(p)
+    lim = _float(second_ord_lim)
     lim_on = lim > 0
     p_on = p != 0
     lim_s = jnp.where(lim_on, lim, 1.0)

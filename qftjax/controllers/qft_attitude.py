@@ -49,7 +49,7 @@ import numpy as np
 
 from qftjax.controllers.ac_pid import PIDGains, PIDState, pid_init, pid_step
 from qftjax.controllers.base import AttitudeSetpoint, Observation
-from qftjax.controllers.discrete import tustin, tustin_constant
+from qftjax.controllers.discrete import match_dtypes, tustin, tustin_constant
 from qftjax.controllers.limits import max_torques_nm
 from qftjax.errors import QFTInputError
 
@@ -129,7 +129,7 @@ class QFTAttitudeController:
         c = _tustin_c(dt, self.prewarp_rad_s)
         wf = 2.0 * jnp.pi * self.filter_hz
         a = wf / c
-        ref_in = jnp.stack([sp.roll, sp.pitch]).astype(float)
+        ref_in = jnp.stack([sp.roll, sp.pitch])
         bz, az = tustin(self.pf_num, self.pf_den, dt, self.prewarp_rad_s)
         pf = jnp.where(state["started"], state["pf"], _df2t_steady(bz, az, ref_in))
         r, pf = _df2t_step(bz, az, pf, ref_in)
@@ -156,7 +156,7 @@ class QFTAttitudeController:
         new = dict(pf=pf, e_prev=e, ef_prev=e_f, d=d, integ=integ,
                    sat=jnp.abs(u_rp_raw) >= tau, started=jnp.ones((), dtype=bool),
                    yaw=ystate, yaw_sat=jnp.abs(u_y_raw) >= self.torque_max_nm[2])
-        return torques, new
+        return torques, match_dtypes(new, state)
 
     # ---------------------------------------------------------------- analysis
     def realised_tf(self):
