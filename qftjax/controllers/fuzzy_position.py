@@ -187,10 +187,33 @@ class FuzzyPositionController:
         return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), self)
 
 
+def resolve_config(raw: dict | None) -> tuple[FuzzyPositionConfig, float]:
+    """(fuzzy config, thrust-universe mass) from a whole config document (TOML dict).
+
+    The mass is ``[fuzzy] mass_kg`` if given, else the ``[vehicle]`` nominal mass if that
+    section exists, else the 1.5 kg [RECON] default.
+    """
+    raw = {} if raw is None else raw
+    fz = raw.get("fuzzy", {})
+    cfg = FuzzyPositionConfig.from_dict(fz)
+    mass = cfg.mass_kg
+    if isinstance(fz, dict) and "mass_kg" not in fz and "vehicle" in raw:
+        from qftjax.quadrotor.params import VehicleConfig
+        mass = float(VehicleConfig.from_dict(raw["vehicle"]).nominal_dict()["mass"])
+    return cfg, mass
+
+
+def controller_from_config(raw: dict | None) -> FuzzyPositionController:
+    """The fuzzy position controller of a whole config document (see :func:`resolve_config`)."""
+    cfg, mass = resolve_config(raw)
+    return cfg.build(mass)
+
+
 def default_controller(mass_kg: float | None = None) -> FuzzyPositionController:
     """The [RECON] default fuzzy position controller."""
     return FuzzyPositionConfig().build(mass_kg)
 
 
 __all__ = ["FuzzyAxisConfig", "FuzzyPositionConfig", "FuzzyPositionController",
-           "default_controller", "wrap_angle", "QFTInputError"]
+           "controller_from_config", "default_controller", "resolve_config", "wrap_angle",
+           "QFTInputError"]
