@@ -1,0 +1,269 @@
+"""Classical verification of a QFT design over a dense frequency grid and every plant.
+
+The verifier recomputes everything from the plant set, the controller G and the prefilter F: it
+never looks at a tuner's loss. Checks: every spec on a dense log grid for every plant; closed-loop
+stability (characteristic-polynomial roots and a Nyquist count, which also covers delays); gain,
+phase and disk margins; step responses of F·L/(1+L) against the TU/TL step envelope; and the same
+on the sampled loop (Tustin controller, ZOH plant, computation delay) when asked.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from qftjax.errors import QFTInputError
+from qftjax.lti import TransferFunction, polymul
+from qftjax.margins import margins, nyquist_unstable_count, stable_by_poles
+from qftjax.plants import UncertainPlant
+from qftjax.realisation import sampled_loop_parts
+from qftjax.specs import Spec
+from qftjax.timeresp import loop_step_response, step_response
+from qftjax.uncertainty import concat_samples, n_samples
+
+STEP_TOL = 1e-3  # envelope tolerance, fraction of the final value
+
+
+@dataclass
+class VerificationResult:
+    passed: bool
+    specs: list[dict]
+    stability: dict
+    step: dict | None
+    n_plants_checked: int
+    n_frequencies_checked: int
+    frequency_range_rad_s: tuple[float, float]
+    discrete: "VerificationResult | None" = None
+    loop: str = "continuous"
+    extra: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        out = {"passed": self.passed, "loop": self.loop, "specs": self.specs, "stability": self.stability,
+               "step_envelope": self.step, "n_plants_checked": self.n_plants_checked,
+               "n_frequencies_checked": self.n_frequencies_checked,
+               "frequency_range_rad_s": list(self.frequency_range_rad_s), **self.extra}
+        if self.discrete is not None:
+            out["discrete"] = self.discrete.to_json()
+            out["passed_continuous"] = self.passed
+            out["passed"] = bool(self.passed and self.discrete.passed)
+        return out
+
+
+def dense_grid(design_omegas, n: int = 400, decades_beyond: float = 2.0, w_max: float | None = None) -> np.ndarray:
+    """Log grid spanning ``decades_beyond`` decades either side of the design frequencies,
+    with the design frequencies themselves included."""
+    if n < 2:
+        raise QFTInputError("verification.n_frequencies", n, "at least 2")
+    w = np.asarray(design_omegas, float)
+    lo, hi = np.log10(w.min()) - decades_beyond, np.log10(w.max()) + decades_beyond
+    grid = np.logspace(lo, hi, n)
+    if w_max is not None:
+        grid = grid[grid < w_max]
+        w = w[w < w_max]
+    return np.unique(np.concatenate([grid, w]))
+
+
+def verification_samples(plant: UncertainPlant, template_samples: dict, n_random: int, seed: int) -> dict:
+    """Template plants first, then ``n_random`` fresh uniform draws (seed offset from templates)."""
+    fresh = plant.box.sample(n_random, "uniform", seed=seed + 7919)
+    return concat_samples(template_samples, fresh)
+
+
+def _spec_values(spec: Spec, L, P, G, F):
+    S = 1.0 / (1.0 + L)
+    if spec.kind == "stability":
+        return np.abs(L * S)
+    if spec.kind == "output_disturbance":
+        return np.abs(S)
+    if spec.kind == "input_disturbance":
+        return np.abs(P * S)
+    if spec.kind == "control_effort":
+        return np.abs(G * S)
+    raise AssertionError(spec.kind)
+
+
+def check_specs(specs, w, L, P, G, F, samples) -> list[dict]:
+    """Margins (dB, positive = met) of every spec on grid ``w`` for responses (n_plants, n_w)."""
+    out = []
+    names = list(samples)
+    for spec in specs:
+        m = spec.applies(w)
+        if not np.any(m):
+            out.append({"name": spec.name, "type": spec.kind, "passed": True, "worst_margin_db": None,
+                        "worst_frequency_rad_s": None, "worst_plant": None, "n_violating_plants": 0,
+                        "note": "no checked frequency inside the spec's range"})
+            continue
+        ww = w[m]
+        if spec.kind == "tracking":
+            if F is None:
+                out.append({"name": spec.name, "type": spec.kind, "passed": False, "worst_margin_db": None,
+                            "worst_frequency_rad_s": None, "worst_plant": None, "n_violating_plants": None,
+                            "note": "no prefilter given: tracking cannot be met without F"})
+                continue
+            FT = np.abs(F[None, m] * (L[:, m] / (1.0 + L[:, m])))
+            up = np.abs(np.asarray(spec.upper.freqresp(ww)))
+            lo = np.abs(np.asarray(spec.lower.freqresp(ww)))
+            margin = np.minimum(20 * np.log10(up)[None] - 20 * np.log10(FT), 20 * np.log10(FT) - 20 * np.log10(lo)[None])
+        else:
+            val = _spec_values(spec, L[:, m], P[:, m], G[None, m], F)
+            margin = 20 * np.log10(spec.weight_at(ww))[None] - 20 * np.log10(val)
+        margin = np.where(np.isfinite(margin), margin, -np.inf)
+        i, j = np.unravel_index(np.argmin(margin), margin.shape)
+        worst = float(margin[i, j])
+        out.append({"name": spec.name, "type": spec.kind, "passed": bool(worst >= -1e-9),
+                    "worst_margin_db": worst, "worst_frequency_rad_s": float(ww[j]),
+                    "worst_plant": {"index": int(i), "parameters": {n: float(samples[n][i]) for n in names}},
+                    "n_violating_plants": int(np.sum(np.any(margin < -1e-9, axis=1)))})
+    return out
+
+
+def _rational_loop(G: TransferFunction, P: TransferFunction) -> TransferFunction:
+    """L = G·P as a batched rational TF; delays kept in ``delay`` (continuous) or turned into
+    poles at the origin (discrete, integer samples)."""
+    L = G * P
+    if L.dt is not None:
+        d = np.round(np.asarray(L.delay) / L.dt).astype(int)
+        if np.any(d > 0):
+            dmax = int(d.max())
+            if np.any(d != dmax):
+                raise QFTInputError("plant.delay", "varies across plants", "discrete check needs one delay in samples")
+            zpow = np.zeros(dmax + 1)
+            zpow[0] = 1.0
+            L = TransferFunction(L.num, polymul(L.den, zpow), 0.0, L.dt)
+    return L
+
+
+def check_stability(L: TransferFunction, w: np.ndarray, samples) -> dict:
+    has_delay = L.dt is None and np.any(np.asarray(L.delay) != 0)
+    n_unstable = nyquist_unstable_count(L, float(w.max()) * 10)
+    ok_nyq = n_unstable == 0
+    res = {"method": "nyquist" + ("" if has_delay else "+poles"),
+           "nyquist_inconclusive": int(np.sum(np.isnan(n_unstable)))}
+    if not has_delay:
+        ok_poles = stable_by_poles(L)
+        res["n_pole_nyquist_disagreements"] = int(np.sum(ok_poles != ok_nyq))
+        ok = ok_poles & ok_nyq
+    else:
+        ok = ok_nyq
+    mg = margins(L, w)
+    res.update({
+        "all_stable": bool(np.all(ok)),
+        "n_unstable": int(np.sum(~ok)),
+        "first_unstable_plant": ({"index": int(np.argmin(ok)), "parameters": {n: float(samples[n][int(np.argmin(ok))]) for n in samples}}
+                                 if not np.all(ok) else None),
+        "min_phase_margin_deg": float(np.min(mg["phase_margin_deg"])),
+        "min_gain_margin_db": float(np.min(mg["gain_increase_margin_db"])),
+        "max_gain_reduction_margin_db": float(np.max(mg["gain_reduction_margin_db"])),
+        "gain_margin_note": "min_gain_margin_db: smallest gain increase to instability; "
+                            "max_gain_reduction_margin_db: largest gain decrease to instability "
+                            "(-inf: none, the loop is not conditionally stable)",
+        "min_disk_margin_alpha": float(np.min(mg["disk_margin_alpha"])),
+        "min_disk_gain_margin_db": float(np.min(mg["disk_gain_margin_db"])),
+        "min_disk_phase_margin_deg": float(np.min(mg["disk_phase_margin_deg"])),
+        "crossover_rad_s": [float(np.nanmin(mg["gain_crossover_rad_s"])), float(np.nanmax(mg["gain_crossover_rad_s"]))],
+        "max_peak_T": float(np.max(mg["peak_T"])),
+    })
+    return res
+
+
+def check_step(t, y, y_upper, y_lower, samples) -> dict:
+    """Step envelope: y_lower - tol <= y(t) <= y_upper + tol for every plant and time."""
+    margin = np.minimum(y_upper[None] - y, y - y_lower[None])
+    i, j = np.unravel_index(np.argmin(margin), margin.shape)
+    worst = float(margin[i, j])
+    return {"name": "step_envelope", "passed": bool(worst >= -STEP_TOL), "worst_margin": worst,
+            "tolerance": STEP_TOL, "worst_time_s": float(t[j]),
+            "worst_plant": {"index": int(i), "parameters": {n: float(samples[n][i]) for n in samples}},
+            "n_violating_plants": int(np.sum(np.any(margin < -STEP_TOL, axis=1))),
+            "max_overshoot": float(np.max(y) - 1.0), "final_value_range": [float(y[:, -1].min()), float(y[:, -1].max())]}
+
+
+def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: TransferFunction | None,
+           specs: list[Spec], *, template_samples: dict, design_omegas, n_random: int = 1000,
+           seed: int = 0, n_freq: int = 400, step_time_s: float | None = None, n_step: int = 1201,
+           discrete: dict | None = None) -> VerificationResult:
+    """Verify ``controller`` (and ``prefilter``) on the template plants plus ``n_random`` fresh
+    plants. ``discrete = {"rate_hz": 400, "derivative_filter_hz": 20, "computation_delay_samples": 1}``
+    adds the sampled-loop check."""
+    if n_random < 0:
+        raise QFTInputError("verification.n_random", n_random, "an integer >= 0")
+    samples = verification_samples(plant, template_samples, n_random, seed)
+    P = plant.tf(samples)
+    w = dense_grid(design_omegas, n_freq)
+    Pw = np.asarray(P.freqresp(w))
+    Gw = np.asarray(controller.freqresp(w))
+    Fw = None if prefilter is None else np.asarray(prefilter.freqresp(w))
+    Lw = Gw[None] * Pw
+    spec_res = check_specs(specs, w, Lw, Pw, Gw, Fw, samples)
+    L = controller * P
+    stab = check_stability(L, w, samples)
+    tracking = [s for s in specs if s.kind == "tracking"]
+    step = None
+    if tracking and prefilter is not None:
+        tr = tracking[0]
+        if step_time_s is None:
+            step_time_s = _settle_horizon(tr.lower)
+        t, yu = step_response(tr.upper, step_time_s, n_step)
+        _, yl = step_response(tr.lower, step_time_s, n_step)
+        if np.any(np.asarray(P.delay) != 0):
+            dt = step_time_s / (n_step - 1) / 8
+            Gd, Pd, dly = sampled_loop_parts(controller, P, 1.0 / dt, None, None, 0)
+            tt, yy, _ = loop_step_response(prefilter.c2d(dt), Gd, Pd, 8 * (n_step - 1) + 1)
+            y = yy[:, ::8]
+        else:
+            _, y = step_response(prefilter * L.feedback(), step_time_s, n_step)
+        step = check_step(t, y, yu, yl, samples) if stab["all_stable"] else {
+            "name": "step_envelope", "passed": False, "note": "skipped: closed loop unstable for some plant"}
+    passed = all(r["passed"] for r in spec_res) and stab["all_stable"] and (step is None or step["passed"])
+    res = VerificationResult(bool(passed), spec_res, stab, step, n_samples(samples), int(w.size),
+                             (float(w.min()), float(w.max())))
+    if discrete is not None:
+        res.discrete = verify_sampled(plant, controller, prefilter, specs, samples, design_omegas, n_freq,
+                                      step_time_s, discrete)
+    return res
+
+
+def verify_sampled(plant, controller, prefilter, specs, samples, design_omegas, n_freq, step_time_s,
+                   discrete: dict) -> VerificationResult:
+    """Checks of the flown, sampled loop L_d = G_d·P_zoh·z^-d on the grid up to Nyquist."""
+    unknown = set(discrete) - {"rate_hz", "derivative_filter_hz", "computation_delay_samples", "prewarp_rad_s"}
+    if unknown:
+        raise QFTInputError("discrete", sorted(unknown), "allowed: rate_hz, derivative_filter_hz, "
+                            "computation_delay_samples, prewarp_rad_s")
+    rate = float(discrete.get("rate_hz", 400.0))
+    nd = int(discrete.get("computation_delay_samples", 1))
+    Gd, Pd, dly = sampled_loop_parts(controller, plant.tf(samples), rate, discrete.get("derivative_filter_hz"),
+                                     discrete.get("prewarp_rad_s"), nd)
+    nyq = np.pi * rate
+    w = dense_grid(design_omegas, n_freq, w_max=0.999 * nyq)
+    Pw = np.asarray((Pd * dly).freqresp(w))
+    Gw = np.asarray(Gd.freqresp(w))
+    Fd = None if prefilter is None else prefilter.c2d(1.0 / rate, "tustin")
+    Fw = None if Fd is None else np.asarray(Fd.freqresp(w))
+    Lw = Gw[None] * Pw
+    spec_res = check_specs(specs, w, Lw, Pw, Gw, Fw, samples)
+    L = _rational_loop(Gd, Pd * dly)
+    stab = check_stability(L, w, samples)
+    step = None
+    tracking = [s for s in specs if s.kind == "tracking"]
+    if tracking and Fd is not None:
+        tr = tracking[0]
+        horizon = step_time_s or _settle_horizon(tr.lower)
+        n = int(round(horizon * rate)) + 1
+        t, yu = step_response(tr.upper, (n - 1) / rate, n)
+        _, yl = step_response(tr.lower, (n - 1) / rate, n)
+        _, y, _ = loop_step_response(Fd, Gd, Pd, n, nd)
+        step = check_step(t, y, yu, yl, samples) if stab["all_stable"] else {
+            "name": "step_envelope", "passed": False, "note": "skipped: closed loop unstable for some plant"}
+    passed = all(r["passed"] for r in spec_res) and stab["all_stable"] and (step is None or step["passed"])
+    return VerificationResult(bool(passed), spec_res, stab, step, n_samples(samples), int(w.size),
+                              (float(w.min()), float(w.max())), loop=f"sampled {rate:g} Hz",
+                              extra={"rate_hz": rate, "derivative_filter_hz": discrete.get("derivative_filter_hz"),
+                                     "computation_delay_samples": nd})
+
+
+def _settle_horizon(T: TransferFunction) -> float:
+    """About five times the slowest time constant of T (s)."""
+    p = np.asarray(T.poles())
+    slow = np.min(np.abs(p.real[p.real < 0])) if np.any(p.real < 0) else 1.0
+    return float(5.0 / slow)
