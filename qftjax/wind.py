@@ -93,20 +93,20 @@ class WindCases:
         return jax.tree_util.tree_map(lambda a: a[i], self)
 
 
-def _ctrb_canon(num, den):
-    """Observable-free controllable canonical (A, B, C) of a strictly proper SISO TF."""
-    den = np.asarray(den, float)
-    num = np.asarray(num, float) / den[0]
-    den = den / den[0]
-    n = len(den) - 1
-    A = np.zeros((n, n))
-    A[:-1, 1:] = np.eye(n - 1)
-    A[-1, :] = -den[1:][::-1]
-    B = np.zeros((n, 1))
-    B[-1, 0] = 1.0
-    C = np.zeros(n)
-    C[: len(num)] = num[::-1]
-    return A, B, C
+def _canon_batch(sigma: float, L: float, V, axis: str):
+    """Controllable canonical (A (n,m,m), B (n,m,1), C (n,m)) of the forming filters, V (n,)."""
+    a = L / np.asarray(V, float)
+    n = a.shape[0]
+    if axis == "u":
+        return (-1 / a)[:, None, None], np.ones((n, 1, 1)), (sigma * np.sqrt(2 * a) / a)[:, None]
+    k = sigma * np.sqrt(a)
+    A = np.zeros((n, 2, 2))
+    A[:, 0, 1] = 1.0
+    A[:, 1, 0] = -1 / a ** 2
+    A[:, 1, 1] = -2 / a
+    B = np.zeros((n, 2, 1))
+    B[:, 1, 0] = 1.0
+    return A, B, np.stack([k / a ** 2, k * math.sqrt(3) / a], -1)
 
 
 @jax.jit
@@ -123,10 +123,13 @@ def _van_loan(A, B, dt):
 
 
 def _stationary_cov(A, B):
-    """Solve A P + P A^T + B B^T = 0 (small dense)."""
-    n = A.shape[0]
-    K = np.kron(np.eye(n), A) + np.kron(A, np.eye(n))
-    return np.linalg.solve(K, -(B @ B.T).reshape(-1)).reshape(n, n)
+    """Solve A P + P A^T + B B^T = 0 for a batch (n, m, m)."""
+    n, m, _ = A.shape
+    eye = np.eye(m)
+    K = np.einsum("ij,nkl->nikjl", eye, A).reshape(n, m * m, m * m) + \
+        np.einsum("nij,kl->nikjl", A, eye).reshape(n, m * m, m * m)
+    rhs = -(B @ np.swapaxes(B, -1, -2)).reshape(n, m * m, 1)
+    return np.linalg.solve(K, rhs).reshape(n, m, m)
 
 
 @dataclass(frozen=True)
@@ -231,20 +234,16 @@ def make_wind_cases(cfg: WindConfig, n: int, dt: float, seed: int = 0, dtype=jnp
     mats = {}
     x0 = np.zeros((n, N_DRYDEN))
     for j, ax in enumerate("uvw"):
-        As, Bs, Cs = [], [], []
-        for i in range(n):
-            A, B, C = _ctrb_canon(*dryden_tf(max(sig[j], 1e-12), L[j], V[i], ax))
-            As.append(A), Bs.append(B), Cs.append(C)
-        A, B, C = np.array(As), np.array(Bs), np.array(Cs)
+        A, B, C = _canon_batch(max(sig[j], 1e-12), L[j], V, ax)
         Ad, Ld = _van_loan(jnp.asarray(A), jnp.asarray(B), jnp.full(n, float(dt)))
         Ad, Ld = np.asarray(Ad), np.asarray(Ld)
+        m = A.shape[-1]
+        sl = slice(0, 1) if ax == "u" else (slice(1, 3) if ax == "v" else slice(3, 5))
         if sig[j] == 0:
             Ld = np.zeros_like(Ld)
-        P = np.array([_stationary_cov(A[i], B[i]) for i in range(n)]) if sig[j] > 0 else None
-        sl = slice(0, 1) if ax == "u" else (slice(1, 3) if ax == "v" else slice(3, 5))
-        if P is not None:
-            Lp = np.linalg.cholesky(P + 1e-30 * np.eye(P.shape[-1]))
-            x0[:, sl] = np.einsum("nij,nj->ni", Lp, rng.standard_normal((n, P.shape[-1])))
+        else:
+            Lp = np.linalg.cholesky(_stationary_cov(A, B) + 1e-30 * np.eye(m))
+            x0[:, sl] = np.einsum("nij,nj->ni", Lp, rng.standard_normal((n, m)))
         if ax == "u":
             # the u state is kept in output units: x_u' = ad x_u + (C ld) n
             mats["ad_u"], mats["ld_u"] = Ad[:, 0, 0], Ld[:, 0, 0] * C[:, 0]
