@@ -105,3 +105,35 @@ def test_bad_frame_and_unknown_key():
         make_params(frame="h")
     with pytest.raises(QFTInputError):
         make_params({"masss": 1.0})
+
+
+def test_config_sections_parse_to_recon_defaults():
+    import tomllib
+    from importlib import resources
+
+    from qftjax.quadrotor import VehicleConfig
+    from qftjax.quadrotor.params import RECON_VEHICLE
+    from qftjax.rollout import SimConfig
+    from qftjax.sensors import SensorConfig
+    from qftjax.wind import WindConfig
+    d = tomllib.loads((resources.files("qftjax") / "configs" / "paper.toml").read_text())
+    assert VehicleConfig.from_dict(d["vehicle"]).box == RECON_VEHICLE
+    assert WindConfig.from_dict(d["wind"]) == WindConfig()
+    assert SensorConfig.from_dict(d["sensors"]) == SensorConfig()
+    assert SimConfig.from_dict(d["sim"]) == SimConfig()
+    s = VehicleConfig().sample(16, seed=1)
+    assert np.all((s["mass"] >= 1.4) & (s["mass"] <= 1.6)) and np.all(s["ixx"] == s["iyy"])
+    p = VehicleConfig().sample_params(16, seed=1)
+    assert p.batch_size == 16 and p.mass.dtype == jnp.float32
+
+
+@pytest.mark.parametrize("d,field", [({"mass": {"nominal": 1.5, "range": [1.6, 1.7]}}, "vehicle.mass.range"),
+                                     ({"ixx": {"nominal": -1.0}}, "vehicle.ixx"),
+                                     ({"tau_m": {"nominal": 0.03, "range": [-0.01, 0.04]}}, "vehicle.tau_m"),
+                                     ({"frame": "y"}, "vehicle.frame"),
+                                     ({"wingspan": 1.0}, "vehicle.wingspan")])
+def test_bad_vehicle_config(d, field):
+    from qftjax.quadrotor import VehicleConfig
+    with pytest.raises(QFTInputError) as e:
+        VehicleConfig.from_dict(d)
+    assert e.value.field == field
