@@ -226,3 +226,40 @@ def test_linear_closed_loop_step_matches_frequency_domain_prediction():
     np.testing.assert_allclose(y_sim, y_pred.ravel(), atol=1e-9 * step_rad + 1e-12)
     # and the step is well-behaved: settles near the setpoint
     assert abs(y_sim[-1] / step_rad - 1) < 0.02
+
+
+def test_simulator_gimbal_pitch_step_matches_linear_prediction():
+    """Nonlinear simulator (gimbal, nominal plant, no noise/wind) vs the discretised linear loop."""
+    import control
+    from qftjax.quadrotor.params import VehicleConfig
+    from qftjax.rollout import ControllerStack, SimConfig, simulate
+    from qftjax.controllers.fuzzy_position import default_controller
+    from qftjax.trajectory import TrajectoryBuilder
+    from qftjax.wind import WindConfig, make_wind_cases
+
+    step = np.deg2rad(5.0)
+    cfg = SimConfig(duration_s=2.0, mode="gimbal", sensor_noise=False, turbulence=False,
+                    dtype="float64", record_every=1, pos_rate_hz=400.0)
+    vc = VehicleConfig()
+    p = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], vc.nominal_params())
+    wind = make_wind_cases(WindConfig(mean_speed_kmh=0.0, mean_speed_spread_kmh=0.0,
+                                      turbulence="none"), 1, cfg.dt_att, dtype=jnp.float64)
+    traj = TrajectoryBuilder((0.0, 0.0, 1.0)).attitude(0.0, 0.0, DT).attitude(0.0, step, 2.0).build()
+    c = QFTAttitudeController.from_design()
+    res = simulate(p, wind, ControllerStack(default_controller(), c), traj, cfg=cfg)
+    y_sim = np.asarray(res.series["euler"][0, :, 1])            # pitch after each tick
+    nom = vc.nominal_dict()
+    iyy, tau_m, fr = nom["iyy"], nom["tau_m"], cfg.gimbal_friction
+    plant = control.c2d(control.ss(control.tf([1.0], np.polymul([iyy, fr, 0.0], [tau_m, 1.0]))),
+                        DT, "zoh")
+    cn, cdn = c.discrete_tf(DT)
+    fn, fd = c.prefilter_discrete(DT)
+    t_ss = control.ss(control.tf(fn, fd, DT)) * control.feedback(
+        control.ss(control.tf(cn, cdn, DT)) * plant, 1)
+    n = y_sim.shape[0] + 1
+    ref = np.where(np.arange(n) >= 1, step, 0.0)
+    y_lin = control.forced_response(t_ss, np.arange(n) * DT, ref).outputs[1:]   # after each tick
+    err = np.max(np.abs(y_sim - y_lin)) / step
+    print(f"max |sim - linear| / step = {err:.2e}")
+    assert err < 1e-3, err
+    assert abs(y_sim[-1] / step - 1) < 0.05

@@ -1,0 +1,290 @@
+"""The paper's flight scenarios, each flown by both controller stacks on sampled plants × wind cases.
+
+Scenarios (``SCENARIOS``): ``step`` (gimbal attitude steps, 5°/15°/25° by default), ``disturbance``
+(the hanging mass, on the gimbal and in free hover), ``square`` (8-waypoint square at 5 m in wind),
+``hover`` (position hold in wind). Stacks: ``qft_fuzzy`` (fuzzy position + QFT attitude) and
+``arducopter`` (AC_PosControl + AC_AttitudeControl as shipped). Both fly the *same* reference
+(same trajectory generator, same speed and acceleration), so the comparison is fair.
+
+``run_scenario(name, raw_config, n_plants=, n_wind=, seed=)`` returns ``{"summary": JSON-able dict,
+"series": {stack: {case: numpy arrays of sample 0}}}``. Settings come from ``[scenarios.<name>]``
+(keys below, defaults in ``DEFAULTS``) on top of the ``[vehicle]``, ``[wind]``, ``[sensors]``,
+``[sim]``, ``[fuzzy]``, ``[attitude]``, ``[design]`` and ``[arducopter]`` sections.
+
+Metrics per stack and case (means over samples whose status is ok; peaks are maxima over them):
+``att_aad_deg`` (roll, pitch) mean |angle − attitude setpoint|; ``pos_aad_m`` (x, y, z) mean
+|position − reference|; ``pos_aad_norm_m`` mean Euclidean distance; ``att_peak_deg``,
+``pos_peak_m``; ``recovery_time_s`` (definition per scenario in the summary); ``sat_fraction``
+(fraction of ticks with a rotor at a speed limit); ``status`` counts.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from qftjax.controllers import arducopter as ac
+from qftjax.controllers.fuzzy_position import FuzzyPositionConfig
+from qftjax.controllers.qft_attitude import QFTAttitudeController
+from qftjax.disturbances import Disturbance, hanging_mass
+from qftjax.errors import QFTInputError, require
+from qftjax.quadrotor.params import GRAVITY, VehicleConfig
+from qftjax.rollout import STATUS_OK, ControllerStack, SimConfig, cross, simulate, status_counts
+from qftjax.sensors import SensorConfig
+from qftjax.trajectory import TrajectoryBuilder, square_waypoints
+from qftjax.wind import WindConfig, make_wind_cases
+
+STACKS = ("qft_fuzzy", "arducopter")
+_COMMON = dict(n_plants=4, n_wind=2, seed=0, sampling="uniform", stacks=list(STACKS))
+DEFAULTS = {
+    "step": dict(_COMMON, n_wind=1, amplitudes_deg=[5.0, 15.0, 25.0], axis="pitch",
+                 step_s=3.0, lead_s=1.0, band=0.05),
+    "disturbance": dict(_COMMON, n_wind=1, modes=["gimbal", "hover"], mass_kg=0.1,
+                        string_m=0.63, rotor=3, release_s=2.0, hang_s=1.0, removal_s=1.0,
+                        duration_s=6.0, z_m=5.0, wind=False),
+    "square": dict(_COMMON, side_m=20.0, z_m=5.0, speed_m_s=1.5, accel_m_s2=2.5,
+                   start_hold_s=3.0, end_hold_s=3.0),
+    "hover": dict(_COMMON, duration_s=20.0, z_m=5.0),
+}
+SCENARIOS = tuple(DEFAULTS)
+_INT_KEYS = {"n_plants", "n_wind", "seed", "rotor"}
+
+
+def scenario_settings(name: str, raw: dict | None = None, **override) -> dict:
+    """Validated settings of scenario ``name``: defaults < ``[scenarios.<name>]`` < overrides."""
+    if name not in DEFAULTS:
+        raise QFTInputError("scenario", name, f"one of {list(SCENARIOS)}")
+    sec = dict(((raw or {}).get("scenarios") or {}).get(name) or {})
+    out = dict(DEFAULTS[name])
+    for k, v in {**sec, **{k: v for k, v in override.items() if v is not None}}.items():
+        f = f"scenarios.{name}.{k}"
+        if k not in out:
+            raise QFTInputError(f, v, f"one of {sorted(out)}")
+        d = out[k]
+        if isinstance(d, bool):
+            require(isinstance(v, bool), f, v, "true or false")
+        elif k in _INT_KEYS:
+            require(isinstance(v, int) and not isinstance(v, bool) and v >= (0 if k == "seed" else 1),
+                    f, v, "a positive integer" if k != "seed" else "an integer >= 0")
+        elif isinstance(d, float):
+            require(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                    and v > 0, f, v, "a finite number > 0")
+            v = float(v)
+        elif isinstance(d, list):
+            require(isinstance(v, list) and len(v) > 0, f, v, "a non-empty list")
+        out[k] = v
+    for s in out["stacks"]:
+        require(s in STACKS, f"scenarios.{name}.stacks", s, f"entries from {list(STACKS)}")
+    if name == "step":
+        require(out["axis"] in ("roll", "pitch"), f"scenarios.step.axis", out["axis"], "roll or pitch")
+        for a in out["amplitudes_deg"]:
+            require(isinstance(a, (int, float)) and 0 < abs(a) < 45, "scenarios.step.amplitudes_deg",
+                    a, "angles with 0 < |a| < 45 deg (the gimbal's range)")
+        require(0 < out["band"] < 1, "scenarios.step.band", out["band"], "a fraction in (0, 1)")
+    if name == "disturbance":
+        for m in out["modes"]:
+            require(m in ("gimbal", "hover"), "scenarios.disturbance.modes", m, "gimbal and/or hover")
+        require(out["rotor"] in (1, 2, 3, 4), "scenarios.disturbance.rotor", out["rotor"], "1..4")
+    require(out["sampling"] in ("uniform", "sobol", "grid", "vertices", "edges"),
+            f"scenarios.{name}.sampling", out["sampling"], "uniform, sobol, grid, vertices or edges")
+    return out
+
+
+def load_param_file(path) -> tuple[dict, list[str]]:
+    """Read an ArduPilot ``.param`` file: (known values, unknown names)."""
+    p = Path(path)
+    require(p.is_file(), "arducopter.param_file", str(path), "an existing .param file")
+    return ac.parse_param_text(p.read_text(), str(p))
+
+
+def build_stacks(raw: dict, vehicle: VehicleConfig) -> tuple[dict, dict]:
+    """Both controller stacks from the config; also returns notes (e.g. unknown .param names)."""
+    nom = vehicle.nominal_dict()
+    veh = dict(mass=nom["mass"], arm=nom["arm"], b=nom["b"], d=nom["d"],
+               omega_max=nom["omega_max"], frame=vehicle.frame)
+    fuzzy = FuzzyPositionConfig.from_dict(raw.get("fuzzy")).build(nom["mass"])
+    from qftjax.controllers.limits import authority
+    att_sec = dict(raw.get("attitude") or {})
+    att_sec.setdefault("torque_max_nm", list(authority(**veh)["torque_max_nm"]))
+    qft = QFTAttitudeController.from_config(att_sec, raw.get("design"))
+    sec = dict(raw.get("arducopter") or {})
+    notes = {}
+    values = None
+    if "param_file" in sec:
+        values, unknown = load_param_file(sec["param_file"])
+        notes["arducopter_param_file_unknown"] = unknown
+    pos, att = ac.from_config(sec, veh, values)
+    return {"qft_fuzzy": ControllerStack(fuzzy, qft),
+            "arducopter": ControllerStack(pos, att)}, notes
+
+
+def _cases(name: str, s: dict):
+    """[(case name, mode, trajectory, disturbance, wind on, duration, event dict)]."""
+    out = []
+    if name == "step":
+        tb = TrajectoryBuilder((0.0, 0.0, 1.0)).attitude(0.0, 0.0, s["lead_s"])
+        events, t = [], s["lead_s"]
+        for a in s["amplitudes_deg"]:
+            r = math.radians(a)
+            roll, pitch = (r, 0.0) if s["axis"] == "roll" else (0.0, r)
+            tb.attitude(roll, pitch, s["step_s"]).attitude(0.0, 0.0, s["step_s"])
+            events.append(dict(t=t, amp_deg=a))
+            t += 2 * s["step_s"]
+        out.append(("gimbal", "gimbal", tb.build(), Disturbance(), False, t, dict(steps=events)))
+    elif name == "disturbance":
+        dist = hanging_mass(s["mass_kg"], s["string_m"], s["rotor"], s["release_s"], s["hang_s"],
+                            s["removal_s"])
+        onset = s["release_s"] + math.sqrt(2 * s["string_m"] / GRAVITY)
+        for m in s["modes"]:
+            z = 1.0 if m == "gimbal" else s["z_m"]
+            tb = TrajectoryBuilder((0.0, 0.0, z))
+            tb = tb.attitude(0.0, 0.0, s["duration_s"]) if m == "gimbal" else tb.hold(s["duration_s"])
+            out.append((m, "gimbal" if m == "gimbal" else "free", tb.build(), dist,
+                        bool(s["wind"]) and m == "hover", s["duration_s"], dict(onset=onset)))
+    elif name == "square":
+        tb = TrajectoryBuilder((0.0, 0.0, s["z_m"])).hold(s["start_hold_s"])
+        tb.waypoints(square_waypoints(s["side_m"], s["z_m"]), s["speed_m_s"], s["accel_m_s2"])
+        tr = tb.hold(s["end_hold_s"]).build()
+        out.append(("square", "free", tr, Disturbance(), True, tr.duration, {}))
+    else:
+        tr = TrajectoryBuilder((0.0, 0.0, s["z_m"])).hold(s["duration_s"]).build()
+        out.append(("hover", "free", tr, Disturbance(), True, s["duration_s"], dict(onset=0.0)))
+    return out
+
+
+def _last_exceed(t, err, band, t0):
+    """Time after t0 of the last sample with err > band (0 if none after t0)."""
+    idx = np.flatnonzero((err > band) & (t >= t0))
+    return float(t[idx[-1]] - t0) if idx.size else 0.0
+
+
+def _recovery(name, case, ev, s, t, att_err, pos_err_norm):
+    """Recovery times (B,) and the definition used."""
+    B = att_err.shape[0]
+    if name == "step":
+        ax = 0 if s["axis"] == "roll" else 1
+        per = {}
+        for e in ev["steps"]:
+            band = s["band"] * math.radians(abs(e["amp_deg"]))
+            win = (t >= e["t"]) & (t < e["t"] + s["step_s"])
+            per[str(e["amp_deg"])] = np.array([_last_exceed(t[win], np.abs(att_err[b, win, ax]), band,
+                                                            e["t"])
+                                               for b in range(B)])
+        return per, (f"settling time: after each step, last time |{s['axis']} - reference| exceeds "
+                     f"{100 * s['band']:.0f} % of the step (within the {s['step_s']} s hold)")
+    if name == "square":
+        return None, "not applicable (no discrete event; see the deviation metrics)"
+    if case == "hover" and name == "hover":
+        band = np.maximum(0.1 * pos_err_norm.max(axis=1), 0.25)
+        rec = np.array([_last_exceed(t, pos_err_norm[b], band[b], 0.0) for b in range(B)])
+        return rec, ("from the wind onset at t = 0: last time the position error exceeds "
+                     "max(10 % of its peak, 0.25 m)")
+    mag = np.abs(att_err[..., 1 if s["rotor"] in (1, 3) else 0])
+    band = np.maximum(0.1 * mag.max(axis=1), math.radians(1.0))
+    rec = np.array([_last_exceed(t, mag[b], band[b], ev["onset"]) for b in range(B)])
+    return rec, ("from the string going taut: last time the disturbed-axis attitude error exceeds "
+                 "max(10 % of its peak, 1 deg)")
+
+
+def _stat(v, ok):
+    v = np.asarray(v, float)
+    if not ok.any():
+        return None
+    return v[ok].mean(axis=0).tolist()
+
+
+def _peak(v, ok):
+    v = np.asarray(v, float)
+    return v[ok].max(axis=0).tolist() if ok.any() else None
+
+
+def run_scenario(name: str, raw: dict | None = None, n_plants: int | None = None,
+                 n_wind: int | None = None, seed: int | None = None, progress=None) -> dict:
+    """Fly scenario ``name`` with both stacks; see the module docstring for the result."""
+    raw = dict(raw or {})
+    s = scenario_settings(name, raw, n_plants=n_plants, n_wind=n_wind, seed=seed)
+    vehicle = VehicleConfig.from_dict(raw.get("vehicle"))
+    wind_cfg = WindConfig.from_dict(raw.get("wind"))
+    sensors = SensorConfig.from_dict(raw.get("sensors"))
+    base = SimConfig.from_dict(raw.get("sim"))
+    stacks, notes = build_stacks(raw, vehicle)
+    params = vehicle.sample_params(s["n_plants"], seed=s["seed"], method=s["sampling"],
+                                   dtype=base.jdtype)
+    summary = dict(scenario=name, settings=s, notes=notes, cases={},
+                   reference_speed_m_s=s.get("speed_m_s"), reference=(
+                       "both stacks follow the same reference trajectory (same waypoints, speed "
+                       "and acceleration limit); ArduCopter's WPNAV_SPEED is not used for the "
+                       "reference so the comparison is fair"),
+                   provenance="vehicle, uncertainty, wind, fuzzy and QFT defaults are [RECON] "
+                              "reconstructions (NOTES.md), not the paper's numbers")
+    series = {st: {} for st in s["stacks"]}
+    for case, mode, traj, dist, windy, dur, ev in _cases(name, s):
+        cfg = replace(base, duration_s=_round_duration(dur, base.pos_rate_hz), mode=mode,
+                      record_every=1, turbulence=base.turbulence and windy)
+        wc = wind_cfg if windy else replace(wind_cfg, mean_speed_kmh=0.0, mean_speed_spread_kmh=0.0,
+                                            turbulence="none", w20_m_s=None, sigma_m_s=None)
+        n_w = s["n_wind"] if windy else 1
+        wind = make_wind_cases(wc, n_w, cfg.dt_att, seed=s["seed"] + 1, dtype=base.jdtype)
+        p, w = cross(params, wind)
+        case_out = {}
+        for st in s["stacks"]:
+            r = simulate(p, w, stacks[st], traj, dist, cfg, key=jax.random.key(s["seed"]),
+                         sensors=sensors)
+            r = jax.tree_util.tree_map(np.asarray, r)
+            case_out[st] = _metrics(name, case, ev, s, r)
+            ser = r.series
+            series[st][case] = {k: np.asarray(v[0]) for k, v in ser.items()}
+            if progress is not None:
+                progress(f"{name}/{case}/{st}")
+        case_out["comparison"] = _compare(case_out)
+        summary["cases"][case] = case_out
+    return dict(summary=summary, series=series)
+
+
+def _round_duration(d, rate):
+    return math.ceil(d * rate - 1e-9) / rate
+
+
+def _metrics(name, case, ev, s, r) -> dict:
+    ser = r.series
+    t = np.asarray(ser["t"])
+    t = t[0] if t.ndim == 2 else t
+    ok = np.asarray(r.status) == STATUS_OK
+    att_err = ser["euler"][..., :2] - ser["sp"][..., :2]         # (B, T, 2)
+    pos_err = ser["pos"] - ser["ref_pos"]                          # (B, T, 3)
+    pnorm = np.linalg.norm(pos_err, axis=-1)
+    rec, rec_def = _recovery(name, case, ev, s, t, att_err, pnorm)
+    if isinstance(rec, dict):
+        rec_out = {k: dict(mean=_stat(v, ok), max=_peak(v, ok)) for k, v in rec.items()}
+    elif rec is None:
+        rec_out = None
+    else:
+        rec_out = dict(mean=_stat(rec, ok), max=_peak(rec, ok))
+    m = r.metrics
+    return dict(
+        n_samples=int(ok.size), n_ok=int(ok.sum()), status=status_counts(r.status),
+        att_aad_deg=_deg(_stat(m["att_mae_rad"], ok)), att_peak_deg=_deg(_peak(np.abs(att_err).max(1), ok)),
+        pos_aad_m=_stat(m["pos_mae_m"], ok), pos_aad_norm_m=_stat(pnorm.mean(1), ok),
+        pos_peak_m=_peak(pnorm.max(1), ok), sat_fraction=_stat(m["sat_fraction"], ok),
+        recovery_time_s=rec_out, recovery_definition=rec_def)
+
+
+def _deg(v):
+    return None if v is None else (np.degrees(np.asarray(v))).tolist()
+
+
+def _compare(case_out) -> dict:
+    q, a = case_out.get("qft_fuzzy"), case_out.get("arducopter")
+    if not q or not a:
+        return {}
+    out = {}
+    for k in ("att_aad_deg", "pos_aad_norm_m"):
+        if q[k] is None or a[k] is None:
+            continue
+        qv, av = np.mean(q[k]), np.mean(a[k])
+        out[k] = dict(qft_fuzzy=float(qv), arducopter=float(av),
+                      reduction_percent=float(100 * (1 - qv / av)) if av > 0 else None)
+    return out

@@ -1,0 +1,169 @@
+"""Scenarios and ``qftjax simulate``: settings validation, CLI runs on tiny batches, exit codes."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import qftjax  # noqa: F401
+from experiments.cli import main
+from qftjax.config import shipped_config_text
+from qftjax.errors import QFTInputError
+from sims.scenarios import DEFAULTS, SCENARIOS, build_stacks, scenario_settings
+
+# Tiny versions of every scenario (one compilation per stack and case; sensor noise on).
+SMALL = """
+[scenarios.step]
+amplitudes_deg = [5.0, 15.0]
+step_s = 0.8
+lead_s = 0.2
+n_plants = 2
+
+[scenarios.disturbance]
+modes = ["gimbal"]
+duration_s = 3.5
+n_plants = 2
+stacks = ["arducopter"]
+
+[scenarios.square]
+side_m = 2.0
+start_hold_s = 0.2
+end_hold_s = 0.2
+n_plants = 1
+n_wind = 2
+stacks = ["qft_fuzzy"]
+
+[scenarios.hover]
+duration_s = 1.5
+n_plants = 2
+n_wind = 1
+stacks = ["arducopter"]
+"""
+
+
+@pytest.fixture(scope="module")
+def small_config(tmp_path_factory):
+    p = tmp_path_factory.mktemp("cfg") / "small.toml"
+    p.write_text(shipped_config_text("paper") + SMALL)
+    return p
+
+
+def _check_summary(out, scenario, stacks):
+    s = json.loads((out / "summary.json").read_text())
+    assert s["scenario"] == scenario
+    assert s["cases"]
+    for case, res in s["cases"].items():
+        for st in stacks:
+            m = res[st]
+            assert m["n_ok"] == m["n_samples"] and m["status"]["ok"] == m["n_samples"]
+            assert len(m["att_aad_deg"]) == 2 and len(m["pos_aad_m"]) == 3
+            assert all(np.isfinite(m["att_aad_deg"])) and np.isfinite(m["pos_aad_norm_m"])
+            assert 0.0 <= m["sat_fraction"] <= 1.0
+            assert m["att_peak_deg"][0] >= m["att_aad_deg"][0]
+            assert "recovery_definition" in m
+        for name in ("attitude", "position", "trajectory_xy", "controls"):
+            png = out / f"{case}_{name}.png"
+            assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    return s
+
+
+def test_cli_step_both_stacks(small_config, tmp_path):
+    out = tmp_path / "step"
+    assert main(["simulate", "--config", str(small_config), "--scenario", "step",
+                 "--out", str(out)]) == 0
+    s = _check_summary(out, "step", ("qft_fuzzy", "arducopter"))
+    g = s["cases"]["gimbal"]
+    for st in ("qft_fuzzy", "arducopter"):
+        # the 15° step dominates: peak pitch deviation ≈ the step (sampled at 100 Hz, one tick
+        # after the jump), less than 2× it
+        assert 0.9 * 15.0 <= g[st]["att_peak_deg"][1] < 30.0
+        assert set(g[st]["recovery_time_s"]) == {"5.0", "15.0"}
+    assert set(g["comparison"]) == {"att_aad_deg", "pos_aad_norm_m"}
+    assert s["run"]["config_sha256"]
+
+
+def test_cli_disturbance_gimbal(small_config, tmp_path):
+    out = tmp_path / "dist"
+    assert main(["simulate", "--config", str(small_config), "--scenario", "disturbance",
+                 "--out", str(out)]) == 0
+    s = _check_summary(out, "disturbance", ("arducopter",))
+    m = s["cases"]["gimbal"]["arducopter"]
+    # 0.245 N·m hanging torque: a clear pitch deviation, recovered within the run
+    assert m["att_peak_deg"][1] > 1.0 and m["att_peak_deg"][1] > 5 * m["att_peak_deg"][0]
+    assert m["recovery_time_s"]["max"] < 1.5
+
+
+def test_cli_square_and_hover(small_config, tmp_path):
+    out = tmp_path / "sq"
+    assert main(["simulate", "--config", str(small_config), "--scenario", "square",
+                 "--out", str(out), "--seed", "3"]) == 0
+    s = _check_summary(out, "square", ("qft_fuzzy",))
+    assert s["settings"]["seed"] == 3 and s["reference_speed_m_s"] == 1.5
+    assert s["cases"]["square"]["qft_fuzzy"]["n_samples"] == 2
+    out = tmp_path / "hv"
+    assert main(["simulate", "--config", str(small_config), "--scenario", "hover",
+                 "--out", str(out), "--n-plants", "1"]) == 0
+    s = _check_summary(out, "hover", ("arducopter",))
+    assert s["cases"]["hover"]["arducopter"]["pos_peak_m"] < 2.0
+
+
+def test_cli_bad_input_exit_2(small_config, tmp_path, capsys):
+    out = tmp_path / "bad"
+    assert main(["simulate", "--config", str(small_config), "--scenario", "loop",
+                 "--out", str(out)]) == 2
+    assert "scenario" in capsys.readouterr().err
+    assert main(["simulate", "--config", str(small_config), "--scenario", "step",
+                 "--out", str(out), "--n-plants", "0"]) == 2
+    bad = tmp_path / "bad.toml"
+    bad.write_text(shipped_config_text("paper") + "\n[scenarios.step]\nstep_seconds = 2.0\n")
+    assert main(["simulate", "--config", str(bad), "--scenario", "step", "--out", str(out)]) == 2
+    assert "scenarios.step.step_seconds" in capsys.readouterr().err
+    bad.write_text(shipped_config_text("paper") + "\n[arducopter]\npreset = \"solo\"\n")
+    assert main(["simulate", "--config", str(bad), "--scenario", "hover", "--out", str(out)]) == 2
+    assert not out.exists()
+
+
+def test_settings_validation_and_defaults():
+    assert set(SCENARIOS) == {"step", "disturbance", "square", "hover"}
+    s = scenario_settings("square")
+    assert s["side_m"] == 20.0 and s["z_m"] == 5.0 and s["speed_m_s"] == 1.5
+    assert scenario_settings("step")["amplitudes_deg"] == [5.0, 15.0, 25.0]
+    assert scenario_settings("hover", n_plants=7)["n_plants"] == 7
+    for name, kw in [("step", {"amplitudes_deg": [50.0]}), ("step", {"axis": "yaw"}),
+                     ("disturbance", {"modes": ["tether"]}), ("hover", {"duration_s": -1.0}),
+                     ("square", {"stacks": ["pid"]}), ("hover", {"n_plants": 0})]:
+        with pytest.raises(QFTInputError):
+            scenario_settings(name, {"scenarios": {name: kw}})
+    assert DEFAULTS["disturbance"]["mass_kg"] == 0.1
+
+
+def test_param_file_in_config(tmp_path):
+    from qftjax.quadrotor.params import VehicleConfig
+    pf = tmp_path / "iris.param"
+    pf.write_text("ATC_RAT_PIT_P,0.2\nSYSID_THISMAV,1\n")
+    stacks, notes = build_stacks({"arducopter": {"preset": "iris_plus",
+                                                 "param_file": str(pf),
+                                                 "overrides": {"ATC_RAT_PIT_I": 0.3}}},
+                                 VehicleConfig())
+    P = stacks["arducopter"].attitude.params
+    assert float(P["ATC_RAT_PIT_P"]) == 0.2 and float(P["ATC_RAT_PIT_I"]) == 0.3
+    assert float(P["ATC_RAT_RLL_P"]) == 0.18225
+    assert notes["arducopter_param_file_unknown"] == ["SYSID_THISMAV"]
+    with pytest.raises(QFTInputError):
+        build_stacks({"arducopter": {"param_file": str(tmp_path / "missing.param")}},
+                     VehicleConfig())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["disturbance", "square", "hover"])
+def test_cli_all_scenarios_both_stacks(scenario, tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(shipped_config_text("paper") + f"""
+[scenarios.{scenario}]
+n_plants = 2
+""" + ("duration_s = 3.0\n" if scenario == "hover" else "")
+        + ("side_m = 6.0\n" if scenario == "square" else ""))
+    out = tmp_path / scenario
+    assert main(["simulate", "--config", str(cfg), "--scenario", scenario, "--out", str(out)]) == 0
+    _check_summary(out, scenario, ("qft_fuzzy", "arducopter"))
