@@ -13,8 +13,9 @@ x = |L0|·ρ_i and ψ = φ + θ_i for template point P_i/P_0 = ρ_i·e^{jθ_i}, 
 inequality a·x² + b·x + c ≤ 0 solved in closed form. The per-point forbidden bands are merged into
 one band per phase (their hull: conservative, and exact whenever they overlap, as they do for
 templates of connected parameter boxes). Tracking bounds the spread max_i|T_i| / min_i|T_i| by
-|TU|/|TL|; it is found by a scan over |L0| on ``tracking_grid_db`` refined by bisection, on the
-template reduced to its per-phase-column magnitude extremes when it has more than
+|TU|/|TL|; it is found by a scan over |L0| on ``tracking_grid_db`` (default -60..100 dB in 0.25 dB steps;
+narrower features can be missed) refined by bisection, on the
+template reduced to its Nichols outline (column and row extremes) when it has more than
 ``max_tracking_points`` points.
 """
 from __future__ import annotations
@@ -188,26 +189,29 @@ def point_spec_bounds(kind: str, rho, theta, pim, W, applies, phases_rad):
 
 
 # ------------------------------------------------------------------- tracking
+def _extremes(key, val, nbins):
+    """Per bin of ``key`` (nbins equal bins over its range), the indices of min and max ``val``."""
+    n = key.size
+    span = key.max() - key.min()
+    b = np.minimum(((key - key.min()) / (span if span > 0 else 1.0) * nbins).astype(int), nbins - 1)
+    order = np.lexsort((val, b))
+    bs = b[order]
+    first = order[np.searchsorted(bs, np.arange(nbins), side="left").clip(0, n - 1)]
+    last = order[(np.searchsorted(bs, np.arange(nbins), side="right") - 1).clip(0, n - 1)]
+    return np.concatenate([first, last])
+
+
 def reduce_template(rel: np.ndarray, max_points: int) -> np.ndarray:
-    """Indices of template points kept for the tracking scan: per phase column (max_points//2
-    columns over each frequency's phase spread) the points of lowest and highest magnitude."""
+    """Indices of the template points kept for the tracking scan: the outline of each frequency's
+    template in the Nichols plane, as the extreme-magnitude points of max_points/4 phase columns
+    and the extreme-phase points of max_points/4 magnitude rows. |T| = |L/(1+L)| is analytic in L,
+    so its extremes over a connected template lie on the outline (maximum modulus principle)."""
     K, N = rel.shape
     if N <= max_points:
         return np.tile(np.arange(N), (K, 1))
-    ncol = max(max_points // 2, 1)
-    ph = np.angle(rel)
-    mg = np.log(np.abs(rel))
-    out = np.zeros((K, 2 * ncol), int)
-    for k in range(K):
-        p = ph[k]
-        span = p.max() - p.min()
-        col = np.minimum(((p - p.min()) / (span if span > 0 else 1.0) * ncol).astype(int), ncol - 1)
-        order = np.lexsort((mg[k], col))
-        c_sorted = col[order]
-        first = order[np.searchsorted(c_sorted, np.arange(ncol), side="left").clip(0, N - 1)]
-        last = order[(np.searchsorted(c_sorted, np.arange(ncol), side="right") - 1).clip(0, N - 1)]
-        out[k] = np.concatenate([first, last])
-    return out
+    nb = max(max_points // 4, 1)
+    ph, mg = np.angle(rel), np.log(np.abs(rel))
+    return np.stack([np.concatenate([_extremes(ph[k], mg[k], nb), _extremes(mg[k], ph[k], nb)]) for k in range(K)])
 
 
 def _spread_db(rel_mag_db, theta, phase, mag_db):
@@ -280,7 +284,7 @@ def compute_bounds(template: Template, specs: list[Spec], phases_deg=None,
     rho, theta = np.abs(rel), np.angle(rel)
     pim = np.abs(template.points)
     ph_rad = jnp.asarray(np.radians(phases))
-    grid = np.arange(-80.0, 120.0 + 1e-9, 1.0) if tracking_grid_db is None else np.asarray(tracking_grid_db, float)
+    grid = np.arange(-60.0, 100.0 + 1e-9, 0.25) if tracking_grid_db is None else np.asarray(tracking_grid_db, float)
     parts = []
     for spec in specs:
         applies = jnp.asarray(spec.applies(w))
@@ -297,8 +301,23 @@ def compute_bounds(template: Template, specs: list[Spec], phases_deg=None,
                                     applies, ph_rad)
         parts.append([np.asarray(o) for o in out])
     lo, hi, blo, bhi = (np.stack([p[i] for p in parts]) for i in range(4))
+    lo, hi, blo, bhi = _normalise(lo, hi, blo, bhi)
     return Bounds(np.asarray(w), phases, tuple(s.name for s in specs), lo, hi, blo, bhi,
                   meta={"n_template_points": int(rel.shape[1])})
+
+
+def _normalise(lo, hi, blo, bhi):
+    """Fold bands that reach the ends of the magnitude axis (or of the allowed interval) into the
+    lower/upper bound, so a band only remains where the bound is genuinely two-piece."""
+    has = bhi > blo
+    low_end = has & (blo <= lo)
+    lo = np.where(low_end, np.maximum(lo, bhi), lo)
+    high_end = has & (bhi >= hi)
+    hi = np.where(high_end & ~low_end, np.minimum(hi, blo), hi)
+    gone = low_end | high_end
+    blo = np.where(gone, -BIG_DB, blo)
+    bhi = np.where(gone, -BIG_DB, bhi)
+    return lo, hi, blo, bhi
 
 
 def _np_db(x):

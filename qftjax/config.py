@@ -57,6 +57,7 @@ class ProblemConfig:
     raw: dict = field(repr=False)
     source: str = ""
     sha256: str = ""
+    contains_recon: bool = False  # the file tags values as [RECON] (reconstructions, not the paper's)
 
     def template_samples(self) -> dict:
         t = self.template
@@ -94,6 +95,7 @@ def load_config(path_or_name: str = "paper") -> ProblemConfig:
     cfg = parse_config(raw)
     object.__setattr__(cfg, "source", source)
     object.__setattr__(cfg, "sha256", hashlib.sha256(text.encode()).hexdigest())
+    object.__setattr__(cfg, "contains_recon", "[RECON]" in text)
     return cfg
 
 

@@ -78,11 +78,12 @@ def _safe_div(num, den, fallback):
 
 
 def _integrate_pl(x, mu):
-    """Exact area and first moment of the piecewise-linear function through sorted (x, mu)."""
-    x0, x1, m0, m1 = x[:-1], x[1:], mu[:-1], mu[1:]
+    """Exact area and first moment of the piecewise-linear function through sorted (x, mu)
+    (last axis)."""
+    x0, x1, m0, m1 = x[..., :-1], x[..., 1:], mu[..., :-1], mu[..., 1:]
     h = x1 - x0
-    area = jnp.sum(h * (m0 + m1)) / 2.0
-    moment = jnp.sum(h * (x0 * (2.0 * m0 + m1) + x1 * (m0 + 2.0 * m1))) / 6.0
+    area = jnp.sum(h * (m0 + m1), axis=-1) / 2.0
+    moment = jnp.sum(h * (x0 * (2.0 * m0 + m1) + x1 * (m0 + 2.0 * m1)), axis=-1) / 6.0
     return area, moment
 
 
@@ -92,11 +93,45 @@ def universe(bp, lo=-1.0, hi=1.0):
     return jnp.minimum(lo, bp[0]), jnp.maximum(hi, bp[-1])
 
 
+def _sort_rows(t):
+    """Sort along the last (short) axis with a select network; tangents follow the permutation."""
+    cols = [t[..., i] for i in range(t.shape[-1])]
+    n = len(cols)
+    for r in range(n):
+        for i in range(r % 2, n - 1, 2):
+            a, b = cols[i], cols[i + 1]
+            le = a <= b
+            cols[i], cols[i + 1] = jnp.where(le, a, b), jnp.where(le, b, a)
+    return jnp.stack(cols, axis=-1)
+
+
 def envelope(bp, levels, lo=-1.0, hi=1.0):
     """Exact vertices (x, mu) of the aggregated set ``max_k min(levels_k, MF_k)`` on the universe.
 
-    ``levels`` (5,) are the clip levels per output label. Returns sorted ``x`` and ``mu`` (75,);
-    the set is linear between consecutive points (some points are redundant, none is missing).
+    ``levels`` (5,) are the clip levels per output label. In interval [p_i, p_{i+1}] only labels
+    i (falling edge 1−t) and i+1 (rising edge t) are non-zero, t = (y − p_i)/(p_{i+1} − p_i),
+    so the set there is max(min(A, 1−t), min(B, t)) with A, B their clip levels. Its vertices are
+    the MF vertices t ∈ {0, 1}, the edge/clip-level intersections t ∈ {1−A, B, A, 1−B} and the
+    edge/edge intersection t = 1/2. Outside [p0, p4] the set is flat (shoulders). Returns ``x``
+    (30,), sorted, and ``mu``; the set is linear between consecutive points.
+    """
+    lo, hi = universe(bp, lo, hi)
+    A, B = levels[:-1, None], levels[1:, None]
+    zero, one = jnp.zeros_like(A), jnp.ones_like(A)
+    t = _sort_rows(jnp.concatenate([zero, 1.0 - A, B, 0.5 * one, A, 1.0 - B, one], axis=1))
+    mu = jnp.maximum(jnp.minimum(A, 1.0 - t), jnp.minimum(B, t))
+    y = bp[:-1, None] * (1.0 - t) + bp[1:, None] * t          # exact at t = 0 and t = 1
+    x = jnp.concatenate([jnp.reshape(lo, (1,)).astype(bp.dtype), y.ravel(),
+                         jnp.reshape(hi, (1,)).astype(bp.dtype)])
+    x = jax.lax.cummax(x)                                     # guard against rounding
+    return x, jnp.concatenate([levels[:1], mu.ravel(), levels[-1:]])
+
+
+def envelope_candidates(bp, levels, lo=-1.0, hi=1.0):
+    """Generic construction of the same set (reference for :func:`envelope`; any MF layout).
+
+    Candidates: all MF vertices, every MF edge line intersected with every clip level and with
+    every other edge line, and the universe ends; globally sorted; the set is evaluated there.
     """
     P, Q = _edge_lines(bp)
     clip_pts = (P[:, None] + levels[None, :] * Q[:, None]).ravel()       # edges ∩ clip levels
@@ -133,21 +168,34 @@ def bisector(bp, levels, lo=-1.0, hi=1.0):
     return jnp.where(cum[-1] > 0, x[k] + jnp.clip(step, 0.0, hk), (lo + hi) / 2.0)
 
 
-def _clipped_label_integrals(bp, level, label, lo, hi):
-    """Exact area and moment of min(level, MF_label) on [lo, hi]."""
-    P, Q = _edge_lines(bp)
+def clipped_label_vertices(bp, levels, label: int, lo=-1.0, hi=1.0):
+    """Ordered vertices (x, mu), shape (n, 5 or 6), of min(level, MF_label) for each level (n,)."""
     lo, hi = universe(bp, lo, hi)
-    lo_hi = jnp.stack([lo, hi]).astype(bp.dtype)
-    x = jnp.sort(jnp.clip(jnp.concatenate([bp, lo_hi, P + level * Q]), lo, hi))
-    mu = jnp.minimum(level, jnp.take(memberships(bp, x), label, axis=-1))
-    return _integrate_pl(x, mu)
+    w = jnp.asarray(levels)[:, None]
+    z = jnp.zeros_like(w)
+    lo_, hi_ = z + lo, z + hi
+    if label == 0:
+        x = [lo_, z + bp[0], bp[1] - w * (bp[1] - bp[0]), z + bp[1], hi_]
+        mu = [w, w, w, z, z]
+    elif label == N_LABELS - 1:
+        x = [lo_, z + bp[3], bp[3] + w * (bp[4] - bp[3]), z + bp[4], hi_]
+        mu = [z, z, w, w, w]
+    else:
+        a, b, c = bp[label - 1], bp[label], bp[label + 1]
+        x = [lo_, z + a, a + w * (b - a), c - w * (c - b), z + c, hi_]
+        mu = [z, z, w, w, z, z]
+    return jnp.concatenate(x, axis=1), jnp.concatenate(mu, axis=1)
 
 
 def centre_of_sums(bp, rule_levels, rule_labels, lo=-1.0, hi=1.0):
-    """Exact centre of sums: ``rule_levels`` (R,) firing strengths, ``rule_labels`` (R,) output label indices."""
-    labels = jnp.asarray(np.asarray(rule_labels, dtype=np.int32))
-    area, moment = jax.vmap(lambda w, k: _clipped_label_integrals(bp, w, k, lo, hi))(rule_levels, labels)
-    return _safe_div(jnp.sum(moment), jnp.sum(area), (lo + hi) / 2.0)
+    """Exact centre of sums: ``rule_levels`` (R,) firing strengths, ``rule_labels`` (R,) static
+    output label indices (0..4). Each rule's clipped consequent counts separately."""
+    labels = np.asarray(rule_labels, dtype=int)
+    area, moment = 0.0, 0.0
+    for k in np.unique(labels):
+        a, m = _integrate_pl(*clipped_label_vertices(bp, rule_levels[labels == k], int(k), lo, hi))
+        area, moment = area + jnp.sum(a), moment + jnp.sum(m)
+    return _safe_div(moment, area, (lo + hi) / 2.0)
 
 
 # ----------------------------------------------------------------------------- rules

@@ -140,8 +140,12 @@ class UncertainPlant:
         if np.any(np.asarray(nominal.delay) < 0):
             raise QFTInputError(f"{field_name}.delay", np.asarray(nominal.delay).tolist(), "delay must be >= 0 s")
         # corners of the box too: a coefficient expression may go non-finite there
-        corners = self.tf(self.box.sample(method="vertices"))
-        if not (np.all(np.isfinite(np.asarray(corners.num))) and np.all(np.isfinite(np.asarray(corners.den)))):
+        try:
+            corners = self.tf(self.box.sample(method="vertices"))
+            finite = np.all(np.isfinite(np.asarray(corners.num))) and np.all(np.isfinite(np.asarray(corners.den)))
+        except QFTInputError:
+            finite = False
+        if not finite:
             raise QFTInputError(field_name, self.description, "coefficients are not finite at some corner "
                                 "of the parameter box (division by zero?)")
 

@@ -1,0 +1,29 @@
+"""``qftjax design``: templates, bounds, (tuning), verification, plots for one config."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from qftjax.config import load_config
+
+from experiments.output import atomic_output_dir
+
+NAME = "design"
+HELP = "QFT design of a config: templates, bounds, tuning (if asked), classical verification, plots"
+
+
+def add_arguments(p):
+    p.add_argument("--config", default="paper", help="TOML file or shipped config name (default: paper)")
+    p.add_argument("--out", required=True, help="output directory (replaced only when the run succeeds)")
+    p.add_argument("--svg", action="store_true", help="also write SVG plots")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args) -> int:
+    from experiments.design_study import run_design
+
+    cfg = load_config(args.config)
+    with atomic_output_dir(Path(args.out)) as tmp:
+        design = run_design(cfg, tmp, svg=args.svg, progress=not args.no_progress)
+    verdict = "PASSED" if design["passed"] else "FAILED"
+    print(f"{cfg.name}: verification {verdict}; results in {args.out}")
+    return 0 if design["passed"] else 1

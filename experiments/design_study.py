@@ -1,0 +1,150 @@
+"""The frequency-domain QFT design pipeline behind ``qftjax design``: templates → bounds →
+(tuning, when the config asks) → classical verification → JSON + plots."""
+from __future__ import annotations
+
+import platform
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+import qftjax
+from qftjax import nichols
+from qftjax.analysis import dense_grid, verify
+from qftjax.bounds import compute_bounds, phase_grid
+from qftjax.config import ProblemConfig
+from qftjax.errors import QFTInputError
+from qftjax.lti import TransferFunction
+from qftjax.realisation import with_derivative_filter
+from qftjax.templates import compute_template
+from qftjax.timeresp import step_response
+
+from experiments.output import write_json
+
+
+def provenance(cfg: ProblemConfig) -> dict:
+    """What produced a result: config (name, source, hash), versions, and the [RECON] flag."""
+    return {"config_name": cfg.name, "config_source": cfg.source, "config_sha256": cfg.sha256,
+            "qftjax_version": qftjax.__version__, "jax_version": jax.__version__, "numpy_version": np.__version__,
+            "python": platform.python_version(), "reconstructed_values": cfg.contains_recon,
+            "note": ("the config contains values tagged [RECON]: reconstructions, not the paper's numbers"
+                     if cfg.contains_recon else "no values tagged [RECON] in the config")}
+
+
+def tf_json(t: TransferFunction | None) -> dict | None:
+    if t is None:
+        return None
+    tt = t.trimmed()
+    out = {"num": np.asarray(tt.num).tolist(), "den": np.asarray(tt.den).tolist()}
+    if t.dt is not None:
+        out["dt_s"] = t.dt
+    return out
+
+
+def discrete_parts(cfg: ProblemConfig, G: TransferFunction, F: TransferFunction | None) -> dict | None:
+    d = cfg.verification.discrete
+    if d is None:
+        return None
+    rate = float(d.get("rate_hz", 400.0))
+    Gf = with_derivative_filter(G, d.get("derivative_filter_hz"))
+    return {"rate_hz": rate, "method": "tustin", "prewarp_rad_s": d.get("prewarp_rad_s"),
+            "derivative_filter_hz": d.get("derivative_filter_hz"),
+            "controller_filtered_continuous": tf_json(Gf),
+            "controller": tf_json(Gf.c2d(1.0 / rate, "tustin", d.get("prewarp_rad_s"))),
+            "prefilter": tf_json(None if F is None else F.c2d(1.0 / rate, "tustin"))}
+
+
+def run_design(cfg: ProblemConfig, out: Path, svg: bool = False, progress: bool = True) -> dict:
+    """Run the whole frequency-domain design into directory ``out`` (must exist, empty)."""
+    t0 = time.perf_counter()
+    steps = tqdm(total=5, desc="design", disable=not progress, unit="step")
+    samples = cfg.template_samples()
+    template = compute_template(cfg.plant, samples, cfg.frequencies_rad_s)
+    steps.set_postfix_str("bounds")
+    steps.update()
+    specs = list(cfg.specs)
+    bounds = compute_bounds(template, specs, phase_grid(cfg.phase_step_deg))
+    infeasible = [b for b in bounds.infeasible() if b["all_phases_empty"]]
+    steps.update()
+    tune_info = None
+    G, F = cfg.controller, cfg.prefilter
+    if cfg.tune is not None:
+        steps.set_postfix_str("tuning")
+        try:
+            from optimize.qft_tuner import tune_from_config
+        except ImportError as exc:
+            raise QFTInputError("design.tune", cfg.tune, f"the tuner is not available ({exc})") from None
+        result = tune_from_config(cfg, template=template, bounds=bounds, progress=progress)
+        tune_info = result.to_json()
+        G, F = result.controller, result.prefilter
+    steps.update()
+    steps.set_postfix_str("verification")
+    G_initial = cfg.controller
+    ver = verify(cfg.plant, G, F, specs, template_samples=samples, design_omegas=cfg.frequencies_rad_s,
+                 n_random=cfg.verification.n_random, seed=cfg.verification.seed,
+                 n_freq=cfg.verification.n_frequencies, step_time_s=cfg.verification.step_time_s,
+                 discrete=cfg.verification.discrete)
+    vj = ver.to_json()
+    steps.update()
+    steps.set_postfix_str("plots")
+    prov = provenance(cfg)
+    plots = write_plots(cfg, template, bounds, G, F, G_initial, samples, out, svg, prov["reconstructed_values"])
+    steps.update()
+    steps.close()
+    design = {
+        "name": cfg.name, "passed": vj["passed"],
+        "controller": tf_json(G), "prefilter": tf_json(F),
+        "controller_hf_gain": float(G.hf_gain()),
+        "controller_relative_degree": int(np.subtract(*G.degrees()[::-1])),
+        "discrete": discrete_parts(cfg, G, F),
+        "design_frequencies_rad_s": cfg.frequencies_rad_s.tolist(),
+        "n_template_points": int(template.points.shape[1]),
+        "infeasible_frequencies": infeasible,
+        "tuning": tune_info,
+        "plots": plots,
+        "wall_time_s": time.perf_counter() - t0,
+        "provenance": prov,
+    }
+    if tune_info is not None:
+        design["hf_gain"] = design["controller_hf_gain"]
+    write_json(out / "design.json", design)
+    write_json(out / "verification.json", {**vj, "provenance": prov})
+    write_json(out / "bounds.json", {**bounds.to_json(), "provenance": prov})
+    return design
+
+
+def write_plots(cfg, template, bounds, G, F, G_initial, samples, out: Path, svg: bool, recon: bool) -> list[str]:
+    files = []
+    wloop = np.logspace(np.log10(cfg.frequencies_rad_s.min()) - 1, np.log10(cfg.frequencies_rad_s.max()) + 1, 600)
+    P0 = cfg.plant.nominal()
+    loops = {}
+    if G_initial is not None and G_initial is not G:
+        loops["initial L0"] = (wloop, np.asarray((G_initial * P0).freqresp(wloop)))
+    loops["nominal L0"] = (wloop, np.asarray((G * P0).freqresp(wloop)))
+    fig = nichols.nichols_chart(bounds, template, loops, f"{cfg.name}: templates, bounds, nominal loop", recon=recon)
+    files += nichols.save(fig, out / "nichols", svg)
+    fig = nichols.nichols_chart(bounds, None, {}, f"{cfg.name}: composite bounds", recon=recon)
+    files += nichols.save(fig, out / "bounds", svg)
+    w = dense_grid(cfg.frequencies_rad_s, 300)
+    P = cfg.plant.tf(samples)
+    L = np.asarray(G.freqresp(w))[None] * np.asarray(P.freqresp(w))
+    T = L / (1 + L)
+    tracking = [s for s in cfg.specs if s.kind == "tracking"]
+    up = lo = None
+    if tracking:
+        up, lo = np.asarray(tracking[0].upper.freqresp(w)), np.asarray(tracking[0].lower.freqresp(w))
+    curves = {"|T| without prefilter": T}
+    if F is not None:
+        curves["|F T| with prefilter"] = np.asarray(F.freqresp(w))[None] * T
+    fig = nichols.bode_envelopes(w, curves, up, lo, f"{cfg.name}: closed-loop magnitude envelopes", recon=recon)
+    files += nichols.save(fig, out / "bode_envelopes", svg)
+    if F is not None and tracking:
+        horizon = cfg.verification.step_time_s or 3.0
+        t, y = step_response(F * (G * P).feedback(), horizon, 601)
+        _, yu = step_response(tracking[0].upper, horizon, 601)
+        _, yl = step_response(tracking[0].lower, horizon, 601)
+        fig = nichols.step_envelope(t, y, yu, yl, f"{cfg.name}: step responses (template plants)", recon=recon)
+        files += nichols.save(fig, out / "step_envelope", svg)
+    return [Path(f).name for f in files]
