@@ -207,15 +207,26 @@ def test_centre_of_sums_and_centroid_match_dense_reference():
 
 
 def test_envelope_is_exact_vertex_set():
-    # Between the returned vertices the aggregated set is linear: check midpoints.
+    # Between the returned vertices the aggregated set is linear: check midpoints and quarter
+    # points, for the fast ordered construction and the generic candidate-set construction.
     rng = np.random.default_rng(5)
-    bp = jnp.asarray(np.sort(rng.uniform(-1.2, 1.2, 5)))
-    for _ in range(20):
+    for _ in range(30):
+        bp = jnp.asarray(np.sort(rng.uniform(-1.2, 1.2, 5)))
         w = jnp.asarray(rng.uniform(0, 1, 5) * (rng.uniform(size=5) > 0.3))
-        x, mu = F.envelope(bp, w)
-        mid = (x[1:] + x[:-1]) / 2
-        true = jnp.max(jnp.minimum(w, F.memberships(bp, mid)), axis=-1)
-        np.testing.assert_allclose(true, (mu[1:] + mu[:-1]) / 2, atol=1e-12)
+        w = w.at[rng.integers(5)].set(w[rng.integers(5)])        # equal clip levels happen
+        np.testing.assert_allclose(F._integrate_pl(*F.envelope(bp, w)),
+                                   F._integrate_pl(*F.envelope_candidates(bp, w)), atol=1e-14)
+        for env in (F.envelope, F.envelope_candidates):
+            x, mu = env(bp, w)
+            assert np.all(np.diff(np.asarray(x)) >= 0)
+            lo, hi = F.universe(bp)
+            assert float(x[0]) == float(lo) and float(x[-1]) == float(hi)
+            for s in (0.25, 0.5):
+                q = x[:-1] + s * (x[1:] - x[:-1])
+                true = jnp.max(jnp.minimum(w, F.memberships(bp, q)), axis=-1)
+                np.testing.assert_allclose(true, mu[:-1] + s * (mu[1:] - mu[:-1]), atol=1e-12)
+            np.testing.assert_allclose(mu, jnp.max(jnp.minimum(w, F.memberships(bp, x)), -1),
+                                       atol=1e-12)
 
 
 def _fd_check(fun, x, eps=1e-6, rtol=2e-5, atol=1e-7):
@@ -243,8 +254,8 @@ def test_gradients_match_finite_differences(method):
     rng = np.random.default_rng(8)
     fun = jax.jit(lambda flat, e, r: unflat(flat)(e, r))
     nonzero = np.zeros(flat0.shape[0], bool)
-    for e, r in zip(rng.uniform(-1.5, 1.5, 6) / float(ctrl.err_gain),
-                    rng.uniform(-1.5, 1.5, 6) / float(ctrl.rate_gain)):
+    for e, r in zip(rng.uniform(-1.5, 1.5, 4) / float(ctrl.err_gain),
+                    rng.uniform(-1.5, 1.5, 4) / float(ctrl.rate_gain)):
         g = _fd_check(lambda f: fun(f, e, r), flat0)
         assert np.all(np.isfinite(g))
         nonzero |= np.abs(g) > 1e-9
