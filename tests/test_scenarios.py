@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 
+import jax
 import numpy as np
 import pytest
 
@@ -12,6 +13,23 @@ from qftjax.config import shipped_config_text
 from qftjax.errors import QFTInputError
 from sims.scenarios import DEFAULTS, SCENARIOS, build_stacks, scenario_settings
 
+# A minimal problem (the sections load_config requires); everything else takes the code defaults,
+# which equal the shipped paper.toml (checked below).
+BASE = """
+[plant]
+num = ["1"]
+den = ["Iyy*tau_m", "Iyy", "0", "0"]
+[plant.parameters]
+Iyy = { nominal = 0.029, range = [0.023, 0.035] }
+tau_m = { nominal = 0.03, range = [0.02, 0.04] }
+[design]
+frequencies_rad_s = [1.0, 10.0]
+controller = { num = [0.38, 0.76, 0.38], den = [1, 0] }
+prefilter = { num = [3], den = [1, 3] }
+[[specs]]
+type = "stability"
+weight = 1.2
+"""
 # Tiny versions of every scenario (one compilation per stack and case; sensor noise on).
 SMALL = """
 [scenarios.step]
@@ -45,7 +63,7 @@ stacks = ["arducopter"]
 @pytest.fixture(scope="module")
 def small_config(tmp_path_factory):
     p = tmp_path_factory.mktemp("cfg") / "small.toml"
-    p.write_text(shipped_config_text("paper") + SMALL)
+    p.write_text(BASE + SMALL)
     return p
 
 
@@ -116,12 +134,27 @@ def test_cli_bad_input_exit_2(small_config, tmp_path, capsys):
     assert main(["simulate", "--config", str(small_config), "--scenario", "step",
                  "--out", str(out), "--n-plants", "0"]) == 2
     bad = tmp_path / "bad.toml"
-    bad.write_text(shipped_config_text("paper") + "\n[scenarios.step]\nstep_seconds = 2.0\n")
+    bad.write_text(BASE + "\n[scenarios.step]\nstep_seconds = 2.0\n")
     assert main(["simulate", "--config", str(bad), "--scenario", "step", "--out", str(out)]) == 2
     assert "scenarios.step.step_seconds" in capsys.readouterr().err
-    bad.write_text(shipped_config_text("paper") + "\n[arducopter]\npreset = \"solo\"\n")
+    bad.write_text(shipped_config_text("paper").replace('preset = "arducopter_default"',
+                                                         'preset = "solo"'))
     assert main(["simulate", "--config", str(bad), "--scenario", "hover", "--out", str(out)]) == 2
     assert not out.exists()
+
+
+def test_shipped_config_sections_equal_code_defaults():
+    from qftjax.config import load_config
+    from qftjax.quadrotor.params import VehicleConfig
+    raw = load_config("paper").raw
+    for name in SCENARIOS:
+        assert scenario_settings(name, raw) == DEFAULTS[name]
+    stacks, _ = build_stacks(raw, VehicleConfig.from_dict(raw.get("vehicle")))
+    default, _ = build_stacks({}, VehicleConfig())
+    for st in ("qft_fuzzy", "arducopter"):
+        a = jax.tree_util.tree_leaves(stacks[st])
+        b = jax.tree_util.tree_leaves(default[st])
+        assert len(a) == len(b) and all(np.allclose(x, y) for x, y in zip(a, b))
 
 
 def test_settings_validation_and_defaults():
@@ -159,7 +192,7 @@ def test_param_file_in_config(tmp_path):
 @pytest.mark.parametrize("scenario", ["disturbance", "square", "hover"])
 def test_cli_all_scenarios_both_stacks(scenario, tmp_path):
     cfg = tmp_path / "c.toml"
-    cfg.write_text(shipped_config_text("paper") + f"""
+    cfg.write_text(BASE + f"""
 [scenarios.{scenario}]
 n_plants = 2
 """ + ("duration_s = 3.0\n" if scenario == "hover" else "")
