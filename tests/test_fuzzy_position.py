@@ -131,3 +131,32 @@ def test_config_parsing_and_errors():
         with pytest.raises(QFTInputError) as exc:
             FuzzyPositionConfig.from_dict(d)
         assert exc.value.field == name
+
+
+@pytest.mark.slow
+def test_closed_loop_step_with_yaw_converges_in_the_simulator():
+    """Default fuzzy position loop + the simulator's PID attitude loop: a (2, -1.5, 1) m step at
+    yaw 0.7 rad settles without divergence (no wind, no noise, nominal plant, float32)."""
+    from qftjax.controllers.simple_pid import PIDAttitude
+    from qftjax.rollout import ControllerStack, SimConfig, simulate
+    from qftjax.trajectory import TrajectoryBuilder
+    from qftjax.wind import WindConfig, make_wind_cases
+
+    f32 = jnp.float32
+    cfg = SimConfig(duration_s=8.0, sensor_noise=False, turbulence=False, record_every=25)
+    wind = make_wind_cases(WindConfig(turbulence="none", mean_speed_spread_kmh=0.0,
+                                      mean_speed_kmh=0.0), 1, cfg.dt_att, dtype=f32)
+    target = np.array([2.0, -1.5, 6.0])
+    traj = TrajectoryBuilder((0.0, 0.0, 5.0), yaw=0.7).hold(0.5).step_to(tuple(target), 8.0).build(f32)
+    stack = ControllerStack(default_controller().astype(f32), PIDAttitude())
+    res = simulate(make_params({"mass": np.array([1.5])}, dtype=f32), wind, stack, traj, cfg=cfg)
+    assert int(res.status[0]) == 0
+    pos = np.asarray(res.series["pos"])[0]
+    t = np.asarray(res.series["t"]).ravel()
+    final = pos[-1]
+    assert np.linalg.norm(final[:2] - target[:2]) < 0.05 and abs(final[2] - target[2]) < 0.05
+    # no significant overshoot along x and y (the fuzzy rule table is PD-like)
+    assert pos[:, 0].max() < target[0] + 0.1 and pos[:, 1].min() > target[1] - 0.1
+    # half of the horizontal step is covered within 3 s
+    half = t[np.argmax(np.linalg.norm(pos[:, :2], axis=1) > 0.5 * np.linalg.norm(target[:2]))]
+    assert 0.5 < half < 3.5
