@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qftjax.controllers.base import AttitudeSetpoint, Observation, Reference
-from qftjax.errors import QFTInputError, require
+from qftjax.errors import require
 from qftjax.fuzzy import (DEFUZZ_METHODS, FuzzyController, N_LABELS, make_controller,
                           recon_rules, validate_breakpoints, validate_rules)
 
@@ -215,5 +215,4 @@ def default_controller(mass_kg: float | None = None) -> FuzzyPositionController:
 
 
 __all__ = ["FuzzyAxisConfig", "FuzzyPositionConfig", "FuzzyPositionController",
-           "controller_from_config", "default_controller", "resolve_config", "wrap_angle",
-           "QFTInputError"]
+           "controller_from_config", "default_controller", "resolve_config", "wrap_angle"]
