@@ -16,7 +16,9 @@ breakpoints (tuning may move them past ±1). Defuzzification:
   set is the upper envelope of clipped trapezoids; it is piecewise linear with kinks only at the
   MF vertices, the intersections of MF edges with the clip levels and the intersections of MF
   edges with each other, plus the universe ends. Between consecutive such points it is linear,
-  so area and first moment are integrated exactly. No sampling grid.
+  so area and first moment are integrated exactly. No sampling grid. :func:`envelope` builds
+  these points interval by interval of the partition (7 per interval, already ordered: no global
+  sort); :func:`envelope_candidates` is the generic all-candidates construction (cross-check).
 - ``"centre_of_sums"``: sum over rules of each rule's clipped consequent (overlaps counted once
   per rule), centroid of that sum, exact.
 - ``"bisector"``: the point splitting the aggregated area in half, exact (the cumulative area is

@@ -19,6 +19,8 @@ pitch come from ``ref.euler`` and thrust still from the z controller.
 Defaults are the NOTES.md reconstruction [RECON], not the paper's numbers: universes x/y error
 ±4 m, z ±2 m, x/y velocity error ±2 m/s, z ±1 m/s, angle outputs ±15°, thrust m·g·[0.7, 1.3]
 (m = 1.5 kg nominal), five evenly spaced MFs, rule output = round((e+ė)/2), centroid.
+With these defaults the centroid saturates at ±5/6 of the output half-range (±12.5°, and
+m·g·(1 ± 0.25)) when both inputs are beyond their universes: the PB set is a half-triangle.
 """
 from __future__ import annotations
 
