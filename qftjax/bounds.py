@@ -13,8 +13,9 @@ x = |L0|·ρ_i and ψ = φ + θ_i for template point P_i/P_0 = ρ_i·e^{jθ_i}, 
 inequality a·x² + b·x + c ≤ 0 solved in closed form. The per-point forbidden bands are merged into
 one band per phase (their hull: conservative, and exact whenever they overlap, as they do for
 templates of connected parameter boxes). Tracking bounds the spread max_i|T_i| / min_i|T_i| by
-|TU|/|TL|; it is found by a scan over |L0| on ``tracking_grid_db`` (default -60..100 dB in 0.25 dB steps;
-narrower features can be missed) refined by bisection, on the
+|TU|/|TL|; it is found by a scan over |L0| in ``tracking_step_db`` steps (0.5 dB; features of the
+bound narrower than a step can be missed) over a range where the answer can change, refined by
+bisection, on the
 template reduced to its Nichols outline (column and row extremes) when it has more than
 ``max_tracking_points`` points.
 """
@@ -110,35 +111,25 @@ def phase_grid(step_deg: float = 1.0, lo_deg: float = -360.0, hi_deg: float = 0.
 
 # ------------------------------------------------------------------- per-point kernels
 def _quadratic_allowed(a, b, c):
-    """Allowed x > 0 of a·x² + b·x + c <= 0, as (lo, hi, band_lo, band_hi) in x (0/inf open)."""
-    inf = jnp.inf
+    """Allowed x > 0 of a·x² + b·x + c <= 0, as (lo, hi, band_lo, band_hi, empty) in x.
+
+    a > 0: allowed [r1, r2] (empty if no real roots); a < 0: forbidden band (r1, r2); a = 0 is
+    treated as a tiny positive or negative ``a`` (a measure-zero case)."""
+    a = jnp.where(a == 0, 1e-300, a)
     disc = b * b - 4.0 * a * c
     sq = jnp.sqrt(jnp.maximum(disc, 0.0))
     q = -0.5 * (b + jnp.where(b >= 0, sq, -sq))
     q = jnp.where(q == 0, -1e-300, q)
-    safe_a = jnp.where(a == 0, 1.0, a)
-    r_a = jnp.where(a == 0, jnp.where(b != 0, -c / jnp.where(b == 0, 1.0, b), inf), q / safe_a)
-    r_b = c / q
-    r1 = jnp.where(a == 0, r_a, jnp.minimum(r_a, r_b))
-    r2 = jnp.where(a == 0, r_a, jnp.maximum(r_a, r_b))
+    ra, rb = q / a, c / q
+    r1, r2 = jnp.minimum(ra, rb), jnp.maximum(ra, rb)
     pos = a > 0
-    neg = a < 0
-    lin = a == 0
-    # a > 0: allowed [r1, r2] if disc >= 0
-    none_pos = pos & ((disc < 0) | (r2 <= 0))
+    real = disc >= 0
     lo = jnp.where(pos, jnp.maximum(r1, 0.0), 0.0)
-    hi = jnp.where(pos, r2, inf)
-    # a < 0: forbidden (r1, r2) if disc > 0
-    has_band = neg & (disc > 0) & (r2 > 0)
+    hi = jnp.where(pos, r2, jnp.inf)
+    empty = pos & (~real | (r2 <= 0))
+    has_band = ~pos & (disc > 0) & (r2 > 0)
     blo = jnp.where(has_band, jnp.maximum(r1, 0.0), 0.0)
     bhi = jnp.where(has_band, r2, 0.0)
-    # a == 0: b x + c <= 0
-    lin_lo = jnp.where(b < 0, jnp.maximum(r_a, 0.0), 0.0)
-    lin_hi = jnp.where(b > 0, r_a, inf)
-    lin_none = (b == 0) & (c > 0)
-    lo = jnp.where(lin, lin_lo, lo)
-    hi = jnp.where(lin, lin_hi, hi)
-    empty = none_pos | (lin & (lin_none | (lin_hi <= 0)))
     return lo, hi, blo, bhi, empty
 
 
@@ -164,25 +155,29 @@ def _point_coeffs(kind: str, W, xc, pim):
 def point_spec_bounds(kind: str, rho, theta, pim, W, applies, phases_rad):
     """Bounds of one per-point spec. rho, theta, pim: (K, N); W, applies: (K,); phases: (P,).
 
-    Returns lo, hi, band_lo, band_hi in dB, each (K, P).
+    Returns lo, hi, band_lo, band_hi in dB, each (K, P). The per-point limits are reduced in
+    linear nominal-loop magnitude (x/ρ_i); logarithms are taken of the (K, P) results only.
     """
-    psi = phases_rad[None, :, None] + theta[:, None, :]               # (K, P, N)
+    # cos(φ + θ_i) by the sum formula: no transcendental per (phase, point)
+    cos_psi = (jnp.cos(phases_rad)[None, :, None] * jnp.cos(theta)[:, None, :]
+               - jnp.sin(phases_rad)[None, :, None] * jnp.sin(theta)[:, None, :])   # (K, P, N)
     Wk = W[:, None, None]
-    a, b, c = _point_coeffs(kind, Wk, jnp.cos(psi), pim[:, None, :])
+    a, b, c = _point_coeffs(kind, Wk, cos_psi, pim[:, None, :])
     lo, hi, blo, bhi, empty = _quadratic_allowed(a, b, c)
-    rdb = _db(rho)[:, None, :]
-    lo_db = jnp.where(lo > 0, _db(jnp.where(lo > 0, lo, 1.0)) - rdb, -BIG_DB)
-    hi_db = jnp.where(jnp.isfinite(hi), _db(jnp.where(jnp.isfinite(hi) & (hi > 0), hi, 1.0)) - rdb, BIG_DB)
-    lo_db = jnp.where(empty, BIG_DB, lo_db)
-    hi_db = jnp.where(empty, -BIG_DB, hi_db)
-    has_band = bhi > 0
-    blo_db = jnp.where(has_band, jnp.where(blo > 0, _db(jnp.where(blo > 0, blo, 1.0)) - rdb, -BIG_DB), BIG_DB)
-    bhi_db = jnp.where(has_band, _db(jnp.where(has_band, bhi, 1.0)) - rdb, -BIG_DB)
-    LO, HI = jnp.max(lo_db, -1), jnp.min(hi_db, -1)
-    BLO, BHI = jnp.min(blo_db, -1), jnp.max(bhi_db, -1)
-    no_band = BLO >= BHI
-    BLO = jnp.where(no_band, -BIG_DB, BLO)
-    BHI = jnp.where(no_band, -BIG_DB, BHI)
+    inv_r = (1.0 / rho)[:, None, :]
+    LO = jnp.max(jnp.where(empty, jnp.inf, lo * inv_r), -1)
+    HI = jnp.min(jnp.where(empty, 0.0, hi * inv_r), -1)
+    has = bhi > 0
+    BLO = jnp.min(jnp.where(has, blo * inv_r, jnp.inf), -1)
+    BHI = jnp.max(jnp.where(has, bhi * inv_r, 0.0), -1)
+
+    def db(x, at_zero, at_inf):
+        ok = (x > 0) & jnp.isfinite(x)
+        return jnp.where(ok, _db(jnp.where(ok, x, 1.0)), jnp.where(x <= 0, at_zero, at_inf))
+    LO, HI = db(LO, -BIG_DB, BIG_DB), db(HI, -BIG_DB, BIG_DB)
+    no_band = ~(BLO < BHI)
+    BLO = jnp.where(no_band, -BIG_DB, db(BLO, -BIG_DB, BIG_DB))
+    BHI = jnp.where(no_band, -BIG_DB, db(BHI, -BIG_DB, BIG_DB))
     ap = applies[:, None]
     return (jnp.where(ap, LO, -BIG_DB), jnp.where(ap, HI, BIG_DB),
             jnp.where(ap, BLO, -BIG_DB), jnp.where(ap, BHI, -BIG_DB))
@@ -214,24 +209,41 @@ def reduce_template(rel: np.ndarray, max_points: int) -> np.ndarray:
     return np.stack([np.concatenate([_extremes(ph[k], mg[k], nb), _extremes(mg[k], ph[k], nb)]) for k in range(K)])
 
 
-def _spread_db(rel_mag_db, theta, phase, mag_db):
-    """max_i - min_i of 20log|T_i| for L0 = 10^(mag/20)·e^{j·phase}; shapes broadcast over a
-    leading batch and the trailing point axis."""
-    x_db = mag_db[..., None] + rel_mag_db
-    x = jnp.power(10.0, x_db / 20.0)
-    c = jnp.cos(phase[..., None] + theta)
-    t_db = x_db - 10.0 * jnp.log10(jnp.maximum(1.0 + 2.0 * x * c + x * x, 1e-300))
-    return jnp.max(t_db, -1) - jnp.min(t_db, -1)
+def _violation(r, c, d2, mag):
+    """max_i |T_i|^2 - d2 * min_i |T_i|^2 for |L0| = mag (linear), template points r (linear
+    relative magnitude) with c = cos(phase + θ_i); > 0 where the spread exceeds sqrt(d2)."""
+    x = mag[..., None] * r
+    t2 = x * x / jnp.maximum(1.0 + 2.0 * x * c + x * x, 1e-300)
+    return jnp.max(t2, -1) - d2 * jnp.min(t2, -1)
+
+
+def tracking_grid(rel_mag_db, delta_db, step_db: float):
+    """Per-frequency scan grids (K, G): from where the spread surely exceeds the allowed one (or
+    120 dB below the top when small loops are allowed) up to where it surely falls below it."""
+    d = 10.0 ** (np.maximum(delta_db, 1e-9) / 20.0)
+    top = 20 * np.log10((d + 1) / (d - 1)) - rel_mag_db.min(1) + 1.0
+    spread_r = rel_mag_db.max(1) - rel_mag_db.min(1)
+    g = 10.0 ** ((spread_r - delta_db) / 40.0)
+    x_lo = np.where(spread_r > delta_db, (g - 1) / (g + 1), np.nan)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bottom = np.where(np.isfinite(x_lo) & (x_lo > 0), 20 * np.log10(x_lo) - rel_mag_db.max(1) - 1.0, top - 120.0)
+    bottom = np.maximum(bottom, top - 200.0)
+    n = int(np.ceil(np.max(top - bottom) / step_db)) + 2
+    return bottom[:, None] + step_db * np.arange(n)[None, :]
 
 
 @partial(jax.jit, static_argnames=("n_bisect",))
 def tracking_bounds(rel_mag_db, theta, delta_db, applies, phases_rad, grid_db, n_bisect: int = 40):
-    """Tracking bounds (K, P) from reduced template points (K, R) and allowed spread (K,) dB."""
-    K, P, G = rel_mag_db.shape[0], phases_rad.shape[0], grid_db.shape[0]
-    rm = rel_mag_db[:, None, None, :]
-    th = theta[:, None, None, :]
-    spread = _spread_db(rm, th, phases_rad[None, :, None], grid_db[None, None, :])  # (K, P, G)
-    ok = spread <= delta_db[:, None, None]
+    """Tracking bounds (K, P) from reduced template points (K, R), allowed spread (K,) dB and
+    per-frequency scan grids (K, G) dB."""
+    G = grid_db.shape[1]
+    r = jnp.power(10.0, rel_mag_db / 20.0)[:, None, :]               # (K, 1, R)
+    c = (jnp.cos(phases_rad)[None, :, None] * jnp.cos(theta)[:, None, :]
+         - jnp.sin(phases_rad)[None, :, None] * jnp.sin(theta)[:, None, :])          # (K, P, R)
+    d2 = jnp.power(10.0, delta_db / 10.0)[:, None]                    # (K, 1)
+    M = jnp.power(10.0, grid_db / 20.0)                               # (K, G)
+    viol = _violation(r[:, :, None, :], c[:, :, None, :], d2[:, :, None], M[:, None, :])  # (K, P, G)
+    ok = viol <= 0
     any_ok = jnp.any(ok, -1)
     first = jnp.argmax(ok, -1)
     last = G - 1 - jnp.argmax(ok[..., ::-1], -1)
@@ -242,25 +254,24 @@ def tracking_bounds(rel_mag_db, theta, delta_db, applies, phases_rad, grid_db, n
     band_first = jnp.argmax(bad_inside, -1)
     band_last = G - 1 - jnp.argmax(bad_inside[..., ::-1], -1)
 
-    def f(m_db):  # > 0 means violating
-        return _spread_db(rel_mag_db[:, None, :], theta[:, None, :], phases_rad[None, :], m_db) - delta_db[:, None]
+    def f(m_db):  # > 0 means violating; m_db (K, P)
+        return _violation(r, c, d2, jnp.power(10.0, m_db / 20.0))
 
     def bisect(a, b, a_bad):
-        # a, b grid magnitudes with f(a) and f(b) on opposite sides; a_bad: f(a) > 0
         def body(_, ab):
             lo_, hi_ = ab
             mid = 0.5 * (lo_ + hi_)
-            bad = f(mid) > 0
-            move_lo = bad == a_bad
+            move_lo = (f(mid) > 0) == a_bad
             return jnp.where(move_lo, mid, lo_), jnp.where(move_lo, hi_, mid)
         lo_, hi_ = jax.lax.fori_loop(0, n_bisect, body, (a, b))
         return jnp.where(a_bad, hi_, lo_)  # the allowed side
 
-    g = grid_db
-    lo = jnp.where(first > 0, bisect(g[jnp.maximum(first - 1, 0)], g[first], jnp.ones_like(any_ok)), -BIG_DB)
-    hi = jnp.where(last < G - 1, bisect(g[last], g[jnp.minimum(last + 1, G - 1)], jnp.zeros_like(any_ok)), BIG_DB)
-    blo = bisect(g[jnp.maximum(band_first - 1, 0)], g[band_first], jnp.zeros_like(any_ok))
-    bhi = bisect(g[band_last], g[jnp.minimum(band_last + 1, G - 1)], jnp.ones_like(any_ok))
+    g = lambda i: jnp.take_along_axis(grid_db, jnp.clip(i, 0, G - 1), axis=1)
+    t_, f_ = jnp.ones_like(any_ok), jnp.zeros_like(any_ok)
+    lo = jnp.where(first > 0, bisect(g(first - 1), g(first), t_), -BIG_DB)
+    hi = jnp.where(last < G - 1, bisect(g(last), g(last + 1), f_), BIG_DB)
+    blo = bisect(g(band_first - 1), g(band_first), f_)
+    bhi = bisect(g(band_last), g(band_last + 1), t_)
     lo = jnp.where(any_ok, lo, BIG_DB)
     hi = jnp.where(any_ok, hi, -BIG_DB)
     blo = jnp.where(has_band & any_ok, blo, -BIG_DB)
@@ -272,7 +283,7 @@ def tracking_bounds(rel_mag_db, theta, delta_db, applies, phases_rad, grid_db, n
 
 # ------------------------------------------------------------------- driver
 def compute_bounds(template: Template, specs: list[Spec], phases_deg=None,
-                   tracking_grid_db=None, max_tracking_points: int = 256) -> Bounds:
+                   tracking_step_db: float = 0.5, max_tracking_points: int = 128) -> Bounds:
     """Bounds of every spec at every template frequency on the nominal-phase grid (deg)."""
     if not specs:
         raise QFTInputError("specs", [], "give at least one specification")
@@ -284,7 +295,6 @@ def compute_bounds(template: Template, specs: list[Spec], phases_deg=None,
     rho, theta = np.abs(rel), np.angle(rel)
     pim = np.abs(template.points)
     ph_rad = jnp.asarray(np.radians(phases))
-    grid = np.arange(-60.0, 100.0 + 1e-9, 0.25) if tracking_grid_db is None else np.asarray(tracking_grid_db, float)
     parts = []
     for spec in specs:
         applies = jnp.asarray(spec.applies(w))
@@ -293,6 +303,7 @@ def compute_bounds(template: Template, specs: list[Spec], phases_deg=None,
             keep = reduce_template(rel, max_tracking_points)
             rm = np.take_along_axis(_np_db(rho), keep, 1)
             th = np.take_along_axis(theta, keep, 1)
+            grid = tracking_grid(rm, delta, tracking_step_db)
             out = tracking_bounds(jnp.asarray(rm), jnp.asarray(th), jnp.asarray(delta), applies, ph_rad,
                                   jnp.asarray(grid))
         else:
