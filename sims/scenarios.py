@@ -189,6 +189,43 @@ def _recovery(name, case, ev, s, t, att_err, pos_err_norm):
                  "max(10 % of its peak, 1 deg)")
 
 
+# [RECON] tracking envelope of NOTES.md, used when the config has no tracking spec
+_TU = ([25.0 / 6.0, 25.0], [1.0, 8.0, 25.0])
+_TL = ([100.0], [1.0, 17.0, 80.0, 100.0])
+
+
+def tracking_envelope(raw: dict | None):
+    """(TU, TL) as (num, den) from the config's tracking spec, else the NOTES.md [RECON] models."""
+    for sp in (raw or {}).get("specs") or []:
+        if isinstance(sp, dict) and sp.get("type") == "tracking":
+            try:
+                return ((sp["upper"]["num"], sp["upper"]["den"]),
+                        (sp["lower"]["num"], sp["lower"]["den"]))
+            except (KeyError, TypeError):
+                break
+    return _TU, _TL
+
+
+def _envelope(ev, s, t, att_err, sp, ok, env):
+    """Per step: normalised response vs the step responses of TU and TL (the paper's check)."""
+    from scipy import signal
+    ax = 0 if s["axis"] == "roll" else 1
+    out = {}
+    for e in ev["steps"]:
+        amp = math.radians(e["amp_deg"])
+        win = (t > e["t"]) & (t <= e["t"] + s["step_s"])
+        tau = np.asarray(t[win], float) - e["t"]
+        grid = np.linspace(0.0, tau[-1], 4 * tau.size + 1)
+        hi = np.interp(tau, grid, signal.step(env[0], T=grid)[1])
+        lo = np.interp(tau, grid, signal.step(env[1], T=grid)[1])
+        y = (att_err[:, win, ax] + sp[:, win, ax]) / amp           # normalised angle
+        viol = np.maximum(np.maximum(y - hi, lo - y), 0.0).max(axis=1)
+        out[str(e["amp_deg"])] = dict(max_violation=_peak(viol, ok),
+                                      inside_fraction=float(np.mean(viol[ok] <= 0.02))
+                                      if ok.any() else None)
+    return out
+
+
 def _stat(v, ok):
     v = np.asarray(v, float)
     if not ok.any():
@@ -211,6 +248,7 @@ def run_scenario(name: str, raw: dict | None = None, n_plants: int | None = None
     sensors = SensorConfig.from_dict(raw.get("sensors"))
     base = SimConfig.from_dict(raw.get("sim"))
     stacks, notes = build_stacks(raw, vehicle)
+    s_run = dict(s, _envelope=tracking_envelope(raw))
     params = vehicle.sample_params(s["n_plants"], seed=s["seed"], method=s["sampling"],
                                    dtype=base.jdtype)
     summary = dict(scenario=name, settings=s, notes=notes, cases={},
@@ -234,7 +272,7 @@ def run_scenario(name: str, raw: dict | None = None, n_plants: int | None = None
             r = simulate(p, w, stacks[st], traj, dist, cfg, key=jax.random.key(s["seed"]),
                          sensors=sensors)
             r = jax.tree_util.tree_map(np.asarray, r)
-            case_out[st] = _metrics(name, case, ev, s, r)
+            case_out[st] = _metrics(name, case, ev, s_run, r)
             ser = r.series
             series[st][case] = {k: np.asarray(v[0]) for k, v in ser.items()}
             if progress is not None:
@@ -264,7 +302,14 @@ def _metrics(name, case, ev, s, r) -> dict:
     else:
         rec_out = dict(mean=_stat(rec, ok), max=_peak(rec, ok))
     m = r.metrics
-    return dict(
+    extra = {}
+    if name == "step":
+        extra["envelope"] = _envelope(ev, s, t, att_err, ser["sp"], ok, s["_envelope"])
+        extra["envelope_definition"] = (
+            "normalised step response y/step vs the unit-step responses of TL and TU (tracking "
+            "spec of the config); max_violation = max distance outside [TL, TU]; inside_fraction "
+            "= share of samples within 0.02 (sensor noise allowance) of the envelope")
+    return dict(**extra,
         n_samples=int(ok.size), n_ok=int(ok.sum()), status=status_counts(r.status),
         att_aad_deg=_deg(_stat(m["att_mae_rad"], ok)), att_peak_deg=_deg(_peak(np.abs(att_err).max(1), ok)),
         pos_aad_m=_stat(m["pos_mae_m"], ok), pos_aad_norm_m=_stat(pnorm.mean(1), ok),

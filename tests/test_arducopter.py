@@ -199,3 +199,30 @@ def test_attitude_gradients_finite():
     h = 1e-6
     fd = (loss(0.135 + h) - loss(0.135 - h)) / (2 * h)
     assert np.isfinite(g) and g == pytest.approx(float(fd), rel=1e-5)
+
+
+@pytest.mark.slow
+def test_gradient_through_simulator_matches_finite_difference():
+    import dataclasses
+    from qftjax.disturbances import Disturbance
+    from qftjax.quadrotor.params import VehicleConfig
+    from qftjax.rollout import ControllerStack, SimConfig, reference_table, rollout
+    from qftjax.trajectory import TrajectoryBuilder
+    from qftjax.wind import WindConfig, make_wind_cases
+
+    cfg = SimConfig(duration_s=0.3, dtype="float64", sensor_noise=False, turbulence=False)
+    p = VehicleConfig().sample_params(2, seed=0, dtype=jnp.float64)
+    w = make_wind_cases(WindConfig(), 2, cfg.dt_att, dtype=jnp.float64)
+    tab = reference_table(TrajectoryBuilder((0, 0, 5)).move_to((1, 0, 5), 1.5, 2.5)
+                          .build(jnp.float64), cfg)
+    pos, att = ac.from_config({})
+
+    def loss(g):
+        P = {**ac.make_params(), "ATC_RAT_PIT_P": g}
+        st = ControllerStack(dataclasses.replace(pos, params=P), dataclasses.replace(att, params=P))
+        r = rollout(p, w, st, tab, Disturbance(), cfg, jax.random.key(0))
+        return jnp.sum(r.metrics["pos_mse_m2"]) + jnp.sum(r.metrics["att_mse_rad2"])
+    g = jax.jit(jax.grad(loss))(0.135)
+    f = jax.jit(loss)
+    fd = (f(0.135 + 1e-5) - f(0.135 - 1e-5)) / 2e-5
+    assert np.isfinite(g) and g == pytest.approx(float(fd), rel=1e-5)

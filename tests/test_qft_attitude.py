@@ -263,3 +263,29 @@ def test_simulator_gimbal_pitch_step_matches_linear_prediction():
     print(f"max |sim - linear| / step = {err:.2e}")
     assert err < 1e-3, err
     assert abs(y_sim[-1] / step - 1) < 0.05
+
+
+@pytest.mark.slow
+def test_gradient_through_simulator_matches_finite_difference():
+    from qftjax.controllers.fuzzy_position import default_controller
+    from qftjax.disturbances import Disturbance
+    from qftjax.quadrotor.params import VehicleConfig
+    from qftjax.rollout import ControllerStack, SimConfig, reference_table, rollout
+    from qftjax.trajectory import TrajectoryBuilder
+    from qftjax.wind import WindConfig, make_wind_cases
+
+    cfg = SimConfig(duration_s=0.3, dtype="float64", sensor_noise=False, turbulence=False)
+    p = VehicleConfig().sample_params(2, seed=0, dtype=jnp.float64)
+    w = make_wind_cases(WindConfig(), 2, cfg.dt_att, dtype=jnp.float64)
+    tab = reference_table(TrajectoryBuilder((0, 0, 5)).move_to((1, 0, 5), 1.5, 2.5)
+                          .build(jnp.float64), cfg)
+
+    def loss(kp):
+        c = dataclasses.replace(QFTAttitudeController.from_design(), kp=kp)
+        r = rollout(p, w, ControllerStack(default_controller(), c), tab, Disturbance(), cfg,
+                    jax.random.key(0))
+        return jnp.sum(r.metrics["pos_mse_m2"]) + jnp.sum(r.metrics["att_mse_rad2"])
+    g = jax.jit(jax.grad(loss))(0.76)
+    f = jax.jit(loss)
+    fd = (f(0.76 + 1e-5) - f(0.76 - 1e-5)) / 2e-5
+    assert np.isfinite(g) and g == pytest.approx(float(fd), rel=1e-5)

@@ -97,6 +97,8 @@ def test_cli_step_both_stacks(small_config, tmp_path):
         # after the jump), less than 2× it
         assert 0.9 * 15.0 <= g[st]["att_peak_deg"][1] < 30.0
         assert set(g[st]["recovery_time_s"]) == {"5.0", "15.0"}
+        assert set(g[st]["envelope"]) == {"5.0", "15.0"}
+        assert g[st]["envelope"]["15.0"]["max_violation"] >= 0.0
     assert set(g["comparison"]) == {"att_aad_deg", "pos_aad_norm_m"}
     assert s["run"]["config_sha256"]
 
@@ -155,6 +157,28 @@ def test_shipped_config_sections_equal_code_defaults():
         a = jax.tree_util.tree_leaves(stacks[st])
         b = jax.tree_util.tree_leaves(default[st])
         assert len(a) == len(b) and all(np.allclose(x, y) for x, y in zip(a, b))
+
+
+def test_envelope_check_on_synthetic_responses():
+    from scipy import signal
+    from sims.scenarios import _envelope, tracking_envelope
+    t = np.arange(1, 301) * 0.01
+    env = tracking_envelope(None)
+    hi = signal.step(env[0], T=np.r_[0, t])[1][1:]
+    lo = signal.step(env[1], T=np.r_[0, t])[1][1:]
+    amp = np.radians(5.0)
+    sp = np.zeros((2, 300, 2))
+    sp[..., 1] = amp
+    att = np.zeros((2, 300, 2))
+    att[0, :, 1] = 0.5 * (hi + lo) * amp - amp          # inside the envelope
+    att[1, :, 1] = (hi + 0.1) * amp - amp               # 0.1 above TU everywhere
+    ev = dict(steps=[dict(t=0.0, amp_deg=5.0)])
+    out = _envelope(ev, dict(axis="pitch", step_s=3.0), t, att, sp, np.array([True, True]), env)
+    assert out["5.0"]["max_violation"] == pytest.approx(0.1, abs=1e-9)
+    assert out["5.0"]["inside_fraction"] == 0.5
+    raw = {"specs": [{"type": "tracking", "upper": {"num": [1], "den": [1, 1]},
+                      "lower": {"num": [1], "den": [1, 2, 1]}}]}
+    assert tracking_envelope(raw)[0] == ([1], [1, 1])
 
 
 def test_settings_validation_and_defaults():
