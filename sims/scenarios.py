@@ -184,9 +184,18 @@ def _recovery(name, case, ev, s, t, att_err, pos_err_norm):
                      "max(10 % of its peak, 0.25 m)")
     mag = np.abs(att_err[..., 1 if s["rotor"] in (1, 3) else 0])
     band = np.maximum(0.1 * mag.max(axis=1), math.radians(1.0))
-    rec = np.array([_last_exceed(t, mag[b], band[b], ev["onset"]) for b in range(B)])
-    return rec, ("from the string going taut: last time the disturbed-axis attitude error exceeds "
-                 "max(10 % of its peak, 1 deg)")
+    rec = np.array([_first_below_after_peak(t, mag[b], band[b], ev["onset"]) for b in range(B)])
+    return rec, ("from the string going taut: first time after the peak that the disturbed-axis "
+                 "attitude error falls below max(10 % of its peak, 1 deg) (the paper's "
+                 "attenuation time; inf if never within the run)")
+
+
+def _first_below_after_peak(t, err, band, t0):
+    sel = t >= t0
+    tt, ee = t[sel], err[sel]
+    k = int(np.argmax(ee))
+    idx = np.flatnonzero(ee[k:] <= band)
+    return float(tt[k + idx[0]] - t0) if idx.size else math.inf
 
 
 # [RECON] tracking envelope of NOTES.md, used when the config has no tracking spec
@@ -300,7 +309,8 @@ def _metrics(name, case, ev, s, r) -> dict:
     elif rec is None:
         rec_out = None
     else:
-        rec_out = dict(mean=_stat(rec, ok), max=_peak(rec, ok))
+        rec_out = dict(mean=_stat(rec, ok), max=_peak(rec, ok),
+                       n_recovered=int(np.sum(np.isfinite(rec[ok]))))
     m = r.metrics
     extra = {}
     if name == "step":

@@ -40,7 +40,7 @@ n_plants = 2
 
 [scenarios.disturbance]
 modes = ["gimbal"]
-duration_s = 3.5
+duration_s = 4.5
 n_plants = 2
 stacks = ["arducopter"]
 
@@ -109,9 +109,11 @@ def test_cli_disturbance_gimbal(small_config, tmp_path):
                  "--out", str(out)]) == 0
     s = _check_summary(out, "disturbance", ("arducopter",))
     m = s["cases"]["gimbal"]["arducopter"]
-    # 0.245 N·m hanging torque: a clear pitch deviation, recovered within the run
-    assert m["att_peak_deg"][1] > 1.0 and m["att_peak_deg"][1] > 5 * m["att_peak_deg"][0]
-    assert m["recovery_time_s"]["max"] < 1.5
+    # 0.245 N·m hanging torque: a clear pitch deviation (≈14° for ArduCopter), attenuated to 10 %
+    # of its peak within the run (≈1.3 s on nominal-like plants)
+    assert m["att_peak_deg"][1] > 5.0 and m["att_peak_deg"][1] > 5 * m["att_peak_deg"][0]
+    assert m["recovery_time_s"]["n_recovered"] == 2
+    assert 0.3 < m["recovery_time_s"]["max"] < 2.0
 
 
 def test_cli_square_and_hover(small_config, tmp_path):
