@@ -101,19 +101,38 @@ def test_closed_loop_matches_solve_ivp(batch, result):
 
 def test_vmap_equals_loop_and_chunked_equals_batch(batch, result):
     p, w = batch
-    for i in range(3):
-        r1 = simulate(p.index(slice(i, i + 1)), w.index(slice(i, i + 1)), CTRL, TRAJ, cfg=CFG)
-        np.testing.assert_allclose(np.asarray(state_to_vec(r1.final_state))[0],
-                                   np.asarray(state_to_vec(result.final_state))[i], rtol=1e-12,
-                                   atol=1e-12)
-    rc = simulate_chunked(p, w, CTRL, TRAJ, cfg=replace(CFG, chunk_size=2))
+    # chunk_size 1 runs every sample on its own (a loop), one compilation
+    rc = simulate_chunked(p, w, CTRL, TRAJ, cfg=replace(CFG, chunk_size=1))
+    np.testing.assert_allclose(np.asarray(state_to_vec(rc.final_state)),
+                               np.asarray(state_to_vec(result.final_state)), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(rc.metrics["pos_mae_m"], np.asarray(result.metrics["pos_mae_m"]),
                                rtol=1e-12)
     assert list(rc.status) == [STATUS_OK] * 3
     assert result.series["pos"].shape == (3, CFG.n_pos, 3)
 
 
-GCFG = replace(CFG, duration_s=0.3, record_every=0)
+def test_open_loop_gradient_matches_finite_differences():
+    """d(final state)/d(mass, iyy, tau_m) through the RK4 integrator vs central differences."""
+    from qftjax.quadrotor import hover_state, integrate_tick
+
+    def final(theta):
+        p = make_params(dtype=F64, validate=False)
+        p = replace(p, mass=theta[0], iyy=theta[1], tau_m=theta[2])
+        x = hover_state(make_params(dtype=F64), dtype=F64)
+        cmd = (560.0, 500.0, 530.0, 480.0)
+        x = jax.lax.fori_loop(0, 40, lambda i, s: integrate_tick(p, s, cmd, Env.zero(F64), 0.0025, 1,
+                                                                  unroll=False), x)
+        return jnp.stack([x.pos[2], x.vel[0], x.omega[1], x.omega[2]])
+    theta = jnp.array([1.5, 0.029, 0.03])
+    J = jax.jit(jax.jacrev(final))(theta)     # reverse mode, as used for tuning
+    f = jax.jit(final)
+    for j, h in enumerate((1e-6, 1e-8, 1e-7)):
+        e = jnp.zeros(3).at[j].set(h)
+        fd = (f(theta + e) - f(theta - e)) / (2 * h)
+        np.testing.assert_allclose(np.asarray(J[:, j]), np.asarray(fd), rtol=1e-5, atol=1e-9)
+
+
+GCFG = replace(CFG, duration_s=0.3, record_every=0, pos_rate_hz=400.0, substeps=1)  # small graph
 
 
 def _loss_fn(cfg):
@@ -127,7 +146,9 @@ def _loss_fn(cfg):
     return loss
 
 
+@pytest.mark.slow
 def test_gradients_match_finite_differences_and_remat(batch):
+    """Closed loop (controller gain and plant mass), with jax.checkpoint segments (~1-2 min)."""
     p, w = batch
     loss = jax.jit(_loss_fn(GCFG))
     g = jax.jit(jax.grad(_loss_fn(replace(GCFG, remat_segment_s=0.1)), argnums=(0, 1)))
@@ -163,7 +184,7 @@ def test_status_codes_and_frozen_state(batch):
     assert list(np.asarray(r.status)) == [STATUS_NONFINITE] * 3
     assert np.all(np.isfinite(np.asarray(state_to_vec(r.final_state))))
     heavy = replace(p, omega_max=p.omega_max * 0 + 560.0)  # barely above hover: saturates in the climb
-    r = simulate(heavy, w, CTRL, TRAJ, cfg=replace(CFG, max_sat_fraction=0.05))
+    r = simulate(heavy, w, CTRL, TRAJ, cfg=CFG)
     assert STATUS_SATURATED in list(np.asarray(r.status))
 
 

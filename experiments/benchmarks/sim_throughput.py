@@ -1,0 +1,162 @@
+"""Closed-loop simulator throughput and gradient cost (issue: vectorised quadrotor simulator).
+
+One plant-step = one 400 Hz control tick with its RK4 substeps, Dryden wind, sensor noise and the
+PID cascade. Compares the jitted JAX rollout (float32) with a hand-vectorised NumPy
+implementation of the same model and controller, and with a per-plant solve_ivp loop, all
+measured in this run; then times one gradient of a rollout loss against the forward run.
+"""
+from __future__ import annotations
+
+import os
+import resource
+import time
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.benchmarks.numpy_quadrotor import IvpSim, NumpySim
+from qftjax.controllers.simple_pid import PIDAttitude, PIDPosition
+from qftjax.disturbances import Disturbance
+from qftjax.quadrotor import VehicleConfig
+from qftjax.quadrotor.dynamics import state_to_vec
+from qftjax.rollout import ControllerStack, SimConfig, reference_table, rollout, simulate
+from qftjax.sensors import SensorConfig
+from qftjax.trajectory import constant_reference
+from qftjax.wind import WindConfig, make_wind_cases
+
+NAME = "sim_throughput"
+REF = constant_reference((0.0, 0.0, 5.0))
+CTRL = ControllerStack(PIDPosition(), PIDAttitude())
+
+
+def _setup(B, cfg, seed=0, dtype=jnp.float32):
+    p = VehicleConfig().sample_params(B, seed=seed, dtype=dtype)
+    w = make_wind_cases(WindConfig(), B, cfg.dt_att, seed=seed, dtype=dtype)
+    return p, w
+
+
+def _time(fn, repeats=2):
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def _jax_throughput(B, cfg):
+    p, w = _setup(B, cfg)
+    t0 = time.perf_counter()
+    r = simulate(p, w, CTRL, REF, cfg=cfg, key=jax.random.key(0))
+    jax.block_until_ready(r)
+    compile_s = time.perf_counter() - t0
+    run_s = _time(lambda: simulate(p, w, CTRL, REF, cfg=cfg, key=jax.random.key(1)))
+    steps = B * cfg.n_pos * cfg.ratio
+    return dict(batch=B, ticks=cfg.n_pos * cfg.ratio, first_call_s=compile_s, run_s=run_s,
+                plant_steps_per_s=steps / run_s, n_ok=int(np.sum(np.asarray(r.status) == 0)))
+
+
+def _numpy_throughput(B, n_ticks, cfg):
+    p, w = _setup(B, cfg)
+    sim = NumpySim(p, w, CTRL.position, CTRL.attitude, SensorConfig(), substeps=cfg.substeps)
+    sim.run(2)
+    t = time.perf_counter()
+    sim.run(n_ticks)
+    dt = time.perf_counter() - t
+    return dict(batch=B, ticks=n_ticks, run_s=dt, plant_steps_per_s=B * n_ticks / dt)
+
+
+def _agreement(cfg):
+    """JAX rollout vs the NumPy reference, float64, no noise/turbulence: max |state difference|."""
+    c = replace(cfg, dtype="float64", sensor_noise=False, turbulence=False, duration_s=0.25)
+    p, w = _setup(8, c, dtype=jnp.float64)
+    r = simulate(p, w, CTRL, REF, cfg=c)
+    sim = NumpySim(p, w, CTRL.position, CTRL.attitude, SensorConfig(), substeps=c.substeps,
+                   dtype=np.float64, noise=False, turbulence=False)
+    xn = sim.run(c.n_pos * c.ratio)
+    xj = np.asarray(state_to_vec(r.final_state)).T
+    return float(np.max(np.abs(xn - xj)))
+
+
+def _ivp_throughput(n_plants, n_ticks, cfg):
+    p, w = _setup(n_plants, cfg, dtype=jnp.float64)
+    t = time.perf_counter()
+    for i in range(n_plants):
+        sim = IvpSim(p.index(slice(i, i + 1)), w.index(slice(i, i + 1)), CTRL.position,
+                     CTRL.attitude, SensorConfig(), substeps=cfg.substeps)
+        sim.run(n_ticks)
+    dt = time.perf_counter() - t
+    return dict(plants=n_plants, ticks=n_ticks, run_s=dt, plant_steps_per_s=n_plants * n_ticks / dt,
+                method="RK45 rtol 1e-8 per 400 Hz tick")
+
+
+def _gradient(B, duration_s, segment_s, cfg):
+    c = replace(cfg, duration_s=duration_s, remat_segment_s=segment_s, record_every=0)
+    p, w = _setup(B, c)
+    tab = reference_table(REF, c)
+
+    def loss(ctrl):
+        r = rollout(p, w, ctrl, tab, Disturbance(), c, jax.random.key(0))
+        ok = (r.status == 0).astype(jnp.float32)
+        return jnp.sum(ok * (jnp.sum(r.metrics["pos_mse_m2"], -1) + jnp.sum(r.metrics["att_mse_rad2"], -1))
+                       ) / jnp.maximum(jnp.sum(ok), 1.0)
+    f = jax.jit(loss)
+    g = jax.jit(jax.grad(loss))
+    out = {}
+    for name, fn in (("forward", f), ("gradient", g)):
+        t = time.perf_counter()
+        comp = fn.lower(CTRL).compile()
+        out[f"{name}_compile_s"] = time.perf_counter() - t
+        mem = comp.memory_analysis()
+        if mem is not None:
+            out[f"{name}_peak_bytes"] = int(mem.temp_size_in_bytes + mem.argument_size_in_bytes
+                                            + mem.output_size_in_bytes)
+        out[f"{name}_s"] = _time(lambda: comp(CTRL))
+    grads = comp(CTRL)
+    leaves = jax.tree_util.tree_leaves(grads)
+    out.update(batch=B, duration_s=duration_s, remat_segment_s=segment_s,
+               grad_finite=bool(all(np.all(np.isfinite(np.asarray(x))) for x in leaves)),
+               ratio_gradient_over_forward=out["gradient_s"] / out["forward_s"],
+               process_max_rss_bytes=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+    return out
+
+
+def run(quick: bool = False) -> dict:
+    t_start = time.perf_counter()
+    cfg = SimConfig(duration_s=0.25 if quick else 1.0, unroll=not quick)
+    batches = [1024] if quick else [1024, 4096, 16384]
+    jx = [_jax_throughput(B, cfg) for B in batches]
+    npy = [_numpy_throughput(B, 10 if quick else 40, cfg) for B in batches]
+    ivp = _ivp_throughput(2 if quick else 16, 5 if quick else 40, cfg)
+    # quick mode skips the two extra compilations (agreement check, gradient): on the shared
+    # 2-core CPU the gradient's compile alone can exceed the quick budget
+    agree = None if quick else _agreement(replace(cfg, unroll=False))
+    grad = None if quick else _gradient(1024, 10.0, 0.5, replace(cfg, unroll=False))
+    best = max(r["plant_steps_per_s"] for r in jx)
+    ratios = [j["plant_steps_per_s"] / n["plant_steps_per_s"] for j, n in zip(jx, npy)]
+    return dict(
+        name=NAME, quick=quick, dtype="float32", cpu_count=os.cpu_count(),
+        load_average=list(os.getloadavg()), jax_version=jax.__version__,
+        config=dict(att_rate_hz=cfg.att_rate_hz, pos_rate_hz=cfg.pos_rate_hz, substeps=cfg.substeps,
+                    wind="mean 15+-5 km/h + light Dryden", sensors="noise + 20 Hz filter",
+                    controller="PID cascade (qftjax.controllers.simple_pid)", unroll=cfg.unroll),
+        jax=jx, numpy_reference=npy, solve_ivp_loop=ivp,
+        numpy_vs_jax_max_abs_state_diff_float64=agree,
+        ratio_jax_over_numpy=ratios,
+        ratio_jax_over_solve_ivp=best / ivp["plant_steps_per_s"],
+        gradient=grad,
+        targets=dict(plant_steps_per_s_10M=best >= 1e7, vs_numpy_5x=min(ratios) >= 5.0,
+                     gradient_le_5x_forward=None if grad is None else
+                     grad["ratio_gradient_over_forward"] <= 5.0,
+                     gradient_peak_under_4GiB=None if grad is None else
+                     grad.get("gradient_peak_bytes", 0) < 4 * 2 ** 30),
+        wall_s=time.perf_counter() - t_start,
+    )
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+    print(json.dumps(run(quick="--quick" in sys.argv), indent=1))
