@@ -171,7 +171,8 @@ def test_gradients_match_finite_differences():
                                 filter_hz=fhz)
         return jnp.sum(_scan_torque(c, ref, ang) ** 2)
     x0 = (0.76, 0.38, 0.38, 20.0)
-    g = jax.grad(loss, argnums=(0, 1, 2, 3))(*x0)
+    g = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(*x0)
+    loss = jax.jit(loss)
     for i in range(4):
         h = 1e-6 * max(1.0, abs(x0[i]))
         xp = list(x0); xm = list(x0)
