@@ -313,8 +313,9 @@ class ArduPositionController:
 def from_config(section: dict | None = None, vehicle: dict | None = None, param_values=None):
     """(position, attitude) controllers from an ``[arducopter]`` section.
 
-    Keys: ``preset`` (arducopter_default | iris_plus), ``overrides`` (ArduPilot names → values);
-    ``param_values`` (already parsed ``.param`` values) are applied before the overrides.
+    Keys: ``preset`` (arducopter_default | iris_plus), ``overrides`` (ArduPilot names → values),
+    ``param_file`` (a path; read by ``sims.scenarios.load_param_file``, since the library does no
+    file I/O, and passed here as ``param_values``, applied before the overrides).
     """
     sec = dict(section or {})
     for k in sec:
