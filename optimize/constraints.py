@@ -1,0 +1,200 @@
+"""Constraint margins (dB, positive = met) of a controller candidate, for one tuning round.
+
+Per loop (continuous, and the sampled loop when discretisation-aware):
+
+* QFT bounds: the signed distance of the nominal loop L0(jω_k) = C(jω_k)·P_0(jω_k) from every
+  spec's bound at every design frequency (``qftjax.bounds.loop_margins_db``), the bounds being
+  computed on the template of the round's plant samples (effective plants for the sampled loop);
+* dense grid: every per-plant spec (|T|, |S|, |P·S|, |C·S|) for every template plant, and the
+  tracking spread max|T_i|/min|T_i| <= |TU|/|TL|, on the verifier's dense frequency grid
+  (between design frequencies the bounds alone say nothing);
+* nominal closed-loop stability (characteristic roots).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import jax
+
+import jax.numpy as jnp
+import numpy as np
+
+from qftjax.analysis import dense_grid
+from qftjax.bounds import compute_bounds, phase_grid
+from qftjax.templates import Template
+from optimize.loop import (Discretisation, closed_loop_poly, effective_plant, realised_freqresp,
+                           stability_margin)
+from optimize.structures import Structure
+
+PER_PLANT = ("stability", "output_disturbance", "input_disturbance", "control_effort")
+
+
+@dataclass(frozen=True)
+class LoopData:
+    """Arrays of one loop (a pytree: numbers are leaves; disc, grid shape and spec kinds static)."""
+
+    w_design: jnp.ndarray
+    Pe0_design: jnp.ndarray          # (K,)
+    bounds: tuple                    # 4 × (S, K, P)
+    w_dense: jnp.ndarray
+    Pe_dense: jnp.ndarray            # (N, F)
+    Pdb_dense: jnp.ndarray           # (N, F) dB
+    masks: tuple                     # per spec (F,) bool
+    weights_db: tuple                # per spec (F,)
+    nP: jnp.ndarray
+    dP: jnp.ndarray
+    disc: Discretisation | None = field(default=None, metadata=dict(static=True))
+    phase_span: tuple = field(default=(-360.0, 0.0, 181), metadata=dict(static=True))
+    kinds: tuple = field(default=(), metadata=dict(static=True))
+
+
+jax.tree_util.register_dataclass(
+    LoopData, data_fields=["w_design", "Pe0_design", "bounds", "w_dense", "Pe_dense", "Pdb_dense", "masks",
+                           "weights_db", "nP", "dP"], meta_fields=["disc", "phase_span", "kinds"])
+
+
+def loop_constraints(structure: Structure, theta, lp: LoopData, prefilter: Structure | None = None):
+    """Margins of one loop (1-D, dB). With ``prefilter``, ``theta`` = [controller, prefilter]
+    and tracking is checked per plant, TL <= |F·T_i| <= TU (joint tuning); otherwise by spread."""
+    out = []
+    thF = None
+    if prefilter is not None:
+        theta, thF = theta[:structure.n_params], theta[structure.n_params:]
+    C0 = realised_freqresp(structure, theta, lp.w_design, lp.disc)
+    m = bound_margins_db(lp.bounds, lp.phase_span, C0 * lp.Pe0_design)
+    out.append(jnp.clip(m.ravel(), -200.0, 200.0))
+    Cw = realised_freqresp(structure, theta, lp.w_dense, lp.disc)
+    L = Cw[None] * lp.Pe_dense
+    lL = _db2(jnp.real(L) ** 2 + jnp.imag(L) ** 2)
+    l1 = _db2((1.0 + jnp.real(L)) ** 2 + jnp.imag(L) ** 2)
+    for kind, mask, wdb in zip(lp.kinds, lp.masks, lp.weights_db):
+        if kind == "tracking":
+            tdb = lL - l1
+            if thF is None:
+                out.append(jnp.where(mask, wdb[0] - wdb[1] - (jnp.max(tdb, 0) - jnp.min(tdb, 0)), 200.0))
+            else:
+                wF = lp.w_dense if lp.disc is None else lp.disc.warp(lp.w_dense)
+                Fr = prefilter.freqresp(thF, wF)
+                ft = tdb + _db2(jnp.real(Fr) ** 2 + jnp.imag(Fr) ** 2)[None]
+                out.append(jnp.where(mask, jnp.min(jnp.minimum(wdb[0][None] - ft, ft - wdb[1][None]), 0), 200.0))
+            continue
+        val = {"stability": lambda: lL - l1, "output_disturbance": lambda: -l1,
+               "input_disturbance": lambda: lp.Pdb_dense - l1,
+               "control_effort": lambda: _db2(jnp.real(Cw) ** 2 + jnp.imag(Cw) ** 2)[None] - l1}[kind]()
+        out.append(jnp.where(mask, jnp.min(wdb[None] - val, 0), 200.0))
+    poly = closed_loop_poly(structure, theta, lp.nP, lp.dP, lp.disc)
+    out.append(jnp.atleast_1d(stability_margin(poly, lp.disc is not None)))
+    return jnp.concatenate(out)
+
+
+@dataclass
+class Problem:
+    structure: Structure
+    data: list                       # LoopData per loop
+    labels: list                     # one label per constraint entry, for diagnosis
+
+    prefilter: Structure | None = None
+
+    def constraint_fn(self):
+        """``fn(theta, data) -> margins (M,)``; the same callable for every round (jit cache)."""
+        return _constraint_fn(self.structure, self.prefilter)
+
+    def constraints(self, theta):
+        return self.constraint_fn()(theta, self.data)
+
+
+_FN_CACHE: dict = {}
+
+
+def _constraint_fn(structure, prefilter=None):
+    key = (structure, prefilter)
+    if key not in _FN_CACHE:
+        _FN_CACHE[key] = lambda theta, data: jnp.concatenate([loop_constraints(structure, theta, lp, prefilter)
+                                                              for lp in data])
+    return _FN_CACHE[key]
+
+
+def bound_margins_db(arrays, phases_deg: np.ndarray, L0):
+    """Signed distance (dB, > 0 inside) of L0 (K,) from each spec's bound (S, K): the exact
+    (unsmoothed) form of ``qftjax.bounds.loop_margins_db``, with a static phase grid so it jits."""
+    lo, hi, blo, bhi = arrays
+    p0, p1, n = phases_deg
+    step = (p1 - p0) / (n - 1)
+    m = _db(L0)
+    phi = jnp.degrees(jnp.angle(L0))
+    if p1 - p0 >= 360.0 - 1e-9:
+        phi = p0 + jnp.mod(phi - p0, 360.0)
+    x = jnp.clip((phi - p0) / step, 0.0, n - 1.000001)
+    i = jnp.floor(x).astype(int)
+    t = x - i
+    k = jnp.arange(L0.shape[0])
+    LO, HI, BLO, BHI = (a[:, k, i] * (1 - t) + a[:, k, i + 1] * t for a in (lo, hi, blo, bhi))
+    band = jnp.maximum(BLO - m, m - BHI)
+    return jnp.minimum(jnp.minimum(m - LO, HI - m), band)
+
+
+def _db(x):
+    return 10.0 * jnp.log10(jnp.abs(x) ** 2 + 1e-300)
+
+
+def _db2(x2):
+    """dB of a magnitude given its square."""
+    return (10.0 / np.log(10.0)) * jnp.log(x2 + 1e-300)
+
+
+def build_problem(structure: Structure, plant, specs, samples: dict, design_omegas,
+                  disc: Discretisation | None, n_dense: int = 200, phase_step_deg: float = 2.0,
+                  prefilter: Structure | None = None, tracking_margin_db: float = 0.5) -> Problem:
+    """Precompute templates, bounds and dense responses for the plants in ``samples``
+    (nominal first). With ``disc`` both the continuous and the sampled loop are constrained."""
+    w_des = np.asarray(design_omegas, float)
+    loops, labels = [], []
+    phases = phase_grid(phase_step_deg)
+    for d in ([None] if disc is None else [None, disc]):
+        tag = "continuous" if d is None else f"sampled {d.rate_hz:g} Hz"
+        Pd = np.asarray(effective_plant(plant, samples, w_des, d))
+        b = compute_bounds(Template(w_des, Pd.T, 0), specs, phases)
+        arrs = tuple(jnp.asarray(a) for a in (b.lo_db, b.hi_db, b.band_lo_db, b.band_hi_db))
+        for s in b.spec_names:
+            labels += [(tag, "bound", s, float(w)) for w in w_des]
+        w_max = None if d is None else 0.999 * np.pi * d.rate_hz
+        w_dense = dense_grid(w_des, n_dense, w_max=w_max)
+        Pe = jnp.asarray(effective_plant(plant, samples, w_dense, d))
+        kinds, masks, wdbs = [], [], []
+        for spec in specs:
+            mask = spec.applies(w_dense)
+            if not np.any(mask):
+                continue
+            kinds.append(spec.kind)
+            masks.append(jnp.asarray(mask))
+            if spec.kind == "tracking":
+                up, lo = (20 * np.log10(np.abs(np.asarray(t.freqresp(w_dense)))) for t in (spec.upper, spec.lower))
+                dm = np.minimum(tracking_margin_db, np.maximum(up - lo, 0.0) / 4.0)  # the band closes at DC
+                wdbs.append(jnp.asarray(np.stack([up - dm, lo + dm])))
+            else:
+                wdbs.append(jnp.asarray(20 * np.log10(spec.weight_at(w_dense))))
+            labels += [(tag, "dense", spec.name, float(w)) for w in w_dense]
+        nom = plant.tf({k: np.asarray(v)[:1] for k, v in samples.items()})[0]
+        nom_num, nom_den = np.trim_zeros(np.asarray(nom.num, float), "f"), np.trim_zeros(np.asarray(nom.den, float), "f")
+        if d is not None:
+            import scipy.signal
+            nd, dd, _ = scipy.signal.cont2discrete((nom_num, nom_den), d.dt, "zoh")
+            nom_num, nom_den = np.trim_zeros(np.ravel(nd), "f"), np.ravel(dd)
+        labels.append((tag, "nominal_stability", "closed-loop poles", float("nan")))
+        loops.append(LoopData(jnp.asarray(w_des), jnp.asarray(Pd[0]), arrs, jnp.asarray(w_dense), jnp.asarray(Pe),
+                              jnp.asarray(20 * np.log10(np.abs(Pe))), tuple(masks), tuple(wdbs),
+                              jnp.asarray(nom_num), jnp.asarray(nom_den), d,
+                              (float(phases[0]), float(phases[-1]), int(phases.size)), tuple(kinds)))
+    return Problem(structure, loops, labels, prefilter)
+
+
+def describe_violation(problem: Problem, margins, top: int = 5) -> list[dict]:
+    """The most violated constraints: which bound (or dense spec) at which frequency blocks."""
+    m = np.asarray(margins)
+    order = np.argsort(m)[:top]
+    out = []
+    for i in order:
+        loop, kind, name, w = problem.labels[i]
+        out.append({"loop": loop, "constraint": kind, "spec": name,
+                    "frequency_rad_s": None if np.isnan(w) else w, "margin_db": float(m[i])})
+    return out

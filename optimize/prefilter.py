@@ -1,0 +1,196 @@
+"""Prefilter tuning: TL <= |F·T_i| <= TU for every plant on the dense grid, in every loop.
+
+With the controller fixed, each tracking spec turns into a band on the prefilter magnitude,
+max_i(TL - |T_i|) <= |F| <= min_i(TU - |T_i|) (dB), per loop (the sampled loop sees the Tustin
+prefilter, i.e. F at the warped frequency). The prefilter structure (DC gain 1) is fitted by
+maximising the smallest band margin with Adam from many starts in one vmapped batch.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from qftjax.analysis import dense_grid
+from qftjax.lti import TransferFunction
+from optimize.loop import effective_plant, realised_freqresp
+from optimize.structures import Structure
+
+
+def prefilter_bands(plant, structure: Structure, theta, specs, samples: dict, design_omegas, disc,
+                    n_dense: int = 300) -> list[dict]:
+    """Allowed |F| band (dB) per loop and tracking spec, at the frequencies where it applies."""
+    out = []
+    for d in ([None] if disc is None else [None, disc]):
+        w_max = None if d is None else 0.999 * np.pi * d.rate_hz
+        w = dense_grid(design_omegas, n_dense, w_max=w_max)
+        P = effective_plant(plant, samples, w, d)
+        C = np.asarray(realised_freqresp(structure, jnp.asarray(theta), w, d))
+        L = C[None] * P
+        tdb = 20 * np.log10(np.abs(L / (1 + L)))
+        for s in specs:
+            if s.kind != "tracking":
+                continue
+            m = s.applies(w)
+            up = 20 * np.log10(np.abs(np.asarray(s.upper.freqresp(w))))
+            lo = 20 * np.log10(np.abs(np.asarray(s.lower.freqresp(w))))
+            out.append({"w": w[m], "w_eval": (w if d is None else np.asarray(d.warp(w)))[m],
+                        "lo_db": np.max(lo[None] - tdb, 0)[m], "hi_db": np.min(up[None] - tdb, 0)[m],
+                        "loop": "continuous" if d is None else f"sampled {d.rate_hz:g} Hz", "spec": s.name})
+    return out
+
+
+def _seeds(structure: Structure, bands, n: int, seed: int):
+    w_all = np.concatenate([b["w"][b["hi_db"] < -3.0] for b in bands]) if bands else np.array([1.0])
+    w_bw = float(np.min(w_all)) if w_all.size else 1.0
+    rng = np.random.default_rng(seed)
+    grid = w_bw * np.logspace(-1.0, 1.0, n)
+    out = []
+    for i, wb in enumerate(grid):
+        th = structure.from_roots(None, [wb * 2.0] * structure.n_real_zeros,
+                                  [wb * (1.0 + 0.7 * j) for j in range(structure.n_real_poles)],
+                                  [(wb * 2.0, 0.7)] * structure.n_complex_zeros,
+                                  [(wb, 0.7)] * structure.n_complex_poles)
+        out.append(th + (0.1 * rng.standard_normal(th.shape) if i % 2 else 0.0))
+    return np.asarray(out)
+
+
+def tune_prefilter(structure: Structure, bands: list[dict], n_starts: int = 32, steps: int = 400,
+                   seed: int = 0, tau_db: float = 0.1):
+    """Returns (theta (n,), worst band margin dB, per-start margins). Margin >= 0 means every
+    plant's |F·T| lies inside [TL, TU] on the checked grid."""
+    if not bands:
+        th = _seeds(structure, bands, 1, seed)[0]
+        return th, float("inf"), np.array([np.inf])
+    ws = [jnp.asarray(b["w_eval"]) for b in bands]
+    los = [jnp.asarray(b["lo_db"]) for b in bands]
+    his = [jnp.asarray(b["hi_db"]) for b in bands]
+
+    def margins(th):
+        ms = []
+        for w, lo, hi in zip(ws, los, his):
+            f = 20 * jnp.log10(jnp.abs(structure.freqresp(th, w)))
+            ms.append(jnp.minimum(f - lo, hi - f))
+        return jnp.concatenate(ms)
+
+    def loss(th):
+        return tau_db * jax.nn.logsumexp(-margins(th) / tau_db)
+
+    opt = optax.adam(0.05)
+
+    @jax.jit
+    def run(th0):
+        def one(th):
+            def body(c, _):
+                t, s = c
+                g = jax.grad(loss)(t)
+                upd, s = opt.update(jnp.where(jnp.isfinite(g), g, 0.0), s, t)
+                return (jnp.clip(optax.apply_updates(t, upd), -12, 12), s), None
+            (t, _), _ = jax.lax.scan(body, (th, opt.init(th)), None, length=steps)
+            return t, jnp.min(margins(t))
+        return jax.vmap(one)(th0)
+
+    th, m = run(jnp.asarray(_seeds(structure, bands, n_starts, seed)))
+    th, m = np.asarray(th), np.asarray(m)
+    i = int(np.argmax(m))
+    return th[i], float(m[i]), m
+
+
+def prefilter_tf(structure: Structure, theta) -> TransferFunction:
+    return structure.to_tf(jnp.asarray(theta, float))
+
+
+# ----------------------------------------------------------------------------- step envelope
+def _lfilter(b, a, x):
+    """Direct-form filter of x (B, T) by b/a (descending powers of z, same length), in JAX."""
+    b, a = b / a[0], a / a[0]
+    n = a.shape[0] - 1
+
+    def step(carry, xk):
+        xs, ys = carry                                  # past inputs/outputs (B, n)
+        y = b[0] * xk + jnp.sum(b[1:] * xs, -1) - jnp.sum(a[1:] * ys, -1)
+        return (jnp.concatenate([xk[:, None], xs[:, :-1]], -1), jnp.concatenate([y[:, None], ys[:, :-1]], -1)), y
+    z = jnp.zeros((x.shape[0], n))
+    _, y = jax.lax.scan(step, (z, z), x.T)
+    return y.T
+
+
+def step_data(plant, controller: TransferFunction, specs, samples: dict, disc, n_step: int = 1201) -> list[dict]:
+    """Unfiltered closed-loop steps y_T (plants × time) and the TU/TL step envelope, per loop,
+    as the verifier computes them (continuous: exact ZOH-sampled steps; sampled loop: the
+    discrete loop's own steps)."""
+    from qftjax.analysis import _settle_horizon
+    from qftjax.realisation import sampled_loop_parts
+    from qftjax.timeresp import loop_step_response, step_response
+    tr = [s for s in specs if s.kind == "tracking"]
+    if not tr:
+        return []
+    tr = tr[0]
+    horizon = _settle_horizon(tr.lower)
+    P = plant.tf(samples)
+    out = []
+    t, yu = step_response(tr.upper, horizon, n_step)
+    _, yl = step_response(tr.lower, horizon, n_step)
+    _, y = step_response((controller * P).feedback(), horizon, n_step)
+    out.append({"dt": float(t[1] - t[0]), "yT": np.asarray(y), "yu": np.asarray(yu), "yl": np.asarray(yl), "disc": None})
+    if disc is not None:
+        Gd, Pd, _ = sampled_loop_parts(controller, P, disc.rate_hz, disc.derivative_filter_hz, None, disc.delay_samples)
+        n = int(round(horizon * disc.rate_hz)) + 1
+        t, yu = step_response(tr.upper, (n - 1) / disc.rate_hz, n)
+        _, yl = step_response(tr.lower, (n - 1) / disc.rate_hz, n)
+        one = TransferFunction(np.array([1.0, 0.0]), np.array([1.0, 0.0]), 0.0, disc.dt)  # z/z = 1, order 1
+        _, y, _ = loop_step_response(one, Gd, Pd, n, disc.delay_samples)
+        out.append({"dt": disc.dt, "yT": np.asarray(y), "yu": np.asarray(yu), "yl": np.asarray(yl), "disc": disc})
+    return out
+
+
+def refine_prefilter(structure: Structure, theta0, bands: list[dict], steps_data: list[dict],
+                     n_iter: int = 300, tau: float = 0.05, step_scale: float = 100.0):
+    """Maximise min(band margins dB, step margins × ``step_scale``) over the prefilter from
+    ``theta0``. The step margin of F·T_i is computed by filtering the unfiltered step y_T with
+    the Tustin image of F at the sample time of each step record (exact for the sampled loop;
+    second order in dt for the continuous one). Returns (theta, band margin dB, step margin)."""
+    from qftjax.lti import _bilinear
+    ws = [jnp.asarray(b["w_eval"]) for b in bands]
+    los = [jnp.asarray(b["lo_db"]) for b in bands]
+    his = [jnp.asarray(b["hi_db"]) for b in bands]
+    recs = [(float(r["dt"]), jnp.asarray(r["yT"]), jnp.asarray(r["yu"]), jnp.asarray(r["yl"])) for r in steps_data]
+
+    def parts(th):
+        ms = []
+        for w, lo, hi in zip(ws, los, his):
+            f = 20 * jnp.log10(jnp.abs(structure.freqresp(th, w)))
+            ms.append(jnp.minimum(f - lo, hi - f))
+        band = jnp.concatenate(ms) if ms else jnp.full(1, 100.0)
+        num, den = structure.coefficients(th)
+        sm = []
+        for dt, yT, yu, yl in recs:
+            b, a = _bilinear(num, den, 2.0 / dt, inverse=False)
+            y = _lfilter(b, a, yT)
+            sm.append(jnp.min(jnp.minimum(yu[None] - y, y - yl[None]), 0))
+        stepm = jnp.concatenate(sm) if sm else jnp.full(1, 1.0)
+        return band, stepm
+
+    def loss(th):
+        band, stepm = parts(th)
+        allm = jnp.concatenate([band, step_scale * stepm])
+        return tau * jax.nn.logsumexp(-allm / tau)
+
+    opt = optax.adam(0.02)
+
+    @jax.jit
+    def run(th):
+        def body(c, _):
+            t, s, best, lbest = c
+            v, g = jax.value_and_grad(loss)(t)
+            better = v < lbest
+            best, lbest = jnp.where(better, t, best), jnp.where(better, v, lbest)
+            upd, s = opt.update(jnp.where(jnp.isfinite(g), g, 0.0), s, t)
+            return (jnp.clip(optax.apply_updates(t, upd), -12, 12), s, best, lbest), None
+        (t, _, best, lbest), _ = jax.lax.scan(body, (th, opt.init(th), th, jnp.inf), None, length=n_iter)
+        return jnp.where(loss(t) < lbest, t, best)
+
+    th = np.asarray(run(jnp.asarray(theta0, float)))
+    band, stepm = parts(jnp.asarray(th))
+    return th, float(jnp.min(band)), float(jnp.min(stepm))

@@ -1,0 +1,88 @@
+"""Tuner pieces against independent references, and end-to-end tuning (slow) on the paper problem."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import qftjax  # noqa: F401
+from qftjax.bounds import compute_bounds, loop_margins_db, phase_grid
+from qftjax.lti import TransferFunction as TF
+from qftjax.plants import UncertainPlant
+from qftjax.realisation import sampled_loop_parts
+from qftjax.specs import Spec, Weight
+from qftjax.templates import compute_template
+from qftjax.uncertainty import ParameterBox
+from optimize.constraints import bound_margins_db
+from optimize.loop import (Discretisation, closed_loop_poly, realised_coefficients, realised_freqresp,
+                           stability_margin, zoh_freqresp, zoh_freqresp_np)
+from optimize.structures import PAPER_CONTROLLER, Structure
+
+W = [0.1, 0.5, 1, 2, 5, 10, 20, 50, 100]
+
+
+@pytest.fixture(scope="module")
+def paper():
+    box = ParameterBox.from_dict({"k": {"nominal": 34.5, "range": [28.6, 43.5]},
+                                  "tau": {"nominal": 0.03, "range": [0.02, 0.04]}})
+    plant = UncertainPlant.from_expressions(["k"], ["tau", "1", "0", "0"], box)
+    specs = [Spec("stability", Weight(1.2)), Spec("output_disturbance", Weight(TF([1.5, 0], [1, 5]))),
+             Spec("tracking", upper=TF([25 / 6, 25], [1, 8, 25]), lower=TF([100.0], np.poly([-2, -5, -10])),
+                  freq_range_rad_s=(0.0, 100.0))]
+    return plant, specs
+
+
+@pytest.mark.parametrize("mode", ["derivative", "error"])
+def test_realised_discrete_controller_matches_tustin_of_filtered(mode):
+    d = Discretisation(400.0, 20.0, 1, mode)
+    th = PAPER_CONTROLLER.from_roots(0.38, [1.0, 2.0])
+    w = np.logspace(-1, np.log10(0.99 * np.pi * 400), 60)
+    num, den = (np.asarray(c) for c in realised_coefficients(PAPER_CONTROLLER, th, d))
+    Gd = TF(num, den).c2d(d.dt, "tustin")
+    np.testing.assert_allclose(np.asarray(realised_freqresp(PAPER_CONTROLLER, th, w, d)), np.asarray(Gd.freqresp(w)), rtol=1e-8)
+    if mode == "derivative":  # the lead's realisation (used by the verifier) is the derivative mode
+        G = PAPER_CONTROLLER.to_tf(th)
+        P = TF([35.0], [0.03, 1, 0, 0])
+        Gd_ref, _, _ = sampled_loop_parts(TF(np.asarray(G.num), np.asarray(G.den)), P, 400.0, 20.0)
+        np.testing.assert_allclose(np.asarray(realised_freqresp(PAPER_CONTROLLER, th, w, d)),
+                                   np.asarray(Gd_ref.freqresp(w)), rtol=1e-8)
+
+
+def test_zoh_response_matches_c2d():
+    num = np.array([[35.0], [30.0]])
+    den = np.array([[0.03, 1, 0, 0], [0.02, 1, 0.5, 0]])
+    w = np.logspace(-1, 3, 25)
+    ref = np.asarray(TF(num, den).c2d(1 / 400, "zoh").freqresp(w)) * np.exp(-1j * w / 400)
+    for got in (zoh_freqresp_np(num, den, w, 1 / 400, 1), np.asarray(zoh_freqresp(num, den, w, 1 / 400, 1))):
+        np.testing.assert_allclose(got, ref, rtol=1e-6)
+
+
+def test_bound_margins_match_qft_core(paper):
+    plant, specs = paper
+    tpl = compute_template(plant, plant.box.sample(4, "grid", include_nominal=True), W)
+    b = compute_bounds(tpl, specs, phase_grid(2.0))
+    arrs = tuple(jnp.asarray(a) for a in (b.lo_db, b.hi_db, b.band_lo_db, b.band_hi_db))
+    L0 = np.asarray(PAPER_CONTROLLER.freqresp(PAPER_CONTROLLER.from_roots(0.38, [1.0, 1.0]), np.asarray(W))) * tpl.nominal
+    ref = np.asarray(loop_margins_db(arrs, b.phases_deg, jnp.asarray(L0)))
+    got = np.asarray(jax.jit(lambda x: bound_margins_db(arrs, (-360.0, 0.0, 181), x))(jnp.asarray(L0)))
+    np.testing.assert_allclose(got, ref, atol=1e-9)
+
+
+def test_stability_margin_sign():
+    th = PAPER_CONTROLLER.from_roots(0.38, [1.0, 1.0])
+    nP, dP = jnp.array([35.0]), jnp.array([0.03, 1.0, 0.0, 0.0])
+    assert float(stability_margin(closed_loop_poly(PAPER_CONTROLLER, th, nP, dP, None), False)) > 0
+    bad = PAPER_CONTROLLER.from_roots(0.38, [30.0, 30.0])  # zeros far above crossover: unstable
+    roots = np.roots(np.asarray(closed_loop_poly(PAPER_CONTROLLER, bad, nP, dP, None)))
+    m = float(stability_margin(closed_loop_poly(PAPER_CONTROLLER, bad, nP, dP, None), False))
+    assert (m > 0) == bool(np.all(roots.real < 0))
+
+
+@pytest.mark.slow
+def test_paper_problem_verified_below_hand_design(paper):
+    from optimize.qft_tuner import TuneOptions, tune
+    plant, specs = paper
+    opts = TuneOptions(discrete=Discretisation(), prefilter=Structure(0, 1, 2, kind="prefilter"))
+    res = tune(plant, specs, W, PAPER_CONTROLLER, opts, progress=False)
+    assert res.passed and res.verification["passed"] and res.verification["discrete"]["passed"]
+    assert res.hf_gain < 0.38
+    assert len(res.best_per_start) >= 64
