@@ -180,7 +180,9 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
         if init_theta is None:
             f0, c0 = evaluate(seeds, problem.data)
             init_theta = seeds[int(np.argmax(c0))] if not np.any(c0 >= 0) else seeds[int(np.argmin(np.where(c0 >= 0, f0, np.inf)))]
+        tb = time.perf_counter()
         theta, f, c = solve(theta0, problem.data, cb)
+        ts = time.perf_counter()
         feas = c >= 0
         i = int(np.argmin(np.where(feas, f, np.inf))) if feas.any() else int(np.argmax(c))
         best = theta[i]
@@ -198,12 +200,14 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
             F_theta, bm, sm = refine_prefilter(pf, best[nC:], bands, step_data(plant, C, specs, vs, disc))
             best = np.concatenate([thC, F_theta])
             rec.update({"prefilter_band_margin_db": bm, "prefilter_step_margin": sm})
+        tp = time.perf_counter()
         g, grids = make_margin_fn(plant, structure, specs, design_omegas, disc, options.n_dense)
         F_loops = tuple(None if pf is None else pf.freqresp(jnp.asarray(F_theta), w if d is None else d.warp(w))
                         for w, d in zip(grids, loops))
         bad, _, worst = worst_case_search(plant, g, jnp.asarray(thC), F_loops, options.worst_case_random,
                                           seed=options.seed + r)
         rec["worst_case_margin_db"] = worst
+        rec["timing_s"] = {"build": tb - tr0, "solve": ts - tb, "prefilter": tp - ts, "worst_case": time.perf_counter() - tp}
         ver = None
         if verify_result and (worst >= 0 or r == options.max_rounds - 1):
             tv = time.perf_counter()
