@@ -156,8 +156,11 @@ def _cases(name: str, s: dict):
 
 
 def _last_exceed(t, err, band, t0):
-    """Time after t0 of the last sample with err > band (0 if none after t0)."""
+    """Time after t0 of the last sample with err > band (0 if none; inf if still outside at the
+    end of the window, i.e. not settled)."""
     idx = np.flatnonzero((err > band) & (t >= t0))
+    if idx.size and idx[-1] == t.size - 1:
+        return math.inf
     return float(t[idx[-1]] - t0) if idx.size else 0.0
 
 
@@ -174,14 +177,15 @@ def _recovery(name, case, ev, s, t, att_err, pos_err_norm):
                                                             e["t"])
                                                for b in range(B)])
         return per, (f"settling time: after each step, last time |{s['axis']} - reference| exceeds "
-                     f"{100 * s['band']:.0f} % of the step (within the {s['step_s']} s hold)")
+                     f"{100 * s['band']:.0f} % of the step (within the {s['step_s']} s hold; inf "
+                     "= not settled)")
     if name == "square":
         return None, "not applicable (no discrete event; see the deviation metrics)"
     if case == "hover" and name == "hover":
         band = np.maximum(0.1 * pos_err_norm.max(axis=1), 0.25)
         rec = np.array([_last_exceed(t, pos_err_norm[b], band[b], 0.0) for b in range(B)])
         return rec, ("from the wind onset at t = 0: last time the position error exceeds "
-                     "max(10 % of its peak, 0.25 m)")
+                     "max(10 % of its peak, 0.25 m) (inf = still outside at the end)")
     mag = np.abs(att_err[..., 1 if s["rotor"] in (1, 3) else 0])
     band = np.maximum(0.1 * mag.max(axis=1), math.radians(1.0))
     rec = np.array([_first_below_after_peak(t, mag[b], band[b], ev["onset"]) for b in range(B)])
@@ -305,7 +309,8 @@ def _metrics(name, case, ev, s, r) -> dict:
     pnorm = np.linalg.norm(pos_err, axis=-1)
     rec, rec_def = _recovery(name, case, ev, s, t, att_err, pnorm)
     if isinstance(rec, dict):
-        rec_out = {k: dict(mean=_stat(v, ok), max=_peak(v, ok)) for k, v in rec.items()}
+        rec_out = {k: dict(mean=_stat(v, ok), max=_peak(v, ok),
+                           n_recovered=int(np.sum(np.isfinite(v[ok])))) for k, v in rec.items()}
     elif rec is None:
         rec_out = None
     else:

@@ -226,3 +226,16 @@ n_plants = 2
     out = tmp_path / scenario
     assert main(["simulate", "--config", str(cfg), "--scenario", scenario, "--out", str(out)]) == 0
     _check_summary(out, scenario, ("qft_fuzzy", "arducopter"))
+
+
+def test_recovery_time_helpers():
+    import math
+    from sims.scenarios import _first_below_after_peak, _last_exceed
+    t = np.arange(100) * 0.01
+    err = np.exp(-((t - 0.3) / 0.1) ** 2)          # peak 1 at 0.3 s
+    assert _last_exceed(t, err, 0.1, 0.0) == pytest.approx(t[np.flatnonzero(err > 0.1)[-1]])
+    assert _last_exceed(t, np.ones(100), 0.1, 0.0) == math.inf      # never settles
+    assert _last_exceed(t, np.zeros(100), 0.1, 0.0) == 0.0
+    tb = _first_below_after_peak(t, err, 0.1, 0.1)
+    assert tb == pytest.approx(t[30 + np.flatnonzero(err[30:] <= 0.1)[0]] - 0.1)
+    assert _first_below_after_peak(t, np.ones(100), 0.1, 0.0) == math.inf
