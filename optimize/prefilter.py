@@ -146,7 +146,7 @@ def step_data(plant, controller: TransferFunction, specs, samples: dict, disc, n
 
 
 def refine_prefilter(structure: Structure, theta0, bands: list[dict], steps_data: list[dict],
-                     n_iter: int = 300, tau: float = 0.05, step_scale: float = 100.0):
+                     n_iter: int = 200, tau: float = 0.05, step_scale: float = 100.0):
     """Maximise min(band margins dB, step margins × ``step_scale``) over the prefilter from
     ``theta0``. The step margin of F·T_i is computed by filtering the unfiltered step y_T with
     the Tustin image of F at the sample time of each step record (exact for the sampled loop;

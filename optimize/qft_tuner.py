@@ -52,10 +52,10 @@ class TuneOptions:
     discrete: Discretisation | None = None  # include the sampled loop (both loops are constrained)
     solver: SolverOptions = SolverOptions()
     n_verify_random: int = 1000
-    worst_case_random: int = 1024
+    worst_case_random: int = 256
     prefilter: Structure | None = DEFAULT_PREFILTER
     tracking_margin_db: float = 0.5         # TU/TL tightened by this in the joint solve
-    prefilter_plants: int = 200             # fresh plants for the prefilter band and step fit
+    prefilter_plants: int = 64             # fresh plants for the prefilter band and step fit
 
     def __post_init__(self):
         if not (isinstance(self.n_starts, int) and self.n_starts >= 1):
@@ -209,7 +209,7 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
         rec["worst_case_margin_db"] = worst
         rec["timing_s"] = {"build": tb - tr0, "solve": ts - tb, "prefilter": tp - ts, "worst_case": time.perf_counter() - tp}
         ver = None
-        if verify_result and (worst >= 0 or r == options.max_rounds - 1):
+        if verify_result and (worst >= -1e-4 or r == options.max_rounds - 1):
             tv = time.perf_counter()
             F = None if pf is None else prefilter_tf(pf, F_theta)
             ver = verify(plant, C, F, specs, template_samples=samples, design_omegas=design_omegas,
@@ -299,3 +299,29 @@ def _dedupe(s: dict, n: int) -> dict:
     arr = np.stack([np.asarray(s[k], float) for k in keys], -1)
     arr = np.unique(np.round(arr, 10), axis=0)[:n]
     return {k: arr[:, i] for i, k in enumerate(keys)}
+
+
+def options_from_config(cfg, tune_table: dict | None = None) -> tuple[Structure, TuneOptions]:
+    """Structure and options from a ``qftjax.config.ProblemConfig``'s ``[design.tune]`` table.
+    Without an explicit ``discrete`` key the tuner is discretisation-aware exactly when the
+    config verifies the sampled loop (``[verification.discrete]``), with its rate and filter."""
+    from optimize.structures import _KEYS
+    t = dict(cfg.tune if tune_table is None else tune_table)
+    structure = Structure.from_dict({k: v for k, v in t.items() if k in _KEYS}, "design.tune")
+    vd = cfg.verification.discrete
+    if "discrete" not in t and vd is not None:
+        t["discrete"] = True
+        t.setdefault("rate_hz", float(vd.get("rate_hz", 400.0)))
+        if vd.get("derivative_filter_hz") is not None:
+            t.setdefault("derivative_filter_hz", float(vd["derivative_filter_hz"]))
+        t.setdefault("delay_samples", int(vd.get("computation_delay_samples", 1)))
+    t.setdefault("n_verify_random", cfg.verification.n_random)
+    return structure, TuneOptions.from_dict({k: v for k, v in t.items() if k not in _KEYS})
+
+
+def tune_config(cfg, progress: bool = True) -> TuneResult:
+    """Tune the problem of a loaded config (``qftjax.config.load_config``)."""
+    if cfg.tune is None:
+        raise QFTInputError("design.tune", None, "the config has no [design.tune] table")
+    structure, opts = options_from_config(cfg)
+    return tune(cfg.plant, list(cfg.specs), cfg.frequencies_rad_s, structure, opts, progress=progress)

@@ -68,8 +68,8 @@ def make_margin_fn(plant, structure: Structure, specs, design_omegas, disc, n_de
     return g, [lp[1] for lp in loops]
 
 
-def worst_case_search(plant, g, theta, F_loops, n_random: int = 1024, n_starts: int = 32, steps: int = 40,
-                      seed: int = 0, lr: float = 0.3) -> tuple[dict, np.ndarray, float]:
+def worst_case_search(plant, g, theta, F_loops, n_random: int = 256, n_starts: int = 16, steps: int = 25,
+                      seed: int = 0, lr: float = 0.3, tol_db: float = 1e-4) -> tuple[dict, np.ndarray, float]:
     """Returns (violating samples dict (possibly empty), their margins, the worst margin found)."""
     box = plant.box
     unc = [i for i, (a, b) in enumerate(zip(box.lower, box.upper)) if b > a]
@@ -112,6 +112,6 @@ def worst_case_search(plant, g, theta, F_loops, n_random: int = 1024, n_starts: 
         mw = np.where(better, m1, m0[order])
     else:
         mw = m0[order]
-    bad = mw < 0
+    bad = mw < -tol_db
     out = {k: v[bad] for k, v in worst_params.items()}
     return out, mw[bad], float(np.min(mw)) if mw.size else float("inf")

@@ -1,0 +1,151 @@
+"""``qftjax sweep``: tune a family of design problems and tabulate the results.
+
+``--vary KEY=START:STOP:COUNT`` (repeatable; the family is the Cartesian product) sets a dotted
+key of the config (``plant.parameters.Iyy.range.1``, ``specs.0.weight``, ``design.tune.real_poles``;
+list indices are integers) to ``COUNT`` values from START to STOP (linear; integers stay integers
+when the key holds an integer). Every variant is tuned with the config's ``[design.tune]`` table
+(or the paper structure K(s+z1)(s+z2)/s when it has none) and verified by the classical
+verifier. All variants share one compiled solver (same structure and shapes: the problem data
+are arguments of the jitted functions), each solving its multi-start batch in one vmapped call.
+Writes ``sweep.csv``, ``sweep.json`` and one plot per figure (``<figure>.png``) against the
+varied keys.
+"""
+from __future__ import annotations
+
+import copy
+import csv
+import itertools
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from qftjax.errors import QFTInputError
+
+from experiments.output import atomic_output_dir, write_json
+
+NAME = "sweep"
+HELP = "tune a family of QFT problems (--vary KEY=START:STOP:COUNT) and tabulate HF gain, crossover, margins, verdict"
+FIGURES = ("hf_gain", "crossover_min_rad_s", "crossover_max_rad_s", "min_phase_margin_deg", "min_gain_margin_db")
+DEFAULT_TUNE = {"integrators": 1, "real_zeros": 2}
+
+
+def add_arguments(p):
+    p.add_argument("--config", default="paper", help="TOML file or shipped config name (default: paper)")
+    p.add_argument("--vary", action="append", required=True, metavar="KEY=START:STOP:COUNT",
+                   help="config key and its values (repeatable; Cartesian product)")
+    p.add_argument("--out", required=True, help="output directory (replaced only when the run succeeds)")
+    p.add_argument("--n-starts", type=int, default=None, help="override design.tune.n_starts")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def parse_vary(text: str) -> tuple[str, np.ndarray]:
+    if "=" not in text:
+        raise QFTInputError("--vary", text, "KEY=START:STOP:COUNT")
+    key, rng = text.split("=", 1)
+    parts = rng.split(":")
+    if len(parts) != 3 or not key:
+        raise QFTInputError("--vary", text, "KEY=START:STOP:COUNT")
+    try:
+        a, b, n = float(parts[0]), float(parts[1]), int(parts[2])
+    except ValueError:
+        raise QFTInputError("--vary", text, "START and STOP numbers, COUNT an integer") from None
+    if n < 1 or n > 1000 or not (np.isfinite(a) and np.isfinite(b)):
+        raise QFTInputError("--vary", text, "finite START/STOP and 1 <= COUNT <= 1000")
+    return key, np.linspace(a, b, n)
+
+
+def set_key(raw: dict, key: str, value):
+    """Set dotted ``key`` in the raw config (must exist); ints stay ints."""
+    node, parts = raw, key.split(".")
+    for i, p in enumerate(parts):
+        last = i == len(parts) - 1
+        if isinstance(node, list):
+            try:
+                j = int(p)
+                node[j]
+            except (ValueError, IndexError):
+                raise QFTInputError(f"--vary {key}", p, f"a list index 0..{len(node) - 1}") from None
+            if last:
+                node[j] = int(round(value)) if isinstance(node[j], int) and not isinstance(node[j], bool) else float(value)
+            else:
+                node = node[j]
+        elif isinstance(node, dict):
+            if p not in node:
+                raise QFTInputError(f"--vary {key}", p, f"an existing key; here: {sorted(node)}")
+            if last:
+                old = node[p]
+                if isinstance(old, (dict, list, str, bool)):
+                    raise QFTInputError(f"--vary {key}", old, "the key must hold a number")
+                node[p] = int(round(value)) if isinstance(old, int) else float(value)
+            else:
+                node = node[p]
+        else:
+            raise QFTInputError(f"--vary {key}", p, "a path through tables and lists")
+
+
+def run(args) -> int:
+    from qftjax.config import parse_config, read_config_text
+    from optimize.qft_tuner import options_from_config, tune
+
+    text, source = read_config_text(args.config)
+    base = tomllib.loads(text)
+    varies = [parse_vary(v) for v in args.vary]
+    base.setdefault("design", {}).setdefault("tune", dict(DEFAULT_TUNE))
+    if args.n_starts is not None:
+        base["design"]["tune"]["n_starts"] = int(args.n_starts)
+    variants = []
+    for combo in itertools.product(*[vals for _, vals in varies]):
+        raw = copy.deepcopy(base)
+        for (key, _), v in zip(varies, combo):
+            set_key(raw, key, v)
+        variants.append((dict(zip([k for k, _ in varies], map(float, combo))), parse_config(raw)))  # validate all first
+    rows, details = [], []
+    t_all = time.perf_counter()
+    for values, cfg in variants:
+        structure, opts = options_from_config(cfg)
+        res = tune(cfg.plant, list(cfg.specs), cfg.frequencies_rad_s, structure, opts, progress=not args.no_progress)
+        v = res.verification or {}
+        st = v.get("stability", {})
+        disc = v.get("discrete")
+        xo = st.get("crossover_rad_s", [None, None])
+        row = {**values, "status": res.status, "passed": res.passed, "hf_gain": res.hf_gain,
+               "crossover_min_rad_s": xo[0], "crossover_max_rad_s": xo[1],
+               "min_phase_margin_deg": st.get("min_phase_margin_deg"), "min_gain_margin_db": st.get("min_gain_margin_db"),
+               "passed_sampled_loop": None if disc is None else disc.get("passed"),
+               "rounds": len(res.rounds), "wall_time_s": res.wall_time_s}
+        rows.append(row)
+        details.append({"variant": values, "result": res.to_json()})
+    with atomic_output_dir(Path(args.out)) as tmp:
+        with open(tmp / "sweep.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        write_json(tmp / "sweep.json", {"config": source, "vary": [{"key": k, "values": v.tolist()} for k, v in varies],
+                                        "rows": rows, "variants": details, "wall_time_s": time.perf_counter() - t_all,
+                                        "note": "verdicts are the classical verifier's (qftjax.analysis.verify)"})
+        _plots(tmp, rows, [k for k, _ in varies])
+    n_ok = sum(r["passed"] for r in rows)
+    print(f"sweep: {n_ok}/{len(rows)} variants verified; results in {args.out}")
+    return 0
+
+
+def _plots(out: Path, rows: list, keys: list):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    x = np.array([r[keys[0]] for r in rows]) if len(keys) == 1 else np.arange(len(rows))
+    for fig_name in FIGURES:
+        y = np.array([np.nan if r[fig_name] is None else r[fig_name] for r in rows], float)
+        ok = np.array([r["passed"] for r in rows])
+        fig, ax = plt.subplots(figsize=(5, 3.2))
+        ax.plot(x, y, "-", color="0.6")
+        ax.plot(x[ok], y[ok], "o", label="verified")
+        ax.plot(x[~ok], y[~ok], "x", color="C3", label="not verified")
+        ax.set_xlabel(keys[0] if len(keys) == 1 else "variant (" + " × ".join(keys) + ")")
+        ax.set_ylabel(fig_name)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / f"{fig_name}.png", dpi=100)
+        plt.close(fig)
