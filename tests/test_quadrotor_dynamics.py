@@ -75,7 +75,7 @@ def test_energy_and_angular_momentum_conserved_without_drag_or_input():
         e = 0.5 * float(p.mass) * np.sum(np.array(s.vel) ** 2) + float(p.mass) * 9.80665 * float(
             s.pos[2]) + 0.5 * w @ (J * w)
         return e, R @ (J * w), np.array(s.vel[:2])
-    step = jax.jit(lambda s: integrate_tick(p, s, zero4, Env.zero(F64), 0.0025, 4))
+    step = jax.jit(lambda s: integrate_tick(p, s, zero4, Env.zero(F64), 0.0025, 4, unroll=False))
     e0, h0, v0 = invariants(state_to_vec(x))
     for _ in range(400):
         x = step(x)
