@@ -58,6 +58,24 @@ def _jax_throughput(B, cfg):
                 plant_steps_per_s=steps / run_s, n_ok=int(np.sum(np.asarray(r.status) == 0)))
 
 
+def _physics_only(B, cfg, n_ticks=200):
+    """The plant alone (RK4 substeps, held rotor commands, no wind/controller): the ceiling."""
+    from qftjax.quadrotor import Env, hover_state, integrate_tick
+    p, _ = _setup(B, cfg)
+    x0 = jax.vmap(lambda q: hover_state(q, dtype=jnp.float32))(p)
+    env = Env.zero(jnp.float32)
+
+    @jax.jit
+    def run_(p, x):
+        def body(x, _):
+            return jax.vmap(lambda q, s: integrate_tick(q, s, s.rotor, env, cfg.dt_att, cfg.substeps,
+                                                        unroll=cfg.unroll))(p, x), None
+        return jax.lax.scan(body, x, None, length=n_ticks)[0]
+    jax.block_until_ready(run_(p, x0))
+    dt = _time(lambda: run_(p, x0))
+    return dict(batch=B, ticks=n_ticks, run_s=dt, plant_steps_per_s=B * n_ticks / dt)
+
+
 def _numpy_throughput(B, n_ticks, cfg):
     p, w = _setup(B, cfg)
     sim = NumpySim(p, w, CTRL.position, CTRL.attitude, SensorConfig(), substeps=cfg.substeps)
@@ -128,6 +146,7 @@ def run(quick: bool = False) -> dict:
     cfg = SimConfig(duration_s=0.25 if quick else 1.0, unroll=not quick)
     batches = [1024] if quick else [1024, 4096, 16384]
     jx = [_jax_throughput(B, cfg) for B in batches]
+    phys = _physics_only(batches[-1], cfg)
     npy = [_numpy_throughput(B, 10 if quick else 40, cfg) for B in batches]
     ivp = _ivp_throughput(2 if quick else 16, 5 if quick else 40, cfg)
     # quick mode skips the two extra compilations (agreement check, gradient): on the shared
@@ -142,7 +161,7 @@ def run(quick: bool = False) -> dict:
         config=dict(att_rate_hz=cfg.att_rate_hz, pos_rate_hz=cfg.pos_rate_hz, substeps=cfg.substeps,
                     wind="mean 15+-5 km/h + light Dryden", sensors="noise + 20 Hz filter",
                     controller="PID cascade (qftjax.controllers.simple_pid)", unroll=cfg.unroll),
-        jax=jx, numpy_reference=npy, solve_ivp_loop=ivp,
+        jax=jx, jax_physics_only=phys, numpy_reference=npy, solve_ivp_loop=ivp,
         numpy_vs_jax_max_abs_state_diff_float64=agree,
         ratio_jax_over_numpy=ratios,
         ratio_jax_over_solve_ivp=best / ivp["plant_steps_per_s"],
