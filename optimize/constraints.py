@@ -194,6 +194,8 @@ def describe_violation(problem: Problem, margins, top: int = 5) -> list[dict]:
     order = np.argsort(m)[:top]
     out = []
     for i in order:
+        if m[i] >= 0 and out:
+            break
         loop, kind, name, w = problem.labels[i]
         out.append({"loop": loop, "constraint": kind, "spec": name,
                     "frequency_rad_s": None if np.isnan(w) else w, "margin_db": float(m[i])})

@@ -177,20 +177,47 @@ def refine_prefilter(structure: Structure, theta0, bands: list[dict], steps_data
         allm = jnp.concatenate([band, step_scale * stepm])
         return tau * jax.nn.logsumexp(-allm / tau)
 
-    opt = optax.adam(0.02)
+    key = (structure, tuple(r[0] for r in recs), n_iter, tau, step_scale, len(ws))
+    if key not in _REFINE:
+        opt = optax.adam(0.02)
 
-    @jax.jit
-    def run(th):
-        def body(c, _):
-            t, s, best, lbest = c
-            v, g = jax.value_and_grad(loss)(t)
-            better = v < lbest
-            best, lbest = jnp.where(better, t, best), jnp.where(better, v, lbest)
-            upd, s = opt.update(jnp.where(jnp.isfinite(g), g, 0.0), s, t)
-            return (jnp.clip(optax.apply_updates(t, upd), -12, 12), s, best, lbest), None
-        (t, _, best, lbest), _ = jax.lax.scan(body, (th, opt.init(th), th, jnp.inf), None, length=n_iter)
-        return jnp.where(loss(t) < lbest, t, best)
+        def run(th, ws, los, his, ys):
+            nonlocal_data = (ws, los, his, ys)
 
+            def lossd(t):
+                return _refine_loss(structure, t, nonlocal_data, key[1], tau, step_scale)
+
+            def body(c, _):
+                t, s, best, lbest = c
+                v, g = jax.value_and_grad(lossd)(t)
+                better = v < lbest
+                best, lbest = jnp.where(better, t, best), jnp.where(better, v, lbest)
+                upd, s = opt.update(jnp.where(jnp.isfinite(g), g, 0.0), s, t)
+                return (jnp.clip(optax.apply_updates(t, upd), -12, 12), s, best, lbest), None
+            (t, _, best, lbest), _ = jax.lax.scan(body, (th, opt.init(th), th, jnp.inf), None, length=n_iter)
+            return jnp.where(lossd(t) < lbest, t, best)
+        _REFINE[key] = jax.jit(run)
+    ys = [(r[1], r[2], r[3]) for r in recs]
+    run = lambda th: _REFINE[key](th, ws, los, his, ys)
     th = np.asarray(run(jnp.asarray(theta0, float)))
     band, stepm = parts(jnp.asarray(th))
     return th, float(jnp.min(band)), float(jnp.min(stepm))
+
+
+_REFINE: dict = {}
+
+
+def _refine_loss(structure, th, data, dts, tau, step_scale):
+    from qftjax.lti import _bilinear
+    ws, los, his, ys = data
+    ms = []
+    for w, lo, hi in zip(ws, los, his):
+        f = 20 * jnp.log10(jnp.abs(structure.freqresp(th, w)))
+        ms.append(jnp.minimum(f - lo, hi - f))
+    num, den = structure.coefficients(th)
+    for dt, (yT, yu, yl) in zip(dts, ys):
+        b, a = _bilinear(num, den, 2.0 / dt, inverse=False)
+        y = _lfilter(b, a, yT)
+        ms.append(step_scale * jnp.min(jnp.minimum(yu[None] - y, y - yl[None]), 0))
+    allm = jnp.concatenate(ms)
+    return tau * jax.nn.logsumexp(-allm / tau)

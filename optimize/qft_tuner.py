@@ -136,6 +136,9 @@ class TuneResult:
                 "note": "accepted only if the classical verifier passes (verification.passed); never the tuner's loss"}
 
 
+_SOLVERS: dict = {}
+
+
 def template_samples(plant, n_sobol: int, seed: int) -> dict:
     box = plant.box
     parts = [box.sample(1, "vertices", include_nominal=True)]
@@ -157,7 +160,10 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
     nC = structure.n_params
     objective = lambda th: 20.0 * jnp.log10(structure.hf_gain(th[:nC]))
     cfn = _constraint_fn(structure, pf)
-    solve, evaluate = make_solver(objective, cfn, options.solver)
+    key = (structure, pf, options.solver)
+    if key not in _SOLVERS:  # one compiled solver per structure: sweeps and rounds reuse it
+        _SOLVERS[key] = make_solver(objective, cfn, options.solver)
+    solve, evaluate = _SOLVERS[key]
     seeds = classical_seeds(structure, plant.nominal(), design_omegas, options.n_starts, options.seed)
     if pf is not None:
         seeds = np.concatenate([seeds, prefilter_seeds(pf, specs, options.n_starts, options.seed)], -1)
@@ -167,9 +173,10 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
     bar = tqdm(total=total, desc=f"tuning {options.n_starts} starts", unit="it", disable=not progress, leave=False)
     init_theta = None
     loops = [None] if disc is None else [None, disc]
+    n_cap = n_samples(samples) + 8 * (options.max_rounds - 1)
     for r in range(options.max_rounds):
         tr0 = time.perf_counter()
-        problem = build_problem(structure, plant, specs, samples, design_omegas, disc, options.n_dense, prefilter=pf,
+        problem = build_problem(structure, plant, specs, _pad(samples, n_cap), design_omegas, disc, options.n_dense, prefilter=pf,
                                 tracking_margin_db=options.tracking_margin_db)
 
         def cb(n, f, c):
@@ -195,13 +202,15 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
         thC = best[:nC]
         C = controller_tf(structure, thC)
         if pf is not None:   # prefilter: band + step envelope on a fresh plant draw
-            vs = concat_samples(samples, plant.box.sample(options.prefilter_plants, "uniform", seed=options.seed + 5 + r))
+            vs = concat_samples(samples, plant.box.sample(options.prefilter_plants + n_cap - n_samples(samples),
+                                                          "uniform", seed=options.seed + 5 + r))
             bands = prefilter_bands(plant, structure, thC, specs, vs, design_omegas, disc)
             F_theta, bm, sm = refine_prefilter(pf, best[nC:], bands, step_data(plant, C, specs, vs, disc))
             best = np.concatenate([thC, F_theta])
             rec.update({"prefilter_band_margin_db": bm, "prefilter_step_margin": sm})
         tp = time.perf_counter()
-        g, grids = make_margin_fn(plant, structure, specs, design_omegas, disc, options.n_dense)
+        if r == 0:
+            g, grids = make_margin_fn(plant, structure, specs, design_omegas, disc, options.n_dense)
         F_loops = tuple(None if pf is None else pf.freqresp(jnp.asarray(F_theta), w if d is None else d.warp(w))
                         for w, d in zip(grids, loops))
         bad, _, worst = worst_case_search(plant, g, jnp.asarray(thC), F_loops, options.worst_case_random,
@@ -294,6 +303,12 @@ def _verifier_failures(ver: dict) -> list:
     return out
 
 
+def _pad(s: dict, n: int) -> dict:
+    """Repeat the nominal (first) sample up to ``n`` samples: fixed shapes, one compilation."""
+    k = n - n_samples(s)
+    return s if k <= 0 else {name: np.concatenate([np.asarray(v), np.repeat(np.asarray(v)[:1], k)]) for name, v in s.items()}
+
+
 def _dedupe(s: dict, n: int) -> dict:
     keys = list(s)
     arr = np.stack([np.asarray(s[k], float) for k in keys], -1)
@@ -325,3 +340,11 @@ def tune_config(cfg, progress: bool = True) -> TuneResult:
         raise QFTInputError("design.tune", None, "the config has no [design.tune] table")
     structure, opts = options_from_config(cfg)
     return tune(cfg.plant, list(cfg.specs), cfg.frequencies_rad_s, structure, opts, progress=progress)
+
+
+def tune_from_config(cfg, template=None, bounds=None, progress: bool = True) -> TuneResult:
+    """Entry point of ``qftjax design``. ``template``/``bounds`` (the design command's, for the
+    continuous loop on the config's template) are accepted but not used: the tuner builds its own
+    per round (plus worst-case plants, and the effective sampled-loop templates)."""
+    del template, bounds
+    return tune_config(cfg, progress=progress)

@@ -76,7 +76,7 @@ def worst_case_search(plant, g, theta, F_loops, n_random: int = 256, n_starts: i
     lo, hi = box.lower, box.upper
     draw = box.sample(n_random, "uniform", seed=seed + 101)
     draw = {k: np.concatenate([v, box.sample(method="vertices")[k]]) for k, v in draw.items()}
-    gj = jax.jit(g)
+    gj, run = _compiled(g, box, tuple(unc), steps, lr)
     m0 = np.asarray(gj({k: jnp.asarray(v) for k, v in draw.items()}, theta, F_loops))
     order = np.argsort(m0)[:n_starts]
     worst_params = {k: v[order] for k, v in draw.items()}
@@ -84,26 +84,8 @@ def worst_case_search(plant, g, theta, F_loops, n_random: int = 256, n_starts: i
         names = box.names
         u0 = np.stack([(worst_params[names[i]] - lo[i]) / (hi[i] - lo[i]) for i in unc], -1)
         u0 = np.log(np.clip(u0, 1e-4, 1 - 1e-4) / (1 - np.clip(u0, 1e-4, 1 - 1e-4)))
-
-        def to_params(u):
-            p = {n: jnp.full(u.shape[0], box.nominal[j]) for j, n in enumerate(names)}
-            for c, i in enumerate(unc):
-                p[names[i]] = lo[i] + (hi[i] - lo[i]) * jax.nn.sigmoid(u[:, c])
-            return p
-
-        opt = optax.adam(lr)
-        obj = lambda u: jnp.sum(g(to_params(u), theta, F_loops))
-
-        @jax.jit
-        def run(u):
-            def body(c, _):
-                u, s = c
-                gr = jax.grad(obj)(u)
-                upd, s = opt.update(jnp.where(jnp.isfinite(gr), gr, 0.0), s, u)
-                return (optax.apply_updates(u, upd), s), None
-            (u, _), _ = jax.lax.scan(body, (u, opt.init(u)), None, length=steps)
-            return u
-        u = run(jnp.asarray(u0))
+        to_params = _to_params(box, unc)
+        u = run(jnp.asarray(u0), theta, F_loops)
         p = to_params(u)
         m1 = np.asarray(gj(p, theta, F_loops))
         refined = {k: np.asarray(v) for k, v in p.items()}
@@ -115,3 +97,40 @@ def worst_case_search(plant, g, theta, F_loops, n_random: int = 256, n_starts: i
     bad = mw < -tol_db
     out = {k: v[bad] for k, v in worst_params.items()}
     return out, mw[bad], float(np.min(mw)) if mw.size else float("inf")
+
+
+_CACHE: dict = {}
+
+
+def _to_params(box, unc):
+    names, lo, hi = box.names, box.lower, box.upper
+
+    def to_params(u):
+        p = {n: jnp.full(u.shape[0], box.nominal[j]) for j, n in enumerate(names)}
+        for c, i in enumerate(unc):
+            p[names[i]] = lo[i] + (hi[i] - lo[i]) * jax.nn.sigmoid(u[:, c])
+        return p
+    return to_params
+
+
+def _compiled(g, box, unc, steps, lr):
+    """Jitted margin and gradient-descent functions, cached per margin function (one compile
+    for all rounds)."""
+    key = (id(g), unc, steps, lr)
+    if key not in _CACHE:
+        to_params = _to_params(box, list(unc))
+        opt = optax.adam(lr)
+
+        @jax.jit
+        def run(u, theta, F_loops):
+            obj = lambda u: jnp.sum(g(to_params(u), theta, F_loops))
+
+            def body(c, _):
+                u, s = c
+                gr = jax.grad(obj)(u)
+                upd, s = opt.update(jnp.where(jnp.isfinite(gr), gr, 0.0), s, u)
+                return (optax.apply_updates(u, upd), s), None
+            (u, _), _ = jax.lax.scan(body, (u, opt.init(u)), None, length=steps)
+            return u
+        _CACHE[key] = (jax.jit(g), run, g)
+    return _CACHE[key][:2]

@@ -86,3 +86,18 @@ def test_paper_problem_verified_below_hand_design(paper):
     assert res.passed and res.verification["passed"] and res.verification["discrete"]["passed"]
     assert res.hf_gain < 0.38
     assert len(res.best_per_start) >= 64
+
+
+def test_infeasible_structure_is_diagnosed(paper):
+    """A pure integral controller K/s cannot stabilise k/(s^2(tau s+1)): the tuner must say the
+    problem looks infeasible, name blocking constraints with frequencies, and claim nothing."""
+    from optimize.qft_tuner import TuneOptions, tune
+    from optimize.solver import SolverOptions
+    plant, specs = paper
+    opts = TuneOptions(n_starts=64, max_rounds=1, n_sobol=0, n_dense=40, prefilter=None,
+                       solver=SolverOptions(n_outer=2, n_inner=15, lbfgs_steps=3))
+    res = tune(plant, specs[:2], W, Structure(1, 0, 0), opts, progress=False)
+    assert res.status == "infeasible" and not res.passed and res.verification is None
+    assert res.diagnosis and all(d["margin_db"] < 0 for d in res.diagnosis)
+    assert any(d["frequency_rad_s"] is not None for d in res.diagnosis)
+    assert res.to_json()["passed"] is False
