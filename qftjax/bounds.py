@@ -8,6 +8,11 @@ loop magnitudes |L0| (dB) for which a spec holds for *every* template point. Eac
 which covers upper bounds, lower bounds, two-piece bounds (a forbidden band) and empty sets
 (lo > hi: no nominal magnitude works at that phase). ``±BIG_DB`` marks "no bound".
 
+Every spec asks max over the template of |f(L_i)| (f = T, S, P·S or G·S, all analytic in L_i)
+to stay below a weight, so by the maximum modulus principle only the outline of a connected
+template matters: templates larger than ``max_points`` are reduced to their Nichols outline first
+(:func:`reduce_template`; ``max_points=None`` keeps every point).
+
 Per-point specs (stability, output/input disturbance, control effort) are exact: with
 x = |L0|·ρ_i and ψ = φ + θ_i for template point P_i/P_0 = ρ_i·e^{jθ_i}, each spec is a quadratic
 inequality a·x² + b·x + c ≤ 0 solved in closed form. The per-point forbidden bands are merged into
@@ -233,7 +238,7 @@ def tracking_grid(rel_mag_db, delta_db, step_db: float):
 
 
 @partial(jax.jit, static_argnames=("n_bisect",))
-def tracking_bounds(rel_mag_db, theta, delta_db, applies, phases_rad, grid_db, n_bisect: int = 40):
+def tracking_bounds(rel_mag_db, theta, delta_db, applies, phases_rad, grid_db, n_bisect: int = 22):
     """Tracking bounds (K, P) from reduced template points (K, R), allowed spread (K,) dB and
     per-frequency scan grids (K, G) dB."""
     G = grid_db.shape[1]
@@ -242,7 +247,11 @@ def tracking_bounds(rel_mag_db, theta, delta_db, applies, phases_rad, grid_db, n
          - jnp.sin(phases_rad)[None, :, None] * jnp.sin(theta)[:, None, :])          # (K, P, R)
     d2 = jnp.power(10.0, delta_db / 10.0)[:, None]                    # (K, 1)
     M = jnp.power(10.0, grid_db / 20.0)                               # (K, G)
-    viol = _violation(r[:, :, None, :], c[:, :, None, :], d2[:, :, None], M[:, None, :])  # (K, P, G)
+    # the scan only classifies grid points, so it runs in float32 (twice the SIMD width); the
+    # bisection below refines every edge in float64
+    f32 = jnp.float32
+    viol = _violation(r[:, :, None, :].astype(f32), c[:, :, None, :].astype(f32), d2[:, :, None].astype(f32),
+                      M[:, None, :].astype(f32))  # (K, P, G)
     ok = viol <= 0
     any_ok = jnp.any(ok, -1)
     first = jnp.argmax(ok, -1)
@@ -283,8 +292,13 @@ def tracking_bounds(rel_mag_db, theta, delta_db, applies, phases_rad, grid_db, n
 
 # ------------------------------------------------------------------- driver
 def compute_bounds(template: Template, specs: list[Spec], phases_deg=None,
-                   tracking_step_db: float = 0.5, max_tracking_points: int = 128) -> Bounds:
-    """Bounds of every spec at every template frequency on the nominal-phase grid (deg)."""
+                   tracking_step_db: float = 0.5, max_tracking_points: int = 128,
+                   max_points: int = 512) -> Bounds:
+    """Bounds of every spec at every template frequency on the nominal-phase grid (deg).
+
+    Templates larger than ``max_points`` (per-point specs) or ``max_tracking_points`` (tracking)
+    are first reduced to their Nichols outline (:func:`reduce_template`); pass ``max_points=None``
+    for the exact every-point computation."""
     if not specs:
         raise QFTInputError("specs", [], "give at least one specification")
     phases = phase_grid() if phases_deg is None else np.asarray(phases_deg, float)
@@ -295,6 +309,7 @@ def compute_bounds(template: Template, specs: list[Spec], phases_deg=None,
     rho, theta = np.abs(rel), np.angle(rel)
     pim = np.abs(template.points)
     ph_rad = jnp.asarray(np.radians(phases))
+    point_keep = reduce_template(rel, rel.shape[1] if max_points is None else max_points)
     parts = []
     for spec in specs:
         applies = jnp.asarray(spec.applies(w))
@@ -308,13 +323,17 @@ def compute_bounds(template: Template, specs: list[Spec], phases_deg=None,
                                   jnp.asarray(grid))
         else:
             W = jnp.asarray(spec.weight_at(w))
-            out = point_spec_bounds(spec.kind, jnp.asarray(rho), jnp.asarray(theta), jnp.asarray(pim), W,
-                                    applies, ph_rad)
+            keep = point_keep
+            out = point_spec_bounds(spec.kind, jnp.asarray(np.take_along_axis(rho, keep, 1)),
+                                    jnp.asarray(np.take_along_axis(theta, keep, 1)),
+                                    jnp.asarray(np.take_along_axis(pim, keep, 1)), W, applies, ph_rad)
         parts.append([np.asarray(o) for o in out])
     lo, hi, blo, bhi = (np.stack([p[i] for p in parts]) for i in range(4))
     lo, hi, blo, bhi = _normalise(lo, hi, blo, bhi)
     return Bounds(np.asarray(w), phases, tuple(s.name for s in specs), lo, hi, blo, bhi,
-                  meta={"n_template_points": int(rel.shape[1])})
+                  meta={"n_template_points": int(rel.shape[1]),
+                        "n_points_used": {"per_point_specs": int(point_keep.shape[1]),
+                                          "tracking": int(min(rel.shape[1], max_tracking_points))}})
 
 
 def _normalise(lo, hi, blo, bhi):

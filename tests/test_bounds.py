@@ -140,3 +140,24 @@ def test_bad_input():
         Weight.parse(-1.0, "specs[0].weight")
     with pytest.raises(QFTInputError):
         compute_bounds(random_template(0), [], phase_grid())
+
+
+def test_outline_reduction_matches_every_point_bounds():
+    """A 4000-point template reduced to its 512-point Nichols outline gives the same per-point
+    spec bounds as the every-point computation (maximum modulus principle), to 0.1 dB."""
+    rng = np.random.default_rng(11)
+    n = 4000
+    base = np.exp(0.2 - 1j * 2.2)
+    pts = np.stack([base * np.exp(rng.uniform(-0.5, 0.5, n) + 1j * rng.uniform(-0.5, 0.5, n)) for _ in OMEGAS])
+    pts[:, 0] = base
+    T = template_from_points(OMEGAS, pts)
+    specs = random_specs(3)[:4]
+    phases = phase_grid(10.0)
+    red = compute_bounds(T, specs, phases, max_points=512)
+    full = compute_bounds(T, specs, phases, max_points=None)
+    assert red.meta["n_points_used"]["per_point_specs"] == 512
+    for a, b in ((red.lo_db, full.lo_db), (red.hi_db, full.hi_db), (red.band_lo_db, full.band_lo_db),
+                 (red.band_hi_db, full.band_hi_db)):
+        both = (np.abs(a) < BIG_DB) & (np.abs(b) < BIG_DB)
+        assert np.array_equal(np.abs(a) < BIG_DB, np.abs(b) < BIG_DB)
+        assert np.max(np.abs(a - b)[both], initial=0.0) < 0.1

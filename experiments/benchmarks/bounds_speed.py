@@ -86,7 +86,7 @@ def _np_violation(r, c, d2, mag):
     return t2.max(-1) - d2 * t2.min(-1)
 
 
-def _np_tracking(rm, th, delta, phases, grid, n_bisect=40):
+def _np_tracking(rm, th, delta, phases, grid, n_bisect=22):
     K, G = rm.shape[0], grid.shape[1]
     out = np.zeros((4, K, phases.size))
     for k in range(K):
@@ -121,10 +121,12 @@ def _np_tracking(rm, th, delta, phases, grid, n_bisect=40):
     return out
 
 
-def numpy_bounds(template, specs, phases_deg, max_tracking_points=128, step_db=0.5):
+def numpy_bounds(template, specs, phases_deg, max_tracking_points=128, step_db=0.5, max_points=512):
     """NumPy implementation of :func:`qftjax.bounds.compute_bounds` (before normalisation)."""
     rel = template.relative
     rho, theta, pim = np.abs(rel), np.angle(rel), np.abs(template.points)
+    pk = reduce_template(rel, max_points)
+    prho, ptheta, ppim = (np.take_along_axis(a, pk, 1) for a in (rho, theta, pim))
     ph = np.radians(phases_deg)
     res = []
     for s in specs:
@@ -135,7 +137,7 @@ def numpy_bounds(template, specs, phases_deg, max_tracking_points=128, step_db=0
             delta = 20 * np.log10(s.weight_at(template.omegas))
             res.append(_np_tracking(rm, th, delta, ph, tracking_grid(rm, delta, step_db)))
         else:
-            res.append(_np_point_spec(s.kind, rho, theta, pim, s.weight_at(template.omegas), ph))
+            res.append(_np_point_spec(s.kind, prho, ptheta, ppim, s.weight_at(template.omegas), ph))
     return np.stack(res, 1)  # (4, S, K, P)
 
 
@@ -165,11 +167,16 @@ def run(quick: bool = False) -> dict:
     finite = (np.abs(ref_n) < BIG_DB) | (np.abs(ours_a) < BIG_DB)
     max_diff = float(np.max(np.abs(np.where(finite, ours_a - ref_n, 0.0))))
     ratio = t_np / t_ours
+    t_exact = _time(lambda: compute_bounds(template, specs, phases, max_points=None), 1)
+    t_np_exact = _time(lambda: numpy_bounds(template, specs, phases, max_points=n_points), 1)
     return {
         "size": {"design_frequencies": len(template.omegas), "template_points": int(template.points.shape[1]),
                  "spec_types": len(specs), "phases": int(phases.size)},
         "qftjax_s": t_ours, "qftjax_first_call_including_compile_s": first_call, "numpy_reference_s": t_np,
         "speedup_vs_numpy": ratio, "max_abs_difference_db": max_diff,
+        "every_point_variant": {"note": "max_points=None: no outline reduction for the per-point specs",
+                                "qftjax_s": t_exact, "numpy_reference_s": t_np_exact,
+                                "speedup_vs_numpy": t_np_exact / t_exact},
         "targets": {"qftjax_s_below": 1.0, "speedup_at_least": 20.0},
         "met": {"time": bool(t_ours < 1.0), "speedup": bool(ratio >= 20.0)},
         "summary": f"qftjax {t_ours:.3f} s vs NumPy {t_np:.2f} s: {ratio:.1f}x (max |diff| {max_diff:.2e} dB)",

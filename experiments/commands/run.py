@@ -23,15 +23,51 @@ def add_arguments(p):
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+SCENARIO_STAGES = ("step", "disturbance", "square", "hover")
+
+
 def stages():
-    """(name, function(cfg, tmp_dir, args) -> summary dict) in run order."""
+    """(name, function(cfg, tmp_dir, args, results) -> summary dict) in run order.
+
+    ``design`` verifies (or tunes, when the config has ``[design.tune]``) the attitude design;
+    the scenario stages then fly the designed controller and prefilter in the nonlinear
+    simulator with both controller stacks (QFT-fuzzy and ArduCopter)."""
     from experiments.design_study import run_design
 
-    def design(cfg, tmp, args):
+    def design(cfg, tmp, args, results):
         d = run_design(cfg, tmp, progress=not args.no_progress)
-        return {"passed": d["passed"], "controller": d["controller"], "prefilter": d["prefilter"]}
+        return {"passed": d["passed"], "controller": d["controller"], "prefilter": d["prefilter"],
+                "hf_gain": d["controller_hf_gain"]}
 
-    return [("design", design)]
+    def scenario(name):
+        def fly(cfg, tmp, args, results):
+            from experiments.commands.simulate import simulate_into
+
+            raw = _with_design(cfg.raw, results.get("design"))
+            summary = simulate_into(cfg, name, tmp, raw=raw)
+            return {"cases": {case: {st: _headline(m) for st, m in out.items() if st != "comparison"}
+                              for case, out in summary["cases"].items()}}
+        return fly
+
+    return [("design", design)] + [(f"simulate_{n}", scenario(n)) for n in SCENARIO_STAGES]
+
+
+def _with_design(raw: dict, design: dict | None) -> dict:
+    """The config tables with ``[design]`` replaced by the design stage's controller/prefilter."""
+    if not design or not design.get("controller"):
+        return raw
+    new = dict(raw)
+    d = dict(raw.get("design", {}))
+    d["controller"] = {k: design["controller"][k] for k in ("num", "den")}
+    if design.get("prefilter"):
+        d["prefilter"] = {k: design["prefilter"][k] for k in ("num", "den")}
+    new["design"] = d
+    return new
+
+
+def _headline(m: dict) -> dict:
+    keys = ("n_samples", "n_ok", "att_aad_deg", "pos_aad_norm_m", "att_peak_deg", "recovery_time_s")
+    return {k: m[k] for k in keys if k in m}
 
 
 def _done(stage_dir: Path, sha: str) -> dict | None:
@@ -57,10 +93,13 @@ def run(args) -> int:
         else:
             print(f"[{name}] running ...")
             with atomic_output_dir(stage_dir) as tmp:
-                result = fn(cfg, tmp, args)
+                result = fn(cfg, tmp, args, summary["stages"])
                 write_json(tmp / "stage.json", {"stage": name, "config_sha256": cfg.sha256, "result": result})
         summary["stages"][name] = result
         ok = ok and bool(result.get("passed", True))
+        if name == "design" and not result.get("passed", True):
+            print("[design] the classical verifier FAILED this design; the scenarios below fly it anyway "
+                  "(see design/verification.json)")
     write_json(out / "summary.json", summary)
     print(f"run complete: {'all stages passed' if ok else 'some stage FAILED'}; summary in {out / 'summary.json'}")
     return 0 if ok else 1

@@ -33,7 +33,7 @@ def add_arguments(p):
 def run(args) -> int:
     from qftjax.config import load_config
     from qftjax.errors import QFTInputError
-    from sims.scenarios import SCENARIOS, run_scenario, scenario_settings
+    from sims.scenarios import SCENARIOS, scenario_settings
 
     if args.scenario not in SCENARIOS:
         raise QFTInputError("--scenario", args.scenario, f"one of {list(SCENARIOS)}")
@@ -45,21 +45,30 @@ def run(args) -> int:
     cfg = load_config(args.config)
     scenario_settings(args.scenario, cfg.raw, n_plants=args.n_plants, n_wind=args.n_wind,
                       seed=args.seed)                     # validate before any heavy work
+    with atomic_output_dir(args.out) as tmp:
+        summary = simulate_into(cfg, args.scenario, tmp, args.n_plants, args.n_wind, args.seed)
+    _print(summary)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def simulate_into(cfg, scenario: str, out_dir, n_plants=None, n_wind=None, seed=None, raw=None) -> dict:
+    """Fly ``scenario`` and write summary.json and plots into the (temporary) ``out_dir``.
+    ``raw`` overrides the config tables (e.g. a tuned controller in ``raw["design"]``)."""
+    from sims.scenarios import run_scenario
+
     t0 = time.time()
-    res = run_scenario(args.scenario, cfg.raw, args.n_plants, args.n_wind, args.seed,
+    res = run_scenario(scenario, cfg.raw if raw is None else raw, n_plants, n_wind, seed,
                        progress=lambda m: print(f"  done {m} ({time.time() - t0:.1f} s)"))
     summary = res["summary"]
     import jax
     summary["run"] = dict(config_source=cfg.source, config_sha256=cfg.sha256,
                           wall_time_s=round(time.time() - t0, 2), jax=jax.__version__,
                           numpy=np.__version__, python=platform.python_version())
-    with atomic_output_dir(args.out) as tmp:
-        write_json(tmp / "summary.json", summary)
-        for case in summary["cases"]:
-            _plots(tmp, case, {st: ser[case] for st, ser in res["series"].items()})
-    _print(summary)
-    print(f"wrote {args.out}")
-    return 0
+    write_json(out_dir / "summary.json", summary)
+    for case in summary["cases"]:
+        _plots(out_dir, case, {st: ser[case] for st, ser in res["series"].items()})
+    return summary
 
 
 def _print(summary):
