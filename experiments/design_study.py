@@ -82,6 +82,8 @@ def run_design(cfg: ProblemConfig, out: Path, svg: bool = False, progress: bool 
     steps.update()
     steps.set_postfix_str("verification")
     G_initial = cfg.controller
+    if G_initial is None and cfg.tune is not None:
+        G_initial = result.initial_controller
     ver = verify(cfg.plant, G, F, specs, template_samples=samples, design_omegas=cfg.frequencies_rad_s,
                  n_random=cfg.verification.n_random, seed=cfg.verification.seed,
                  n_freq=cfg.verification.n_frequencies, step_time_s=cfg.verification.step_time_s,
@@ -109,6 +111,14 @@ def run_design(cfg: ProblemConfig, out: Path, svg: bool = False, progress: bool 
     }
     if tune_info is not None:
         design["hf_gain"] = design["controller_hf_gain"]
+    d = cfg.verification.discrete
+    if d is not None and vj["passed"]:
+        from optimize.export import export_c_header, export_json
+
+        rate, fhz = float(d.get("rate_hz", 400.0)), d.get("derivative_filter_hz")
+        write_json(out / "controller_sos.json", export_json(G, F, rate, fhz, meta=prov))
+        (out / "qft_controller.h").write_text(export_c_header(G, F, rate, fhz))
+        design["exports"] = ["controller_sos.json", "qft_controller.h"]
     write_json(out / "design.json", design)
     write_json(out / "verification.json", {**vj, "provenance": prov})
     write_json(out / "bounds.json", {**bounds.to_json(), "provenance": prov})

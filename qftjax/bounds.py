@@ -359,7 +359,7 @@ def _interp_phase(arr, phases_deg, phi_deg):
     """Linear interpolation along the last (phase) axis, periodic with 360 deg."""
     p0, p1 = phases_deg[0], phases_deg[-1]
     span = p1 - p0
-    phi = p0 + jnp.mod(phi_deg - p0, 360.0) if span >= 360.0 - 1e-9 else phi_deg
+    phi = jnp.where(span >= 360.0 - 1e-9, p0 + jnp.mod(phi_deg - p0, 360.0), phi_deg)  # jit-safe
     step = (p1 - p0) / (phases_deg.shape[0] - 1)
     x = jnp.clip((phi - p0) / step, 0.0, phases_deg.shape[0] - 1.000001)
     i = jnp.floor(x).astype(int)
