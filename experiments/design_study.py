@@ -130,9 +130,10 @@ def write_plots(cfg, template, bounds, G, F, G_initial, samples, out: Path, svg:
     wloop = np.logspace(np.log10(cfg.frequencies_rad_s.min()) - 1, np.log10(cfg.frequencies_rad_s.max()) + 1, 600)
     P0 = cfg.plant.nominal()
     loops = {}
-    if G_initial is not None and G_initial is not G:
-        loops["initial L0"] = (wloop, np.asarray((G_initial * P0).freqresp(wloop)))
-    loops["nominal L0"] = (wloop, np.asarray((G * P0).freqresp(wloop)))
+    tuned = G_initial is not None and G_initial is not G
+    if tuned:
+        loops["initial L0 (before tuning)"] = (wloop, np.asarray((G_initial * P0).freqresp(wloop)))
+    loops["tuned L0" if tuned else "nominal L0"] = (wloop, np.asarray((G * P0).freqresp(wloop)))
     fig = nichols.nichols_chart(bounds, template, loops, f"{cfg.name}: templates, bounds, nominal loop", recon=recon)
     files += nichols.save(fig, out / "nichols", svg)
     fig = nichols.nichols_chart(bounds, None, {}, f"{cfg.name}: composite bounds", recon=recon)
