@@ -8,8 +8,6 @@ function per plant). Everything numeric is a leaf, so ``jit``, ``vmap`` and ``gr
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from math import comb
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -101,18 +99,13 @@ class TransferFunction:
     def __call__(self, x):
         """Evaluate at complex ``s`` (or ``z``); batch axes of the TF lead, then ``x``'s axes."""
         x = jnp.asarray(x)
-        nb = len(self.batch_shape)
         num = self.num.reshape(self.num.shape[:-1] + (1,) * x.ndim + self.num.shape[-1:])
         den = self.den.reshape(self.den.shape[:-1] + (1,) * x.ndim + self.den.shape[-1:])
         val = horner(num, x) / horner(den, x)
         delay = jnp.asarray(self.delay)
-        if self.dt is None:
-            d = delay.reshape(delay.shape + (1,) * x.ndim)
-            val = val * jnp.exp(-x * d)
-        else:
-            d = delay.reshape(delay.shape + (1,) * x.ndim)
-            val = val * jnp.exp(-jnp.log(x) * d / self.dt)
-        del nb
+        d = delay.reshape(delay.shape + (1,) * x.ndim)
+        # continuous: e^{-s·τ}; discrete: z^{-τ/dt}
+        val = val * (jnp.exp(-x * d) if self.dt is None else jnp.exp(-jnp.log(x) * d / self.dt))
         return val
 
     def freqresp(self, w_rad_s) -> jax.Array:
@@ -446,4 +439,3 @@ def _require_same_delay(a: TransferFunction, b: TransferFunction):
 
 
 __all__ = ["TransferFunction", "tf", "zpk", "horner", "polymul", "polyadd", "roots", "charpoly", "ss2tf"]
-del comb

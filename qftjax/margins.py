@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from qftjax.lti import TransferFunction, polyadd, polymul, roots
+from qftjax.lti import TransferFunction, polyadd, roots
 
 
 def horner(coeffs, x):
@@ -103,8 +103,8 @@ def margins(L: TransferFunction, w: np.ndarray) -> dict:
     Crossings are located on the grid ``w`` (rad/s) and refined by bisection on the exact
     response. Conventions follow ``control.stability_margins``: the gain margin is the smallest
     1/|L| over phase crossovers (-180° mod 360°), the phase margin the smallest 180° + ∠L over gain
-    crossovers; inf where there is no crossover. The balanced disk margin α = 2/max|S - T|·... is
-    reported as α with its gain (dB) and phase (deg) equivalents.
+    crossovers; inf where there is no crossover. The balanced disk margin is α = 2/max|S − T|,
+    reported with its gain (dB) and phase (deg) equivalents (as ``control.disk_margins``).
     """
     w = np.asarray(w, float)
     batch = L.batch_shape
@@ -197,4 +197,4 @@ def _pointwise(flat: TransferFunction, members: np.ndarray, dt):
 
 
 __all__ = ["margins", "stable_by_poles", "nyquist_unstable_count", "closed_loop_poles",
-           "characteristic_polynomial", "polymul"]
+           "characteristic_polynomial"]

@@ -94,7 +94,7 @@ def _loop_scan(Fd, Gd, Pd, delay_onehot, n_points: int):
 
     Fd, Gd, Pd are batched discrete state spaces (A, B, C, D); the delay is a shift register
     selected by a one-hot vector over its length."""
-    (Af, Bf, Cf, Df), (Ag, Bg, Cg, Dg), (Ap, Bp, Cp, Dp) = Fd, Gd, Pd
+    (Af, Bf, Cf, Df), (Ag, Bg, Cg, Dg), (Ap, Bp, Cp, _) = Fd, Gd, Pd
     nd = delay_onehot.shape[0]
     batch = jnp.broadcast_shapes(Af.shape[:-2], Ag.shape[:-2], Ap.shape[:-2])
 
