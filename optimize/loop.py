@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qftjax.errors import QFTInputError
-from qftjax.lti import TransferFunction, polyadd, polymul
+from qftjax.lti import TransferFunction, companion_ss, polyadd, polymul
 from optimize.structures import Structure
 
 FILTER_MODES = ("derivative", "error")
@@ -61,17 +61,10 @@ class Discretisation:
 def zoh_freqresp(num, den, w, dt, delay_samples=0):
     """ZOH-equivalent response P_zoh(e^{jωT})·e^{-jωT·d} of batched proper continuous num/den
     (descending, last axis; leading coefficient nonzero). Differentiable (expm)."""
-    num, den = jnp.asarray(num, float), jnp.asarray(den, float)
-    n = den.shape[-1] - 1
-    num = polyadd(jnp.zeros(n + 1), num)
-    lead = den[..., :1]
-    den, num = den / lead, num / lead
-    D = num[..., 0]
-    Cv = num[..., 1:] - D[..., None] * den[..., 1:]
-    batch = den.shape[:-1]
-    A = jnp.zeros(batch + (n, n)).at[..., 0, :].set(-den[..., 1:])
-    if n > 1:
-        A = A.at[..., jnp.arange(1, n), jnp.arange(n - 1)].set(1.0)
+    A, _, C, D = companion_ss(jnp.asarray(num, float), jnp.asarray(den, float))
+    n = A.shape[-1]
+    Cv = C[..., 0, :]
+    batch = A.shape[:-2]
     M = jnp.zeros(batch + (n + 1, n + 1)).at[..., :n, :n].set(A * dt).at[..., 0, n].set(dt)
     E = jax.vmap(jax.scipy.linalg.expm)(M.reshape((-1, n + 1, n + 1))).reshape(M.shape)
     Ad, Bd = E[..., :n, :n], E[..., :n, n]

@@ -361,7 +361,7 @@ def _bilinear(num, den, c, inverse: bool):
     return num @ B, den @ B
 
 
-def _companion_ss(num, den):
+def companion_ss(num, den):
     """Controllable canonical state space of a proper SISO TF (unbatched or batched)."""
     num, den = jnp.asarray(num), jnp.asarray(den)
     n = den.shape[-1] - 1
@@ -404,7 +404,7 @@ def _zoh(sys: TransferFunction, dt: float):
     n = sys.den.shape[-1] - 1
     if n == 0:
         return sys.num / sys.den, jnp.ones_like(sys.den)
-    A, B, C, D = _companion_ss(sys.num, sys.den)
+    A, B, C, D = companion_ss(sys.num, sys.den)
     batch = A.shape[:-2]
     M = jnp.zeros(batch + (n + 1, n + 1))
     M = M.at[..., :n, :n].set(A * dt).at[..., :n, n:].set(B * dt)
@@ -419,7 +419,7 @@ def _d2c_zoh(sys: TransferFunction, dt: float) -> TransferFunction:
     _require_unbatched(sys)
     t = sys.trimmed()
     n = t.den.shape[-1] - 1
-    A, B, C, D = (np.asarray(x) for x in _companion_ss(t.num, t.den))
+    A, B, C, D = (np.asarray(x) for x in companion_ss(t.num, t.den))
     M = np.zeros((n + 1, n + 1))
     M[:n, :n], M[:n, n:], M[n, n] = A, B, 1.0
     L = np.real(scipy.linalg.logm(M)) / dt
@@ -438,4 +438,4 @@ def _require_same_delay(a: TransferFunction, b: TransferFunction):
                             "parallel connection needs equal delays")
 
 
-__all__ = ["TransferFunction", "tf", "zpk", "horner", "polymul", "polyadd", "roots", "charpoly", "ss2tf"]
+__all__ = ["TransferFunction", "tf", "zpk", "horner", "polymul", "polyadd", "roots", "charpoly", "ss2tf", "companion_ss"]

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qftjax.lti import TransferFunction, _companion_ss, polyadd
+from qftjax.lti import TransferFunction, companion_ss, polyadd
 
 
 def _scan_ss(Ad, Bd, C, D, u):
@@ -23,7 +23,7 @@ def _scan_ss(Ad, Bd, C, D, u):
 @jax.jit
 def _step_zoh(num, den, dt, n_steps):
     n = den.shape[-1] - 1
-    A, B, C, D = _companion_ss(num, den)
+    A, B, C, D = companion_ss(num, den)
     batch = A.shape[:-2]
     M = jnp.zeros(batch + (n + 1, n + 1))
     M = M.at[..., :n, :n].set(A * dt).at[..., :n, n:].set(B * dt)
@@ -76,7 +76,7 @@ def _lfilter_batched(num, den, u):
     num = polyadd(jnp.zeros(n + 1), num)
     lead = den[..., :1]
     num, den = num / lead, den / lead
-    A, B, C, D = _companion_ss(num, den)
+    A, B, C, D = companion_ss(num, den)
     return _scan_ss(A, B, C, D, u)
 
 
@@ -127,7 +127,7 @@ def loop_step_response(F: TransferFunction, G: TransferFunction, P: TransferFunc
     Returns (t, y, u), y and u of shape P.batch_shape + (n_points,).
     """
     dt = P.dt
-    ss = lambda s: _companion_ss(*_proper_pair(s.trimmed()))
+    ss = lambda s: companion_ss(*_proper_pair(s.trimmed()))
     d = int(extra_delay_samples + np.max(np.round(np.asarray(P.delay) / dt)))
     onehot = np.zeros(d + 1)
     onehot[d] = 1.0
