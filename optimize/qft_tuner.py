@@ -20,7 +20,6 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
@@ -30,7 +29,7 @@ from qftjax.errors import QFTInputError
 from qftjax.lti import TransferFunction
 from qftjax.uncertainty import concat_samples, n_samples
 from optimize.constraints import _constraint_fn, build_problem, describe_violation
-from optimize.loop import Discretisation, controller_tf, realised_freqresp
+from optimize.loop import Discretisation, controller_tf
 from optimize.prefilter import prefilter_bands, prefilter_tf, refine_prefilter, step_data
 from optimize.seeding import classical_seeds
 from optimize.solver import SolverOptions, make_solver

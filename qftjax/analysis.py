@@ -207,8 +207,8 @@ def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: Trans
         _, yl = step_response(tr.lower, step_time_s, n_step)
         if np.any(np.asarray(P.delay) != 0):
             dt = step_time_s / (n_step - 1) / 8
-            Gd, Pd, dly = sampled_loop_parts(controller, P, 1.0 / dt, None, None, 0)
-            tt, yy, _ = loop_step_response(prefilter.c2d(dt), Gd, Pd, 8 * (n_step - 1) + 1)
+            Gd, Pd, _ = sampled_loop_parts(controller, P, 1.0 / dt, None, None, 0)
+            _, yy, _ = loop_step_response(prefilter.c2d(dt), Gd, Pd, 8 * (n_step - 1) + 1)
             y = yy[:, ::8]
         else:
             _, y = step_response(prefilter * L.feedback(), step_time_s, n_step)

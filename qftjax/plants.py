@@ -17,7 +17,7 @@ import numpy as np
 
 from qftjax.errors import QFTInputError
 from qftjax.lti import TransferFunction
-from qftjax.uncertainty import ParameterBox, n_samples
+from qftjax.uncertainty import ParameterBox
 
 _BINOPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
            ast.Div: operator.truediv, ast.Pow: operator.pow}
@@ -167,9 +167,3 @@ class UncertainPlant:
             return np.abs(np.asarray(self.radius.freqresp(w)))
         return np.full(w.shape, float(self.radius))
 
-
-def sample_plants(plant: UncertainPlant, n: int, method: str = "uniform", seed: int = 0) -> dict:
-    """Parameter samples with the nominal first."""
-    s = plant.box.sample(n, method, seed, include_nominal=True)
-    assert n_samples(s) >= 1
-    return s

@@ -79,7 +79,7 @@ def scenario_settings(name: str, raw: dict | None = None, **override) -> dict:
     for s in out["stacks"]:
         require(s in STACKS, f"scenarios.{name}.stacks", s, f"entries from {list(STACKS)}")
     if name == "step":
-        require(out["axis"] in ("roll", "pitch"), f"scenarios.step.axis", out["axis"], "roll or pitch")
+        require(out["axis"] in ("roll", "pitch"), "scenarios.step.axis", out["axis"], "roll or pitch")
         for a in out["amplitudes_deg"]:
             require(isinstance(a, (int, float)) and 0 < abs(a) < 45, "scenarios.step.amplitudes_deg",
                     a, "angles with 0 < |a| < 45 deg (the gimbal's range)")

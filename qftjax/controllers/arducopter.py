@@ -40,7 +40,7 @@ Position (``ArduPositionController``, 100 Hz; AC_PosControl):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp

@@ -47,7 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qftjax.controllers.ac_pid import PIDGains, PIDState, pid_init, pid_step
+from qftjax.controllers.ac_pid import PIDGains, pid_init, pid_step
 from qftjax.controllers.base import AttitudeSetpoint, Observation
 from qftjax.controllers.discrete import match_dtypes, tustin, tustin_constant
 from qftjax.controllers.limits import max_torques_nm
