@@ -78,13 +78,17 @@ def _away_from_edges(B, s, k, p, mags):
     return np.min(np.abs(mags[:, None] - edges[None]), axis=1) > 1e-6
 
 
-def test_tracking_on_reduced_large_template_matches_brute_force():
-    rng = np.random.default_rng(7)
-    n = 3000
-    base = np.exp(0.3 - 1j * 2.0)
-    pts = np.stack([base * np.exp(rng.uniform(-0.6, 0.6, n) + 1j * rng.uniform(-0.4, 0.4, n)) for _ in OMEGAS])
+def box_template(seed, n, base, mag_spread, phase_spread):
+    """A filled Nichols rectangle of n points around ``base`` at every frequency (nominal first)."""
+    rng = np.random.default_rng(seed)
+    pts = np.stack([base * np.exp(rng.uniform(-mag_spread, mag_spread, n) + 1j * rng.uniform(-phase_spread, phase_spread, n))
+                    for _ in OMEGAS])
     pts[:, 0] = base
-    T = template_from_points(OMEGAS, pts)
+    return template_from_points(OMEGAS, pts)
+
+
+def test_tracking_on_reduced_large_template_matches_brute_force():
+    T = box_template(7, 3000, np.exp(0.3 - 1j * 2.0), 0.6, 0.4)
     spec = Spec("tracking", upper=TU, lower=TL)
     phases = phase_grid(30.0)
     B = compute_bounds(T, [spec], phases, max_tracking_points=256)
@@ -145,12 +149,7 @@ def test_bad_input():
 def test_outline_reduction_matches_every_point_bounds():
     """A 4000-point template reduced to its 512-point Nichols outline gives the same per-point
     spec bounds as the every-point computation (maximum modulus principle), to 0.1 dB."""
-    rng = np.random.default_rng(11)
-    n = 4000
-    base = np.exp(0.2 - 1j * 2.2)
-    pts = np.stack([base * np.exp(rng.uniform(-0.5, 0.5, n) + 1j * rng.uniform(-0.5, 0.5, n)) for _ in OMEGAS])
-    pts[:, 0] = base
-    T = template_from_points(OMEGAS, pts)
+    T = box_template(11, 4000, np.exp(0.2 - 1j * 2.2), 0.5, 0.5)
     specs = random_specs(3)[:4]
     phases = phase_grid(10.0)
     red = compute_bounds(T, specs, phases, max_points=512)
