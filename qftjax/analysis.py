@@ -5,6 +5,12 @@ never looks at a tuner's loss. Checks: every spec on a dense log grid for every 
 stability (characteristic-polynomial roots and a Nyquist count, which also covers delays); gain,
 phase and disk margins; step responses of F·L/(1+L) against the TU/TL step envelope; and the same
 on the sampled loop (Tustin controller, ZOH plant, computation delay) when asked.
+
+Everything after the plant coefficients is NumPy/SciPy (the sampled-loop parts are the NumPy
+twins of :func:`qftjax.realisation.sampled_loop_parts`, tested against it): a verifier built from
+eager JAX operations paid one XLA compilation per operation and shape, seconds per call in a
+fresh process. The plant coefficients come from one jitted evaluation of the plant's expressions
+per batch-size bucket (:func:`plant_coeffs_np`).
 """
 from __future__ import annotations
 
@@ -13,13 +19,181 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from qftjax.errors import QFTInputError
-from qftjax.lti import TransferFunction, polymul
-from qftjax.margins import margins, nyquist_unstable_count, stable_by_poles
+from qftjax.lti import TransferFunction
+from qftjax.margins import NpTF, as_np, margins, nyquist_unstable_count, polyadd, polymul, stable_by_poles
 from qftjax.plants import UncertainPlant
-from qftjax.realisation import sampled_loop_parts
 from qftjax.specs import Spec
-from qftjax.timeresp import loop_step_response, step_response
+from qftjax.timeresp import _trim_np, companion_np, expm_np, loop_step_response, step_response
 from qftjax.uncertainty import concat_samples, n_samples
+
+
+# ----------------------------------------------------------------------------- NumPy kernels
+_PLANT_FNS: dict = {}
+
+
+def _bucket(n: int) -> int:
+    """Batch sizes are padded to 16, 32, 64, ... so one compiled plant evaluation serves many calls."""
+    return max(16, 1 << int(np.ceil(np.log2(max(n, 1)))))
+
+
+def plant_coeffs_np(plant: UncertainPlant, samples: dict) -> NpTF:
+    """(num, den, delay) of ``plant`` for the ``samples`` as NumPy arrays, from one jitted
+    evaluation of the plant per padded batch size (cached per plant object)."""
+    import jax
+
+    names = list(samples)
+    n = n_samples(samples)
+    nb = _bucket(n)
+    key = (id(plant), tuple(names))
+    if key not in _PLANT_FNS:
+        def fn(p):
+            t = plant.tf(p)
+            import jax.numpy as jnp
+            return t.num, t.den, jnp.broadcast_to(jnp.asarray(t.delay, float), t.num.shape[:-1])
+        _PLANT_FNS[key] = (plant, jax.jit(fn))
+    fn = _PLANT_FNS[key][1]
+    padded = {k: np.concatenate([np.asarray(v, float), np.repeat(np.asarray(v, float)[:1], nb - n)]) for k, v in samples.items()}
+    num, den, delay = (np.asarray(a)[:n] for a in fn(padded))
+    return NpTF(_trim_np(num), _trim_np(den), delay, None)
+
+
+def freqresp_np(sys, w, dt: float | None = None) -> np.ndarray:
+    """Frequency response (batch + (F,)) of a (batched) TF at ``w`` rad/s, NumPy."""
+    t = as_np(sys)
+    w = np.asarray(w, float)
+    dt = t.dt if dt is None else dt
+    x = 1j * w if dt is None else np.exp(1j * w * dt)
+    num, den = t.num[..., None, :], t.den[..., None, :]
+    acc_n = np.zeros(np.broadcast_shapes(num.shape[:-1], x.shape), complex)
+    acc_d = np.zeros(np.broadcast_shapes(den.shape[:-1], x.shape), complex)
+    for k in range(num.shape[-1]):
+        acc_n = acc_n * x + num[..., k]
+    for k in range(den.shape[-1]):
+        acc_d = acc_d * x + den[..., k]
+    val = acc_n / acc_d
+    d = np.asarray(t.delay, float)
+    if np.any(d != 0):
+        d = d[..., None]
+        val = val * (np.exp(-x * d) if dt is None else np.exp(-np.log(x) * d / dt))
+    return val
+
+
+def _weight_db(spec: Spec, w) -> np.ndarray:
+    """20·log10 |W(jω)| of a non-tracking spec (NumPy)."""
+    v = spec.weight.value
+    if isinstance(v, TransferFunction):
+        return 20 * np.log10(np.abs(freqresp_np(v, w)))
+    return np.full(np.shape(w), 20 * np.log10(float(v)))
+
+
+def _bilinear_np(num, den, c):
+    """s = c(z-1)/(z+1) into num/den (NumPy twin of the Tustin kernel in :mod:`qftjax.lti`)."""
+    num, den = np.asarray(num, float), np.asarray(den, float)
+    n = max(num.shape[-1], den.shape[-1]) - 1
+    num, den = polyadd(np.zeros(n + 1), num), polyadd(np.zeros(n + 1), den)
+    basis = []
+    for k in range(n + 1):
+        p = np.array([1.0])
+        for _ in range(n - k):
+            p = np.convolve(p, [c, -c])
+        for _ in range(k):
+            p = np.convolve(p, [1.0, 1.0])
+        basis.append(p)
+    B = np.stack(basis)
+    return num @ B, den @ B
+
+
+def _charpoly_np(A):
+    """det(zI - A), batched, Faddeev-LeVerrier (as :func:`qftjax.lti.charpoly`)."""
+    n = A.shape[-1]
+    eye = np.eye(n)
+    coeffs = [np.ones(A.shape[:-2])]
+    M = np.zeros_like(A)
+    for k in range(1, n + 1):
+        M = A @ M + coeffs[-1][..., None, None] * eye
+        coeffs.append(-np.trace(A @ M, axis1=-2, axis2=-1) / k)
+    return np.stack(coeffs, axis=-1)
+
+
+def zoh_np(num, den, dt: float):
+    """ZOH equivalent (num, den in z, monic den) of batched proper continuous num/den."""
+    num, den = _trim_np(num), _trim_np(den)
+    n = den.shape[-1] - 1
+    batch = np.broadcast_shapes(num.shape[:-1], den.shape[:-1])
+    if n == 0:
+        return np.broadcast_to(num / den, batch + (1,)), np.ones(batch + (1,))
+    num = np.concatenate([np.zeros(num.shape[:-1] + (n + 1 - num.shape[-1],)), num], -1)
+    num = np.broadcast_to(num, batch + (n + 1,)).reshape(-1, n + 1)
+    den = np.broadcast_to(den, batch + (n + 1,)).reshape(-1, n + 1)
+    num, den = num / den[:, :1], den / den[:, :1]
+    A, Bv, C, D = companion_np(num, den)
+    M = np.zeros((A.shape[0], n + 1, n + 1))
+    M[:, :n, :n] = A * dt
+    M[:, :n, n] = Bv * dt
+    E = expm_np(M)
+    Ad, Bd = E[:, :n, :n], E[:, :n, n:]
+    dz = _charpoly_np(Ad)
+    nz = _charpoly_np(Ad - Bd @ C[:, None, :]) - dz + D[:, None] * dz
+    return nz.reshape(batch + (n + 1,)), dz.reshape(batch + (n + 1,))
+
+
+def with_derivative_filter_np(G, cutoff_hz: float | None) -> NpTF:
+    """NumPy twin of :func:`qftjax.realisation.with_derivative_filter`."""
+    g = as_np(G)
+    if cutoff_hz is None:
+        return NpTF(_trim_np(g.num), _trim_np(g.den), g.delay, None)
+    if not (cutoff_hz > 0 and np.isfinite(cutoff_hz)):
+        raise QFTInputError("discrete.derivative_filter_hz", cutoff_hz, "a cutoff > 0 Hz (or omit it)")
+    if g.num.ndim > 1 or g.den.ndim > 1:
+        raise QFTInputError("controller", "batched", "realise one controller at a time")
+    den = _trim_np(g.den)
+    q, num = np.polydiv(_trim_np(g.num), den)   # G = q(s) + num/den (as split_polynomial_part)
+    num = num if num.size else np.zeros(1)
+    wf = 2 * np.pi * cutoff_hz
+    deg = q.size - 1
+    for i, c in enumerate(q):
+        k = deg - i
+        if c == 0:
+            continue
+        if k == 0:
+            tn, td = np.array([float(c)]), np.array([1.0])
+        else:
+            tn = np.zeros(k + 1)
+            tn[0] = c
+            td = np.array([1.0])
+            for _ in range(k):
+                td = np.convolve(td, [1.0 / wf, 1.0])
+        num, den = polyadd(polymul(num, td), polymul(tn, den)), polymul(den, td)
+    return NpTF(num, den, g.delay, None)
+
+
+def sampled_loop_parts_np(G, P, rate_hz: float, derivative_filter_hz: float | None = None,
+                          prewarp_rad_s: float | None = None, computation_delay_samples: int = 1):
+    """NumPy twin of :func:`qftjax.realisation.sampled_loop_parts`: (G_d, P_d, z^-d) as
+    :class:`~qftjax.margins.NpTF` (discrete, sample time 1/rate)."""
+    if not (rate_hz > 0 and np.isfinite(rate_hz)):
+        raise QFTInputError("discrete.rate_hz", rate_hz, "a sample rate > 0 Hz")
+    if computation_delay_samples < 0:
+        raise QFTInputError("discrete.computation_delay_samples", computation_delay_samples, "an integer >= 0")
+    dt = 1.0 / rate_hz
+    Gf = with_derivative_filter_np(G, derivative_filter_hz)
+    c = 2.0 / dt if prewarp_rad_s is None else prewarp_rad_s / np.tan(prewarp_rad_s * dt / 2.0)
+    gn, gd = _bilinear_np(Gf.num, Gf.den, c)
+    gn, gd = gn / gd[..., :1], gd / gd[..., :1]
+    p = as_np(P)
+    pn, pd = zoh_np(p.num, p.den, dt)
+    plant_delay = np.round(np.asarray(p.delay, float) / dt) * dt
+    return (NpTF(gn, gd, np.asarray(Gf.delay, float), dt), NpTF(pn, pd, plant_delay, dt),
+            NpTF(np.array([1.0]), np.array([1.0]), np.asarray(computation_delay_samples * dt), dt))
+
+
+def _series(a: NpTF, b: NpTF) -> NpTF:
+    return NpTF(polymul(a.num, b.num), polymul(a.den, b.den), np.asarray(a.delay) + np.asarray(b.delay), a.dt)
+
+
+def _closed(a: NpTF) -> NpTF:
+    """a/(1+a) (rational, no delay)."""
+    return NpTF(a.num, polyadd(a.den, a.num), np.zeros(np.shape(a.delay)), a.dt)
 
 STEP_TOL = 1e-3  # envelope tolerance, fraction of the final value
 
@@ -101,12 +275,12 @@ def check_specs(specs, w, L, P, G, F, samples) -> list[dict]:
                             "note": "no prefilter given: tracking cannot be met without F"})
                 continue
             FT = np.abs(F[None, m] * (L[:, m] / (1.0 + L[:, m])))
-            up = np.abs(np.asarray(spec.upper.freqresp(ww)))
-            lo = np.abs(np.asarray(spec.lower.freqresp(ww)))
+            up = np.abs(freqresp_np(spec.upper, ww))
+            lo = np.abs(freqresp_np(spec.lower, ww))
             margin = np.minimum(20 * np.log10(up)[None] - 20 * np.log10(FT), 20 * np.log10(FT) - 20 * np.log10(lo)[None])
         else:
             val = _spec_values(spec, L[:, m], P[:, m], G[None, m], F)
-            margin = 20 * np.log10(spec.weight_at(ww))[None] - 20 * np.log10(val)
+            margin = _weight_db(spec, ww)[None] - 20 * np.log10(val)
         margin = np.where(np.isfinite(margin), margin, -np.inf)
         i, j = np.unravel_index(np.argmin(margin), margin.shape)
         worst = float(margin[i, j])
@@ -117,10 +291,10 @@ def check_specs(specs, w, L, P, G, F, samples) -> list[dict]:
     return out
 
 
-def _rational_loop(G: TransferFunction, P: TransferFunction) -> TransferFunction:
+def _rational_loop(G, P) -> NpTF:
     """L = G·P as a batched rational TF; delays kept in ``delay`` (continuous) or turned into
     poles at the origin (discrete, integer samples)."""
-    L = G * P
+    L = _series(as_np(G), as_np(P))
     if L.dt is not None:
         d = np.round(np.asarray(L.delay) / L.dt).astype(int)
         if np.any(d > 0):
@@ -129,11 +303,12 @@ def _rational_loop(G: TransferFunction, P: TransferFunction) -> TransferFunction
                 raise QFTInputError("plant.delay", "varies across plants", "discrete check needs one delay in samples")
             zpow = np.zeros(dmax + 1)
             zpow[0] = 1.0
-            L = TransferFunction(L.num, polymul(L.den, zpow), 0.0, L.dt)
+            L = NpTF(L.num, polymul(L.den, zpow), np.zeros(np.shape(L.delay)), L.dt)
     return L
 
 
-def check_stability(L: TransferFunction, w: np.ndarray, samples) -> dict:
+def check_stability(L, w: np.ndarray, samples) -> dict:
+    L = as_np(L)
     has_delay = L.dt is None and np.any(np.asarray(L.delay) != 0)
     n_unstable = nyquist_unstable_count(L, float(w.max()) * 10)
     ok_nyq = n_unstable == 0
@@ -188,14 +363,16 @@ def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: Trans
     if n_random < 0:
         raise QFTInputError("verification.n_random", n_random, "an integer >= 0")
     samples = verification_samples(plant, template_samples, n_random, seed)
-    P = plant.tf(samples)
+    P = plant_coeffs_np(plant, samples)
+    controller = as_np(controller)
+    prefilter = None if prefilter is None else as_np(prefilter)
     w = dense_grid(design_omegas, n_freq)
-    Pw = np.asarray(P.freqresp(w))
-    Gw = np.asarray(controller.freqresp(w))
-    Fw = None if prefilter is None else np.asarray(prefilter.freqresp(w))
+    Pw = freqresp_np(P, w)
+    Gw = freqresp_np(controller, w)
+    Fw = None if prefilter is None else freqresp_np(prefilter, w)
     Lw = Gw[None] * Pw
     spec_res = check_specs(specs, w, Lw, Pw, Gw, Fw, samples)
-    L = controller * P
+    L = _series(controller, P)
     stab = check_stability(L, w, samples)
     tracking = [s for s in specs if s.kind == "tracking"]
     step = None
@@ -207,11 +384,13 @@ def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: Trans
         _, yl = step_response(tr.lower, step_time_s, n_step)
         if np.any(np.asarray(P.delay) != 0):
             dt = step_time_s / (n_step - 1) / 8
-            Gd, Pd, _ = sampled_loop_parts(controller, P, 1.0 / dt, None, None, 0)
-            _, yy, _ = loop_step_response(prefilter.c2d(dt), Gd, Pd, 8 * (n_step - 1) + 1)
+            Gd, Pd, _ = sampled_loop_parts_np(controller, P, 1.0 / dt, None, None, 0)
+            fn, fd = _bilinear_np(prefilter.num, prefilter.den, 2.0 / dt)
+            _, yy, _ = loop_step_response(NpTF(fn / fd[..., :1], fd / fd[..., :1], np.asarray(prefilter.delay), dt),
+                                          Gd, Pd, 8 * (n_step - 1) + 1)
             y = yy[:, ::8]
         else:
-            _, y = step_response(prefilter * L.feedback(), step_time_s, n_step)
+            _, y = step_response(_series(prefilter, _closed(L)), step_time_s, n_step)
         step = check_step(t, y, yu, yl, samples) if stab["all_stable"] else {
             "name": "step_envelope", "passed": False, "note": "skipped: closed loop unstable for some plant"}
     passed = all(r["passed"] for r in spec_res) and stab["all_stable"] and (step is None or step["passed"])
@@ -232,17 +411,21 @@ def verify_sampled(plant, controller, prefilter, specs, samples, design_omegas, 
                             "computation_delay_samples, prewarp_rad_s")
     rate = float(discrete.get("rate_hz", 400.0))
     nd = int(discrete.get("computation_delay_samples", 1))
-    Gd, Pd, dly = sampled_loop_parts(controller, plant.tf(samples), rate, discrete.get("derivative_filter_hz"),
-                                     discrete.get("prewarp_rad_s"), nd)
+    Gd, Pd, dly = sampled_loop_parts_np(controller, plant_coeffs_np(plant, samples), rate,
+                                        discrete.get("derivative_filter_hz"), discrete.get("prewarp_rad_s"), nd)
     nyq = np.pi * rate
     w = dense_grid(design_omegas, n_freq, w_max=0.999 * nyq)
-    Pw = np.asarray((Pd * dly).freqresp(w))
-    Gw = np.asarray(Gd.freqresp(w))
-    Fd = None if prefilter is None else prefilter.c2d(1.0 / rate, "tustin")
-    Fw = None if Fd is None else np.asarray(Fd.freqresp(w))
+    Pw = freqresp_np(_series(Pd, dly), w)
+    Gw = freqresp_np(Gd, w)
+    Fd = None
+    if prefilter is not None:
+        pf = as_np(prefilter)
+        fn, fd = _bilinear_np(pf.num, pf.den, 2.0 * rate)
+        Fd = NpTF(fn / fd[..., :1], fd / fd[..., :1], np.asarray(pf.delay, float), 1.0 / rate)
+    Fw = None if Fd is None else freqresp_np(Fd, w)
     Lw = Gw[None] * Pw
     spec_res = check_specs(specs, w, Lw, Pw, Gw, Fw, samples)
-    L = _rational_loop(Gd, Pd * dly)
+    L = _rational_loop(Gd, _series(Pd, dly))
     stab = check_stability(L, w, samples)
     step = None
     tracking = [s for s in specs if s.kind == "tracking"]
@@ -262,8 +445,9 @@ def verify_sampled(plant, controller, prefilter, specs, samples, design_omegas, 
                                      "computation_delay_samples": nd})
 
 
-def _settle_horizon(T: TransferFunction) -> float:
+def _settle_horizon(T) -> float:
     """About five times the slowest time constant of T (s)."""
-    p = np.asarray(T.poles())
+    from qftjax.margins import roots
+    p = roots(np.asarray(T.den, float))
     slow = np.min(np.abs(p.real[p.real < 0])) if np.any(p.real < 0) else 1.0
     return float(5.0 / slow)

@@ -1,25 +1,101 @@
 """Closed-loop stability (characteristic-polynomial roots and a Nyquist winding count) and
-gain, phase and disk margins of batched loops L = G·P."""
+gain, phase and disk margins of batched loops L = G·P.
+
+NumPy only: every function takes a :class:`~qftjax.lti.TransferFunction` (or any object with
+``num``, ``den``, ``delay`` and ``dt``) and converts its coefficients to NumPy on entry, so no
+JAX operation is dispatched (each eager JAX op costs a compilation per new shape).
+"""
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
-from qftjax.lti import TransferFunction, polyadd, roots
+from qftjax.lti import TransferFunction
+
+
+@dataclass(frozen=True)
+class NpTF:
+    """NumPy view of a (batched) transfer function: the arrays the margin kernels use."""
+
+    num: np.ndarray
+    den: np.ndarray
+    delay: np.ndarray
+    dt: float | None
+
+    @property
+    def batch_shape(self) -> tuple:
+        return np.broadcast_shapes(self.num.shape[:-1], self.den.shape[:-1], np.shape(self.delay))
+
+
+def as_np(L) -> NpTF:
+    if isinstance(L, NpTF):
+        return L
+    return NpTF(np.asarray(L.num, float), np.asarray(L.den, float), np.asarray(L.delay, float), L.dt)
+
+
+def _trim_np(c) -> np.ndarray:
+    c = np.asarray(c, float)
+    nz = np.any(c.reshape(-1, c.shape[-1]) != 0, axis=0)
+    idx = np.flatnonzero(nz)
+    start = int(idx[0]) if idx.size else c.shape[-1] - 1
+    return c[..., start:]
+
+
+def roots(c) -> np.ndarray:
+    """Polynomial roots via companion-matrix eigenvalues, batched (NumPy twin of
+    :func:`qftjax.lti.roots`); shape batch + (deg,)."""
+    c = _trim_np(c)
+    n = c.shape[-1] - 1
+    batch = c.shape[:-1]
+    if n == 0:
+        return np.zeros(batch + (0,), complex)
+    flat = c.reshape(-1, n + 1)
+    if np.any(flat[:, 0] == 0):
+        out = np.full((flat.shape[0], n), np.nan + 0j)
+        for i, row in enumerate(flat):
+            r = np.roots(row)
+            out[i, : r.size] = r
+        return out.reshape(batch + (n,))
+    comp = np.zeros((flat.shape[0], n, n))
+    comp[:, 0, :] = -flat[:, 1:] / flat[:, :1]
+    comp[:, np.arange(1, n), np.arange(n - 1)] = 1.0
+    return np.linalg.eigvals(comp).reshape(batch + (n,))
+
+
+def polyadd(a, b) -> np.ndarray:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    n = max(a.shape[-1], b.shape[-1])
+    a = np.concatenate([np.zeros(a.shape[:-1] + (n - a.shape[-1],)), a], -1)
+    b = np.concatenate([np.zeros(b.shape[:-1] + (n - b.shape[-1],)), b], -1)
+    return a + b
+
+
+def polymul(a, b) -> np.ndarray:
+    """Product of batched polynomials (descending, last axis), NumPy."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    na, nb = a.shape[-1], b.shape[-1]
+    out = np.zeros(np.broadcast_shapes(a.shape[:-1], b.shape[:-1]) + (na + nb - 1,))
+    for i in range(na):
+        out[..., i:i + nb] += a[..., i:i + 1] * b
+    return out
 
 
 def horner(coeffs, x):
     """NumPy Horner evaluation of batched polynomials (descending, last axis) at x."""
     coeffs = np.asarray(coeffs)
     acc = np.zeros(np.broadcast_shapes(coeffs.shape[:-1], np.shape(x)), dtype=complex)
-    for k in range(coeffs.shape[-1]):
-        acc = acc * x + coeffs[..., k]
+    for k in range(coeffs.shape[-1]):   # in place: large (plants x frequencies) temporaries are slow
+        np.multiply(acc, x, out=acc)
+        acc += coeffs[..., k]
     return acc
 
 
 def _eval(sys: TransferFunction, s: np.ndarray) -> np.ndarray:
     """Evaluate a batched TF at per-member points s (batch..., M) (complex), including delay."""
-    num = np.asarray(sys.num)[..., None, :]
-    den = np.asarray(sys.den)[..., None, :]
+    sys = as_np(sys)
+    num = sys.num[..., None, :]
+    den = sys.den[..., None, :]
     val = np.asarray(horner(num, s)) / np.asarray(horner(den, s))
     delay = np.asarray(sys.delay)
     if np.any(delay != 0):
@@ -30,7 +106,7 @@ def _eval(sys: TransferFunction, s: np.ndarray) -> np.ndarray:
 
 def characteristic_polynomial(L: TransferFunction) -> np.ndarray:
     """den + num of the loop (delay ignored): closed-loop poles are its roots."""
-    return np.asarray(polyadd(L.den, L.num))
+    return polyadd(np.asarray(L.den, float), np.asarray(L.num, float))
 
 
 def closed_loop_poles(L: TransferFunction) -> np.ndarray:
@@ -51,6 +127,7 @@ def nyquist_unstable_count(L: TransferFunction, w_max: float, n: int = 6000) -> 
     imaginary axis (or just outside the unit circle), which indents around integrators and other
     imaginary-axis poles; pure delays are part of L. Returns float counts (integers up to
     numerical error; NaN where the grid was too coarse to track the phase)."""
+    L = as_np(L)
     den_roots = roots(L.den)
     if L.dt is None:
         scale = max(w_max, 1.0)
@@ -107,12 +184,13 @@ def margins(L: TransferFunction, w: np.ndarray) -> dict:
     reported with its gain (dB) and phase (deg) equivalents (as ``control.disk_margins``).
     """
     w = np.asarray(w, float)
+    L = as_np(L)
     batch = L.batch_shape
-    Lf = L[None] if batch == () else L
-    nb = int(np.prod(Lf.batch_shape))
-    flat = TransferFunction(np.broadcast_to(np.asarray(Lf.num), Lf.batch_shape + Lf.num.shape[-1:]).reshape(nb, -1),
-                            np.broadcast_to(np.asarray(Lf.den), Lf.batch_shape + Lf.den.shape[-1:]).reshape(nb, -1),
-                            np.broadcast_to(np.asarray(Lf.delay), Lf.batch_shape).reshape(nb), L.dt)
+    bs = batch if batch else (1,)
+    nb = int(np.prod(bs))
+    flat = NpTF(np.broadcast_to(L.num, bs + L.num.shape[-1:]).reshape(nb, -1),
+                np.broadcast_to(L.den, bs + L.den.shape[-1:]).reshape(nb, -1),
+                np.broadcast_to(L.delay, bs).reshape(nb), L.dt)
 
     def resp(wq):
         x = 1j * wq if L.dt is None else np.exp(1j * wq * L.dt)
@@ -182,7 +260,7 @@ def margins(L: TransferFunction, w: np.ndarray) -> dict:
     return {k_: v.reshape(batch) if batch else v[0] for k_, v in out.items()}
 
 
-def _pointwise(flat: TransferFunction, members: np.ndarray, dt):
+def _pointwise(flat: NpTF, members: np.ndarray, dt):
     num = np.asarray(flat.num)[members]
     den = np.asarray(flat.den)[members]
     delay = np.asarray(flat.delay)[members]

@@ -1,35 +1,87 @@
-"""Step responses of batched transfer functions and of sampled feedback loops."""
+"""Step responses of batched transfer functions and of sampled feedback loops.
+
+NumPy/SciPy throughout (no JAX compilation): these run on concrete coefficients in the
+verifier, the design plots and the tuner's prefilter stage, where compiling a scan per batch
+shape used to cost seconds per call in a fresh process. Inputs may be JAX-backed
+:class:`~qftjax.lti.TransferFunction` objects; outputs are NumPy arrays.
+"""
 from __future__ import annotations
 
-from functools import partial
-
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from qftjax.lti import TransferFunction, companion_ss, polyadd
+from qftjax.errors import QFTInputError
+from qftjax.lti import TransferFunction
 
 
-def _scan_ss(Ad, Bd, C, D, u):
-    """Run x+ = Ad x + Bd u, y = C x + D u for batched systems and one input sequence (T,)."""
-    def step(x, uk):
-        y = (C @ x)[..., 0, 0] + D * uk
-        return Ad @ x + Bd * uk, y
-    x0 = jnp.zeros(Ad.shape[:-1] + (1,))
-    _, ys = jax.lax.scan(step, x0, u)
-    return jnp.moveaxis(ys, 0, -1)
+def _trim_np(c) -> np.ndarray:
+    """Drop leading coefficients that are zero for every batch member."""
+    c = np.asarray(c, float)
+    nz = np.any(c.reshape(-1, c.shape[-1]) != 0, axis=0)
+    idx = np.flatnonzero(nz)
+    start = int(idx[0]) if idx.size else c.shape[-1] - 1
+    return c[..., start:]
 
 
-@jax.jit
-def _step_zoh(num, den, dt, n_steps):
+def _proper_np(num, den):
+    """Batched (num, den) padded to the same length and normalised to a monic denominator;
+    flattened to (B, n+1)."""
+    num, den = np.asarray(num, float), np.asarray(den, float)
     n = den.shape[-1] - 1
-    A, B, C, D = companion_ss(num, den)
-    batch = A.shape[:-2]
-    M = jnp.zeros(batch + (n + 1, n + 1))
-    M = M.at[..., :n, :n].set(A * dt).at[..., :n, n:].set(B * dt)
-    E = jax.vmap(jax.scipy.linalg.expm)(M.reshape((-1, n + 1, n + 1))).reshape(M.shape)
-    u = jnp.ones(n_steps.shape[0])
-    return _scan_ss(E[..., :n, :n], E[..., :n, n:], C, D, u)
+    if num.shape[-1] > n + 1:
+        raise QFTInputError("step response system", f"numerator degree {num.shape[-1] - 1} > {n}",
+                            "the transfer function must be proper (deg num <= deg den)")
+    batch = np.broadcast_shapes(num.shape[:-1], den.shape[:-1])
+    num = np.concatenate([np.zeros(num.shape[:-1] + (n + 1 - num.shape[-1],)), num], -1)
+    num = np.broadcast_to(num, batch + (n + 1,)).reshape(-1, n + 1)
+    den = np.broadcast_to(den, batch + (n + 1,)).reshape(-1, n + 1)
+    lead = den[:, :1]
+    return num / lead, den / lead, batch
+
+
+def companion_np(num, den):
+    """Controllable canonical form of monic, same-length (B, n+1) num/den: A (B,n,n), B (n,),
+    C (B,n), D (B,) — the NumPy twin of :func:`qftjax.lti.companion_ss`."""
+    n = den.shape[-1] - 1
+    D = num[:, 0]
+    C = num[:, 1:] - D[:, None] * den[:, 1:]
+    A = np.zeros((den.shape[0], n, n))
+    A[:, 0, :] = -den[:, 1:]
+    if n > 1:
+        A[:, np.arange(1, n), np.arange(n - 1)] = 1.0
+    Bv = np.zeros(n)
+    if n:
+        Bv[0] = 1.0
+    return A, Bv, C, D
+
+
+def expm_np(M: np.ndarray, order: int = 18) -> np.ndarray:
+    """Matrix exponential of a batch (B, n, n): Taylor series of order 18 after scaling to
+    ||M/2^s||_1 <= 0.25 (truncation < 1e-28 relative), then s squarings. Vectorised over the
+    batch (scipy.linalg.expm loops over the batch in Python-level Pade calls)."""
+    M = np.asarray(M, float)
+    nrm = np.max(np.sum(np.abs(M), -2), -1)
+    s = np.maximum(0, np.ceil(np.log2(np.maximum(nrm, 1e-300) / 0.25))).astype(int)
+    A = M / (2.0 ** s)[:, None, None]
+    E = np.broadcast_to(np.eye(M.shape[-1]), M.shape).copy()
+    term = E.copy()
+    for k in range(1, order + 1):
+        term = term @ A / k
+        E += term
+    for j in range(int(s.max()) if s.size else 0):
+        E = np.where((s > j)[:, None, None], E @ E, E)
+    return E
+
+
+def _run_ss(Ad, Bd, C, D, u):
+    """x+ = Ad x + Bd u_k, y_k = C x + D u_k for a batch of systems and one input sequence."""
+    B, n = C.shape
+    x = np.zeros((B, n))
+    y = np.empty((B, u.size))
+    AdT = np.swapaxes(Ad, -1, -2)
+    for k, uk in enumerate(u):
+        y[:, k] = np.einsum("bn,bn->b", C, x) + D * uk
+        x = np.einsum("bn,bnm->bm", x, AdT) + Bd * uk
+    return y
 
 
 def step_response(sys: TransferFunction, t_final_s: float, n_points: int = 1001):
@@ -40,23 +92,28 @@ def step_response(sys: TransferFunction, t_final_s: float, n_points: int = 1001)
     """
     t = np.linspace(0.0, t_final_s, n_points)
     dt = t[1] - t[0]
-    s = sys.trimmed()
-    if s.dt is not None:
-        y = discrete_step(s, n_points)
-        return np.arange(n_points) * s.dt, y
-    s.require_proper("step response system")
-    num = polyadd(jnp.zeros(s.den.shape[-1]), s.num)
-    if s.den.shape[-1] == 1:
-        y = np.broadcast_to(np.asarray(num[..., -1] / s.den[..., -1])[..., None], s.batch_shape + (n_points,))
+    if sys.dt is not None:
+        y = discrete_step(sys, n_points)
+        return np.arange(n_points) * sys.dt, y
+    num, den = _trim_np(sys.num), _trim_np(sys.den)
+    if num.shape[-1] > den.shape[-1]:
+        raise QFTInputError("step response system", f"numerator degree {num.shape[-1] - 1} > denominator degree "
+                            f"{den.shape[-1] - 1}", "the transfer function must be proper (deg num <= deg den)")
+    num, den, batch = _proper_np(num, den)
+    n = den.shape[-1] - 1
+    if n == 0:
+        y = np.broadcast_to((num[:, -1] / den[:, -1])[:, None], (num.shape[0], n_points)).reshape(batch + (n_points,))
     else:
-        batch = s.batch_shape
-        nb = jnp.broadcast_to(num, batch + num.shape[-1:]).reshape((-1, num.shape[-1]))
-        db = jnp.broadcast_to(s.den, batch + s.den.shape[-1:]).reshape((-1, s.den.shape[-1]))
-        y = np.asarray(_step_zoh(nb, db, dt, jnp.zeros(n_points))).reshape(batch + (n_points,))
-    d = np.round(np.asarray(s.delay) / dt).astype(int)
+        A, Bv, C, D = companion_np(num, den)
+        M = np.zeros((A.shape[0], n + 1, n + 1))
+        M[:, :n, :n] = A * dt
+        M[:, :n, n] = Bv * dt
+        E = expm_np(M)
+        y = _run_ss(E[:, :n, :n], E[:, :n, n], C, D, np.ones(n_points)).reshape(batch + (n_points,))
+    d = np.round(np.asarray(sys.delay, float) / dt).astype(int)
     if np.any(d > 0):
         y = _delay_rows(y, d)
-    return t, y
+    return t, np.asarray(y)
 
 
 def _delay_rows(y, d):
@@ -70,75 +127,58 @@ def _delay_rows(y, d):
     return flat.reshape(y.shape)
 
 
-def _lfilter_batched(num, den, u):
-    """Direct-form difference equation for batched discrete TFs (proper), input u (T,)."""
-    n = den.shape[-1] - 1
-    num = polyadd(jnp.zeros(n + 1), num)
-    lead = den[..., :1]
-    num, den = num / lead, den / lead
-    A, B, C, D = companion_ss(num, den)
-    return _scan_ss(A, B, C, D, u)
-
-
 def discrete_step(sys: TransferFunction, n_points: int) -> np.ndarray:
-    s = sys.trimmed()
-    s.require_proper("discrete step system")
-    y = np.asarray(jax.jit(_lfilter_batched)(s.num, s.den, jnp.ones(n_points)))
-    k = np.round(np.asarray(s.delay) / s.dt).astype(int)
+    num, den = _trim_np(sys.num), _trim_np(sys.den)
+    if num.shape[-1] > den.shape[-1]:
+        raise QFTInputError("discrete step system", f"numerator degree {num.shape[-1] - 1} > denominator degree "
+                            f"{den.shape[-1] - 1}", "the transfer function must be proper (deg num <= deg den)")
+    num, den, batch = _proper_np(num, den)
+    A, Bv, C, D = companion_np(num, den)
+    y = _run_ss(A, Bv, C, D, np.ones(n_points)).reshape(batch + (n_points,))
+    k = np.round(np.asarray(sys.delay, float) / sys.dt).astype(int)
     return _delay_rows(y, k) if np.any(k > 0) else y
-
-
-@partial(jax.jit, static_argnames=("n_points",))
-def _loop_scan(Fd, Gd, Pd, delay_onehot, n_points: int):
-    """Closed loop r -> F -> (+) -> G -> z^-d -> P -> y (unity negative feedback), unit step r.
-
-    Fd, Gd, Pd are batched discrete state spaces (A, B, C, D); the delay is a shift register
-    selected by a one-hot vector over its length."""
-    (Af, Bf, Cf, Df), (Ag, Bg, Cg, Dg), (Ap, Bp, Cp, _) = Fd, Gd, Pd
-    nd = delay_onehot.shape[0]
-    batch = jnp.broadcast_shapes(Af.shape[:-2], Ag.shape[:-2], Ap.shape[:-2])
-
-    def step(carry, _):
-        xf, xg, xp, buf = carry
-        y = (Cp @ xp)[..., 0, 0]  # ZOH plant with the loop delay: no direct feed-through
-        rf = (Cf @ xf)[..., 0, 0] + Df
-        e = rf - y
-        u = (Cg @ xg)[..., 0, 0] + Dg * e
-        buf = jnp.concatenate([u[..., None], buf[..., :-1]], axis=-1)
-        u_applied = jnp.sum(buf * delay_onehot, axis=-1)
-        xf = Af @ xf + Bf
-        xg = Ag @ xg + Bg * e[..., None, None]
-        xp = Ap @ xp + Bp * u_applied[..., None, None]
-        return (xf, xg, xp, buf), (y, u)
-
-    z = lambda A: jnp.zeros(batch + A.shape[-1:] + (1,))
-    carry = (z(Af), z(Ag), z(Ap), jnp.zeros(batch + (nd,)))
-    _, (y, u) = jax.lax.scan(step, carry, None, length=n_points)
-    return y, u
 
 
 def loop_step_response(F: TransferFunction, G: TransferFunction, P: TransferFunction,
                        n_points: int, extra_delay_samples: int = 0):
     """Step response of a sampled loop: all three systems discrete with the same ``dt``.
 
+    Closed loop r -> F -> (+) -> G -> z^-d -> P -> y (unity negative feedback), unit step r.
     ``P`` (batched over plants) must be strictly proper (a ZOH plant is) unless the total delay
     is at least one sample; ``extra_delay_samples`` adds a computation delay between controller
     and plant, plus ``round(P.delay/dt)`` samples of plant delay (the largest in the batch).
-    Returns (t, y, u), y and u of shape P.batch_shape + (n_points,).
+    Returns (t, y, u), y and u of shape P.batch_shape + (n_points,) (broadcast with F and G).
     """
     dt = P.dt
-    ss = lambda s: companion_ss(*_proper_pair(s.trimmed()))
-    d = int(extra_delay_samples + np.max(np.round(np.asarray(P.delay) / dt)))
-    onehot = np.zeros(d + 1)
-    onehot[d] = 1.0
-    y, u = _loop_scan(ss(F), ss(G), ss(P), jnp.asarray(onehot), int(n_points))
-    y, u = np.moveaxis(np.asarray(y), 0, -1), np.moveaxis(np.asarray(u), 0, -1)
-    return np.arange(n_points) * dt, y, u
+    d = int(extra_delay_samples + np.max(np.round(np.asarray(P.delay, float) / dt)))
+    parts = []
+    for s in (F, G, P):
+        num, den, batch = _proper_np(_trim_np(s.num), _trim_np(s.den))
+        parts.append((companion_np(num, den), batch))
+    batch = np.broadcast_shapes(*(b for _, b in parts))
+    nb = int(np.prod(batch)) if batch else 1
 
-
-def _proper_pair(s: TransferFunction):
-    num, den = s.num, s.den
-    n = den.shape[-1] - 1
-    num = polyadd(jnp.zeros(n + 1), num)
-    lead = den[..., :1]
-    return num / lead, den / lead
+    def expand(ss):
+        A, Bv, C, D = ss
+        k = A.shape[0]
+        if k == nb:
+            return A, Bv, C, D
+        return (np.broadcast_to(A, (nb,) + A.shape[1:]), Bv, np.broadcast_to(C, (nb,) + C.shape[1:]),
+                np.broadcast_to(D, (nb,)))
+    (Af, Bf, Cf, Df), (Ag, Bg, Cg, Dg), (Ap, Bp, Cp, _) = (expand(ss) for ss, _ in parts)
+    xf, xg, xp = np.zeros(Cf.shape), np.zeros(Cg.shape), np.zeros(Cp.shape)
+    buf = np.zeros((nb, d + 1))
+    AfT, AgT, ApT = (np.swapaxes(a, -1, -2) for a in (Af, Ag, Ap))
+    Y, U = np.empty((nb, n_points)), np.empty((nb, n_points))
+    mv = lambda x, AT: np.einsum("bn,bnm->bm", x, AT)
+    for k in range(n_points):
+        y = np.einsum("bn,bn->b", Cp, xp)        # ZOH plant with the loop delay: no direct feed-through
+        e = np.einsum("bn,bn->b", Cf, xf) + Df - y
+        u = np.einsum("bn,bn->b", Cg, xg) + Dg * e
+        buf[:, 1:] = buf[:, :-1].copy()
+        buf[:, 0] = u
+        xf = mv(xf, AfT) + Bf
+        xg = mv(xg, AgT) + Bg * e[:, None]
+        xp = mv(xp, ApT) + Bp * buf[:, d][:, None]
+        Y[:, k], U[:, k] = y, u
+    return np.arange(n_points) * dt, Y.reshape(batch + (n_points,)), U.reshape(batch + (n_points,))

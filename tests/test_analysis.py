@@ -168,3 +168,32 @@ def test_verify_flags_unstable_design(small_problem):
 def test_dense_grid_spans_two_decades_beyond():
     w = dense_grid([0.1, 100.0], 400)
     assert w.min() == pytest.approx(1e-3) and w.max() == pytest.approx(1e4) and w.size >= 400
+
+
+def test_numpy_sampled_loop_parts_match_jax_realisation():
+    """The verifier's NumPy twins (ZOH, Tustin, derivative filter) against qftjax.realisation/lti."""
+    from qftjax.analysis import freqresp_np, plant_coeffs_np, sampled_loop_parts_np
+    from qftjax.realisation import sampled_loop_parts
+    box = ParameterBox.from_dict({"k": {"nominal": 35.0, "range": [28.6, 43.5]}, "tau": {"nominal": 0.03, "range": [0.02, 0.04]}})
+    plant = UncertainPlant.from_expressions(["k"], ["tau", "1", "0", "0"], box)
+    samples = box.sample(3, "grid", include_nominal=True)
+    P = plant.tf(samples)
+    Pn = plant_coeffs_np(plant, samples)
+    np.testing.assert_allclose(Pn.num, np.asarray(P.num), rtol=1e-14)
+    np.testing.assert_allclose(Pn.den, np.asarray(P.den), rtol=1e-14)
+    w = np.logspace(-1, np.log10(0.99 * np.pi * 400), 50)
+    for G, fhz, pw in ((tf([0.38, 0.76, 0.38], [1.0, 0.0]), 20.0, None), (tf([2.0, 3.0], [1.0, 10.0]), None, 30.0)):
+        ref = sampled_loop_parts(G, P, 400.0, fhz, pw, 1)
+        got = sampled_loop_parts_np(G, Pn, 400.0, fhz, pw, 1)
+        for r, g in zip(ref, got):
+            np.testing.assert_allclose(freqresp_np(g, w), np.asarray(r.freqresp(w)), rtol=1e-9)
+
+
+def test_expm_np_matches_scipy():
+    import scipy.linalg
+    from qftjax.timeresp import expm_np
+    rng = np.random.default_rng(3)
+    for scale in (1e-3, 0.2, 5.0, 60.0):
+        M = scale * rng.standard_normal((7, 4, 4))
+        ref = np.stack([scipy.linalg.expm(m) for m in M])
+        np.testing.assert_allclose(expm_np(M), ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
