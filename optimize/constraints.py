@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qftjax.analysis import dense_grid
+from qftjax.analysis import _weight_db, dense_grid, freqresp_np, plant_coeffs_np
 from qftjax.bounds import compute_bounds, phase_grid
 from qftjax.templates import Template
 from optimize.loop import (Discretisation, closed_loop_poly, effective_plant, realised_freqresp,
@@ -168,14 +168,14 @@ def build_problem(structure: Structure, plant, specs, samples: dict, design_omeg
             kinds.append(spec.kind)
             masks.append(jnp.asarray(mask))
             if spec.kind == "tracking":
-                up, lo = (20 * np.log10(np.abs(np.asarray(t.freqresp(w_dense)))) for t in (spec.upper, spec.lower))
+                up, lo = (20 * np.log10(np.abs(freqresp_np(t, w_dense))) for t in (spec.upper, spec.lower))
                 dm = np.minimum(tracking_margin_db, np.maximum(up - lo, 0.0) / 4.0)  # the band closes at DC
                 wdbs.append(jnp.asarray(np.stack([up - dm, lo + dm])))
             else:
-                wdbs.append(jnp.asarray(20 * np.log10(spec.weight_at(w_dense))))
+                wdbs.append(jnp.asarray(_weight_db(spec, w_dense)))
             labels += [(tag, "dense", spec.name, float(w)) for w in w_dense]
-        nom = plant.tf({k: np.asarray(v)[:1] for k, v in samples.items()})[0]
-        nom_num, nom_den = np.trim_zeros(np.asarray(nom.num, float), "f"), np.trim_zeros(np.asarray(nom.den, float), "f")
+        nom = plant_coeffs_np(plant, {k: np.asarray(v)[:1] for k, v in samples.items()})
+        nom_num, nom_den = np.trim_zeros(nom.num[0], "f"), np.trim_zeros(nom.den[0], "f")
         if d is not None:
             import scipy.signal
             nd, dd, _ = scipy.signal.cont2discrete((nom_num, nom_den), d.dt, "zoh")

@@ -66,13 +66,31 @@ def zoh_freqresp(num, den, w, dt, delay_samples=0):
     Cv = C[..., 0, :]
     batch = A.shape[:-2]
     M = jnp.zeros(batch + (n + 1, n + 1)).at[..., :n, :n].set(A * dt).at[..., 0, n].set(dt)
-    E = jax.vmap(jax.scipy.linalg.expm)(M.reshape((-1, n + 1, n + 1))).reshape(M.shape)
+    E = expm_taylor(M)
     Ad, Bd = E[..., :n, :n], E[..., :n, n]
     z = jnp.exp(1j * jnp.asarray(w) * dt)                                  # (F,)
     zI = z[:, None, None] * jnp.eye(n)                                     # (F, n, n)
     X = jnp.linalg.solve(zI - Ad[..., None, :, :], jnp.broadcast_to(Bd[..., None, :, None], batch + (z.size, n, 1)) + 0j)
     H = jnp.einsum("...n,...fn->...f", Cv + 0j, X[..., 0]) + D[..., None]
     return H * z ** (-delay_samples)
+
+
+def expm_taylor(M, order: int = 14, max_squarings: int = 12):
+    """Matrix exponential of a batch (..., n, n) in JAX: Taylor series of order 14 after scaling
+    by 2^-s with ||M/2^s||_1 <= 0.5 (s <= 12, selected per matrix), then s squarings. A small,
+    branch-free graph (jax.scipy.linalg.expm's Pade branches and their gradients compile for
+    seconds); exact to float64 rounding for ||M||_1 <= 2048."""
+    nrm = jnp.max(jnp.sum(jnp.abs(M), -2), -1)
+    s = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(nrm, 1e-300) / 0.5)), 0, max_squarings)
+    A = M / (2.0 ** s)[..., None, None]
+    eye = jnp.broadcast_to(jnp.eye(M.shape[-1]), M.shape)
+    E, term = eye, eye
+    for k in range(1, order + 1):
+        term = term @ A / k
+        E = E + term
+    for j in range(max_squarings):
+        E = jnp.where((s > j)[..., None, None], E @ E, E)
+    return E
 
 
 def plant_coeffs(plant, samples):
@@ -104,15 +122,18 @@ def zoh_freqresp_np(num, den, w, dt, delay_samples=0) -> np.ndarray:
 
 
 def effective_plant(plant, samples, w, disc: Discretisation | None) -> np.ndarray:
-    """(N, F) complex responses of the plant as the controller sees it (NumPy)."""
+    """(N, F) complex responses of the plant as the controller sees it (NumPy: plant
+    coefficients from :func:`qftjax.analysis.plant_coeffs_np`, batched NumPy ZOH)."""
+    from qftjax.analysis import freqresp_np, plant_coeffs_np, zoh_np
+    from qftjax.margins import NpTF
     w = np.asarray(w, float)
+    t = plant_coeffs_np(plant, samples)
     if disc is None:
-        return np.asarray(plant.freqresp(samples, w))
-    t = plant.tf(samples)
-    num, den = np.asarray(t.num, float), np.asarray(t.den, float)
-    delay = np.broadcast_to(np.asarray(t.delay, float), den.shape[:-1])
-    H = zoh_freqresp_np(num, den, w, disc.dt, disc.delay_samples)
-    return H * np.exp(-1j * w[None, :] * delay.reshape(-1, 1))
+        return freqresp_np(t, w)
+    nz, dz = zoh_np(t.num, t.den, disc.dt)
+    H = freqresp_np(NpTF(nz, dz, np.zeros(nz.shape[:-1]), disc.dt), w)
+    H = H * np.exp(-1j * w * disc.dt * disc.delay_samples)[None]
+    return H * np.exp(-1j * w[None, :] * np.reshape(t.delay, (-1, 1)))
 
 
 # ----------------------------------------------------------------------------- controller side
@@ -126,6 +147,28 @@ def _poly_divmod(num, den):
         q.append(c)
         r = r.at[..., i:i + den.shape[-1]].add(-c[..., None] * den)
     return jnp.stack(q, -1), r[..., nq:]
+
+
+def realised_freqresp_np(structure: Structure, controller: TransferFunction, theta, w, disc: Discretisation | None):
+    """NumPy response (F,) of the controller as flown (concrete theta): the structure's TF, or the
+    Tustin image of its derivative-filtered realisation (``filter_mode="derivative"``, the
+    verifier's realisation); the ``error`` mode goes through the jitted JAX form."""
+    from qftjax.analysis import freqresp_np, sampled_loop_parts_np
+    from qftjax.margins import NpTF
+    w = np.asarray(w, float)
+    if disc is None:
+        return freqresp_np(controller, w)
+    if disc.filter_mode == "derivative":
+        one = NpTF(np.array([1.0]), np.array([1.0]), np.zeros(()), None)
+        Gd, _, _ = sampled_loop_parts_np(controller, one, disc.rate_hz, disc.derivative_filter_hz, None, 0)
+        return freqresp_np(Gd, w)
+    key = (structure, disc)
+    if key not in _REALISED:
+        _REALISED[key] = jax.jit(lambda th, ww: realised_freqresp(structure, th, ww, disc))
+    return np.asarray(_REALISED[key](jnp.asarray(np.asarray(theta, np.float64)), jnp.asarray(w)))
+
+
+_REALISED: dict = {}
 
 
 def realised_freqresp(structure: Structure, theta, w, disc: Discretisation | None):
@@ -175,8 +218,11 @@ def realised_coefficients(structure: Structure, theta, disc: Discretisation | No
 
 def controller_tf(structure: Structure, theta, disc: Discretisation | None = None) -> TransferFunction:
     """The controller for the verifier: the structure's TF (the verifier realises the filter)."""
-    num, den = structure.coefficients(jnp.asarray(theta, float))
-    return TransferFunction(np.asarray(num), np.asarray(den)).trimmed()
+    from optimize.structures import jitted
+    num, den = jitted(structure, "coefficients")(jnp.asarray(np.asarray(theta, np.float64)))
+    num, den = np.asarray(num), np.asarray(den)
+    num, den = np.trim_zeros(num, "f") if np.any(num) else num[-1:], np.trim_zeros(den, "f")
+    return TransferFunction(num, den)
 
 
 def closed_loop_poly(structure, theta, nP, dP, disc: Discretisation | None):

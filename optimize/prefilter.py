@@ -14,7 +14,8 @@ import optax
 
 from qftjax.analysis import dense_grid
 from qftjax.lti import TransferFunction
-from optimize.loop import effective_plant, realised_freqresp
+from qftjax.analysis import freqresp_np
+from optimize.loop import controller_tf, effective_plant, realised_freqresp_np
 from optimize.structures import Structure
 
 
@@ -26,15 +27,15 @@ def prefilter_bands(plant, structure: Structure, theta, specs, samples: dict, de
         w_max = None if d is None else 0.999 * np.pi * d.rate_hz
         w = dense_grid(design_omegas, n_dense, w_max=w_max)
         P = effective_plant(plant, samples, w, d)
-        C = np.asarray(realised_freqresp(structure, jnp.asarray(theta), w, d))
+        C = realised_freqresp_np(structure, controller_tf(structure, theta), theta, w, d)
         L = C[None] * P
         tdb = 20 * np.log10(np.abs(L / (1 + L)))
         for s in specs:
             if s.kind != "tracking":
                 continue
             m = s.applies(w)
-            up = 20 * np.log10(np.abs(np.asarray(s.upper.freqresp(w))))
-            lo = 20 * np.log10(np.abs(np.asarray(s.lower.freqresp(w))))
+            up = 20 * np.log10(np.abs(freqresp_np(s.upper, w)))
+            lo = 20 * np.log10(np.abs(freqresp_np(s.lower, w)))
             out.append({"w": w[m], "w_eval": (w if d is None else np.asarray(d.warp(w)))[m],
                         "lo_db": np.max(lo[None] - tdb, 0)[m], "hi_db": np.min(up[None] - tdb, 0)[m],
                         "loop": "continuous" if d is None else f"sampled {d.rate_hz:g} Hz", "spec": s.name})
@@ -98,7 +99,7 @@ def tune_prefilter(structure: Structure, bands: list[dict], n_starts: int = 32, 
 
 
 def prefilter_tf(structure: Structure, theta) -> TransferFunction:
-    return structure.to_tf(jnp.asarray(theta, float))
+    return controller_tf(structure, theta)
 
 
 # ----------------------------------------------------------------------------- step envelope
@@ -120,26 +121,26 @@ def step_data(plant, controller: TransferFunction, specs, samples: dict, disc, n
     """Unfiltered closed-loop steps y_T (plants × time) and the TU/TL step envelope, per loop,
     as the verifier computes them (continuous: exact ZOH-sampled steps; sampled loop: the
     discrete loop's own steps)."""
-    from qftjax.analysis import _settle_horizon
-    from qftjax.realisation import sampled_loop_parts
+    from qftjax.analysis import _closed, _series, _settle_horizon, plant_coeffs_np, sampled_loop_parts_np
+    from qftjax.margins import NpTF, as_np
     from qftjax.timeresp import loop_step_response, step_response
     tr = [s for s in specs if s.kind == "tracking"]
     if not tr:
         return []
     tr = tr[0]
     horizon = _settle_horizon(tr.lower)
-    P = plant.tf(samples)
+    P = plant_coeffs_np(plant, samples)
     out = []
     t, yu = step_response(tr.upper, horizon, n_step)
     _, yl = step_response(tr.lower, horizon, n_step)
-    _, y = step_response((controller * P).feedback(), horizon, n_step)
+    _, y = step_response(_closed(_series(as_np(controller), P)), horizon, n_step)
     out.append({"dt": float(t[1] - t[0]), "yT": np.asarray(y), "yu": np.asarray(yu), "yl": np.asarray(yl), "disc": None})
     if disc is not None:
-        Gd, Pd, _ = sampled_loop_parts(controller, P, disc.rate_hz, disc.derivative_filter_hz, None, disc.delay_samples)
+        Gd, Pd, _ = sampled_loop_parts_np(controller, P, disc.rate_hz, disc.derivative_filter_hz, None, disc.delay_samples)
         n = int(round(horizon * disc.rate_hz)) + 1
         t, yu = step_response(tr.upper, (n - 1) / disc.rate_hz, n)
         _, yl = step_response(tr.lower, (n - 1) / disc.rate_hz, n)
-        one = TransferFunction(np.array([1.0, 0.0]), np.array([1.0, 0.0]), 0.0, disc.dt)  # z/z = 1, order 1
+        one = NpTF(np.array([1.0, 0.0]), np.array([1.0, 0.0]), np.zeros(()), disc.dt)  # z/z = 1, order 1
         _, y, _ = loop_step_response(one, Gd, Pd, n, disc.delay_samples)
         out.append({"dt": disc.dt, "yT": np.asarray(y), "yu": np.asarray(yu), "yl": np.asarray(yl), "disc": disc})
     return out
@@ -151,31 +152,14 @@ def refine_prefilter(structure: Structure, theta0, bands: list[dict], steps_data
     ``theta0``. The step margin of F·T_i is computed by filtering the unfiltered step y_T with
     the Tustin image of F at the sample time of each step record (exact for the sampled loop;
     second order in dt for the continuous one). Returns (theta, band margin dB, step margin)."""
-    from qftjax.lti import _bilinear
     ws = [jnp.asarray(b["w_eval"]) for b in bands]
     los = [jnp.asarray(b["lo_db"]) for b in bands]
-    his = [jnp.asarray(b["hi_db"]) for b in bands]
+    # the loss sees band margins relative to the band's half-width where it is narrower than
+    # 1 dB: near DC TU and TL both tend to 1 and the band is ~1e-8 dB wide, far below the loss
+    # temperature, so unscaled margins there carry no gradient and the verifier fails by 1e-8 dB
+    his = [jnp.stack([jnp.asarray(b["hi_db"]), jnp.asarray(1.0 / np.clip((b["hi_db"] - b["lo_db"]) / 2, 1e-12, 1.0))])
+           for b in bands]
     recs = [(float(r["dt"]), jnp.asarray(r["yT"]), jnp.asarray(r["yu"]), jnp.asarray(r["yl"])) for r in steps_data]
-
-    def parts(th):
-        ms = []
-        for w, lo, hi in zip(ws, los, his):
-            f = 20 * jnp.log10(jnp.abs(structure.freqresp(th, w)))
-            ms.append(jnp.minimum(f - lo, hi - f))
-        band = jnp.concatenate(ms) if ms else jnp.full(1, 100.0)
-        num, den = structure.coefficients(th)
-        sm = []
-        for dt, yT, yu, yl in recs:
-            b, a = _bilinear(num, den, 2.0 / dt, inverse=False)
-            y = _lfilter(b, a, yT)
-            sm.append(jnp.min(jnp.minimum(yu[None] - y, y - yl[None]), 0))
-        stepm = jnp.concatenate(sm) if sm else jnp.full(1, 1.0)
-        return band, stepm
-
-    def loss(th):
-        band, stepm = parts(th)
-        allm = jnp.concatenate([band, step_scale * stepm])
-        return tau * jax.nn.logsumexp(-allm / tau)
 
     key = (structure, tuple(r[0] for r in recs), n_iter, tau, step_scale, len(ws))
     if key not in _REFINE:
@@ -195,13 +179,32 @@ def refine_prefilter(structure: Structure, theta0, bands: list[dict], steps_data
                 upd, s = opt.update(jnp.where(jnp.isfinite(g), g, 0.0), s, t)
                 return (jnp.clip(optax.apply_updates(t, upd), -12, 12), s, best, lbest), None
             (t, _, best, lbest), _ = jax.lax.scan(body, (th, opt.init(th), th, jnp.inf), None, length=n_iter)
-            return jnp.where(lossd(t) < lbest, t, best)
+            out = jnp.where(lossd(t) < lbest, t, best)
+            band, stepm = _refine_parts(structure, out, nonlocal_data, key[1])
+            return out, jnp.min(band), jnp.min(stepm)
         _REFINE[key] = jax.jit(run)
     ys = [(r[1], r[2], r[3]) for r in recs]
-    run = lambda th: _REFINE[key](th, ws, los, his, ys)
-    th = np.asarray(run(jnp.asarray(theta0, float)))
-    band, stepm = parts(jnp.asarray(th))
-    return th, float(jnp.min(band)), float(jnp.min(stepm))
+    th, bm, sm = _REFINE[key](jnp.asarray(np.asarray(theta0, np.float64)), ws, los, his, ys)
+    return np.asarray(th), float(bm), float(sm)
+
+
+def _refine_parts(structure, th, data, dts):
+    """(band margins dB, step margins) of prefilter ``th`` (traced inside the refine jit)."""
+    from qftjax.lti import _bilinear
+    ws, los, his, ys = data
+    ms = []
+    for w, lo, hi in zip(ws, los, his):
+        f = 20 * jnp.log10(jnp.abs(structure.freqresp(th, w)))
+        ms.append(jnp.minimum(f - lo, hi[0] - f))
+    band = jnp.concatenate(ms) if ms else jnp.full(1, 100.0)
+    num, den = structure.coefficients(th)
+    sm = []
+    for dt, (yT, yu, yl) in zip(dts, ys):
+        b, a = _bilinear(num, den, 2.0 / dt, inverse=False)
+        y = _lfilter(b, a, yT)
+        sm.append(jnp.min(jnp.minimum(yu[None] - y, y - yl[None]), 0))
+    stepm = jnp.concatenate(sm) if sm else jnp.full(1, 1.0)
+    return band, stepm
 
 
 _REFINE: dict = {}
@@ -213,7 +216,7 @@ def _refine_loss(structure, th, data, dts, tau, step_scale):
     ms = []
     for w, lo, hi in zip(ws, los, his):
         f = 20 * jnp.log10(jnp.abs(structure.freqresp(th, w)))
-        ms.append(jnp.minimum(f - lo, hi - f))
+        ms.append(jnp.minimum(f - lo, hi[0] - f) * hi[1])
     num, den = structure.coefficients(th)
     for dt, (yT, yu, yl) in zip(dts, ys):
         b, a = _bilinear(num, den, 2.0 / dt, inverse=False)

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from qftjax.analysis import verify
+from qftjax.analysis import _bucket, verify
 from qftjax.errors import QFTInputError
 from qftjax.lti import TransferFunction
 from qftjax.uncertainty import concat_samples, n_samples
@@ -33,7 +33,7 @@ from optimize.loop import Discretisation, controller_tf
 from optimize.prefilter import prefilter_bands, prefilter_tf, refine_prefilter, step_data
 from optimize.seeding import classical_seeds
 from optimize.solver import SolverOptions, make_solver
-from optimize.structures import DEFAULT_PREFILTER, Structure
+from optimize.structures import DEFAULT_PREFILTER, Structure, jitted
 from optimize.worst_case import make_margin_fn, worst_case_search
 
 _OPTION_KEYS = {"n_starts", "seed", "margin_db", "max_rounds", "n_sobol", "n_dense", "discrete", "rate_hz",
@@ -146,9 +146,36 @@ def template_samples(plant, n_sobol: int, seed: int) -> dict:
     return concat_samples(*parts)
 
 
+def reference_theta(structure: Structure, pf: Structure | None, controller, prefilter, specs, seed: int = 0):
+    """theta of a given (hand) design in the tuner's parameterisation, or None when the
+    controller does not fit the structure; a prefilter that does not fit the prefilter structure
+    is replaced by a classical prefilter seed."""
+    if controller is None:
+        return None
+    try:
+        th = structure.from_coefficients(np.asarray(controller.num, float), np.asarray(controller.den, float), tol=1e-6)
+    except QFTInputError:
+        return None
+    if pf is None:
+        return th
+    thF = None
+    if prefilter is not None:
+        try:
+            thF = pf.from_coefficients(np.asarray(prefilter.num, float), np.asarray(prefilter.den, float), tol=1e-6)
+        except QFTInputError:
+            thF = None
+    if thF is None:
+        thF = prefilter_seeds(pf, specs, 1, seed)[0]
+    return np.concatenate([th, thF])
+
+
 def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions = TuneOptions(),
-         progress: bool = True, initial_samples: dict | None = None, verify_result: bool = True) -> TuneResult:
-    """Tune ``structure`` for ``plant`` against ``specs`` at ``design_omegas`` (rad/s)."""
+         progress: bool = True, initial_samples: dict | None = None, verify_result: bool = True,
+         reference=None) -> TuneResult:
+    """Tune ``structure`` for ``plant`` against ``specs`` at ``design_omegas`` (rad/s).
+    ``reference = (controller, prefilter)`` (a given design, e.g. the config's hand design or the
+    vehicle's current tuning in a retuning script) becomes one extra start when it fits the
+    structure."""
     t0 = time.perf_counter()
     if structure.kind != "controller":
         raise QFTInputError("structure.kind", structure.kind, "tune a controller structure")
@@ -166,15 +193,21 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
     seeds = classical_seeds(structure, plant.nominal(), design_omegas, options.n_starts, options.seed)
     if pf is not None:
         seeds = np.concatenate([seeds, prefilter_seeds(pf, specs, options.n_starts, options.seed)], -1)
+    ref_theta = None if reference is None else reference_theta(structure, pf, *reference, specs, options.seed)
+    if ref_theta is not None and np.all(np.isfinite(ref_theta)):  # the reference replaces the last (jittered) start
+        seeds[-1] = np.clip(ref_theta, -12.0, 12.0)
     theta0 = seeds
     rounds, best, F_theta, ver, t_verify = [], None, None, None, 0.0
     total = options.max_rounds * (options.solver.n_outer * options.solver.n_inner + options.solver.lbfgs_steps)
     bar = tqdm(total=total, desc=f"tuning {options.n_starts} starts", unit="it", disable=not progress, leave=False)
     init_theta = None
     loops = [None] if disc is None else [None, disc]
-    n_cap = n_samples(samples) + 8 * (options.max_rounds - 1)
     for r in range(options.max_rounds):
         tr0 = time.perf_counter()
+        # template plants padded to a bucket (16, 32, 64, ...): one compiled solver serves every
+        # round (and every problem of a sweep) with the same bucket; a round that adds plants past
+        # the bucket compiles once more
+        n_cap = _bucket(n_samples(samples))
         problem = build_problem(structure, plant, specs, _pad(samples, n_cap), design_omegas, disc, options.n_dense, prefilter=pf,
                                 tracking_margin_db=options.tracking_margin_db)
 
@@ -193,7 +226,10 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
         i = int(np.argmin(np.where(feas, f, np.inf))) if feas.any() else int(np.argmax(c))
         best = theta[i]
         rec = {"round": r + 1, "n_template_plants": n_samples(samples), "n_feasible_starts": int(feas.sum()),
-               "best_hf_gain": float(10 ** (f[i] / 20)), "best_min_margin_db": float(c[i])}
+               "best_hf_gain": float(10 ** (f[i] / 20)), "best_min_margin_db": float(c[i]),
+               "solver": dict(getattr(solve, "last_stats", {})),
+               "reference_start": None if ref_theta is None else {"feasible": bool(feas[-1]),
+                                                                 "hf_gain": float(10 ** (f[-1] / 20))}}
         if not feas.any():
             rec["blocking"] = describe_violation(problem, np.asarray(cfn(jnp.asarray(best), problem.data)))
             rounds.append(rec)
@@ -210,7 +246,8 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
         tp = time.perf_counter()
         if r == 0:
             g, grids = make_margin_fn(plant, structure, specs, design_omegas, disc, options.n_dense)
-        F_loops = tuple(None if pf is None else pf.freqresp(jnp.asarray(F_theta), w if d is None else d.warp(w))
+        F_loops = tuple(None if pf is None else jitted(pf, "freqresp")(jnp.asarray(np.asarray(F_theta, np.float64)),
+                                                                      jnp.asarray(w if d is None else np.asarray(d.warp(w))))
                         for w, d in zip(grids, loops))
         bad, _, worst = worst_case_search(plant, g, jnp.asarray(thC), F_loops, options.worst_case_random,
                                           seed=options.seed + r)
@@ -245,7 +282,8 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
     per_start = [float(v) if ok else None for v, ok in zip(f, c >= 0)]
     wall = time.perf_counter() - t0
     res = TuneResult(controller_tf(structure, best[:nC]), None if F_theta is None else prefilter_tf(pf, F_theta),
-                     float(np.asarray(structure.hf_gain(jnp.asarray(best[:nC])))), structure, np.asarray(best[:nC]),
+                     float(np.asarray(jitted(structure, "hf_gain")(jnp.asarray(np.asarray(best[:nC], np.float64))))),
+                     structure, np.asarray(best[:nC]),
                      pf if F_theta is not None else None, F_theta, passed, status, per_start, rounds,
                      wall, ver, controller_tf(structure, init_theta[:nC]), diag)
     res.search_time_s = wall - t_verify
@@ -338,7 +376,8 @@ def tune_config(cfg, progress: bool = True) -> TuneResult:
     if cfg.tune is None:
         raise QFTInputError("design.tune", None, "the config has no [design.tune] table")
     structure, opts = options_from_config(cfg)
-    return tune(cfg.plant, list(cfg.specs), cfg.frequencies_rad_s, structure, opts, progress=progress)
+    return tune(cfg.plant, list(cfg.specs), cfg.frequencies_rad_s, structure, opts, progress=progress,
+                reference=(cfg.controller, cfg.prefilter))
 
 
 def tune_from_config(cfg, template=None, bounds=None, progress: bool = True) -> TuneResult:

@@ -8,11 +8,10 @@ design band and spreads over {3, 6, 12, 24}; further starts jitter these.
 """
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from optimize.structures import Structure
+from optimize.structures import Structure, jitted
 
 
 def _plant_resonances(P0_num, P0_den) -> list[tuple[float, float]]:
@@ -48,8 +47,10 @@ def classical_seeds(structure: Structure, plant_nominal, design_omegas, n_starts
             wcs.append(wc)
     base, wcs = np.asarray(base), np.asarray(wcs)
     if structure.has_gain:
-        c = np.asarray(jax.vmap(lambda th, x: structure.freqresp(th, x[None])[0])(jnp.asarray(base), jnp.asarray(wcs)))
-        p = np.asarray(plant_nominal.freqresp(wcs))
+        num, den = (np.asarray(a) for a in jitted(structure, "coefficients")(jnp.asarray(base)))
+        s = 1j * wcs
+        c = np.array([np.polyval(n_, x) / np.polyval(d_, x) for n_, d_, x in zip(num, den, s)])
+        p = np.polyval(np.asarray(plant_nominal.num, float), s) / np.polyval(np.asarray(plant_nominal.den, float), s)
         base[:, 0] = -np.log(np.abs(c * p))
     base = np.asarray(base)
     rng = np.random.default_rng(seed)

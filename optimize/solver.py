@@ -4,6 +4,12 @@ steps, then an optax L-BFGS polish, for many starts at once (vmap).
 For constraints c(θ) >= m the augmented Lagrangian term is
 ψ(c, λ, ρ) = -λ(c-m) + ρ(c-m)²/2 when c - m < λ/ρ, else -λ²/(2ρ); after each inner loop
 λ <- max(0, λ - ρ(c-m)) and ρ grows while the worst violation does not shrink.
+
+Compilation: one jitted, vmapped ``value_and_grad`` of the Lagrangian serves the evaluation, the
+Adam phase and the L-BFGS polish; every array passed to it has a fixed dtype (no weak types), so it
+compiles once per problem shape. Early stop: the outer loop ends once the best feasible
+objective has been stationary (``stop_tol_db``) for an outer iteration and the leading starts
+are feasible.
 """
 from __future__ import annotations
 
@@ -19,7 +25,7 @@ THETA_CLIP = 12.0
 
 @dataclass(frozen=True)
 class SolverOptions:
-    n_outer: int = 5
+    n_outer: int = 8
     n_inner: int = 60
     learning_rate: float = 0.05
     rho0: float = 2.0
@@ -27,6 +33,10 @@ class SolverOptions:
     lbfgs_steps: int = 30
     lbfgs_lr: float = 0.3
     margin_db: float = 0.05
+    n_feasibility: int = 40     # phase-1 steps on the violations alone (0: off)
+    min_outer: int = 2          # early stop not before this many outer iterations
+    stop_tol_db: float = 0.02   # best feasible objective change (dB) that counts as stationary
+    n_polish: int = 8           # L-BFGS polish stops once the best n_polish starts are stationary
 
 
 def _al_term(c, lam, rho):
@@ -34,13 +44,15 @@ def _al_term(c, lam, rho):
     return jnp.sum(jnp.where(active, -lam * c + 0.5 * rho * c * c, -0.5 * lam * lam / rho))
 
 
+def _f64(x):
+    return jnp.asarray(np.asarray(x, dtype=np.float64))
+
+
 def make_solver(objective, constraints, opts: SolverOptions):
     """``objective(theta)``, ``constraints(theta, data)``; returns
     ``solve(theta0 (B, n), data, progress_cb) -> (theta, f, min_margin)`` (NumPy) and
     ``evaluate(theta (B, n), data) -> (f, min_margin)``.
-
-    One vmapped, jitted ``value_and_grad`` serves the Adam phase, the L-BFGS polish and the
-    evaluation (a single compilation); the optimiser updates are small jitted maps.
+    ``solve.last_stats`` holds the iteration counts of the last call.
     """
     m = opts.margin_db
 
@@ -53,59 +65,113 @@ def make_solver(objective, constraints, opts: SolverOptions):
     adam = optax.adam(opts.learning_rate)
     lbfgs = optax.lbfgs(learning_rate=opts.lbfgs_lr, linesearch=None)
 
+    def keep(best, theta, f, c):
+        """Best point per start so far: feasible with the lowest objective, else least violating."""
+        best_th, best_f, best_c = best
+        cmin = jnp.min(c, -1)
+        ok = jnp.isfinite(f) & jnp.isfinite(cmin)
+        better = ok & (((cmin >= 0) & ((f < best_f) | (best_c < 0))) | ((best_c < 0) & (cmin > best_c)))
+        return (jnp.where(better[:, None], theta, best_th), jnp.where(better, f, best_f),
+                jnp.where(better, cmin, best_c))
+
     @jax.jit
-    def adam_step(theta, g, st):
+    def adam_step(theta, g, st, f, c, best, lo, hi):
+        best = keep(best, theta, f, c)
         g = jnp.where(jnp.isfinite(g), g, 0.0)
         upd, st = jax.vmap(adam.update)(g, st, theta)
-        return jnp.clip(theta + upd, -THETA_CLIP, THETA_CLIP), st
+        return jnp.clip(theta + upd, lo, hi), st, best
 
     @jax.jit
-    def lbfgs_step(theta, g, st):
+    def lbfgs_step(theta, g, st, f, c, best, lo, hi):
+        best = keep(best, theta, f, c)
         g = jnp.where(jnp.isfinite(g), g, 0.0)
         upd, st = jax.vmap(lbfgs.update)(g, st, theta)
-        th = jnp.clip(theta + upd, -THETA_CLIP, THETA_CLIP)
-        return jnp.where(jnp.isfinite(th), th, theta), st
+        th = jnp.clip(theta + upd, lo, hi)
+        return jnp.where(jnp.isfinite(th), th, theta), st, best
+
+    def n_constraints(theta, data):
+        return jax.eval_shape(constraints, theta[0], data).shape[0]
 
     def evaluate(theta, data):
-        theta = jnp.asarray(theta, float)
+        theta = _f64(theta)
         B = theta.shape[0]
-        M = jax.eval_shape(constraints, theta[0], data).shape[0]
-        _, (f, c) = vg(theta, jnp.zeros((B, M)), jnp.ones(B), data)[0]
+        M = n_constraints(theta, data)
+        _, (f, c) = vg(theta, _f64(np.zeros((B, M))), _f64(np.ones(B)), data)[0]
         return np.asarray(f), np.asarray(jnp.min(c, -1))
 
-    def solve(theta0, data, progress=None):
-        theta = jnp.asarray(theta0, float)
+    def best_feasible(f, cmin):
+        ok = cmin >= 0
+        return float(np.min(np.where(ok, f, np.inf)))
+
+    def solve(theta0, data, progress=None, bounds=None):
+        """``bounds = (lo, hi)`` per theta entry (projected steps); default ±THETA_CLIP."""
+        theta = _f64(theta0)
         B = theta.shape[0]
-        M = jax.eval_shape(constraints, theta[0], data).shape[0]
-        lam = jnp.zeros((B, M))
-        rho = jnp.full((B,), opts.rho0)
-        prev = jnp.full((B,), -jnp.inf)
-        for _ in range(opts.n_outer):
+        n = theta.shape[1]
+        lo, hi = (np.full(n, -THETA_CLIP), np.full(n, THETA_CLIP)) if bounds is None else bounds
+        lo, hi = _f64(lo), _f64(hi)
+        theta = jnp.clip(theta, lo, hi)
+        M = n_constraints(theta, data)
+        lam = _f64(np.zeros((B, M)))
+        rho = _f64(np.full(B, opts.rho0))
+        prev = _f64(np.full(B, -np.inf))
+        # every evaluated iterate is a candidate (Adam and L-BFGS phases alike)
+        best = (theta, _f64(np.full(B, np.inf)), _f64(np.full(B, -np.inf)))
+        hist, n_adam = [], 0
+        if opts.n_feasibility:
+            # phase 1 (feasibility first): the quadratic penalty with rho_max and no multipliers,
+            # i.e. least-squares on the violations with the objective a 1/rho_max tie-breaker
+            rf = _f64(np.full(B, opts.rho_max))
+            st = jax.vmap(adam.init)(theta)
+            for _ in range(opts.n_feasibility):
+                (_, (f, c)), g = vg(theta, lam, rf, data)
+                theta, st, best = adam_step(theta, g, st, f, c, best, lo, hi)
+            n_adam += opts.n_feasibility
+            theta = jnp.where((best[2] >= 0)[:, None], best[0], theta)
+        for k in range(opts.n_outer):
             st = jax.vmap(adam.init)(theta)
             for _ in range(opts.n_inner):
                 (_, (f, c)), g = vg(theta, lam, rho, data)
-                theta, st = adam_step(theta, g, st)
+                theta, st, best = adam_step(theta, g, st, f, c, best, lo, hi)
+            n_adam += opts.n_inner
             (_, (f, c)), _ = vg(theta, lam, rho, data)
             cm = c - m
             lam = jnp.maximum(0.0, lam - rho[:, None] * cm)
             worst = jnp.min(cm, -1)
             rho = jnp.where(worst < jnp.minimum(0.0, 0.5 * prev), jnp.minimum(rho * 4.0, opts.rho_max), rho)
             prev = worst
+            bf, bc = np.asarray(best[1]), np.asarray(best[2])
+            hist.append(best_feasible(bf, bc))
             if progress is not None:
-                progress(opts.n_inner, np.asarray(f), np.asarray(jnp.min(c, -1)))
-        # L-BFGS polish of the augmented Lagrangian with the final multipliers; keep the best
-        # point per start (feasible and lowest objective, else least violating)
-        best_th, (best_f, best_c) = theta, (f, jnp.min(c, -1))
+                progress(opts.n_inner, bf, bc)
+            if (k + 1 >= opts.min_outer and np.isfinite(hist[-1]) and len(hist) >= 2
+                    and abs(hist[-1] - hist[-2]) < opts.stop_tol_db):
+                break
+        # L-BFGS polish of the augmented Lagrangian with the final multipliers, from each start's
+        # best point; stops early when the best n_polish starts' kept objectives are stationary.
+        theta = best[0]
         st = jax.vmap(lbfgs.init)(theta)
-        for _ in range(opts.lbfgs_steps):
+        n_lb, last = 0, None
+        for i in range(opts.lbfgs_steps):
             (_, (f, c)), g = vg(theta, lam, rho, data)
-            cmin = jnp.min(c, -1)
-            better = ((cmin >= 0) & ((f < best_f) | (best_c < 0))) | ((best_c < 0) & (cmin > best_c))
-            best_th = jnp.where(better[:, None], theta, best_th)
-            best_f, best_c = jnp.where(better, f, best_f), jnp.where(better, cmin, best_c)
-            theta, st = lbfgs_step(theta, g, st)
+            theta, st, best = lbfgs_step(theta, g, st, f, c, best, lo, hi)
+            n_lb += 1
+            if i % 5 == 4:
+                bf, bc = np.asarray(best[1]), np.asarray(best[2])
+                top = np.sort(np.where(bc >= 0, bf, np.inf))[:opts.n_polish]
+                fin = np.isfinite(top)
+                if (last is not None and fin.any() and np.array_equal(fin, np.isfinite(last))
+                        and np.max(np.abs(top[fin] - last[fin])) < 1e-3):
+                    break
+                last = top
+        (_, (f, c)), _ = vg(theta, lam, rho, data)
+        best = keep(best, theta, f, c)
+        best_th, best_f, best_c = (np.asarray(x) for x in best)
         if progress is not None:
-            progress(opts.lbfgs_steps, np.asarray(best_f), np.asarray(best_c))
-        return np.asarray(best_th), np.asarray(best_f), np.asarray(best_c)
+            progress(opts.lbfgs_steps, best_f, best_c)
+        solve.last_stats = {"outer_iterations": len(hist), "adam_steps": n_adam, "lbfgs_steps": n_lb,
+                            "best_feasible_db_per_outer": [None if not np.isfinite(h) else h for h in hist]}
+        return best_th, best_f, best_c
 
+    solve.last_stats = {}
     return solve, evaluate

@@ -92,6 +92,25 @@ class Structure:
                 ("complex_poles", self.n_complex_poles, 2), ("lead_lag", self.n_lead_lag, 2),
                 ("notch", self.n_notch, 3), ("hf_poles", self.n_extra_poles, 1)]
 
+    def frequency_mask(self) -> np.ndarray:
+        """Bool per theta entry: True where the entry is a log-frequency (a root or natural
+        frequency, rad/s), False for the log-gain and the damping logits."""
+        per = {"log_gain": [False], "real_zeros": [True], "real_poles": [True], "complex_zeros": [True, False],
+               "complex_poles": [True, False], "lead_lag": [True, True], "notch": [True, False, False],
+               "hf_poles": [True]}
+        out = []
+        for name, c, _ in self.layout():
+            out += per[name] * c
+        return np.asarray(out, bool)
+
+    def bounds(self, min_root_rad_s: float | None, clip: float = 12.0) -> tuple[np.ndarray, np.ndarray]:
+        """Box (lo, hi) on theta: every entry in [-clip, clip]; log-frequencies also >=
+        log(min_root_rad_s) when given (roots far below the design band only cancel each other)."""
+        lo, hi = np.full(self.n_params, -clip), np.full(self.n_params, clip)
+        if min_root_rad_s is not None:
+            lo[self.frequency_mask()] = max(-clip, float(np.log(min_root_rad_s)))
+        return lo, hi
+
     @property
     def n_params(self) -> int:
         return sum(c * m for _, c, m in self.layout())
@@ -278,6 +297,18 @@ class Structure:
             kw.setdefault("n_real_poles", 1)
             kw["proper"] = True
         return cls(kind=kind, **kw)
+
+
+_JITTED: dict = {}
+
+
+def jitted(structure: Structure, name: str):
+    """``jax.jit`` of ``structure.<name>`` (``freqresp``, ``coefficients``, ``hf_gain``), cached
+    per structure: concrete evaluations compile once per shape instead of op by op."""
+    key = (structure, name)
+    if key not in _JITTED:
+        _JITTED[key] = jax.jit(getattr(structure, name))
+    return _JITTED[key]
 
 
 PAPER_CONTROLLER = Structure(1, 2, 0)                     # K(s+z1)(s+z2)/s, improper (paper form)

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from qftjax.analysis import dense_grid
+from qftjax.analysis import _weight_db, dense_grid, freqresp_np
 from optimize.loop import Discretisation, realised_freqresp, zoh_freqresp
 from optimize.structures import Structure
 
@@ -38,11 +38,11 @@ def make_margin_fn(plant, structure: Structure, specs, design_omegas, disc, n_de
             if not np.any(m):
                 continue
             if s.kind == "tracking":
-                up = 20 * np.log10(np.abs(np.asarray(s.upper.freqresp(w))))
-                lo = 20 * np.log10(np.abs(np.asarray(s.lower.freqresp(w))))
+                up = 20 * np.log10(np.abs(freqresp_np(s.upper, w)))
+                lo = 20 * np.log10(np.abs(freqresp_np(s.lower, w)))
                 rows.append((s.kind, jnp.asarray(m), jnp.asarray(up), jnp.asarray(lo)))
             else:
-                rows.append((s.kind, jnp.asarray(m), jnp.asarray(20 * np.log10(s.weight_at(w))), None))
+                rows.append((s.kind, jnp.asarray(m), jnp.asarray(_weight_db(s, w)), None))
         loops.append((d, jnp.asarray(w), rows))
 
     def g(params, theta, F_loops):
@@ -70,30 +70,26 @@ def make_margin_fn(plant, structure: Structure, specs, design_omegas, disc, n_de
 
 def worst_case_search(plant, g, theta, F_loops, n_random: int = 256, n_starts: int = 16, steps: int = 25,
                       seed: int = 0, lr: float = 0.3, tol_db: float = 1e-4) -> tuple[dict, np.ndarray, float]:
-    """Returns (violating samples dict (possibly empty), their margins, the worst margin found)."""
+    """Returns (violating samples dict (possibly empty), their margins, the worst margin found).
+    The random draw, the choice of the ``n_starts`` worst plants, the Adam descent and the final
+    evaluation run in one jitted call (one compilation for all rounds)."""
     box = plant.box
-    unc = [i for i, (a, b) in enumerate(zip(box.lower, box.upper)) if b > a]
-    lo, hi = box.lower, box.upper
+    unc = tuple(i for i, (a, b) in enumerate(zip(box.lower, box.upper)) if b > a)
+    names = box.names
     draw = box.sample(n_random, "uniform", seed=seed + 101)
     draw = {k: np.concatenate([v, box.sample(method="vertices")[k]]) for k, v in draw.items()}
-    gj, run = _compiled(g, box, tuple(unc), steps, lr)
-    m0 = np.asarray(gj({k: jnp.asarray(v) for k, v in draw.items()}, theta, F_loops))
-    order = np.argsort(m0)[:n_starts]
-    worst_params = {k: v[order] for k, v in draw.items()}
+    n_starts = min(n_starts, len(next(iter(draw.values()))))
+    run = _compiled(g, box, unc, steps, lr, n_starts)
+    m0, idx, p1, m1 = run({k: jnp.asarray(np.asarray(v, np.float64)) for k, v in draw.items()}, theta, F_loops)
+    m0, idx, m1 = np.asarray(m0), np.asarray(idx), np.asarray(m1)
+    worst_params = {k: np.asarray(v)[idx] for k, v in draw.items()}
     if unc:
-        names = box.names
-        u0 = np.stack([(worst_params[names[i]] - lo[i]) / (hi[i] - lo[i]) for i in unc], -1)
-        u0 = np.log(np.clip(u0, 1e-4, 1 - 1e-4) / (1 - np.clip(u0, 1e-4, 1 - 1e-4)))
-        to_params = _to_params(box, unc)
-        u = run(jnp.asarray(u0), theta, F_loops)
-        p = to_params(u)
-        m1 = np.asarray(gj(p, theta, F_loops))
-        refined = {k: np.asarray(v) for k, v in p.items()}
-        better = m1 < m0[order]
+        refined = {k: np.asarray(p1[k]) for k in names}
+        better = m1 < m0
         worst_params = {k: np.where(better, refined[k], worst_params[k]) for k in worst_params}
-        mw = np.where(better, m1, m0[order])
+        mw = np.where(better, m1, m0)
     else:
-        mw = m0[order]
+        mw = m0
     bad = mw < -tol_db
     out = {k: v[bad] for k, v in worst_params.items()}
     return out, mw[bad], float(np.min(mw)) if mw.size else float("inf")
@@ -113,16 +109,24 @@ def _to_params(box, unc):
     return to_params
 
 
-def _compiled(g, box, unc, steps, lr):
-    """Jitted margin and gradient-descent functions, cached per margin function (one compile
-    for all rounds)."""
-    key = (id(g), unc, steps, lr)
+def _compiled(g, box, unc, steps, lr, n_starts):
+    """One jitted search, cached per margin function: margins of the draw, the ``n_starts``
+    worst, Adam descent on the margin in the box's logit coordinates, final margins."""
+    key = (id(g), unc, steps, lr, n_starts)
     if key not in _CACHE:
         to_params = _to_params(box, list(unc))
         opt = optax.adam(lr)
+        names, lo, hi = box.names, box.lower, box.upper
 
         @jax.jit
-        def run(u, theta, F_loops):
+        def run(draw, theta, F_loops):
+            m0 = g(draw, theta, F_loops)
+            neg, idx = jax.lax.top_k(-m0, n_starts)
+            if not unc:
+                return -neg, idx, {k: v[idx] for k, v in draw.items()}, -neg
+            u0 = jnp.stack([(draw[names[i]][idx] - lo[i]) / (hi[i] - lo[i]) for i in unc], -1)
+            u0 = jnp.clip(u0, 1e-4, 1 - 1e-4)
+            u0 = jnp.log(u0 / (1 - u0))
             obj = lambda u: jnp.sum(g(to_params(u), theta, F_loops))
 
             def body(c, _):
@@ -130,7 +134,8 @@ def _compiled(g, box, unc, steps, lr):
                 gr = jax.grad(obj)(u)
                 upd, s = opt.update(jnp.where(jnp.isfinite(gr), gr, 0.0), s, u)
                 return (optax.apply_updates(u, upd), s), None
-            (u, _), _ = jax.lax.scan(body, (u, opt.init(u)), None, length=steps)
-            return u
-        _CACHE[key] = (jax.jit(g), run, g)
-    return _CACHE[key][:2]
+            (u, _), _ = jax.lax.scan(body, (u0, opt.init(u0)), None, length=steps)
+            p1 = to_params(u)
+            return -neg, idx, p1, g(p1, theta, F_loops)
+        _CACHE[key] = (run, g)
+    return _CACHE[key][0]
