@@ -31,6 +31,8 @@ runs any number of samples in bounded memory. Samples never raise: each carries 
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 import jax
@@ -43,7 +45,8 @@ from qftjax.errors import require
 from qftjax.quadrotor.dynamics import Env, PlantState, euler_from_quat, hover_state, integrate_tick
 from qftjax.quadrotor.mixer import mix
 from qftjax.quadrotor.params import GRAVITY, VehicleParams, validate_params
-from qftjax.sensors import N_NOISE, SensorConfig, sense
+from qftjax.rng import key_words, normals
+from qftjax.sensors import SensorConfig, sense
 from qftjax.wind import N_DRYDEN, WindCases, dryden_step, wind_at
 
 STATUS_OK, STATUS_ATTITUDE, STATUS_POSITION, STATUS_NONFINITE, STATUS_SATURATED = 0, 1, 2, 3, 4
@@ -79,6 +82,7 @@ class SimConfig:
     remat_segment_s: float = 0.0       # jax.checkpoint segment length (0 = no remat)
     chunk_size: int = 4096
     unroll: bool = False               # unroll substeps and attitude ticks (faster run, slow compile)
+    workers: int = 0                   # concurrent shards on the CPU (0 = one per core, 1 = serial)
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "SimConfig":
@@ -100,10 +104,11 @@ class SimConfig:
             num(k)
         for k in ("gimbal_friction", "max_sat_fraction", "remat_segment_s"):
             num(k, strict=False)
-        for k in ("substeps", "chunk_size", "record_every"):
+        for k in ("substeps", "chunk_size", "record_every", "workers"):
             v = getattr(self, k)
-            require(isinstance(v, int) and not isinstance(v, bool) and v >= (0 if k == "record_every" else 1),
-                    f"sim.{k}", v, "an integer >= " + ("0" if k == "record_every" else "1"))
+            lo = 0 if k in ("record_every", "workers") else 1
+            require(isinstance(v, int) and not isinstance(v, bool) and v >= lo,
+                    f"sim.{k}", v, f"an integer >= {lo}")
         r = self.att_rate_hz / self.pos_rate_hz
         require(abs(r - round(r)) < 1e-9 and round(r) >= 1, "sim.pos_rate_hz", self.pos_rate_hz,
                 f"a divisor of att_rate_hz = {self.att_rate_hz} (integer ratio)")
@@ -182,16 +187,23 @@ def _select(ok, new, old):
 
 def _single(cfg: SimConfig, scfg: SensorConfig, p: VehicleParams, wc: WindCases,
             ctrl: ControllerStack, ref_tab: Reference, dist: Disturbance, key, x0: PlantState):
-    """Rollout of one plant/wind sample (vmapped by ``rollout``)."""
+    """Rollout of one plant/wind sample (vmapped by ``rollout``).
+
+    Noise: counter-based Threefry draws (:mod:`qftjax.rng`) from this sample's key; stream 0 =
+    attitude and rate noise and stream 1 = Dryden inputs at every attitude tick k, stream 2 =
+    position and velocity noise at every position tick (position and velocity are measured at the
+    position rate: only the position controller reads them).
+    """
     dt = cfg.dt_att
     dtp = dt * cfg.ratio
     dtype = cfg.jdtype
     gimbal = cfg.mode == "gimbal"
     noisy = cfg.sensor_noise and scfg.noisy
     turb = cfg.turbulence
-    n_rand = (N_NOISE if noisy else 0) + (N_DRYDEN if turb else 0)
     max_tilt = math.radians(cfg.max_tilt_deg)
     zero = jnp.zeros((), dtype)
+    kw = key_words(key)
+    dir_cs = (jnp.cos(wc.mean_dir), jnp.sin(wc.mean_dir))
 
     def att_tick(c, k, ref, sp_pos, obs, filt):
         x = c["x"]
@@ -201,14 +213,15 @@ def _single(cfg: SimConfig, scfg: SensorConfig, p: VehicleParams, wc: WindCases,
         sp = _select(ref.use_attitude_ref, sp_att, sp_pos)
         tau, att_s = ctrl.attitude.step(c["att_s"], obs, sp, dt)
         cmd, sat = mix(p, sp.thrust, (tau[0], tau[1], tau[2]))
-        wind = wind_at(wc, c["dry"], t, x.pos[2], turbulence=turb)
+        wind = wind_at(wc, c["dry"], t, x.pos[2], turbulence=turb, dir_cs=dir_cs)
         fw, tb, pfw, pb = dist.terms(t)
         env = Env(wind, fw, tb, pfw, pb)
         xn = integrate_tick(p, x, cmd, env, dt, cfg.substeps, gimbal, cfg.gimbal_friction,
                             unroll=cfg.unroll)
         # status / metrics on the new state
         eu = euler_from_quat(xn.quat)
-        finite = jnp.all(jnp.isfinite(jnp.stack([*xn.pos, *xn.vel, *xn.quat, *xn.omega, *xn.rotor])))
+        leaves = (*xn.pos, *xn.vel, *xn.quat, *xn.omega, *xn.rotor)
+        finite = jnp.isfinite(sum(v * 0.0 for v in leaves))     # NaN iff any leaf is inf/NaN
         tilt_bad = (jnp.abs(eu[0]) > max_tilt) | (jnp.abs(eu[1]) > max_tilt)
         pe = tuple(xn.pos[i] - ref.pos[i] for i in range(3))
         pos_bad = (pe[0] ** 2 + pe[1] ** 2 + pe[2] ** 2 > cfg.max_pos_err_m ** 2) & (not gimbal) \
@@ -221,32 +234,36 @@ def _single(cfg: SimConfig, scfg: SensorConfig, p: VehicleParams, wc: WindCases,
         lf = live.astype(dtype)
         ea = (eu[0] - sp.roll, eu[1] - sp.pitch)
         m = c["m"]
-        m = dict(att_abs=m["att_abs"] + lf * jnp.stack([jnp.abs(e) for e in ea]),
-                 att_sq=m["att_sq"] + lf * jnp.stack([e * e for e in ea]),
-                 pos_abs=m["pos_abs"] + lf * jnp.stack([jnp.abs(e) for e in pe]),
-                 pos_sq=m["pos_sq"] + lf * jnp.stack([e * e for e in pe]),
+        acc = lambda a, new: tuple(ai + lf * ni for ai, ni in zip(a, new))  # noqa: E731
+        m = dict(att_abs=acc(m["att_abs"], [jnp.abs(e) for e in ea]),
+                 att_sq=acc(m["att_sq"], [e * e for e in ea]),
+                 pos_abs=acc(m["pos_abs"], [jnp.abs(e) for e in pe]),
+                 pos_sq=acc(m["pos_sq"], [e * e for e in pe]),
                  sat=m["sat"] + lf * sat.astype(dtype), ticks=m["ticks"] + lf)
-        out = dict(x=_select(live, xn, x), dry=c["dry"], filt=_select(live, filt, c["filt"]),
+        out = dict(x=_select(live, xn, x), eu=_select(live, eu, c["eu"]), dry=c["dry"],
+                   filt=_select(live, filt, c["filt"]),
                    att_s=_select(live, att_s, c["att_s"]), pos_s=c["pos_s"], sp=c["sp"],
                    status=jnp.where(fails, code, c["status"]),
                    fail_t=jnp.where(fails, t + dt, c["fail_t"]), m=m)
         return out, sp
 
-    def observe(c, k):
+    def observe(c, k, kp=None):
+        """Sensors at attitude tick k (kp: the position-tick index when this is one)."""
         x = c["x"]
-        r = jax.random.normal(jax.random.fold_in(key, k), (n_rand,), dtype) if n_rand else None
-        noise = tuple(r[i] for i in range(N_NOISE)) if noisy else None
+        noise = None
+        if noisy:
+            pv = normals(kw, kp, 2, 6, dtype) if kp is not None else (zero,) * 6
+            noise = normals(kw, k, 0, 6, dtype) + pv
         if turb:
-            dn = tuple(r[(N_NOISE if noisy else 0) + i] for i in range(N_DRYDEN))
-            c = dict(c, dry=dryden_step(wc, c["dry"], dn))
-        obs, filt = sense(scfg, dt, x.pos, x.vel, euler_from_quat(x.quat), x.omega, c["filt"], noise)
+            c = dict(c, dry=dryden_step(wc, c["dry"], normals(kw, k, 1, N_DRYDEN, dtype)))
+        obs, filt = sense(scfg, dt, x.pos, x.vel, c["eu"], x.omega, c["filt"], noise)
         return c, obs, filt
 
     def pos_tick(c, xs):
         kp, refs = xs                       # kp: position-tick index, refs: (ratio,) references
         k0 = kp * cfg.ratio
         ref = jax.tree_util.tree_map(lambda a: a[0], refs)
-        c, obs, filt = observe(c, k0)
+        c, obs, filt = observe(c, k0, kp)
         sp_new, pos_s = ctrl.position.step(c["pos_s"], obs, ref, dtp)
         live = c["status"] == 0
         c = dict(c, sp=_select(live, sp_new, c["sp"]), pos_s=_select(live, pos_s, c["pos_s"]))
@@ -268,19 +285,19 @@ def _single(cfg: SimConfig, scfg: SensorConfig, p: VehicleParams, wc: WindCases,
         if cfg.record_every:
             x = c["x"]
             rec = dict(pos=jnp.stack(x.pos), vel=jnp.stack(x.vel),
-                       euler=jnp.stack(euler_from_quat(x.quat)), rates=jnp.stack(x.omega),
+                       euler=jnp.stack(c["eu"]), rates=jnp.stack(x.omega),
                        rotor=jnp.stack(x.rotor),
                        sp=jnp.stack([sp_out.roll, sp_out.pitch, sp_out.yaw_rate, sp_out.thrust]),
                        ref_pos=refs.pos[-1])
         return c, rec
 
-    z2, z3 = jnp.zeros(2, dtype), jnp.zeros(3, dtype)
     eu0 = euler_from_quat(x0.quat)
     sp0 = AttitudeSetpoint(roll=zero, pitch=zero, yaw_rate=zero, thrust=p.mass * GRAVITY)
-    carry = dict(x=x0, dry=tuple(wc.x0[i] for i in range(N_DRYDEN)), filt=tuple(eu0),
-                 att_s=ctrl.attitude.init(), pos_s=ctrl.position.init(), sp=sp0,
+    carry = dict(x=x0, eu=tuple(eu0), dry=tuple(wc.x0[i] for i in range(N_DRYDEN)),
+                 filt=tuple(eu0), att_s=ctrl.attitude.init(), pos_s=ctrl.position.init(), sp=sp0,
                  status=jnp.zeros((), jnp.int32), fail_t=jnp.asarray(jnp.inf, dtype),
-                 m=dict(att_abs=z2, att_sq=z2, pos_abs=z3, pos_sq=z3, sat=zero, ticks=zero))
+                 m=dict(att_abs=(zero,) * 2, att_sq=(zero,) * 2, pos_abs=(zero,) * 3,
+                        pos_sq=(zero,) * 3, sat=zero, ticks=zero))
     carry = jax.tree_util.tree_map(
         lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a,
         carry)
@@ -298,7 +315,7 @@ def _single(cfg: SimConfig, scfg: SensorConfig, p: VehicleParams, wc: WindCases,
         rec = jax.tree_util.tree_map(
             lambda a: a.reshape((n_pos,) + a.shape[2:])[cfg.record_every - 1::cfg.record_every], rec)
         rec["t"] = (jnp.arange(n_pos, dtype=dtype)[cfg.record_every - 1::cfg.record_every] + 1) * dtp
-    m = carry["m"]
+    m = {k: jnp.stack(v) if isinstance(v, tuple) else v for k, v in carry["m"].items()}
     nt = jnp.maximum(m["ticks"], 1.0)
     metrics = dict(att_mae_rad=m["att_abs"] / nt, att_mse_rad2=m["att_sq"] / nt,
                    pos_mae_m=m["pos_abs"] / nt, pos_mse_m2=m["pos_sq"] / nt,
@@ -349,51 +366,94 @@ def check_inputs(params: VehicleParams, wind: WindCases, cfg: SimConfig, dist: D
 
 
 _JIT_CACHE: dict = {}
+MIN_SHARD = 128     # batches smaller than 2 x this run as one call
+
+
+def n_workers(cfg: SimConfig) -> int:
+    """Concurrent shards: ``cfg.workers``, or one per CPU core when 0."""
+    return cfg.workers or os.cpu_count() or 1
+
+
+def _jitted(cfg: SimConfig, sensors: SensorConfig, controller_batched: bool):
+    """One compiled rollout per static configuration (``workers`` does not change the program)."""
+    key = (replace(cfg, workers=0), sensors, controller_batched)
+    fn = _JIT_CACHE.get(key)
+    if fn is None:
+        fn = jax.jit(lambda p, w, c, r, d, k, ids: rollout(p, w, c, r, d, cfg, k, sensors, None, ids,
+                                                           controller_batched))
+        _JIT_CACHE[key] = fn
+    return fn
+
+
+def _run_shards(fn, params, wind, ctrl, tab, dist, key, controller_batched, starts, size, B,
+                workers, to_numpy, progress=None):
+    """Run ``fn`` on equal-size shards [s, s + size) (the last one padded by repeating the final
+    sample, so there is one compilation), ``workers`` at a time on a thread pool: XLA releases the
+    GIL, so shards run on separate cores. Samples are independent (per-sample keys), so the result
+    does not depend on the sharding."""
+    def one(s):
+        idx = np.minimum(np.arange(s, s + size), B - 1)
+        take = lambda t: jax.tree_util.tree_map(lambda a: a[idx], t)  # noqa: E731
+        r = fn(take(params), take(wind), take(ctrl) if controller_batched else ctrl, tab, dist, key,
+               jnp.asarray(idx))
+        n = min(size, B - s)
+        return jax.tree_util.tree_map(lambda a: (np.asarray(a) if to_numpy else a)[:n], r)
+    if workers <= 1 or len(starts) == 1:
+        parts = []
+        for s in starts:
+            parts.append(one(s))
+            if progress is not None:
+                progress(min(s + size, B), B)
+    else:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            futures = [pool.submit(one, s) for s in starts]
+            parts = []
+            for s, f in zip(starts, futures):
+                parts.append(f.result())
+                if progress is not None:
+                    progress(min(s + size, B), B)
+    if len(parts) == 1:
+        return parts[0]
+    cat = np.concatenate if to_numpy else jnp.concatenate
+    return jax.tree_util.tree_map(lambda *a: cat(a), *parts)
 
 
 def simulate(params: VehicleParams, wind: WindCases, ctrl: ControllerStack, reference,
              dist: Disturbance | None = None, cfg: SimConfig = SimConfig(), key=None,
              sensors: SensorConfig = SensorConfig(), controller_batched: bool = False
              ) -> RolloutResult:
-    """Validate, then run one jitted batched rollout (see module docstring)."""
+    """Validate, then run the batched rollout (see module docstring), split into one shard per
+    worker (``cfg.workers``) run concurrently; returns JAX arrays."""
     dist = Disturbance() if dist is None else dist
     check_inputs(params, wind, cfg, dist)
     key = jax.random.key(0) if key is None else key
     tab = reference_table(reference, cfg)
-    fn = _JIT_CACHE.get((cfg, sensors, controller_batched))
-    if fn is None:
-        fn = jax.jit(lambda p, w, c, r, d, k, ids: rollout(p, w, c, r, d, cfg, k, sensors, None, ids,
-                                                           controller_batched))
-        _JIT_CACHE[(cfg, sensors, controller_batched)] = fn
-    return fn(params, wind, ctrl, tab, dist, key, jnp.arange(params.batch_size))
+    fn = _jitted(cfg, sensors, controller_batched)
+    B = params.batch_size
+    n = max(1, min(n_workers(cfg), B // MIN_SHARD))
+    if n == 1:
+        return fn(params, wind, ctrl, tab, dist, key, jnp.arange(B))
+    size = -(-B // n)
+    return _run_shards(fn, params, wind, ctrl, tab, dist, key, controller_batched,
+                       list(range(0, B, size)), size, B, n, to_numpy=False)
 
 
 def simulate_chunked(params: VehicleParams, wind: WindCases, ctrl: ControllerStack, reference,
                      dist: Disturbance | None = None, cfg: SimConfig = SimConfig(), key=None,
                      sensors: SensorConfig = SensorConfig(), progress=None) -> RolloutResult:
-    """Run B samples in chunks of ``cfg.chunk_size`` (last chunk padded, one compilation), returning
-    numpy results; memory is bounded by the chunk. Time series are not kept (record_every = 0)."""
+    """Run B samples in chunks of ``cfg.chunk_size`` (last chunk padded, one compilation), up to
+    ``cfg.workers`` chunks at a time, returning numpy results; memory is bounded by the chunk size
+    times the number of workers. Time series are not kept (record_every = 0). ``progress(done,
+    total)`` is called in order as chunks finish."""
     dist = Disturbance() if dist is None else dist
     cfg = replace(cfg, record_every=0)
     check_inputs(params, wind, cfg, dist)
     key = jax.random.key(0) if key is None else key
     tab = reference_table(reference, cfg)
     B, C = params.batch_size, min(cfg.chunk_size, params.batch_size)
-    fn = _JIT_CACHE.get(("chunk", cfg, sensors))
-    if fn is None:
-        fn = jax.jit(lambda p, w, c, r, d, k, ids: rollout(p, w, c, r, d, cfg, k, sensors, None, ids))
-        _JIT_CACHE[("chunk", cfg, sensors)] = fn
-    parts = []
-    for s in range(0, B, C):
-        idx = np.minimum(np.arange(s, s + C), B - 1)
-        take = lambda a: a[idx]  # noqa: E731
-        r = fn(jax.tree_util.tree_map(take, params), jax.tree_util.tree_map(take, wind), ctrl, tab,
-               dist, key, jnp.asarray(idx))
-        r = jax.tree_util.tree_map(lambda a: np.asarray(a)[: min(C, B - s)], r)
-        parts.append(r)
-        if progress is not None:
-            progress(min(s + C, B), B)
-    return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
+    fn = _jitted(cfg, sensors, False)
+    return _run_shards(fn, params, wind, ctrl, tab, dist, key, False, list(range(0, B, C)), C, B,
+                       n_workers(cfg), to_numpy=True, progress=progress)
 
 
 def status_counts(status) -> dict:

@@ -60,7 +60,8 @@ class SensorConfig:
 
 
 def _wrap(a):
-    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+    """Angle wrapped to [-pi, pi] (no transcendental calls: this runs at every 400 Hz tick)."""
+    return a - (2 * math.pi) * jnp.round(a * (1 / (2 * math.pi)))
 
 
 def sense(cfg: SensorConfig, dt: float, pos, vel, euler, rates, filt, noise=None):

@@ -283,9 +283,24 @@ def turbulence_uvw(c: WindCases, x):
     return (x[0], c.c_v[0] * x[1] + c.c_v[1] * x[2], c.c_w[0] * x[3] + c.c_w[1] * x[4])
 
 
-def wind_at(c: WindCases, x, t, z, turbulence: bool = True):
-    """World wind velocity (3-tuple, m/s) for one case at time t (s) and altitude z (m)."""
-    cs, sn = jnp.cos(c.mean_dir), jnp.sin(c.mean_dir)
+def _series_at(ts, vs, t):
+    """Linear interpolation of the (K, 3) series ``vs`` on increasing ``ts`` at time t, held constant
+    outside (as ``jnp.interp``), with one index search for the three axes."""
+    K = ts.shape[-1]
+    i = jnp.clip(jnp.searchsorted(ts, t, side="right", method="compare_all" if K <= 64 else "scan")
+                 - 1, 0, K - 2)
+    t0, t1 = ts[i], ts[i + 1]
+    w = jnp.clip((t - t0) / (t1 - t0), 0.0, 1.0)
+    return tuple(vs[i, a] + w * (vs[i + 1, a] - vs[i, a]) for a in range(3))
+
+
+def wind_at(c: WindCases, x, t, z, turbulence: bool = True, dir_cs=None):
+    """World wind velocity (3-tuple, m/s) for one case at time t (s) and altitude z (m).
+
+    ``dir_cs``: (cos, sin) of ``c.mean_dir`` when the caller has them (the simulator computes them
+    once per rollout instead of once per tick).
+    """
+    cs, sn = (jnp.cos(c.mean_dir), jnp.sin(c.mean_dir)) if dir_cs is None else dir_cs
     U = c.mean_speed * jnp.where(c.shear_exp > 0,
                                  (jnp.maximum(z, 0.5) / c.shear_href) ** c.shear_exp, 1.0)
     wx, wy, wz = U * cs, U * sn, jnp.zeros_like(U)
@@ -294,6 +309,6 @@ def wind_at(c: WindCases, x, t, z, turbulence: bool = True):
         wx, wy, wz = wx + tu * cs - tv * sn, wy + tu * sn + tv * cs, wz + tw
     tau = jnp.clip((t - c.gust_t0) / c.gust_dur, 0.0, 1.0)
     shape = 0.5 * (1 - jnp.cos(2 * jnp.pi * tau))
-    sv = tuple(jnp.interp(t, c.series_t, c.series_v[:, i]) for i in range(3))
+    sv = _series_at(c.series_t, c.series_v, t)
     return (wx + shape * c.gust_amp[0] + sv[0], wy + shape * c.gust_amp[1] + sv[1],
             wz + shape * c.gust_amp[2] + sv[2])

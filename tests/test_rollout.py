@@ -211,3 +211,22 @@ def test_bad_sim_config_raises(batch):
         simulate(replace(p, mass=p.mass * jnp.nan), w, CTRL, TRAJ, cfg=CFG)
     with pytest.raises(QFTInputError):
         simulate(p, w.index(slice(0, 2)), CTRL, TRAJ, cfg=CFG)
+
+
+def test_sharded_simulate_equals_one_call(batch, monkeypatch):
+    """Shards run concurrently on a thread pool (last one padded) give the same samples as one
+    call, noise and turbulence included (per-sample counter-based draws)."""
+    import qftjax.rollout as ro
+    p, w = batch
+    wt = make_wind_cases(WindConfig(), 3, CFG.dt_att, dtype=F64)
+    cfg = replace(CFG, duration_s=0.1, sensor_noise=True, turbulence=True, record_every=0)
+    one = simulate(p, wt, CTRL, TRAJ, cfg=replace(cfg, workers=1), key=jax.random.key(5))
+    monkeypatch.setattr(ro, "MIN_SHARD", 1)
+    two = simulate(p, wt, CTRL, TRAJ, cfg=replace(cfg, workers=2), key=jax.random.key(5))
+    np.testing.assert_allclose(np.asarray(state_to_vec(two.final_state)),
+                               np.asarray(state_to_vec(one.final_state)), rtol=1e-12, atol=1e-12)
+    assert np.asarray(two.status).shape == (3,)
+    # the noise is really on: a different key gives a different trajectory
+    other = simulate(p, wt, CTRL, TRAJ, cfg=replace(cfg, workers=1), key=jax.random.key(6))
+    assert np.abs(np.asarray(state_to_vec(other.final_state))
+                  - np.asarray(state_to_vec(one.final_state))).max() > 1e-6

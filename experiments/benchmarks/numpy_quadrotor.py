@@ -130,11 +130,14 @@ class NumpySim:
 
     def tick(self, k, ref_pos):
         B = self.x.shape[1]
-        if self.noise or self.turb:
-            r = self.rng.standard_normal((17, B)).astype(self.dtype)
+        pos_tick = k % self.ratio == 0
+        # as the JAX rollout: position/velocity noise is drawn at the position rate only
+        std = lambda n: self.rng.standard_normal((n, B), dtype=np.float32).astype(self.dtype, copy=False)  # noqa: E731
+        r_att = std(6) if self.noise else None
+        r_pv = std(6) if self.noise and pos_tick else None
         x = self.x
         if self.turb:
-            w, d, n = self.w, self.dry, r[12:]
+            w, d, n = self.w, self.dry, std(5)
             u = w["ad_u"] * d[0] + w["ld_u"] * n[0]
             v = [w["ad_v"][:, i, 0] * d[1] + w["ad_v"][:, i, 1] * d[2] + w["ld_v"][:, i, 0] * n[1]
                  + w["ld_v"][:, i, 1] * n[2] for i in range(2)]
@@ -145,12 +148,13 @@ class NumpySim:
         pos, vel, rates = x[0:3], x[3:6], x[10:13]
         if self.noise:
             s = self.sig[:, None]
-            eu, rates = eu + s[0:3] * r[0:3], rates + s[3:6] * r[3:6]
-            pos, vel = pos + s[6:9] * r[6:9], vel + s[9:12] * r[9:12]
+            eu, rates = eu + s[0:3] * r_att[0:3], rates + s[3:6] * r_att[3:6]
+            if pos_tick:
+                pos, vel = pos + s[6:9] * r_pv[0:3], vel + s[9:12] * r_pv[3:6]
         de = eu - self.filt
         de[2] = np.arctan2(np.sin(de[2]), np.cos(de[2]))
         self.filt = self.filt + self.alpha * de
-        if k % self.ratio == 0:
+        if pos_tick:
             self.pos_step(pos, vel, eu, ref_pos)
         cmd = self.att_step(eu, rates)
         wind = self.wind()

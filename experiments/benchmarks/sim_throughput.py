@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import resource
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 
 import jax
@@ -46,7 +47,9 @@ def _time(fn, repeats=2):
     return best
 
 
-def _jax_throughput(B, cfg):
+def _jax_throughput(B, cfg, workers):
+    """One ``simulate`` call on B samples split into ``workers`` concurrent shards (1 = one call)."""
+    cfg = replace(cfg, workers=workers)
     p, w = _setup(B, cfg)
     t0 = time.perf_counter()
     r = simulate(p, w, CTRL, REF, cfg=cfg, key=jax.random.key(0))
@@ -54,8 +57,9 @@ def _jax_throughput(B, cfg):
     compile_s = time.perf_counter() - t0
     run_s = _time(lambda: simulate(p, w, CTRL, REF, cfg=cfg, key=jax.random.key(1)))
     steps = B * cfg.n_pos * cfg.ratio
-    return dict(batch=B, ticks=cfg.n_pos * cfg.ratio, first_call_s=compile_s, run_s=run_s,
-                plant_steps_per_s=steps / run_s, n_ok=int(np.sum(np.asarray(r.status) == 0)))
+    return dict(batch=B, workers=workers, ticks=cfg.n_pos * cfg.ratio, first_call_s=compile_s,
+                run_s=run_s, plant_steps_per_s=steps / run_s,
+                n_ok=int(np.sum(np.asarray(r.status) == 0)))
 
 
 def _physics_only(B, cfg, n_ticks=200):
@@ -76,14 +80,23 @@ def _physics_only(B, cfg, n_ticks=200):
     return dict(batch=B, ticks=n_ticks, run_s=dt, plant_steps_per_s=B * n_ticks / dt)
 
 
-def _numpy_throughput(B, n_ticks, cfg):
+def _numpy_throughput(B, n_ticks, cfg, workers=1):
+    """The NumPy reference on B samples, split into ``workers`` halves run on threads (NumPy
+    releases the GIL inside its array operations), so the comparison with sharded JAX is fair."""
     p, w = _setup(B, cfg)
-    sim = NumpySim(p, w, CTRL.position, CTRL.attitude, SensorConfig(), substeps=cfg.substeps)
-    sim.run(2)
+    size = -(-B // workers)
+    sims = [NumpySim(p.index(slice(s, s + size)), w.index(slice(s, s + size)), CTRL.position,
+                     CTRL.attitude, SensorConfig(), substeps=cfg.substeps) for s in range(0, B, size)]
+    for sim in sims:
+        sim.run(2)
     t = time.perf_counter()
-    sim.run(n_ticks)
+    if workers == 1:
+        sims[0].run(n_ticks)
+    else:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            list(pool.map(lambda sim: sim.run(n_ticks), sims))
     dt = time.perf_counter() - t
-    return dict(batch=B, ticks=n_ticks, run_s=dt, plant_steps_per_s=B * n_ticks / dt)
+    return dict(batch=B, workers=workers, ticks=n_ticks, run_s=dt, plant_steps_per_s=B * n_ticks / dt)
 
 
 def _agreement(cfg):
@@ -145,28 +158,38 @@ def run(quick: bool = False) -> dict:
     t_start = time.perf_counter()
     cfg = SimConfig(duration_s=0.25 if quick else 1.0, unroll=not quick)
     batches = [1024] if quick else [1024, 4096, 16384]
-    jx = [_jax_throughput(B, cfg) for B in batches]
+    cores = os.cpu_count() or 1
+    jx1 = [_jax_throughput(B, cfg, 1) for B in batches]
+    jxn = [_jax_throughput(B, cfg, cores) for B in batches] if cores > 1 else jx1
     phys = _physics_only(batches[-1], cfg)
-    npy = [_numpy_throughput(B, 10 if quick else 40, cfg) for B in batches]
+    n_ticks = 10 if quick else 40
+    npy1 = [_numpy_throughput(B, n_ticks, cfg, 1) for B in batches]
+    npyn = [_numpy_throughput(B, n_ticks, cfg, cores) for B in batches] if cores > 1 else npy1
     ivp = _ivp_throughput(2 if quick else 16, 5 if quick else 40, cfg)
     # quick mode skips the two extra compilations (agreement check, gradient): on the shared
     # 2-core CPU the gradient's compile alone can exceed the quick budget
     agree = None if quick else _agreement(replace(cfg, unroll=False))
     grad = None if quick else _gradient(1024, 10.0, 0.5, replace(cfg, unroll=False))
-    best = max(r["plant_steps_per_s"] for r in jx)
-    ratios = [j["plant_steps_per_s"] / n["plant_steps_per_s"] for j, n in zip(jx, npy)]
+    best = max(r["plant_steps_per_s"] for r in jx1 + jxn)
+    ratio = lambda js, ns: [j["plant_steps_per_s"] / n["plant_steps_per_s"] for j, n in zip(js, ns)]  # noqa: E731
+    # each side at its best (NumPy on threads can be slower than on one: its GIL-free parts are short)
+    best_of = lambda a, b: [x if x["plant_steps_per_s"] >= y["plant_steps_per_s"] else y  # noqa: E731
+                            for x, y in zip(a, b)]
+    r_single, r_cores = ratio(jx1, npy1), ratio(best_of(jx1, jxn), best_of(npy1, npyn))
     return dict(
-        name=NAME, quick=quick, dtype="float32", cpu_count=os.cpu_count(),
+        name=NAME, quick=quick, dtype="float32", cpu_count=cores,
         load_average=list(os.getloadavg()), jax_version=jax.__version__,
         config=dict(att_rate_hz=cfg.att_rate_hz, pos_rate_hz=cfg.pos_rate_hz, substeps=cfg.substeps,
                     wind="mean 15+-5 km/h + light Dryden", sensors="noise + 20 Hz filter",
                     controller="PID cascade (qftjax.controllers.simple_pid)", unroll=cfg.unroll),
-        jax=jx, jax_physics_only=phys, numpy_reference=npy, solve_ivp_loop=ivp,
+        jax_one_call=jx1, jax_sharded=jxn, jax_physics_only=phys,
+        numpy_reference=npy1, numpy_reference_threads=npyn, solve_ivp_loop=ivp,
         numpy_vs_jax_max_abs_state_diff_float64=agree,
-        ratio_jax_over_numpy=ratios,
+        ratio_jax_over_numpy_one_thread=r_single,
+        ratio_jax_over_numpy_each_at_best=r_cores,
         ratio_jax_over_solve_ivp=best / ivp["plant_steps_per_s"],
         gradient=grad,
-        targets=dict(plant_steps_per_s_10M=best >= 1e7, vs_numpy_5x=min(ratios) >= 5.0,
+        targets=dict(plant_steps_per_s_10M=best >= 1e7, vs_numpy_5x=min(r_cores) >= 5.0,
                      gradient_le_5x_forward=None if grad is None else
                      grad["ratio_gradient_over_forward"] <= 5.0,
                      gradient_peak_under_4GiB=None if grad is None else
