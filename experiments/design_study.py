@@ -17,7 +17,6 @@ from qftjax.bounds import compute_bounds, phase_grid
 from qftjax.config import ProblemConfig
 from qftjax.errors import QFTInputError
 from qftjax.lti import TransferFunction
-from qftjax.realisation import with_derivative_filter
 from qftjax.templates import compute_template
 from qftjax.timeresp import step_response
 
@@ -36,8 +35,8 @@ def provenance(cfg: ProblemConfig) -> dict:
 def tf_json(t: TransferFunction | None) -> dict | None:
     if t is None:
         return None
-    tt = t.trimmed()
-    out = {"num": np.asarray(tt.num).tolist(), "den": np.asarray(tt.den).tolist()}
+    from qftjax.timeresp import _trim_np
+    out = {"num": _trim_np(t.num).tolist(), "den": _trim_np(t.den).tolist()}
     if t.dt is not None:
         out["dt_s"] = t.dt
     return out
@@ -48,12 +47,21 @@ def discrete_parts(cfg: ProblemConfig, G: TransferFunction, F: TransferFunction 
     if d is None:
         return None
     rate = float(d.get("rate_hz", 400.0))
-    Gf = with_derivative_filter(G, d.get("derivative_filter_hz"))
-    return {"rate_hz": rate, "method": "tustin", "prewarp_rad_s": d.get("prewarp_rad_s"),
+    # NumPy twins of with_derivative_filter / c2d("tustin") (qftjax.analysis, tested against them)
+    from qftjax.analysis import _bilinear_np, with_derivative_filter_np
+    Gf = with_derivative_filter_np(G, d.get("derivative_filter_hz"))
+    pw = d.get("prewarp_rad_s")
+    dt = 1.0 / rate
+
+    def tustin(num, den, c):
+        n_, d_ = _bilinear_np(num, den, c)
+        return TransferFunction(n_ / d_[..., :1], d_ / d_[..., :1], 0.0, dt)
+    c = 2.0 / dt if pw is None else pw / np.tan(pw * dt / 2.0)
+    return {"rate_hz": rate, "method": "tustin", "prewarp_rad_s": pw,
             "derivative_filter_hz": d.get("derivative_filter_hz"),
-            "controller_filtered_continuous": tf_json(Gf),
-            "controller": tf_json(Gf.c2d(1.0 / rate, "tustin", d.get("prewarp_rad_s"))),
-            "prefilter": tf_json(None if F is None else F.c2d(1.0 / rate, "tustin"))}
+            "controller_filtered_continuous": tf_json(TransferFunction(Gf.num, Gf.den)),
+            "controller": tf_json(tustin(Gf.num, Gf.den, c)),
+            "prefilter": tf_json(None if F is None else tustin(np.asarray(F.num, float), np.asarray(F.den, float), 2.0 / dt))}
 
 
 def run_design(cfg: ProblemConfig, out: Path, svg: bool = False, progress: bool = True) -> dict:
@@ -98,7 +106,7 @@ def run_design(cfg: ProblemConfig, out: Path, svg: bool = False, progress: bool 
     design = {
         "name": cfg.name, "passed": vj["passed"],
         "controller": tf_json(G), "prefilter": tf_json(F),
-        "controller_hf_gain": float(G.hf_gain()),
+        "controller_hf_gain": float(tf_json(G)["num"][0] / tf_json(G)["den"][0]),
         "controller_relative_degree": int(np.subtract(*G.degrees()[::-1])),
         "discrete": discrete_parts(cfg, G, F),
         "design_frequencies_rad_s": cfg.frequencies_rad_s.tolist(),
@@ -128,32 +136,34 @@ def run_design(cfg: ProblemConfig, out: Path, svg: bool = False, progress: bool 
 def write_plots(cfg, template, bounds, G, F, G_initial, samples, out: Path, svg: bool, recon: bool) -> list[str]:
     files = []
     wloop = np.logspace(np.log10(cfg.frequencies_rad_s.min()) - 1, np.log10(cfg.frequencies_rad_s.max()) + 1, 600)
-    P0 = cfg.plant.nominal()
+    from qftjax.analysis import _closed, _series, freqresp_np, plant_coeffs_np
+    P = plant_coeffs_np(cfg.plant, samples)
+    P0w = freqresp_np(P, wloop)[0]          # samples[0] is the nominal plant
     loops = {}
     tuned = G_initial is not None and G_initial is not G
     if tuned:
-        loops["initial L0 (before tuning)"] = (wloop, np.asarray((G_initial * P0).freqresp(wloop)))
-    loops["tuned L0" if tuned else "nominal L0"] = (wloop, np.asarray((G * P0).freqresp(wloop)))
+        loops["initial L0 (before tuning)"] = (wloop, freqresp_np(G_initial, wloop) * P0w)
+    loops["tuned L0" if tuned else "nominal L0"] = (wloop, freqresp_np(G, wloop) * P0w)
     fig = nichols.nichols_chart(bounds, template, loops, f"{cfg.name}: templates, bounds, nominal loop", recon=recon)
     files += nichols.save(fig, out / "nichols", svg)
     fig = nichols.nichols_chart(bounds, None, {}, f"{cfg.name}: composite bounds", recon=recon)
     files += nichols.save(fig, out / "bounds", svg)
     w = dense_grid(cfg.frequencies_rad_s, 300)
-    P = cfg.plant.tf(samples)
-    L = np.asarray(G.freqresp(w))[None] * np.asarray(P.freqresp(w))
+    L = freqresp_np(G, w)[None] * freqresp_np(P, w)
     T = L / (1 + L)
     tracking = [s for s in cfg.specs if s.kind == "tracking"]
     up = lo = None
     if tracking:
-        up, lo = np.asarray(tracking[0].upper.freqresp(w)), np.asarray(tracking[0].lower.freqresp(w))
+        up, lo = freqresp_np(tracking[0].upper, w), freqresp_np(tracking[0].lower, w)
     curves = {"|T| without prefilter": T}
     if F is not None:
-        curves["|F T| with prefilter"] = np.asarray(F.freqresp(w))[None] * T
+        curves["|F T| with prefilter"] = freqresp_np(F, w)[None] * T
     fig = nichols.bode_envelopes(w, curves, up, lo, f"{cfg.name}: closed-loop magnitude envelopes", recon=recon)
     files += nichols.save(fig, out / "bode_envelopes", svg)
     if F is not None and tracking:
         horizon = cfg.verification.step_time_s or 3.0
-        t, y = step_response(F * (G * P).feedback(), horizon, 601)
+        from qftjax.margins import as_np
+        t, y = step_response(_series(as_np(F), _closed(_series(as_np(G), P))), horizon, 601)
         _, yu = step_response(tracking[0].upper, horizon, 601)
         _, yl = step_response(tracking[0].lower, horizon, 601)
         fig = nichols.step_envelope(t, y, yu, yl, f"{cfg.name}: step responses (template plants)", recon=recon)

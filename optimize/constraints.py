@@ -27,6 +27,9 @@ from optimize.loop import (Discretisation, closed_loop_poly, effective_plant, re
 from optimize.structures import Structure
 
 PER_PLANT = ("stability", "output_disturbance", "input_disturbance", "control_effort")
+# a point counts as feasible (kept by the solver, accepted by the tuner) when every margin is at
+# least half of this (dB): the dense grid is finite and the verifier's grid is denser
+REQUIRED_FRACTION_DB = 0.02
 
 
 @dataclass(frozen=True)
@@ -94,6 +97,7 @@ class Problem:
     labels: list                     # one label per constraint entry, for diagnosis
 
     prefilter: Structure | None = None
+    required: np.ndarray | None = None  # per entry: margin a kept/accepted point must have (dB)
 
     def constraint_fn(self):
         """``fn(theta, data) -> margins (M,)``; the same callable for every round (jit cache)."""
@@ -148,7 +152,8 @@ def build_problem(structure: Structure, plant, specs, samples: dict, design_omeg
     """Precompute templates, bounds and dense responses for the plants in ``samples``
     (nominal first). With ``disc`` both the continuous and the sampled loop are constrained."""
     w_des = np.asarray(design_omegas, float)
-    loops, labels = [], []
+    loops, labels, req = [], [], []
+    r0 = 0.5 * REQUIRED_FRACTION_DB
     phases = phase_grid(phase_step_deg)
     for d in ([None] if disc is None else [None, disc]):
         tag = "continuous" if d is None else f"sampled {d.rate_hz:g} Hz"
@@ -157,6 +162,7 @@ def build_problem(structure: Structure, plant, specs, samples: dict, design_omeg
         arrs = tuple(jnp.asarray(a) for a in (b.lo_db, b.hi_db, b.band_lo_db, b.band_hi_db))
         for s in b.spec_names:
             labels += [(tag, "bound", s, float(w)) for w in w_des]
+            req += [r0] * len(w_des)
         w_max = None if d is None else 0.999 * np.pi * d.rate_hz
         w_dense = dense_grid(w_des, n_dense, w_max=w_max)
         Pe = jnp.asarray(effective_plant(plant, samples, w_dense, d))
@@ -171,8 +177,11 @@ def build_problem(structure: Structure, plant, specs, samples: dict, design_omeg
                 up, lo = (20 * np.log10(np.abs(freqresp_np(t, w_dense))) for t in (spec.upper, spec.lower))
                 dm = np.minimum(tracking_margin_db, np.maximum(up - lo, 0.0) / 4.0)  # the band closes at DC
                 wdbs.append(jnp.asarray(np.stack([up - dm, lo + dm])))
+                # near DC TU and TL meet: a point can only be inside the band by a fraction of it
+                req += list(np.minimum(r0, np.maximum(up - lo - 2 * dm, 0.0) / 8.0))
             else:
                 wdbs.append(jnp.asarray(_weight_db(spec, w_dense)))
+                req += [r0] * len(w_dense)
             labels += [(tag, "dense", spec.name, float(w)) for w in w_dense]
         nom = plant_coeffs_np(plant, {k: np.asarray(v)[:1] for k, v in samples.items()})
         nom_num, nom_den = np.trim_zeros(nom.num[0], "f"), np.trim_zeros(nom.den[0], "f")
@@ -181,11 +190,12 @@ def build_problem(structure: Structure, plant, specs, samples: dict, design_omeg
             nd, dd, _ = scipy.signal.cont2discrete((nom_num, nom_den), d.dt, "zoh")
             nom_num, nom_den = np.trim_zeros(np.ravel(nd), "f"), np.ravel(dd)
         labels.append((tag, "nominal_stability", "closed-loop poles", float("nan")))
+        req.append(0.0)
         loops.append(LoopData(jnp.asarray(w_des), jnp.asarray(Pd[0]), arrs, jnp.asarray(w_dense), jnp.asarray(Pe),
                               jnp.asarray(20 * np.log10(np.abs(Pe))), tuple(masks), tuple(wdbs),
                               jnp.asarray(nom_num), jnp.asarray(nom_den), d,
                               (float(phases[0]), float(phases[-1]), int(phases.size)), tuple(kinds)))
-    return Problem(structure, loops, labels, prefilter)
+    return Problem(structure, loops, labels, prefilter, np.asarray(req, float))
 
 
 def describe_violation(problem: Problem, margins, top: int = 5) -> list[dict]:

@@ -13,7 +13,6 @@ import scipy.signal
 
 from qftjax.errors import QFTInputError
 from qftjax.lti import TransferFunction
-from qftjax.realisation import sampled_loop_parts
 
 
 def discrete_parts(controller: TransferFunction, prefilter: TransferFunction | None, rate_hz: float = 400.0,
@@ -21,9 +20,17 @@ def discrete_parts(controller: TransferFunction, prefilter: TransferFunction | N
     """(G_d, F_d): discrete controller and prefilter at ``rate_hz``."""
     if not (np.isfinite(rate_hz) and rate_hz > 0):
         raise QFTInputError("export.rate_hz", rate_hz, "a rate > 0 Hz")
-    dummy = TransferFunction(np.array([1.0]), np.array([1.0, 1.0]))
-    Gd, _, _ = sampled_loop_parts(controller, dummy, rate_hz, derivative_filter_hz, None, 0)
-    Fd = None if prefilter is None else prefilter.c2d(1.0 / rate_hz, "tustin")
+    # NumPy twins of qftjax.realisation.sampled_loop_parts / c2d (tested against them): no
+    # eager JAX compilation for a handful of coefficients
+    from qftjax.analysis import _bilinear_np, sampled_loop_parts_np
+    from qftjax.margins import NpTF
+    dummy = NpTF(np.array([1.0]), np.array([1.0, 1.0]), np.zeros(()), None)
+    g, _, _ = sampled_loop_parts_np(controller, dummy, rate_hz, derivative_filter_hz, None, 0)
+    Gd = TransferFunction(g.num, g.den, 0.0, 1.0 / rate_hz)
+    Fd = None
+    if prefilter is not None:
+        fn, fd = _bilinear_np(np.asarray(prefilter.num, float), np.asarray(prefilter.den, float), 2.0 * rate_hz)
+        Fd = TransferFunction(fn / fd[..., :1], fd / fd[..., :1], 0.0, 1.0 / rate_hz)
     return Gd, Fd
 
 

@@ -38,7 +38,8 @@ from optimize.worst_case import make_margin_fn, worst_case_search
 
 _OPTION_KEYS = {"n_starts", "seed", "margin_db", "max_rounds", "n_sobol", "n_dense", "discrete", "rate_hz",
                 "derivative_filter_hz", "delay_samples", "n_outer", "n_inner", "lbfgs_steps", "learning_rate",
-                "n_verify_random", "worst_case_random", "prefilter", "prefilter_plants", "tracking_margin_db"}
+                "n_verify_random", "worst_case_random", "prefilter", "prefilter_plants", "tracking_margin_db",
+                "min_root_rad_s"}
 
 
 @dataclass(frozen=True)
@@ -55,6 +56,7 @@ class TuneOptions:
     prefilter: Structure | None = DEFAULT_PREFILTER
     tracking_margin_db: float = 0.5         # TU/TL tightened by this in the joint solve
     prefilter_plants: int = 64             # fresh plants for the prefilter band and step fit
+    min_root_rad_s: float | None = None    # lower bound on every tuned root/natural frequency (None: none)
 
     def __post_init__(self):
         if not (isinstance(self.n_starts, int) and self.n_starts >= 1):
@@ -77,6 +79,11 @@ class TuneOptions:
                 if isinstance(d[k], bool) or not isinstance(d[k], int) or d[k] < 0:
                     raise QFTInputError(f"{field}.{k}", d[k], "a non-negative integer")
                 kw[k] = d[k]
+        if "min_root_rad_s" in d:
+            v = d["min_root_rad_s"]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and v > 0):
+                raise QFTInputError(f"{field}.min_root_rad_s", v, "a frequency > 0 rad/s")
+            kw["min_root_rad_s"] = float(v)
         if "tracking_margin_db" in d:
             v = d["tracking_margin_db"]
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 <= v < 6):
@@ -197,6 +204,10 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
     if ref_theta is not None and np.all(np.isfinite(ref_theta)):  # the reference replaces the last (jittered) start
         seeds[-1] = np.clip(ref_theta, -12.0, 12.0)
     theta0 = seeds
+    bounds = structure.bounds(options.min_root_rad_s)
+    if pf is not None:
+        bF = pf.bounds(options.min_root_rad_s)
+        bounds = (np.concatenate([bounds[0], bF[0]]), np.concatenate([bounds[1], bF[1]]))
     rounds, best, F_theta, ver, t_verify = [], None, None, None, 0.0
     total = options.max_rounds * (options.solver.n_outer * options.solver.n_inner + options.solver.lbfgs_steps)
     bar = tqdm(total=total, desc=f"tuning {options.n_starts} starts", unit="it", disable=not progress, leave=False)
@@ -217,10 +228,10 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
             bar.set_postfix(round=r + 1, feasible=int(ok.sum()),
                             best_khf=f"{10 ** (np.min(f[ok]) / 20):.4g}" if ok.any() else "-")
         if init_theta is None:
-            f0, c0 = evaluate(seeds, problem.data)
+            f0, c0 = evaluate(seeds, problem.data, problem.required)
             init_theta = seeds[int(np.argmax(c0))] if not np.any(c0 >= 0) else seeds[int(np.argmin(np.where(c0 >= 0, f0, np.inf)))]
         tb = time.perf_counter()
-        theta, f, c = solve(theta0, problem.data, cb)
+        theta, f, c = solve(theta0, problem.data, cb, bounds=bounds, required=problem.required)
         ts = time.perf_counter()
         feas = c >= 0
         i = int(np.argmin(np.where(feas, f, np.inf))) if feas.any() else int(np.argmax(c))
@@ -231,7 +242,7 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
                "reference_start": None if ref_theta is None else {"feasible": bool(feas[-1]),
                                                                  "hf_gain": float(10 ** (f[-1] / 20))}}
         if not feas.any():
-            rec["blocking"] = describe_violation(problem, np.asarray(cfn(jnp.asarray(best), problem.data)))
+            rec["blocking"] = describe_violation(problem, np.asarray(cfn(jnp.asarray(best), problem.data)) - problem.required)
             rounds.append(rec)
             break
         thC = best[:nC]

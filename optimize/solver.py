@@ -65,25 +65,26 @@ def make_solver(objective, constraints, opts: SolverOptions):
     adam = optax.adam(opts.learning_rate)
     lbfgs = optax.lbfgs(learning_rate=opts.lbfgs_lr, linesearch=None)
 
-    def keep(best, theta, f, c):
-        """Best point per start so far: feasible with the lowest objective, else least violating."""
+    def keep(best, theta, f, c, req):
+        """Best point per start so far: feasible (every margin >= its required value) with the
+        lowest objective, else least violating."""
         best_th, best_f, best_c = best
-        cmin = jnp.min(c, -1)
+        cmin = jnp.min(c - req, -1)
         ok = jnp.isfinite(f) & jnp.isfinite(cmin)
         better = ok & (((cmin >= 0) & ((f < best_f) | (best_c < 0))) | ((best_c < 0) & (cmin > best_c)))
         return (jnp.where(better[:, None], theta, best_th), jnp.where(better, f, best_f),
                 jnp.where(better, cmin, best_c))
 
     @jax.jit
-    def adam_step(theta, g, st, f, c, best, lo, hi):
-        best = keep(best, theta, f, c)
+    def adam_step(theta, g, st, f, c, best, lo, hi, req):
+        best = keep(best, theta, f, c, req)
         g = jnp.where(jnp.isfinite(g), g, 0.0)
         upd, st = jax.vmap(adam.update)(g, st, theta)
         return jnp.clip(theta + upd, lo, hi), st, best
 
     @jax.jit
-    def lbfgs_step(theta, g, st, f, c, best, lo, hi):
-        best = keep(best, theta, f, c)
+    def lbfgs_step(theta, g, st, f, c, best, lo, hi, req):
+        best = keep(best, theta, f, c, req)
         g = jnp.where(jnp.isfinite(g), g, 0.0)
         upd, st = jax.vmap(lbfgs.update)(g, st, theta)
         th = jnp.clip(theta + upd, lo, hi)
@@ -92,19 +93,22 @@ def make_solver(objective, constraints, opts: SolverOptions):
     def n_constraints(theta, data):
         return jax.eval_shape(constraints, theta[0], data).shape[0]
 
-    def evaluate(theta, data):
+    def evaluate(theta, data, required=None):
+        """(objective, min over constraints of margin - required) per row of theta."""
         theta = _f64(theta)
         B = theta.shape[0]
         M = n_constraints(theta, data)
         _, (f, c) = vg(theta, _f64(np.zeros((B, M))), _f64(np.ones(B)), data)[0]
-        return np.asarray(f), np.asarray(jnp.min(c, -1))
+        rq = _f64(np.zeros(M) if required is None else required)
+        return np.asarray(f), np.asarray(jnp.min(c - rq, -1))
 
     def best_feasible(f, cmin):
         ok = cmin >= 0
         return float(np.min(np.where(ok, f, np.inf)))
 
-    def solve(theta0, data, progress=None, bounds=None):
-        """``bounds = (lo, hi)`` per theta entry (projected steps); default ±THETA_CLIP."""
+    def solve(theta0, data, progress=None, bounds=None, required=None):
+        """``bounds = (lo, hi)`` per theta entry (projected steps); default ±THETA_CLIP.
+        ``required`` (M,): margins a point must have to count as feasible (default 0)."""
         theta = _f64(theta0)
         B = theta.shape[0]
         n = theta.shape[1]
@@ -112,6 +116,7 @@ def make_solver(objective, constraints, opts: SolverOptions):
         lo, hi = _f64(lo), _f64(hi)
         theta = jnp.clip(theta, lo, hi)
         M = n_constraints(theta, data)
+        rq = _f64(np.zeros(M) if required is None else required)
         lam = _f64(np.zeros((B, M)))
         rho = _f64(np.full(B, opts.rho0))
         prev = _f64(np.full(B, -np.inf))
@@ -125,14 +130,14 @@ def make_solver(objective, constraints, opts: SolverOptions):
             st = jax.vmap(adam.init)(theta)
             for _ in range(opts.n_feasibility):
                 (_, (f, c)), g = vg(theta, lam, rf, data)
-                theta, st, best = adam_step(theta, g, st, f, c, best, lo, hi)
+                theta, st, best = adam_step(theta, g, st, f, c, best, lo, hi, rq)
             n_adam += opts.n_feasibility
             theta = jnp.where((best[2] >= 0)[:, None], best[0], theta)
         for k in range(opts.n_outer):
             st = jax.vmap(adam.init)(theta)
             for _ in range(opts.n_inner):
                 (_, (f, c)), g = vg(theta, lam, rho, data)
-                theta, st, best = adam_step(theta, g, st, f, c, best, lo, hi)
+                theta, st, best = adam_step(theta, g, st, f, c, best, lo, hi, rq)
             n_adam += opts.n_inner
             (_, (f, c)), _ = vg(theta, lam, rho, data)
             cm = c - m
@@ -154,7 +159,7 @@ def make_solver(objective, constraints, opts: SolverOptions):
         n_lb, last = 0, None
         for i in range(opts.lbfgs_steps):
             (_, (f, c)), g = vg(theta, lam, rho, data)
-            theta, st, best = lbfgs_step(theta, g, st, f, c, best, lo, hi)
+            theta, st, best = lbfgs_step(theta, g, st, f, c, best, lo, hi, rq)
             n_lb += 1
             if i % 5 == 4:
                 bf, bc = np.asarray(best[1]), np.asarray(best[2])
@@ -165,7 +170,7 @@ def make_solver(objective, constraints, opts: SolverOptions):
                     break
                 last = top
         (_, (f, c)), _ = vg(theta, lam, rho, data)
-        best = keep(best, theta, f, c)
+        best = keep(best, theta, f, c, rq)
         best_th, best_f, best_c = (np.asarray(x) for x in best)
         if progress is not None:
             progress(opts.lbfgs_steps, best_f, best_c)

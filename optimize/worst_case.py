@@ -7,6 +7,8 @@ from the worst points; plants with g < 0 are returned for template augmentation.
 """
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -96,6 +98,8 @@ def worst_case_search(plant, g, theta, F_loops, n_random: int = 256, n_starts: i
 
 
 _CACHE: dict = {}
+# run once per round: XLA's backend optimisation costs more compile time than it saves at run time
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
 
 def _to_params(box, unc):
@@ -118,7 +122,7 @@ def _compiled(g, box, unc, steps, lr, n_starts):
         opt = optax.adam(lr)
         names, lo, hi = box.names, box.lower, box.upper
 
-        @jax.jit
+        @partial(jax.jit, compiler_options=FAST_COMPILE)
         def run(draw, theta, F_loops):
             m0 = g(draw, theta, F_loops)
             neg, idx = jax.lax.top_k(-m0, n_starts)

@@ -16,9 +16,14 @@ def add_arguments(p):
     p.add_argument("--out", required=True, help="output directory (replaced only when the run succeeds)")
     p.add_argument("--svg", action="store_true", help="also write SVG plots")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--compile-cache", default=None, metavar="DIR",
+                   help="persistent JAX compilation cache (opt-in; also $QFTJAX_COMPILE_CACHE): a later process "
+                        "with the same problem shapes skips most compilation")
 
 
 def run(args) -> int:
+    from optimize.compile_cache import enable
+    enable(args.compile_cache)
     from experiments.design_study import run_design
 
     cfg = load_config(args.config)

@@ -38,6 +38,9 @@ def add_arguments(p):
     p.add_argument("--out", required=True, help="output directory (replaced only when the run succeeds)")
     p.add_argument("--n-starts", type=int, default=None, help="override design.tune.n_starts")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--compile-cache", default=None, metavar="DIR",
+                   help="persistent JAX compilation cache (opt-in; also $QFTJAX_COMPILE_CACHE): a later process "
+                        "with the same problem shapes skips most compilation")
 
 
 def parse_vary(text: str) -> tuple[str, np.ndarray]:
@@ -86,6 +89,8 @@ def set_key(raw: dict, key: str, value):
 
 
 def run(args) -> int:
+    from optimize.compile_cache import enable
+    enable(args.compile_cache)
     from qftjax.config import parse_config, read_config_text
     from optimize.qft_tuner import options_from_config, tune
 
