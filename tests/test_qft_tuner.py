@@ -101,3 +101,55 @@ def test_infeasible_structure_is_diagnosed(paper):
     assert res.diagnosis and all(d["margin_db"] < 0 for d in res.diagnosis)
     assert any(d["frequency_rad_s"] is not None for d in res.diagnosis)
     assert res.to_json()["passed"] is False
+
+
+def test_expm_taylor_and_numpy_effective_plant_match_references(paper):
+    """The tuner's JAX Taylor expm against scipy, and its NumPy effective (ZOH + delay) plant
+    against the JAX solve-based ZOH response (itself tested against c2d above)."""
+    import scipy.linalg
+    from optimize.loop import effective_plant, expm_taylor, plant_coeffs
+    rng = np.random.default_rng(5)
+    for scale in (1e-3, 0.3, 4.0, 100.0):
+        M = scale * rng.standard_normal((6, 4, 4))
+        ref = np.stack([scipy.linalg.expm(m) for m in M])
+        np.testing.assert_allclose(np.asarray(expm_taylor(jnp.asarray(M))), ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+    plant, _ = paper
+    samples = plant.box.sample(3, "grid", include_nominal=True)
+    d = Discretisation(400.0, 20.0, 1)
+    w = np.logspace(-2, np.log10(0.99 * np.pi * 400), 40)
+    num, den, _ = plant_coeffs(plant, samples)
+    ref = np.asarray(zoh_freqresp(num, den, w, d.dt, 1))
+    # the NumPy path goes through the discrete TF (as the verifier does): evaluating its
+    # polynomials next to the double root at z = 1 costs ~1e-6 relative at 0.01 rad/s (~1e-5 dB)
+    np.testing.assert_allclose(effective_plant(plant, samples, w, d), ref, rtol=1e-5)
+    np.testing.assert_allclose(effective_plant(plant, samples, w, None), np.asarray(plant.freqresp(samples, w)), rtol=1e-12)
+
+
+def test_solver_compiles_once_across_calls(paper):
+    """JAX contract: the solver's value-and-grad compiles once; a second solve on new data of the
+    same shapes (another round / sweep variant) does not recompile."""
+    from optimize.constraints import _constraint_fn, build_problem
+    from optimize.qft_tuner import _pad
+    from optimize.seeding import classical_seeds
+    from optimize.solver import SolverOptions, make_solver
+    plant, specs = paper
+    S = PAPER_CONTROLLER
+    opts = SolverOptions(n_outer=1, n_inner=3, lbfgs_steps=2, n_feasibility=2)
+    solve, evaluate = make_solver(lambda th: 20 * jnp.log10(S.hf_gain(th)), _constraint_fn(S, None), opts)
+    seeds = classical_seeds(S, plant.nominal(), W, 8, 0)
+    for k, n in enumerate((3, 4)):
+        samples = _pad(plant.box.sample(n, "grid", include_nominal=True), 32)
+        prob = build_problem(S, plant, specs[:2], samples, W, None, 30)
+        with jax.log_compiles():
+            import logging
+            records = []
+            h = logging.Handler()
+            h.emit = lambda r: records.append(r.getMessage())
+            lg = logging.getLogger("jax._src.interpreters.pxla")
+            lg.addHandler(h)
+            try:
+                solve(seeds, prob.data, required=prob.required)
+            finally:
+                lg.removeHandler(h)
+        lagr_compiles = [m for m in records if "Compiling" in m and "lagr" in m]
+        assert len(lagr_compiles) == (1 if k == 0 else 0), lagr_compiles
