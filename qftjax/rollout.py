@@ -24,7 +24,8 @@ Example::
 ``params`` (VehicleParams) and ``wind`` (WindCases) carry the same leading batch size B (use
 :func:`cross` for every plant x every wind case); the controller stack, reference and disturbance
 are shared by the batch. ``rollout`` is the pure differentiable core (``jax.grad`` through it;
-``SimConfig.remat_segment_s`` sets the ``jax.checkpoint`` segment length); ``simulate_chunked``
+``SimConfig.remat_tick`` checkpoints every position tick, so a gradient stores one carry per tick;
+``SimConfig.remat_segment_s`` adds an outer segment level for very long horizons); ``simulate_chunked``
 runs any number of samples in bounded memory. Samples never raise: each carries a status code
 (STATUS_*), its state is frozen at the first failure so no NaN leaks into the metrics.
 """
@@ -79,7 +80,8 @@ class SimConfig:
     turbulence: bool = True            # run the Dryden filters (False: mean wind/gusts/series only)
     sensor_noise: bool = True
     record_every: int = 0              # record a time series every k position ticks (0 = off)
-    remat_segment_s: float = 0.0       # jax.checkpoint segment length (0 = no remat)
+    remat_segment_s: float = 0.0       # jax.checkpoint segment length (0 = one segment)
+    remat_tick: bool = True            # jax.checkpoint each position tick (gradients only)
     chunk_size: int = 4096
     unroll: bool = False               # unroll substeps and attitude ticks (faster run, slow compile)
     workers: int = 0                   # concurrent shards on the CPU (0 = one per core, 1 = serial)
@@ -109,6 +111,8 @@ class SimConfig:
             lo = 0 if k in ("record_every", "workers") else 1
             require(isinstance(v, int) and not isinstance(v, bool) and v >= lo,
                     f"sim.{k}", v, f"an integer >= {lo}")
+        for k in ("turbulence", "sensor_noise", "remat_tick", "unroll"):
+            require(isinstance(getattr(self, k), bool), f"sim.{k}", getattr(self, k), "true or false")
         r = self.att_rate_hz / self.pos_rate_hz
         require(abs(r - round(r)) < 1e-9 and round(r) >= 1, "sim.pos_rate_hz", self.pos_rate_hz,
                 f"a divisor of att_rate_hz = {self.att_rate_hz} (integer ratio)")
@@ -306,8 +310,12 @@ def _single(cfg: SimConfig, scfg: SensorConfig, p: VehicleParams, wc: WindCases,
                                   ref_tab)
     kps = jnp.arange(n_pos, dtype=jnp.int32).reshape(n_pos // seg, seg)
 
+    # remat per position tick: the backward pass recomputes each tick from its carry, so the saved
+    # residuals are one carry per tick instead of every RK4 intermediate (no effect without grad)
+    tick_fn = jax.checkpoint(pos_tick) if cfg.remat_tick else pos_tick
+
     def segment(c, xs):
-        return jax.lax.scan(pos_tick, c, xs)
+        return jax.lax.scan(tick_fn, c, xs)
     if cfg.remat_segment_s > 0:
         segment = jax.checkpoint(segment)
     carry, rec = jax.lax.scan(segment, carry, (kps, refs))

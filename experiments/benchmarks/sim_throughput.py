@@ -169,7 +169,8 @@ def run(quick: bool = False) -> dict:
     # quick mode skips the two extra compilations (agreement check, gradient): on the shared
     # 2-core CPU the gradient's compile alone can exceed the quick budget
     agree = None if quick else _agreement(replace(cfg, unroll=False))
-    grad = None if quick else _gradient(1024, 10.0, 0.5, replace(cfg, unroll=False))
+    # remat per position tick (SimConfig.remat_tick, the default), one segment
+    grad = None if quick else _gradient(1024, 10.0, 0.0, replace(cfg, unroll=False))
     best = max(r["plant_steps_per_s"] for r in jx1 + jxn)
     ratio = lambda js, ns: [j["plant_steps_per_s"] / n["plant_steps_per_s"] for j, n in zip(js, ns)]  # noqa: E731
     # each side at its best (NumPy on threads can be slower than on one: its GIL-free parts are short)

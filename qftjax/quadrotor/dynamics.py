@@ -159,10 +159,23 @@ def _axpy(a, dx, x):
     return jax.tree_util.tree_map(lambda xi, di: xi + a * di, x, dx)
 
 
+def fusion_fence(x: PlantState, p: VehicleParams) -> PlantState:
+    """Identity (``x / 1``, exact) that makes XLA compute an RK4 stage state once.
+
+    XLA's CPU fusion copies cheap element-wise producers into every consumer, so each of the ~50
+    kernels of a substep re-derived the stage states from the previous stages (3585 arithmetic ops
+    per RK4 step instead of ~2000). A division counts as expensive and is not copied, so dividing
+    by an exact runtime 1 (``m / m``, per sample under ``vmap``) materialises the stage once
+    (measured: 15 % less CPU time per step, same results to rounding). Gradients are unaffected.
+    """
+    one = jax.lax.stop_gradient(p.mass / p.mass)
+    return jax.tree_util.tree_map(lambda a: a / one, x)
+
+
 def rk4_step(p: VehicleParams, x: PlantState, cmd, env: Env, h, gimbal: bool = False,
              gimbal_friction=0.0) -> PlantState:
     """One classical RK4 step of length ``h`` (s) with inputs held constant."""
-    f = lambda s: derivative(p, s, cmd, env, gimbal, gimbal_friction)  # noqa: E731
+    f = lambda s: derivative(p, fusion_fence(s, p), cmd, env, gimbal, gimbal_friction)  # noqa: E731
     k1 = f(x)
     k2 = f(_axpy(h / 2, k1, x))
     k3 = f(_axpy(h / 2, k2, x))
