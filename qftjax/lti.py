@@ -307,6 +307,15 @@ def _degree(c) -> int:
     return int(c.shape[-1] - 1 - idx[0]) if idx.size else 0
 
 
+def trim_np(c) -> np.ndarray:
+    """Drop leading coefficients that are zero for every batch member (NumPy, float)."""
+    c = np.asarray(c, float)
+    nz = np.any(c.reshape(-1, c.shape[-1]) != 0, axis=0)
+    idx = np.flatnonzero(nz)
+    start = int(idx[0]) if idx.size else c.shape[-1] - 1
+    return c[..., start:]
+
+
 def _trim(c):
     """Remove leading coefficients that are zero for all batch members (concrete arrays only)."""
     if isinstance(c, jax.core.Tracer):
@@ -320,7 +329,7 @@ def _trim(c):
 
 def roots(c) -> np.ndarray:
     """Polynomial roots via companion-matrix eigenvalues, batched; shape batch + (deg,)."""
-    c = np.asarray(_trim(c), dtype=float)
+    c = trim_np(c)
     n = c.shape[-1] - 1
     batch = c.shape[:-1]
     if n == 0:

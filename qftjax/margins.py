@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from qftjax.lti import TransferFunction
+from qftjax.lti import TransferFunction, roots, trim_np as _trim_np  # noqa: F401 (re-exported)
 
 
 @dataclass(frozen=True)
@@ -32,35 +32,6 @@ def as_np(L) -> NpTF:
     if isinstance(L, NpTF):
         return L
     return NpTF(np.asarray(L.num, float), np.asarray(L.den, float), np.asarray(L.delay, float), L.dt)
-
-
-def _trim_np(c) -> np.ndarray:
-    c = np.asarray(c, float)
-    nz = np.any(c.reshape(-1, c.shape[-1]) != 0, axis=0)
-    idx = np.flatnonzero(nz)
-    start = int(idx[0]) if idx.size else c.shape[-1] - 1
-    return c[..., start:]
-
-
-def roots(c) -> np.ndarray:
-    """Polynomial roots via companion-matrix eigenvalues, batched (NumPy twin of
-    :func:`qftjax.lti.roots`); shape batch + (deg,)."""
-    c = _trim_np(c)
-    n = c.shape[-1] - 1
-    batch = c.shape[:-1]
-    if n == 0:
-        return np.zeros(batch + (0,), complex)
-    flat = c.reshape(-1, n + 1)
-    if np.any(flat[:, 0] == 0):
-        out = np.full((flat.shape[0], n), np.nan + 0j)
-        for i, row in enumerate(flat):
-            r = np.roots(row)
-            out[i, : r.size] = r
-        return out.reshape(batch + (n,))
-    comp = np.zeros((flat.shape[0], n, n))
-    comp[:, 0, :] = -flat[:, 1:] / flat[:, :1]
-    comp[:, np.arange(1, n), np.arange(n - 1)] = 1.0
-    return np.linalg.eigvals(comp).reshape(batch + (n,))
 
 
 def polyadd(a, b) -> np.ndarray:

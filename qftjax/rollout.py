@@ -83,7 +83,8 @@ class SimConfig:
     remat_segment_s: float = 0.0       # jax.checkpoint segment length (0 = one segment)
     remat_tick: bool = True            # jax.checkpoint each position tick (gradients only)
     chunk_size: int = 4096
-    unroll: bool = False               # unroll substeps and attitude ticks (faster run, slow compile)
+    unroll: bool = False               # unroll substeps and attitude ticks (slow compile; measured
+                                       # slower than the rolled loops in this version)
     workers: int = 0                   # concurrent shards on the CPU (0 = one per core, 1 = serial)
 
     @classmethod

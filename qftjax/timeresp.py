@@ -10,16 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from qftjax.errors import QFTInputError
-from qftjax.lti import TransferFunction
-
-
-def _trim_np(c) -> np.ndarray:
-    """Drop leading coefficients that are zero for every batch member."""
-    c = np.asarray(c, float)
-    nz = np.any(c.reshape(-1, c.shape[-1]) != 0, axis=0)
-    idx = np.flatnonzero(nz)
-    start = int(idx[0]) if idx.size else c.shape[-1] - 1
-    return c[..., start:]
+from qftjax.lti import TransferFunction, trim_np as _trim_np
 
 
 def _proper_np(num, den):

@@ -131,13 +131,17 @@ class NumpySim:
     def tick(self, k, ref_pos):
         B = self.x.shape[1]
         pos_tick = k % self.ratio == 0
-        # as the JAX rollout: position/velocity noise is drawn at the position rate only
-        std = lambda n: self.rng.standard_normal((n, B), dtype=np.float32).astype(self.dtype, copy=False)  # noqa: E731
-        r_att = std(6) if self.noise else None
-        r_pv = std(6) if self.noise and pos_tick else None
+        # as the JAX rollout: position/velocity noise is drawn at the position rate only; one
+        # generator call per tick (rows: euler 3, rates 3, Dryden 5, then pos 3, vel 3)
+        rows = (6 if self.noise else 0) + (5 if self.turb else 0) + (6 if self.noise and pos_tick else 0)
+        r = self.rng.standard_normal((rows, B), dtype=np.float32).astype(self.dtype, copy=False) \
+            if rows else None
+        i_dry = 6 if self.noise else 0
+        r_att = r[0:6] if self.noise else None
+        r_pv = r[rows - 6:] if self.noise and pos_tick else None
         x = self.x
         if self.turb:
-            w, d, n = self.w, self.dry, std(5)
+            w, d, n = self.w, self.dry, r[i_dry:i_dry + 5]
             u = w["ad_u"] * d[0] + w["ld_u"] * n[0]
             v = [w["ad_v"][:, i, 0] * d[1] + w["ad_v"][:, i, 1] * d[2] + w["ld_v"][:, i, 0] * n[1]
                  + w["ld_v"][:, i, 1] * n[2] for i in range(2)]

@@ -156,7 +156,7 @@ def _gradient(B, duration_s, segment_s, cfg):
 
 def run(quick: bool = False) -> dict:
     t_start = time.perf_counter()
-    cfg = SimConfig(duration_s=0.25 if quick else 1.0, unroll=not quick)
+    cfg = SimConfig(duration_s=0.25 if quick else 1.0)   # rolled loops (unroll=True is slower here)
     batches = [1024] if quick else [1024, 4096, 16384]
     cores = os.cpu_count() or 1
     jx1 = [_jax_throughput(B, cfg, 1) for B in batches]
