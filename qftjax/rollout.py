@@ -257,8 +257,9 @@ def _single(cfg: SimConfig, scfg: SensorConfig, p: VehicleParams, wc: WindCases,
         x = c["x"]
         noise = None
         if noisy:
-            pv = normals(kw, kp, 2, 6, dtype) if kp is not None else (zero,) * 6
-            noise = normals(kw, k, 0, 6, dtype) + pv
+            noise = normals(kw, k, 0, 6, dtype)
+            if kp is not None:
+                noise = noise + normals(kw, kp, 2, 6, dtype)
         if turb:
             c = dict(c, dry=dryden_step(wc, c["dry"], normals(kw, k, 1, N_DRYDEN, dtype)))
         obs, filt = sense(scfg, dt, x.pos, x.vel, c["eu"], x.omega, c["filt"], noise)
@@ -407,20 +408,16 @@ def _run_shards(fn, params, wind, ctrl, tab, dist, key, controller_batched, star
                jnp.asarray(idx))
         n = min(size, B - s)
         return jax.tree_util.tree_map(lambda a: (np.asarray(a) if to_numpy else a)[:n], r)
-    if workers <= 1 or len(starts) == 1:
-        parts = []
-        for s in starts:
-            parts.append(one(s))
+    pool = ThreadPoolExecutor(max_workers=workers) if workers > 1 and len(starts) > 1 else None
+    parts = []
+    try:
+        for s, r in zip(starts, pool.map(one, starts) if pool else map(one, starts)):
+            parts.append(r)
             if progress is not None:
                 progress(min(s + size, B), B)
-    else:
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            futures = [pool.submit(one, s) for s in starts]
-            parts = []
-            for s, f in zip(starts, futures):
-                parts.append(f.result())
-                if progress is not None:
-                    progress(min(s + size, B), B)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     if len(parts) == 1:
         return parts[0]
     cat = np.concatenate if to_numpy else jnp.concatenate

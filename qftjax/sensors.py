@@ -65,16 +65,18 @@ def _wrap(a):
 
 
 def sense(cfg: SensorConfig, dt: float, pos, vel, euler, rates, filt, noise=None):
-    """Observation and the new filter state (3-tuple). ``noise``: 12 standard normals or None.
+    """Observation and the new filter state (3-tuple). ``noise``: None, 12 standard normals
+    (euler, rates, pos, vel) or 6 (euler, rates only: pos and vel are passed through unchanged).
 
-    The low-pass runs on the (noisy) Euler angles; the yaw difference is wrapped to (-pi, pi].
+    The low-pass runs on the (noisy) Euler angles; the yaw difference is wrapped to [-pi, pi].
     """
     if noise is not None and cfg.noisy:
         s = cfg.sigmas()
         euler = tuple(euler[i] + s[i] * noise[i] for i in range(3))
         rates = tuple(rates[i] + s[3 + i] * noise[3 + i] for i in range(3))
-        pos = tuple(pos[i] + s[6 + i] * noise[6 + i] for i in range(3))
-        vel = tuple(vel[i] + s[9 + i] * noise[9 + i] for i in range(3))
+        if len(noise) > 6:
+            pos = tuple(pos[i] + s[6 + i] * noise[6 + i] for i in range(3))
+            vel = tuple(vel[i] + s[9 + i] * noise[9 + i] for i in range(3))
     a = cfg.lowpass_alpha(dt)
     filt = tuple(filt[i] + a * (_wrap(euler[i] - filt[i]) if i == 2 else euler[i] - filt[i])
                  for i in range(3))
