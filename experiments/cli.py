@@ -40,7 +40,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _configure_runtime() -> None:
+    """The command's global choices (the library makes none): 64-bit JAX, headless plots."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import qftjax
+
+    qftjax.enable_x64()
+
+
 def main(argv: list[str] | None = None) -> int:
+    _configure_runtime()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

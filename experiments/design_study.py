@@ -12,13 +12,13 @@ from tqdm.auto import tqdm
 
 import qftjax
 from qftjax import nichols
-from qftjax.analysis import dense_grid, verify
+from qftjax.verify import dense_grid, verify
 from qftjax.bounds import compute_bounds, phase_grid
 from qftjax.config import ProblemConfig
 from qftjax.errors import QFTInputError
-from qftjax.lti import TransferFunction
+from qftjax.linear.tf import TransferFunction
 from qftjax.templates import compute_template
-from qftjax.timeresp import step_response
+from qftjax.linear.timeresp import step_response
 
 from experiments.output import write_json
 
@@ -35,7 +35,7 @@ def provenance(cfg: ProblemConfig) -> dict:
 def tf_json(t: TransferFunction | None) -> dict | None:
     if t is None:
         return None
-    from qftjax.timeresp import _trim_np
+    from qftjax.linear.timeresp import _trim_np
     out = {"num": _trim_np(t.num).tolist(), "den": _trim_np(t.den).tolist()}
     if t.dt is not None:
         out["dt_s"] = t.dt
@@ -47,8 +47,8 @@ def discrete_parts(cfg: ProblemConfig, G: TransferFunction, F: TransferFunction 
     if d is None:
         return None
     rate = float(d.get("rate_hz", 400.0))
-    # NumPy twins of with_derivative_filter / c2d("tustin") (qftjax.analysis, tested against them)
-    from qftjax.analysis import _bilinear_np, with_derivative_filter_np
+    # NumPy twins of with_derivative_filter / c2d("tustin") (qftjax.verify, tested against them)
+    from qftjax.verify import _bilinear_np, with_derivative_filter_np
     Gf = with_derivative_filter_np(G, d.get("derivative_filter_hz"))
     pw = d.get("prewarp_rad_s")
     dt = 1.0 / rate
@@ -136,7 +136,7 @@ def run_design(cfg: ProblemConfig, out: Path, svg: bool = False, progress: bool 
 def write_plots(cfg, template, bounds, G, F, G_initial, samples, out: Path, svg: bool, recon: bool) -> list[str]:
     files = []
     wloop = np.logspace(np.log10(cfg.frequencies_rad_s.min()) - 1, np.log10(cfg.frequencies_rad_s.max()) + 1, 600)
-    from qftjax.analysis import _closed, _series, freqresp_np, plant_coeffs_np
+    from qftjax.verify import _closed, _series, freqresp_np, plant_coeffs_np
     P = plant_coeffs_np(cfg.plant, samples)
     P0w = freqresp_np(P, wloop)[0]          # samples[0] is the nominal plant
     loops = {}
@@ -162,7 +162,7 @@ def write_plots(cfg, template, bounds, G, F, G_initial, samples, out: Path, svg:
     files += nichols.save(fig, out / "bode_envelopes", svg)
     if F is not None and tracking:
         horizon = cfg.verification.step_time_s or 3.0
-        from qftjax.margins import as_np
+        from qftjax.linear.margins import as_np
         t, y = step_response(_series(as_np(F), _closed(_series(as_np(G), P))), horizon, 601)
         _, yu = step_response(tracking[0].upper, horizon, 601)
         _, yl = step_response(tracking[0].lower, horizon, 601)

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qftjax.analysis import _weight_db, dense_grid, freqresp_np, plant_coeffs_np
+from qftjax.verify import _weight_db, dense_grid, freqresp_np, plant_coeffs_np
 from qftjax.bounds import compute_bounds, phase_grid
 from qftjax.templates import Template
 from optimize.loop import (Discretisation, closed_loop_poly, effective_plant, realised_freqresp,

@@ -2,7 +2,7 @@
 second-order sections (JSON) and as a dependency-free C header with step functions.
 
 The discrete controller is the verifier's: the Tustin image of the controller with its
-polynomial (derivative) part through the derivative low-pass (:mod:`qftjax.realisation`); the
+polynomial (derivative) part through the derivative low-pass (:mod:`qftjax.linear.realisation`); the
 prefilter is its Tustin image. Sections are direct form II transposed,
 ``y = b0·x + s1; s1 = b1·x - a1·y + s2; s2 = b2·x - a2·y`` (a0 = 1).
 """
@@ -12,7 +12,7 @@ import numpy as np
 import scipy.signal
 
 from qftjax.errors import QFTInputError
-from qftjax.lti import TransferFunction
+from qftjax.linear.tf import TransferFunction
 
 
 def discrete_parts(controller: TransferFunction, prefilter: TransferFunction | None, rate_hz: float = 400.0,
@@ -20,10 +20,10 @@ def discrete_parts(controller: TransferFunction, prefilter: TransferFunction | N
     """(G_d, F_d): discrete controller and prefilter at ``rate_hz``."""
     if not (np.isfinite(rate_hz) and rate_hz > 0):
         raise QFTInputError("export.rate_hz", rate_hz, "a rate > 0 Hz")
-    # NumPy twins of qftjax.realisation.sampled_loop_parts / c2d (tested against them): no
+    # NumPy twins of qftjax.linear.realisation.sampled_loop_parts / c2d (tested against them): no
     # eager JAX compilation for a handful of coefficients
-    from qftjax.analysis import _bilinear_np, sampled_loop_parts_np
-    from qftjax.margins import NpTF
+    from qftjax.verify import _bilinear_np, sampled_loop_parts_np
+    from qftjax.linear.margins import NpTF
     dummy = NpTF(np.array([1.0]), np.array([1.0, 1.0]), np.zeros(()), None)
     g, _, _ = sampled_loop_parts_np(controller, dummy, rate_hz, derivative_filter_hz, None, 0)
     Gd = TransferFunction(g.num, g.den, 0.0, 1.0 / rate_hz)

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qftjax.errors import QFTInputError
-from qftjax.lti import TransferFunction, companion_ss, polyadd, polymul
+from qftjax.linear.tf import TransferFunction, companion_ss, polyadd, polymul
 from optimize.structures import Structure
 
 FILTER_MODES = ("derivative", "error")
@@ -123,9 +123,9 @@ def zoh_freqresp_np(num, den, w, dt, delay_samples=0) -> np.ndarray:
 
 def effective_plant(plant, samples, w, disc: Discretisation | None) -> np.ndarray:
     """(N, F) complex responses of the plant as the controller sees it (NumPy: plant
-    coefficients from :func:`qftjax.analysis.plant_coeffs_np`, batched NumPy ZOH)."""
-    from qftjax.analysis import freqresp_np, plant_coeffs_np, zoh_np
-    from qftjax.margins import NpTF
+    coefficients from :func:`qftjax.verify.plant_coeffs_np`, batched NumPy ZOH)."""
+    from qftjax.verify import freqresp_np, plant_coeffs_np, zoh_np
+    from qftjax.linear.margins import NpTF
     w = np.asarray(w, float)
     t = plant_coeffs_np(plant, samples)
     if disc is None:
@@ -153,8 +153,8 @@ def realised_freqresp_np(structure: Structure, controller: TransferFunction, the
     """NumPy response (F,) of the controller as flown (concrete theta): the structure's TF, or the
     Tustin image of its derivative-filtered realisation (``filter_mode="derivative"``, the
     verifier's realisation); the ``error`` mode goes through the jitted JAX form."""
-    from qftjax.analysis import freqresp_np, sampled_loop_parts_np
-    from qftjax.margins import NpTF
+    from qftjax.verify import freqresp_np, sampled_loop_parts_np
+    from qftjax.linear.margins import NpTF
     w = np.asarray(w, float)
     if disc is None:
         return freqresp_np(controller, w)
@@ -231,7 +231,7 @@ def closed_loop_poly(structure, theta, nP, dP, disc: Discretisation | None):
     if disc is None:
         return polyadd(polymul(dC, dP), polymul(nC, nP))
     c = 2.0 / disc.dt
-    from qftjax.lti import _bilinear  # the lead's Tustin substitution (pure jnp)
+    from qftjax.linear.tf import _bilinear  # the lead's Tustin substitution (pure jnp)
     nCd, dCd = _bilinear(nC, dC, c, inverse=False)
     zd = jnp.concatenate([jnp.ones(1), jnp.zeros(disc.delay_samples)])
     return polyadd(polymul(polymul(dCd, dP), zd), polymul(nCd, nP))

@@ -12,9 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from qftjax.analysis import dense_grid
-from qftjax.lti import TransferFunction
-from qftjax.analysis import freqresp_np
+from qftjax.verify import dense_grid
+from qftjax.linear.tf import TransferFunction
+from qftjax.verify import freqresp_np
 from optimize.loop import controller_tf, effective_plant, realised_freqresp_np
 from optimize.structures import Structure
 
@@ -121,9 +121,9 @@ def step_data(plant, controller: TransferFunction, specs, samples: dict, disc, n
     """Unfiltered closed-loop steps y_T (plants × time) and the TU/TL step envelope, per loop,
     as the verifier computes them (continuous: exact ZOH-sampled steps; sampled loop: the
     discrete loop's own steps)."""
-    from qftjax.analysis import _closed, _series, _settle_horizon, plant_coeffs_np, sampled_loop_parts_np
-    from qftjax.margins import NpTF, as_np
-    from qftjax.timeresp import loop_step_response, step_response
+    from qftjax.verify import _closed, _series, _settle_horizon, plant_coeffs_np, sampled_loop_parts_np
+    from qftjax.linear.margins import NpTF, as_np
+    from qftjax.linear.timeresp import loop_step_response, step_response
     tr = [s for s in specs if s.kind == "tracking"]
     if not tr:
         return []
@@ -190,7 +190,7 @@ def refine_prefilter(structure: Structure, theta0, bands: list[dict], steps_data
 
 def _refine_parts(structure, th, data, dts):
     """(band margins dB, step margins) of prefilter ``th`` (traced inside the refine jit)."""
-    from qftjax.lti import _bilinear
+    from qftjax.linear.tf import _bilinear
     ws, los, his, ys = data
     ms = []
     for w, lo, hi in zip(ws, los, his):
@@ -211,7 +211,7 @@ _REFINE: dict = {}
 
 
 def _refine_loss(structure, th, data, dts, tau, step_scale):
-    from qftjax.lti import _bilinear
+    from qftjax.linear.tf import _bilinear
     ws, los, his, ys = data
     ms = []
     for w, lo, hi in zip(ws, los, his):

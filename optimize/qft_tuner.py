@@ -9,7 +9,7 @@
    ``n_starts`` classical seeds in one vmapped batch;
 3. the prefilter fit (:mod:`optimize.prefilter`);
 4. the worst-case plant search over the box (:mod:`optimize.worst_case`) and the classical
-   verifier ``qftjax.analysis.verify``; violating plants are added to the template and the
+   verifier ``qftjax.verify.verify``; violating plants are added to the template and the
    round repeats.
 
 A design is accepted only when the verifier passes it (``TuneResult.passed``); otherwise the
@@ -24,9 +24,9 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from qftjax.analysis import _bucket, verify
+from qftjax.verify import _bucket, verify
 from qftjax.errors import QFTInputError
-from qftjax.lti import TransferFunction
+from qftjax.linear.tf import TransferFunction
 from qftjax.uncertainty import concat_samples, n_samples
 from optimize.constraints import _constraint_fn, build_problem, describe_violation
 from optimize.loop import Discretisation, controller_tf

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qftjax.errors import QFTInputError
-from qftjax.lti import TransferFunction, polymul
+from qftjax.linear.tf import TransferFunction, polymul
 
 ZETA_MIN, ZETA_MAX = 0.02, 1.0
 _KEYS = {"integrators": "n_integrators", "real_zeros": "n_real_zeros", "real_poles": "n_real_poles",

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from qftjax.analysis import _weight_db, dense_grid, freqresp_np
+from qftjax.verify import _weight_db, dense_grid, freqresp_np
 from optimize.loop import Discretisation, realised_freqresp, zoh_freqresp
 from optimize.structures import Structure
 

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from qftjax import require_x64
 from qftjax.errors import QFTInputError
 from qftjax.specs import Spec
 from qftjax.templates import Template
@@ -299,6 +300,7 @@ def compute_bounds(template: Template, specs: list[Spec], phases_deg=None,
     Templates larger than ``max_points`` (per-point specs) or ``max_tracking_points`` (tracking)
     are first reduced to their Nichols outline (:func:`reduce_template`); pass ``max_points=None``
     for the exact every-point computation."""
+    require_x64("compute_bounds")
     if not specs:
         raise QFTInputError("specs", [], "give at least one specification")
     phases = phase_grid() if phases_deg is None else np.asarray(phases_deg, float)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from qftjax.errors import QFTInputError
-from qftjax.lti import TransferFunction
+from qftjax.linear.tf import TransferFunction
 from qftjax.plants import UncertainPlant
 from qftjax.specs import Spec
 from qftjax.templates import check_frequencies

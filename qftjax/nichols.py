@@ -1,21 +1,20 @@
 """Plots: Nichols chart with templates, bounds and the nominal loop; closed-loop Bode envelopes;
-step-response envelopes. Headless (Agg); every function returns the matplotlib Figure."""
+step-response envelopes. Every function returns a matplotlib Figure built without pyplot, so no
+backend is chosen and no global state changes (``fig.savefig`` writes PNG/SVG headless)."""
 from __future__ import annotations
 
 import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from qftjax.bounds import BIG_DB, Bounds  # noqa: E402
-from qftjax.templates import Template  # noqa: E402
+from qftjax.bounds import BIG_DB, Bounds
+from qftjax.templates import Template
 
 RECON_NOTE = "configuration contains reconstructed [RECON] values"
 
 
 def _colors(n):
-    cmap = plt.get_cmap("viridis")
+    cmap = matplotlib.colormaps["viridis"]
     return [cmap(i / max(n - 1, 1)) for i in range(n)]
 
 
@@ -36,7 +35,8 @@ def nichols_chart(bounds: Bounds | None, template: Template | None = None, loops
 
     ``loops`` maps a label to (w_rad_s, L0(jw)) — the design frequencies are marked on each.
     """
-    fig, ax = plt.subplots(figsize=(9, 7))
+    fig = Figure(figsize=(9, 7))
+    ax = fig.subplots()
     m_circles(ax)
     K = len(bounds.omegas) if bounds is not None else (len(template.omegas) if template is not None else 0)
     cols = _colors(K)
@@ -84,7 +84,8 @@ def nichols_chart(bounds: Bounds | None, template: Template | None = None, loops
 
 def bode_envelopes(w, curves: dict, upper=None, lower=None, title: str = "Closed-loop magnitude", recon=False):
     """Min/max envelopes over plants of |X(jw)| for each labelled (n_plants, n_w) array."""
-    fig, ax = plt.subplots(figsize=(8, 5))
+    fig = Figure(figsize=(8, 5))
+    ax = fig.subplots()
     for label, X in curves.items():
         mag = 20 * np.log10(np.abs(X))
         ax.fill_between(w, mag.min(0), mag.max(0), alpha=0.3, label=f"{label} (all plants)")
@@ -105,7 +106,8 @@ def bode_envelopes(w, curves: dict, upper=None, lower=None, title: str = "Closed
 
 def step_envelope(t, y, y_upper=None, y_lower=None, title: str = "Step responses", recon=False):
     """All plants' step responses (band and a few traces) against the TU/TL step envelope."""
-    fig, ax = plt.subplots(figsize=(8, 5))
+    fig = Figure(figsize=(8, 5))
+    ax = fig.subplots()
     ax.fill_between(t, y.min(0), y.max(0), alpha=0.35, label="all plants")
     for i in np.linspace(0, y.shape[0] - 1, min(8, y.shape[0])).astype(int):
         ax.plot(t, y[i], lw=0.5, color="C0", alpha=0.6)
@@ -128,5 +130,4 @@ def save(fig, path_stem, svg: bool = False) -> list[str]:
     if svg:
         out.append(f"{path_stem}.svg")
         fig.savefig(out[1])
-    plt.close(fig)
     return out

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qftjax.errors import QFTInputError
-from qftjax.lti import TransferFunction
+from qftjax.linear.tf import TransferFunction
 from qftjax.uncertainty import ParameterBox
 
 _BINOPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,

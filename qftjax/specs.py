@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from qftjax.errors import QFTInputError
-from qftjax.lti import TransferFunction
+from qftjax.linear.tf import TransferFunction
 
 SPEC_KINDS = ("stability", "output_disturbance", "input_disturbance", "control_effort", "tracking")
 

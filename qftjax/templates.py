@@ -5,6 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from qftjax import require_x64
 from qftjax.errors import QFTInputError
 from qftjax.plants import UncertainPlant
 
@@ -60,6 +61,7 @@ def compute_template(plant: UncertainPlant, samples: dict, omegas, nominal_index
     With an unstructured radius r(ω), each plant contributes the points P·(1 + r·e^{jθ}) on
     ``N_RADIUS_ANGLES`` angles as well.
     """
+    require_x64("compute_template")
     w = check_frequencies(omegas)
     pts = np.asarray(plant.freqresp(samples, w)).T  # (K, N)
     if not np.all(np.isfinite(pts)):

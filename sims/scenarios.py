@@ -26,16 +26,16 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from qftjax.controllers import arducopter as ac
-from qftjax.controllers.fuzzy_position import FuzzyPositionConfig
-from qftjax.controllers.qft_attitude import QFTAttitudeController
-from qftjax.disturbances import Disturbance, hanging_mass
+from sims.controllers import arducopter as ac
+from sims.controllers.fuzzy_position import FuzzyPositionConfig
+from sims.controllers.qft_attitude import QFTAttitudeController
+from sims.environment.disturbances import Disturbance, hanging_mass
 from qftjax.errors import QFTInputError, require
-from qftjax.quadrotor.params import GRAVITY, VehicleConfig
-from qftjax.rollout import STATUS_OK, ControllerStack, SimConfig, cross, simulate, status_counts
-from qftjax.sensors import SensorConfig
-from qftjax.trajectory import TrajectoryBuilder, square_waypoints
-from qftjax.wind import WindConfig, make_wind_cases
+from sims.vehicle.params import GRAVITY, VehicleConfig
+from sims.rollout import STATUS_OK, ControllerStack, SimConfig, cross, simulate, status_counts
+from sims.sensors import SensorConfig
+from sims.trajectory import TrajectoryBuilder, square_waypoints
+from sims.environment.wind import WindConfig, make_wind_cases
 
 STACKS = ("qft_fuzzy", "arducopter")
 _COMMON = dict(n_plants=4, n_wind=2, seed=0, sampling="uniform", stacks=list(STACKS))
@@ -106,7 +106,7 @@ def build_stacks(raw: dict, vehicle: VehicleConfig) -> tuple[dict, dict]:
     veh = dict(mass=nom["mass"], arm=nom["arm"], b=nom["b"], d=nom["d"],
                omega_max=nom["omega_max"], frame=vehicle.frame)
     fuzzy = FuzzyPositionConfig.from_dict(raw.get("fuzzy")).build(nom["mass"])
-    from qftjax.controllers.limits import authority
+    from sims.controllers.limits import authority
     att_sec = dict(raw.get("attitude") or {})
     att_sec.setdefault("torque_max_nm", list(authority(**veh)["torque_max_nm"]))
     qft = QFTAttitudeController.from_config(att_sec, raw.get("design"))

@@ -6,14 +6,13 @@ import control
 import numpy as np
 import pytest
 
-import qftjax  # noqa: F401
-from qftjax.analysis import dense_grid, verify
-from qftjax.lti import TransferFunction, tf
-from qftjax.margins import margins, nyquist_unstable_count, stable_by_poles
+from qftjax.verify import dense_grid, verify
+from qftjax.linear.tf import TransferFunction, tf
+from qftjax.linear.margins import margins, nyquist_unstable_count, stable_by_poles
 from qftjax.plants import UncertainPlant
-from qftjax.realisation import with_derivative_filter
+from qftjax.linear.realisation import with_derivative_filter
 from qftjax.specs import Spec, Weight
-from qftjax.timeresp import loop_step_response, step_response
+from qftjax.linear.timeresp import loop_step_response, step_response
 from qftjax.uncertainty import ParameterBox
 
 W = np.logspace(-3, 4, 3000)
@@ -171,9 +170,9 @@ def test_dense_grid_spans_two_decades_beyond():
 
 
 def test_numpy_sampled_loop_parts_match_jax_realisation():
-    """The verifier's NumPy twins (ZOH, Tustin, derivative filter) against qftjax.realisation/lti."""
-    from qftjax.analysis import freqresp_np, plant_coeffs_np, sampled_loop_parts_np
-    from qftjax.realisation import sampled_loop_parts
+    """The verifier's NumPy twins (ZOH, Tustin, derivative filter) against qftjax.linear.realisation/lti."""
+    from qftjax.verify import freqresp_np, plant_coeffs_np, sampled_loop_parts_np
+    from qftjax.linear.realisation import sampled_loop_parts
     box = ParameterBox.from_dict({"k": {"nominal": 35.0, "range": [28.6, 43.5]}, "tau": {"nominal": 0.03, "range": [0.02, 0.04]}})
     plant = UncertainPlant.from_expressions(["k"], ["tau", "1", "0", "0"], box)
     samples = box.sample(3, "grid", include_nominal=True)
@@ -191,7 +190,7 @@ def test_numpy_sampled_loop_parts_match_jax_realisation():
 
 def test_expm_np_matches_scipy():
     import scipy.linalg
-    from qftjax.timeresp import expm_np
+    from qftjax.linear.timeresp import expm_np
     rng = np.random.default_rng(3)
     for scale in (1e-3, 0.2, 5.0, 60.0):
         M = scale * rng.standard_normal((7, 4, 4))

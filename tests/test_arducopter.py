@@ -8,11 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import qftjax  # noqa: F401
-from qftjax.controllers import arducopter as ac
-from qftjax.controllers.ac_pid import PIDGains, pid_init, pid_step
-from qftjax.controllers.base import AttitudeSetpoint, Observation
-from qftjax.controllers.discrete import sqrt_controller
+from sims.controllers import arducopter as ac
+from sims.controllers.ac_pid import PIDGains, pid_init, pid_step
+from sims.controllers.base import AttitudeSetpoint, Observation
+from sims.controllers.discrete import sqrt_controller
 from qftjax.errors import QFTInputError
 
 DT = 1.0 / 400.0
@@ -204,11 +203,11 @@ def test_attitude_gradients_finite():
 @pytest.mark.slow
 def test_gradient_through_simulator_matches_finite_difference():
     import dataclasses
-    from qftjax.disturbances import Disturbance
-    from qftjax.quadrotor.params import VehicleConfig
-    from qftjax.rollout import ControllerStack, SimConfig, reference_table, rollout
-    from qftjax.trajectory import TrajectoryBuilder
-    from qftjax.wind import WindConfig, make_wind_cases
+    from sims.environment.disturbances import Disturbance
+    from sims.vehicle.params import VehicleConfig
+    from sims.rollout import ControllerStack, SimConfig, reference_table, rollout
+    from sims.trajectory import TrajectoryBuilder
+    from sims.environment.wind import WindConfig, make_wind_cases
 
     cfg = SimConfig(duration_s=0.3, dtype="float64", sensor_noise=False, turbulence=False)
     p = VehicleConfig().sample_params(2, seed=0, dtype=jnp.float64)

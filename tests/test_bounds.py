@@ -4,10 +4,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import qftjax  # noqa: F401
 from qftjax.bounds import BIG_DB, compute_bounds, phase_grid, signed_distance_db
 from qftjax.errors import QFTInputError
-from qftjax.lti import tf
+from qftjax.linear.tf import tf
 from qftjax.specs import Spec, Weight
 from qftjax.templates import template_from_points
 

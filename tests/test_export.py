@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 import scipy.signal
 
-import qftjax  # noqa: F401
-from qftjax.lti import TransferFunction as TF
+from qftjax.linear.tf import TransferFunction as TF
 from optimize.export import discrete_parts, export_c_header, export_json, sos_step, to_sos
 
 C = TF([0.2, 0.5, 0.1], [1.0, 0.0])

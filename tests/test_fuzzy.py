@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import skfuzzy as fz
 
-import qftjax  # noqa: F401  (float64)
 from qftjax import fuzzy as F
 from qftjax.errors import QFTInputError
 

@@ -8,14 +8,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import qftjax  # noqa: F401
-from qftjax.controllers.base import Observation, Reference
-from qftjax.controllers.fuzzy_position import (GRAVITY, FuzzyPositionConfig,
+from sims.controllers.base import Observation, Reference
+from sims.controllers.fuzzy_position import (GRAVITY, FuzzyPositionConfig,
                                                FuzzyPositionController, default_controller)
 from qftjax.errors import QFTInputError
 from qftjax.fuzzy import recon_rules
-from qftjax.quadrotor import dynamics as D
-from qftjax.quadrotor.params import make_params
+from sims.vehicle import dynamics as D
+from sims.vehicle.params import make_params
 
 Z3 = jnp.zeros(3)
 
@@ -36,7 +35,7 @@ _step = jax.jit(lambda c, o, r: c.step(c.init(), o, r, 0.01)[0])
 
 
 def test_commands_accelerate_toward_the_reference_in_the_6dof_model():
-    """Fly the commanded attitude and thrust in qftjax.quadrotor: acceleration reduces the error."""
+    """Fly the commanded attitude and thrust in sims.vehicle: acceleration reduces the error."""
     ctrl = default_controller()
     p = make_params()
     rng = np.random.default_rng(0)
@@ -137,10 +136,10 @@ def test_config_parsing_and_errors():
 def test_closed_loop_step_with_yaw_converges_in_the_simulator():
     """Default fuzzy position loop + the simulator's PID attitude loop: a (2, -1.5, 1) m step at
     yaw 0.7 rad settles without divergence (no wind, no noise, nominal plant, float32)."""
-    from qftjax.controllers.simple_pid import PIDAttitude
-    from qftjax.rollout import ControllerStack, SimConfig, simulate
-    from qftjax.trajectory import TrajectoryBuilder
-    from qftjax.wind import WindConfig, make_wind_cases
+    from sims.controllers.simple_pid import PIDAttitude
+    from sims.rollout import ControllerStack, SimConfig, simulate
+    from sims.trajectory import TrajectoryBuilder
+    from sims.environment.wind import WindConfig, make_wind_cases
 
     f32 = jnp.float32
     cfg = SimConfig(duration_s=8.0, sensor_noise=False, turbulence=False, record_every=25)

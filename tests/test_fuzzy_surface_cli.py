@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from experiments.cli import main
-from qftjax.controllers.fuzzy_position import FuzzyPositionConfig
+from sims.controllers.fuzzy_position import FuzzyPositionConfig
 
 CONFIG = """
 [vehicle]

@@ -6,10 +6,9 @@ import numpy as np
 import pytest
 from scipy import signal
 
-import qftjax  # noqa: F401
-from qftjax.lti import TransferFunction
-from qftjax.quadrotor import make_params
-from qftjax.quadrotor.linearise import axis_coefficients, axis_transfer_functions, hover_jacobians
+from qftjax.linear.tf import TransferFunction
+from sims.vehicle import make_params
+from sims.vehicle.linearise import axis_coefficients, axis_transfer_functions, hover_jacobians
 
 IDEAL = {"drag_lin_xy": 0.0, "drag_lin_z": 0.0, "drag_quad_xy": 0.0, "drag_quad_z": 0.0}
 
@@ -62,7 +61,7 @@ def test_jacobians_vmap_and_linear_model_matches_nonlinear_sim():
     A, B, C = jax.vmap(hover_jacobians)(p)
     assert A.shape == (2, 17, 17) and B.shape == (2, 17, 4) and C.shape == (2, 4, 17)
     # tiny pitch-torque pulse: nonlinear response ~ linear prediction
-    from qftjax.quadrotor import Env, hover_state, integrate_tick, mix_unclipped, euler_from_quat
+    from sims.vehicle import Env, hover_state, integrate_tick, mix_unclipped, euler_from_quat
     q = p.index(0)
     x = hover_state(q, dtype=jnp.float64)
     T0 = float(q.mass) * 9.80665

@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 import scipy.signal as sig
 
-import qftjax  # noqa: F401  (enables float64)
 from qftjax.errors import QFTInputError
-from qftjax.lti import TransferFunction, tf
+from qftjax.linear.tf import TransferFunction, tf
 
 W = np.logspace(-2, 3, 200)
 SYSTEMS = [([2.0, 3.0], [1.0, 4.0, 5.0, 0.0]), ([1.0], [0.03, 1.0, 0.0, 0.0]),

@@ -3,9 +3,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import qftjax  # noqa: F401
-from qftjax.quadrotor import make_params, mix, mix_unclipped, wrench
-from qftjax.quadrotor.mixer import allocation_matrix
+from sims.vehicle import make_params, mix, mix_unclipped, wrench
+from sims.vehicle.mixer import allocation_matrix
 
 
 @pytest.mark.parametrize("frame", ["+", "x"])

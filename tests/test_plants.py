@@ -2,9 +2,8 @@
 import numpy as np
 import pytest
 
-import qftjax  # noqa: F401
 from qftjax.errors import QFTInputError
-from qftjax.lti import tf
+from qftjax.linear.tf import tf
 from qftjax.plants import UncertainPlant, parse_expression
 from qftjax.templates import compute_template
 from qftjax.uncertainty import ParameterBox

@@ -9,10 +9,9 @@ import numpy as np
 import pytest
 from scipy import signal
 
-import qftjax  # noqa: F401  (float64)
-from qftjax.controllers.base import AttitudeSetpoint, Observation
-from qftjax.controllers.discrete import tustin
-from qftjax.controllers.qft_attitude import QFTAttitudeController, pid_form
+from sims.controllers.base import AttitudeSetpoint, Observation
+from sims.controllers.discrete import tustin
+from sims.controllers.qft_attitude import QFTAttitudeController, pid_form
 from qftjax.errors import QFTInputError
 
 DT = 1.0 / 400.0
@@ -232,11 +231,11 @@ def test_linear_closed_loop_step_matches_frequency_domain_prediction():
 def test_simulator_gimbal_pitch_step_matches_linear_prediction():
     """Nonlinear simulator (gimbal, nominal plant, no noise/wind) vs the discretised linear loop."""
     import control
-    from qftjax.quadrotor.params import VehicleConfig
-    from qftjax.rollout import ControllerStack, SimConfig, simulate
-    from qftjax.controllers.fuzzy_position import default_controller
-    from qftjax.trajectory import TrajectoryBuilder
-    from qftjax.wind import WindConfig, make_wind_cases
+    from sims.vehicle.params import VehicleConfig
+    from sims.rollout import ControllerStack, SimConfig, simulate
+    from sims.controllers.fuzzy_position import default_controller
+    from sims.trajectory import TrajectoryBuilder
+    from sims.environment.wind import WindConfig, make_wind_cases
 
     step = np.deg2rad(5.0)
     cfg = SimConfig(duration_s=2.0, mode="gimbal", sensor_noise=False, turbulence=False,
@@ -268,12 +267,12 @@ def test_simulator_gimbal_pitch_step_matches_linear_prediction():
 
 @pytest.mark.slow
 def test_gradient_through_simulator_matches_finite_difference():
-    from qftjax.controllers.fuzzy_position import default_controller
-    from qftjax.disturbances import Disturbance
-    from qftjax.quadrotor.params import VehicleConfig
-    from qftjax.rollout import ControllerStack, SimConfig, reference_table, rollout
-    from qftjax.trajectory import TrajectoryBuilder
-    from qftjax.wind import WindConfig, make_wind_cases
+    from sims.controllers.fuzzy_position import default_controller
+    from sims.environment.disturbances import Disturbance
+    from sims.vehicle.params import VehicleConfig
+    from sims.rollout import ControllerStack, SimConfig, reference_table, rollout
+    from sims.trajectory import TrajectoryBuilder
+    from sims.environment.wind import WindConfig, make_wind_cases
 
     cfg = SimConfig(duration_s=0.3, dtype="float64", sensor_noise=False, turbulence=False)
     p = VehicleConfig().sample_params(2, seed=0, dtype=jnp.float64)

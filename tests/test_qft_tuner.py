@@ -4,11 +4,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import qftjax  # noqa: F401
 from qftjax.bounds import compute_bounds, loop_margins_db, phase_grid
-from qftjax.lti import TransferFunction as TF
+from qftjax.linear.tf import TransferFunction as TF
 from qftjax.plants import UncertainPlant
-from qftjax.realisation import sampled_loop_parts
+from qftjax.linear.realisation import sampled_loop_parts
 from qftjax.specs import Spec, Weight
 from qftjax.templates import compute_template
 from qftjax.uncertainty import ParameterBox

@@ -5,11 +5,10 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-import qftjax  # noqa: F401  (float64)
 from qftjax.errors import QFTInputError
-from qftjax.quadrotor import (Env, PlantState, derivative, hover_state, integrate_tick, make_params,
+from sims.vehicle import (Env, PlantState, derivative, hover_state, integrate_tick, make_params,
                               state_to_vec, vec_to_state, wrench)
-from qftjax.quadrotor.dynamics import rk4_step, vector_field
+from sims.vehicle.dynamics import rk4_step, vector_field
 
 F64 = jnp.float64
 
@@ -68,7 +67,7 @@ def test_energy_and_angular_momentum_conserved_without_drag_or_input():
     J = np.array([0.02, 0.035, 0.055])
 
     def invariants(v):
-        from qftjax.quadrotor.dynamics import rotmat
+        from sims.vehicle.dynamics import rotmat
         s = vec_to_state(jnp.asarray(v))
         R = np.array(rotmat(s.quat), dtype=float)
         w = np.array(s.omega, dtype=float)
@@ -111,11 +110,11 @@ def test_config_sections_parse_to_recon_defaults():
     import tomllib
     from importlib import resources
 
-    from qftjax.quadrotor import VehicleConfig
-    from qftjax.quadrotor.params import RECON_VEHICLE
-    from qftjax.rollout import SimConfig
-    from qftjax.sensors import SensorConfig
-    from qftjax.wind import WindConfig
+    from sims.vehicle import VehicleConfig
+    from sims.vehicle.params import RECON_VEHICLE
+    from sims.rollout import SimConfig
+    from sims.sensors import SensorConfig
+    from sims.environment.wind import WindConfig
     d = tomllib.loads((resources.files("qftjax") / "configs" / "paper.toml").read_text())
     assert VehicleConfig.from_dict(d["vehicle"]).box == RECON_VEHICLE
     assert WindConfig.from_dict(d["wind"]) == WindConfig()
@@ -133,7 +132,7 @@ def test_config_sections_parse_to_recon_defaults():
                                      ({"frame": "y"}, "vehicle.frame"),
                                      ({"wingspan": 1.0}, "vehicle.wingspan")])
 def test_bad_vehicle_config(d, field):
-    from qftjax.quadrotor import VehicleConfig
+    from sims.vehicle import VehicleConfig
     with pytest.raises(QFTInputError) as e:
         VehicleConfig.from_dict(d)
     assert e.value.field == field

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from qftjax.rng import key_words, normals, threefry2x32
+from sims.rng import key_words, normals, threefry2x32
 
 
 @pytest.mark.parametrize("key, count, expected", [

@@ -8,18 +8,17 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-import qftjax  # noqa: F401
-from qftjax.controllers.base import Observation
-from qftjax.controllers.simple_pid import PIDAttitude, PIDPosition
-from qftjax.disturbances import Disturbance
+from sims.controllers.base import Observation
+from sims.controllers.simple_pid import PIDAttitude, PIDPosition
+from sims.environment.disturbances import Disturbance
 from qftjax.errors import QFTInputError
-from qftjax.quadrotor import Env, euler_from_quat, make_params, mix, state_to_vec, vec_to_state
-from qftjax.quadrotor.dynamics import derivative
-from qftjax.rollout import (STATUS_ATTITUDE, STATUS_NONFINITE, STATUS_OK, STATUS_SATURATED,
+from sims.vehicle import Env, euler_from_quat, make_params, mix, state_to_vec, vec_to_state
+from sims.vehicle.dynamics import derivative
+from sims.rollout import (STATUS_ATTITUDE, STATUS_NONFINITE, STATUS_OK, STATUS_SATURATED,
                             ControllerStack, SimConfig, cross, reference_table, rollout, simulate,
                             simulate_chunked)
-from qftjax.trajectory import TrajectoryBuilder
-from qftjax.wind import WindConfig, make_wind_cases
+from sims.trajectory import TrajectoryBuilder
+from sims.environment.wind import WindConfig, make_wind_cases
 
 F64 = jnp.float64
 CFG = SimConfig(duration_s=0.5, dtype="float64", sensor_noise=False, turbulence=False,
@@ -72,11 +71,11 @@ def _reference_closed_loop(p, w, cfg):
         return filt, pos_s, att_s, sp, jnp.stack(cmd)
 
     f = jax.jit(lambda y, cmd: state_to_vec(derivative(p, vec_to_state(y), tuple(cmd), env)))
-    from qftjax.quadrotor import hover_state
+    from sims.vehicle import hover_state
     y = np.asarray(state_to_vec(hover_state(p, pos=(0.0, 0.0, 5.0), dtype=F64)))
     filt = jnp.zeros(3)
     pos_s, att_s, sp = CTRL.position.init(), CTRL.attitude.init(), None
-    from qftjax.controllers.base import AttitudeSetpoint
+    from sims.controllers.base import AttitudeSetpoint
     sp = AttitudeSetpoint(0.0, 0.0, 0.0, float(p.mass) * 9.80665)
     sp = jax.tree_util.tree_map(jnp.asarray, sp)
     for k in range(cfg.n_pos * cfg.ratio):
@@ -113,7 +112,7 @@ def test_vmap_equals_loop_and_chunked_equals_batch(batch, result):
 
 def test_open_loop_gradient_matches_finite_differences():
     """d(final state)/d(mass, iyy, tau_m) through the RK4 integrator vs central differences."""
-    from qftjax.quadrotor import hover_state, integrate_tick
+    from sims.vehicle import hover_state, integrate_tick
 
     def final(theta):
         p = make_params(dtype=F64, validate=False)
@@ -216,7 +215,7 @@ def test_bad_sim_config_raises(batch):
 def test_sharded_simulate_equals_one_call(batch, monkeypatch):
     """Shards run concurrently on a thread pool (last one padded) give the same samples as one
     call, noise and turbulence included (per-sample counter-based draws)."""
-    import qftjax.rollout as ro
+    import sims.rollout as ro
     p, w = batch
     wt = make_wind_cases(WindConfig(), 3, CFG.dt_att, dtype=F64)
     cfg = replace(CFG, duration_s=0.1, sensor_noise=True, turbulence=True, record_every=0)

@@ -7,7 +7,6 @@ import jax
 import numpy as np
 import pytest
 
-import qftjax  # noqa: F401
 from experiments.cli import main
 from qftjax.config import shipped_config_text
 from qftjax.errors import QFTInputError
@@ -149,7 +148,7 @@ def test_cli_bad_input_exit_2(small_config, tmp_path, capsys):
 
 def test_shipped_config_sections_equal_code_defaults():
     from qftjax.config import load_config
-    from qftjax.quadrotor.params import VehicleConfig
+    from sims.vehicle.params import VehicleConfig
     raw = load_config("paper").raw
     for name in SCENARIOS:
         assert scenario_settings(name, raw) == DEFAULTS[name]
@@ -198,7 +197,7 @@ def test_settings_validation_and_defaults():
 
 
 def test_param_file_in_config(tmp_path):
-    from qftjax.quadrotor.params import VehicleConfig
+    from sims.vehicle.params import VehicleConfig
     pf = tmp_path / "iris.param"
     pf.write_text("ATC_RAT_PIT_P,0.2\nSYSID_THISMAV,1\n")
     stacks, notes = build_stacks({"arducopter": {"preset": "iris_plus",

@@ -3,9 +3,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import qftjax  # noqa: F401  (float64)
 from qftjax.errors import QFTInputError
-from qftjax.lti import TransferFunction
+from qftjax.linear.tf import TransferFunction
 from optimize.structures import PAPER_CONTROLLER, Structure
 
 

@@ -7,12 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import qftjax  # noqa: F401
-from qftjax.disturbances import hanging_mass
+from sims.environment.disturbances import hanging_mass
 from qftjax.errors import QFTInputError
-from qftjax.quadrotor import Env, derivative, hover_state, make_params
-from qftjax.sensors import SensorConfig, sense
-from qftjax.trajectory import TrajectoryBuilder, square_waypoints
+from sims.vehicle import Env, derivative, hover_state, make_params
+from sims.sensors import SensorConfig, sense
+from sims.trajectory import TrajectoryBuilder, square_waypoints
 
 
 def test_waypoint_legs_respect_speed_and_acceleration():

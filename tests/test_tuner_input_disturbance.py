@@ -3,8 +3,7 @@ input-disturbance spec W_i = 2.0 (continuous loop), which the hand design 0.38(s
 must come back verified, checked again here by an independent verifier run on fresh plants."""
 import numpy as np
 
-import qftjax  # noqa: F401
-from qftjax.analysis import verify
+from qftjax.verify import verify
 from qftjax.config import load_config
 from optimize.qft_tuner import options_from_config, tune
 

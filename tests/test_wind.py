@@ -7,9 +7,8 @@ import numpy as np
 import pytest
 from scipy import signal
 
-import qftjax  # noqa: F401
 from qftjax.errors import QFTInputError
-from qftjax.wind import (WindConfig, dryden_psd, dryden_sigma_length, dryden_step, make_wind_cases,
+from sims.environment.wind import (WindConfig, dryden_psd, dryden_sigma_length, dryden_step, make_wind_cases,
                          turbulence_uvw, wind_at)
 
 DT = 1 / 400

@@ -7,9 +7,8 @@ import time
 
 import numpy as np
 
-import qftjax  # noqa: F401  (enables float64)
 from qftjax.bounds import BIG_DB, compute_bounds, phase_grid, reduce_template, tracking_grid
-from qftjax.lti import tf
+from qftjax.linear.tf import tf
 from qftjax.plants import UncertainPlant
 from qftjax.specs import Spec, Weight
 from qftjax.templates import compute_template

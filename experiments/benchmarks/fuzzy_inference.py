@@ -10,7 +10,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import qftjax  # noqa: F401
 from qftjax.fuzzy import make_controller
 
 NAME = "fuzzy_inference"

@@ -1,8 +1,8 @@
 """Hand-vectorised NumPy reference of the simulator's model and PID cascade (benchmark baseline).
 
-Same equations as qftjax.quadrotor.dynamics (component form, arrays of shape (B,)), the same
+Same equations as sims.vehicle.dynamics (component form, arrays of shape (B,)), the same
 mixer, RK4 substeps, Dryden filters (taken from a WindCases), sensor noise and 20 Hz filter, and
-the same PIDPosition / PIDAttitude laws as qftjax.controllers.simple_pid. Free flight, no
+the same PIDPosition / PIDAttitude laws as sims.controllers.simple_pid. Free flight, no
 external disturbance.
 """
 from __future__ import annotations

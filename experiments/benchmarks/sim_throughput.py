@@ -18,14 +18,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.benchmarks.numpy_quadrotor import IvpSim, NumpySim
-from qftjax.controllers.simple_pid import PIDAttitude, PIDPosition
-from qftjax.disturbances import Disturbance
-from qftjax.quadrotor import VehicleConfig
-from qftjax.quadrotor.dynamics import state_to_vec
-from qftjax.rollout import ControllerStack, SimConfig, reference_table, rollout, simulate
-from qftjax.sensors import SensorConfig
-from qftjax.trajectory import constant_reference
-from qftjax.wind import WindConfig, make_wind_cases
+from sims.controllers.simple_pid import PIDAttitude, PIDPosition
+from sims.environment.disturbances import Disturbance
+from sims.vehicle import VehicleConfig
+from sims.vehicle.dynamics import state_to_vec
+from sims.rollout import ControllerStack, SimConfig, reference_table, rollout, simulate
+from sims.sensors import SensorConfig
+from sims.trajectory import constant_reference
+from sims.environment.wind import WindConfig, make_wind_cases
 
 NAME = "sim_throughput"
 REF = constant_reference((0.0, 0.0, 5.0))
@@ -64,7 +64,7 @@ def _jax_throughput(B, cfg, workers):
 
 def _physics_only(B, cfg, n_ticks=200):
     """The plant alone (RK4 substeps, held rotor commands, no wind/controller): the ceiling."""
-    from qftjax.quadrotor import Env, hover_state, integrate_tick
+    from sims.vehicle import Env, hover_state, integrate_tick
     p, _ = _setup(B, cfg)
     x0 = jax.vmap(lambda q: hover_state(q, dtype=jnp.float32))(p)
     env = Env.zero(jnp.float32)
@@ -182,7 +182,7 @@ def run(quick: bool = False) -> dict:
         load_average=list(os.getloadavg()), jax_version=jax.__version__,
         config=dict(att_rate_hz=cfg.att_rate_hz, pos_rate_hz=cfg.pos_rate_hz, substeps=cfg.substeps,
                     wind="mean 15+-5 km/h + light Dryden", sensors="noise + 20 Hz filter",
-                    controller="PID cascade (qftjax.controllers.simple_pid)", unroll=cfg.unroll),
+                    controller="PID cascade (sims.controllers.simple_pid)", unroll=cfg.unroll),
         jax_one_call=jx1, jax_sharded=jxn, jax_physics_only=phys,
         numpy_reference=npy1, numpy_reference_threads=npyn, solve_ivp_loop=ivp,
         numpy_vs_jax_max_abs_state_diff_float64=agree,

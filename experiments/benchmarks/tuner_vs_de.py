@@ -44,7 +44,7 @@ def _one(name: str, quick: bool) -> dict:
     import jax.numpy as jnp
     from scipy.optimize import differential_evolution
 
-    from qftjax.analysis import _bucket, verify
+    from qftjax.verify import _bucket, verify
     from qftjax.config import load_config
     from optimize.constraints import _constraint_fn, build_problem
     from optimize.loop import controller_tf

@@ -20,7 +20,7 @@ import numpy as np
 
 import qftjax
 from experiments.output import atomic_output_dir, write_json
-from qftjax.controllers.fuzzy_position import resolve_config
+from sims.controllers.fuzzy_position import resolve_config
 from qftjax.errors import QFTInputError
 from qftjax.fuzzy import LABELS, mf_vertices, universe
 

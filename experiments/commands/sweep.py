@@ -129,7 +129,7 @@ def run(args) -> int:
             w.writerows(rows)
         write_json(tmp / "sweep.json", {"config": source, "vary": [{"key": k, "values": v.tolist()} for k, v in varies],
                                         "rows": rows, "variants": details, "wall_time_s": time.perf_counter() - t_all,
-                                        "note": "verdicts are the classical verifier's (qftjax.analysis.verify)"})
+                                        "note": "verdicts are the classical verifier's (qftjax.verify.verify)"})
         _plots(tmp, rows, [k for k, _ in varies])
     n_ok = sum(r["passed"] for r in rows)
     print(f"sweep: {n_ok}/{len(rows)} variants verified; results in {args.out}")

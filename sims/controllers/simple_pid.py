@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from qftjax.controllers.base import AttitudeSetpoint, Observation, Reference
-from qftjax.quadrotor.params import GRAVITY
+from sims.controllers.base import AttitudeSetpoint, Observation, Reference
+from sims.vehicle.params import GRAVITY
 
 
 @jax.tree_util.register_dataclass

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qftjax.errors import require
-from qftjax.quadrotor.params import GRAVITY, rotor_geometry
+from sims.vehicle.params import GRAVITY, rotor_geometry
 
 
 @jax.tree_util.register_dataclass

@@ -95,11 +95,11 @@ def axis_coefficients(p: VehicleParams, tol: float = 1e-9) -> dict:
 
 
 def axis_transfer_functions(p: VehicleParams, tol: float = 1e-9) -> dict:
-    """{axis: qftjax.lti.TransferFunction}; for batched params, leading batch axis on num/den.
+    """{axis: qftjax.linear.tf.TransferFunction}; for batched params, leading batch axis on num/den.
 
     roll/pitch/yaw: torque command (N m) -> angle (rad); altitude: thrust command (N) -> z (m).
     """
-    from qftjax.lti import TransferFunction
+    from qftjax.linear.tf import TransferFunction
     n = p.batch_size
     plants = [p] if n is None else [p.index(i) for i in range(n)]
     coeffs = [axis_coefficients(q, tol) for q in plants]

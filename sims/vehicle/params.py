@@ -2,7 +2,7 @@
 
 Defaults are the NOTES.md reconstruction [RECON] (a PX4-SITL-"iris"-like 1.5 kg "+" quadrotor),
 *not* numbers from the paper. The same ParameterBox samples feed the QFT templates (through
-:mod:`qftjax.quadrotor.linearise`) and the simulator.
+:mod:`sims.vehicle.linearise`) and the simulator.
 """
 from __future__ import annotations
 

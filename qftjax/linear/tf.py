@@ -186,7 +186,7 @@ class TransferFunction:
     def c2d(self, dt: float, method: str = "tustin", prewarp_rad_s: float | None = None) -> "TransferFunction":
         """Discretise with sample time ``dt`` (s) by ``"tustin"`` (optionally prewarped at
         ``prewarp_rad_s``) or ``"zoh"``. A delay is carried as ``delay`` (exact for integer samples
-        in time responses: :func:`qftjax.timeresp` uses ``round(delay/dt)`` samples)."""
+        in time responses: :func:`qftjax.linear.timeresp` uses ``round(delay/dt)`` samples)."""
         if self.dt is not None:
             raise QFTInputError("c2d", self.dt, "system is already discrete")
         if not (dt > 0):

@@ -37,7 +37,7 @@ gives no step. The error uses ``obs.euler`` (the controller owns its 20 Hz filte
 
 Yaw: ArduCopter-like AC_PID on the body yaw rate r with setpoint ``sp.yaw_rate`` (0 in the paper):
 P 0.18, I 0.018, D 0, IMAX 0.5, error filter 2.5 Hz, target filter 20 Hz; its normalised output
-times the frame's full-yaw torque (see :mod:`qftjax.controllers.limits`) is the yaw torque.
+times the frame's full-yaw torque (see :mod:`sims.controllers.limits`) is the yaw torque.
 """
 from __future__ import annotations
 
@@ -47,10 +47,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qftjax.controllers.ac_pid import PIDGains, pid_init, pid_step
-from qftjax.controllers.base import AttitudeSetpoint, Observation
-from qftjax.controllers.discrete import match_dtypes, tustin, tustin_constant
-from qftjax.controllers.limits import max_torques_nm
+from sims.controllers.ac_pid import PIDGains, pid_init, pid_step
+from sims.controllers.base import AttitudeSetpoint, Observation
+from sims.controllers.discrete import match_dtypes, tustin, tustin_constant
+from sims.controllers.limits import max_torques_nm
 from qftjax.errors import QFTInputError
 
 _TAU_MAX = max_torques_nm()                 # [RECON] vehicle, ArduPilot-style authority

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import jax.numpy as jnp
 
-from qftjax.controllers.base import Observation
+from sims.controllers.base import Observation
 from qftjax.errors import require
 
 N_NOISE = 12  # euler 3, rates 3, pos 3, vel 3

@@ -45,10 +45,10 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from qftjax.controllers.ac_pid import PIDGains, pid_init, pid_step
-from qftjax.controllers.base import AttitudeSetpoint, Observation, Reference
-from qftjax.controllers.discrete import lowpass_alpha, match_dtypes, sqrt_controller
-from qftjax.controllers.limits import GRAVITY_MSS, RECON, authority
+from sims.controllers.ac_pid import PIDGains, pid_init, pid_step
+from sims.controllers.base import AttitudeSetpoint, Observation, Reference
+from sims.controllers.discrete import lowpass_alpha, match_dtypes, sqrt_controller
+from sims.controllers.limits import GRAVITY_MSS, RECON, authority
 from qftjax.errors import QFTInputError
 
 CDEG = math.pi / 18000.0       # centi-degree → rad

@@ -10,7 +10,7 @@ One update with target ``t``, measurement ``y`` and step ``dt``::
 
 The first update after :func:`pid_init` resets the filters to the current input (ArduPilot's
 ``_flags._reset_filter``), so a non-zero initial error gives no derivative kick. ``alpha`` is
-:func:`qftjax.controllers.discrete.lowpass_alpha`. Units are whatever the caller uses (ArduPilot
+:func:`sims.controllers.discrete.lowpass_alpha`. Units are whatever the caller uses (ArduPilot
 uses rad/s in, normalised motor units out for the rate loops).
 """
 from __future__ import annotations
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from qftjax.controllers.discrete import lowpass_alpha, match_dtypes
+from sims.controllers.discrete import lowpass_alpha, match_dtypes
 
 
 def _pytree(cls):

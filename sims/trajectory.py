@@ -1,7 +1,7 @@
 """Reference trajectories: waypoint legs (constant speed, acceleration-limited), holds, steps.
 
 Build on the host with :class:`TrajectoryBuilder`; evaluate with ``Trajectory.at(t)`` (pure JAX,
-jit/vmap friendly), which returns a :class:`qftjax.controllers.base.Reference`. Each leg starts
+jit/vmap friendly), which returns a :class:`sims.controllers.base.Reference`. Each leg starts
 and ends at rest: trapezoidal speed profile (accelerate at ``accel``, cruise at ``speed``,
 decelerate), or triangular when the leg is too short to reach ``speed``.
 """
@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qftjax.controllers.base import Reference
+from sims.controllers.base import Reference
 from qftjax.errors import require
 
 _FIELDS = ("t0", "dur", "p0", "dirn", "length", "ta", "tc", "vp", "acc", "yaw", "euler", "use_att")

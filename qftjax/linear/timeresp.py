@@ -3,14 +3,14 @@
 NumPy/SciPy throughout (no JAX compilation): these run on concrete coefficients in the
 verifier, the design plots and the tuner's prefilter stage, where compiling a scan per batch
 shape used to cost seconds per call in a fresh process. Inputs may be JAX-backed
-:class:`~qftjax.lti.TransferFunction` objects; outputs are NumPy arrays.
+:class:`~qftjax.linear.tf.TransferFunction` objects; outputs are NumPy arrays.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from qftjax.errors import QFTInputError
-from qftjax.lti import TransferFunction, trim_np as _trim_np
+from qftjax.linear.tf import TransferFunction, trim_np as _trim_np
 
 
 def _proper_np(num, den):
@@ -31,7 +31,7 @@ def _proper_np(num, den):
 
 def companion_np(num, den):
     """Controllable canonical form of monic, same-length (B, n+1) num/den: A (B,n,n), B (n,),
-    C (B,n), D (B,) — the NumPy twin of :func:`qftjax.lti.companion_ss`."""
+    C (B,n), D (B,) — the NumPy twin of :func:`qftjax.linear.tf.companion_ss`."""
     n = den.shape[-1] - 1
     D = num[:, 0]
     C = num[:, 1:] - D[:, None] * den[:, 1:]

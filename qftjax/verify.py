@@ -7,7 +7,7 @@ phase and disk margins; step responses of F·L/(1+L) against the TU/TL step enve
 on the sampled loop (Tustin controller, ZOH plant, computation delay) when asked.
 
 Everything after the plant coefficients is NumPy/SciPy (the sampled-loop parts are the NumPy
-twins of :func:`qftjax.realisation.sampled_loop_parts`, tested against it): a verifier built from
+twins of :func:`qftjax.linear.realisation.sampled_loop_parts`, tested against it): a verifier built from
 eager JAX operations paid one XLA compilation per operation and shape, seconds per call in a
 fresh process. The plant coefficients come from one jitted evaluation of the plant's expressions
 per batch-size bucket (:func:`plant_coeffs_np`).
@@ -18,12 +18,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from qftjax import require_x64
 from qftjax.errors import QFTInputError
-from qftjax.lti import TransferFunction
-from qftjax.margins import NpTF, as_np, margins, nyquist_unstable_count, polyadd, polymul, stable_by_poles
+from qftjax.linear.tf import TransferFunction
+from qftjax.linear.margins import NpTF, as_np, margins, nyquist_unstable_count, polyadd, polymul, stable_by_poles
 from qftjax.plants import UncertainPlant
 from qftjax.specs import Spec
-from qftjax.timeresp import _trim_np, companion_np, expm_np, loop_step_response, step_response
+from qftjax.linear.timeresp import _trim_np, companion_np, expm_np, loop_step_response, step_response
 from qftjax.uncertainty import concat_samples, n_samples
 
 
@@ -87,7 +88,7 @@ def _weight_db(spec: Spec, w) -> np.ndarray:
 
 
 def _bilinear_np(num, den, c):
-    """s = c(z-1)/(z+1) into num/den (NumPy twin of the Tustin kernel in :mod:`qftjax.lti`)."""
+    """s = c(z-1)/(z+1) into num/den (NumPy twin of the Tustin kernel in :mod:`qftjax.linear.tf`)."""
     num, den = np.asarray(num, float), np.asarray(den, float)
     n = max(num.shape[-1], den.shape[-1]) - 1
     num, den = polyadd(np.zeros(n + 1), num), polyadd(np.zeros(n + 1), den)
@@ -104,7 +105,7 @@ def _bilinear_np(num, den, c):
 
 
 def _charpoly_np(A):
-    """det(zI - A), batched, Faddeev-LeVerrier (as :func:`qftjax.lti.charpoly`)."""
+    """det(zI - A), batched, Faddeev-LeVerrier (as :func:`qftjax.linear.tf.charpoly`)."""
     n = A.shape[-1]
     eye = np.eye(n)
     coeffs = [np.ones(A.shape[:-2])]
@@ -138,7 +139,7 @@ def zoh_np(num, den, dt: float):
 
 
 def with_derivative_filter_np(G, cutoff_hz: float | None) -> NpTF:
-    """NumPy twin of :func:`qftjax.realisation.with_derivative_filter`."""
+    """NumPy twin of :func:`qftjax.linear.realisation.with_derivative_filter`."""
     g = as_np(G)
     if cutoff_hz is None:
         return NpTF(_trim_np(g.num), _trim_np(g.den), g.delay, None)
@@ -169,8 +170,8 @@ def with_derivative_filter_np(G, cutoff_hz: float | None) -> NpTF:
 
 def sampled_loop_parts_np(G, P, rate_hz: float, derivative_filter_hz: float | None = None,
                           prewarp_rad_s: float | None = None, computation_delay_samples: int = 1):
-    """NumPy twin of :func:`qftjax.realisation.sampled_loop_parts`: (G_d, P_d, z^-d) as
-    :class:`~qftjax.margins.NpTF` (discrete, sample time 1/rate)."""
+    """NumPy twin of :func:`qftjax.linear.realisation.sampled_loop_parts`: (G_d, P_d, z^-d) as
+    :class:`~qftjax.linear.margins.NpTF` (discrete, sample time 1/rate)."""
     if not (rate_hz > 0 and np.isfinite(rate_hz)):
         raise QFTInputError("discrete.rate_hz", rate_hz, "a sample rate > 0 Hz")
     if computation_delay_samples < 0:
@@ -360,6 +361,7 @@ def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: Trans
     """Verify ``controller`` (and ``prefilter``) on the template plants plus ``n_random`` fresh
     plants. ``discrete = {"rate_hz": 400, "derivative_filter_hz": 20, "computation_delay_samples": 1}``
     adds the sampled-loop check."""
+    require_x64("verify")
     if n_random < 0:
         raise QFTInputError("verification.n_random", n_random, "an integer >= 0")
     samples = verification_samples(plant, template_samples, n_random, seed)
@@ -447,7 +449,7 @@ def verify_sampled(plant, controller, prefilter, specs, samples, design_omegas, 
 
 def _settle_horizon(T) -> float:
     """About five times the slowest time constant of T (s)."""
-    from qftjax.margins import roots
+    from qftjax.linear.margins import roots
     p = roots(np.asarray(T.den, float))
     slow = np.min(np.abs(p.real[p.real < 0])) if np.any(p.real < 0) else 1.0
     return float(5.0 / slow)

@@ -6,7 +6,7 @@ heading frame by the measured yaw ψ (``e_b = R_z(ψ)ᵀ e_w``), so the x contro
 body's forward axis and the y controller along its left axis.
 
 Sign convention (world "z up", x forward, y left; body FLU; Z-Y-X Euler angles, as in
-:mod:`qftjax.controllers.base` and the mixer in :mod:`qftjax.quadrotor`): near hover the body
+:mod:`sims.controllers.base` and the mixer in :mod:`sims.vehicle`): near hover the body
 acceleration is ``a_x ≈ +g·θ`` and ``a_y ≈ −g·φ``. Hence ``pitch = +u_x`` (a positive error
 ahead gives positive pitch, accelerating toward +x) and ``roll = −u_y`` (a positive error to the
 left gives negative roll, accelerating toward +y). Thrust is the z controller's output in N (its
@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qftjax.controllers.base import AttitudeSetpoint, Observation, Reference
+from sims.controllers.base import AttitudeSetpoint, Observation, Reference
 from qftjax.errors import require
 from qftjax.fuzzy import (DEFUZZ_METHODS, FuzzyController, N_LABELS, make_controller,
                           recon_rules, validate_breakpoints, validate_rules)
@@ -200,7 +200,7 @@ def resolve_config(raw: dict | None) -> tuple[FuzzyPositionConfig, float]:
     cfg = FuzzyPositionConfig.from_dict(fz)
     mass = cfg.mass_kg
     if isinstance(fz, dict) and "mass_kg" not in fz and "vehicle" in raw:
-        from qftjax.quadrotor.params import VehicleConfig
+        from sims.vehicle.params import VehicleConfig
         mass = float(VehicleConfig.from_dict(raw["vehicle"]).nominal_dict()["mass"])
     return cfg, mass
 

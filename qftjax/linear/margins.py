@@ -1,7 +1,7 @@
 """Closed-loop stability (characteristic-polynomial roots and a Nyquist winding count) and
 gain, phase and disk margins of batched loops L = G·P.
 
-NumPy only: every function takes a :class:`~qftjax.lti.TransferFunction` (or any object with
+NumPy only: every function takes a :class:`~qftjax.linear.tf.TransferFunction` (or any object with
 ``num``, ``den``, ``delay`` and ``dt``) and converts its coefficients to NumPy on entry, so no
 JAX operation is dispatched (each eager JAX op costs a compilation per new shape).
 """
@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from qftjax.lti import TransferFunction, roots, trim_np as _trim_np  # noqa: F401 (re-exported)
+from qftjax.linear.tf import TransferFunction, roots, trim_np as _trim_np  # noqa: F401 (re-exported)
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 How to plug controllers in
 --------------------------
-Controllers follow :mod:`qftjax.controllers.base`: a *position* controller
+Controllers follow :mod:`sims.controllers.base`: a *position* controller
 ``step(state, obs, ref, dt) -> (AttitudeSetpoint, state)`` at ``SimConfig.pos_rate_hz`` (100 Hz)
 and an *attitude* controller ``step(state, obs, setpoint, dt) -> (torques (3,) N m, state)`` at
 ``SimConfig.att_rate_hz`` (400 Hz); yaw is handled inside the attitude controller (from
@@ -40,15 +40,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qftjax.controllers.base import AttitudeSetpoint, Reference
-from qftjax.disturbances import Disturbance
+from sims.controllers.base import AttitudeSetpoint, Reference
+from sims.environment.disturbances import Disturbance
 from qftjax.errors import require
-from qftjax.quadrotor.dynamics import Env, PlantState, euler_from_quat, hover_state, integrate_tick
-from qftjax.quadrotor.mixer import mix
-from qftjax.quadrotor.params import GRAVITY, VehicleParams, validate_params
-from qftjax.rng import key_words, normals
-from qftjax.sensors import SensorConfig, sense
-from qftjax.wind import N_DRYDEN, WindCases, dryden_step, wind_at
+from sims.vehicle.dynamics import Env, PlantState, euler_from_quat, hover_state, integrate_tick
+from sims.vehicle.mixer import mix
+from sims.vehicle.params import GRAVITY, VehicleParams, validate_params
+from sims.rng import key_words, normals
+from sims.sensors import SensorConfig, sense
+from sims.environment.wind import N_DRYDEN, WindCases, dryden_step, wind_at
 
 STATUS_OK, STATUS_ATTITUDE, STATUS_POSITION, STATUS_NONFINITE, STATUS_SATURATED = 0, 1, 2, 3, 4
 STATUS_NAMES = {0: "ok", 1: "diverged_attitude", 2: "diverged_position", 3: "non_finite",
@@ -194,7 +194,7 @@ def _single(cfg: SimConfig, scfg: SensorConfig, p: VehicleParams, wc: WindCases,
             ctrl: ControllerStack, ref_tab: Reference, dist: Disturbance, key, x0: PlantState):
     """Rollout of one plant/wind sample (vmapped by ``rollout``).
 
-    Noise: counter-based Threefry draws (:mod:`qftjax.rng`) from this sample's key; stream 0 =
+    Noise: counter-based Threefry draws (:mod:`sims.rng`) from this sample's key; stream 0 =
     attitude and rate noise and stream 1 = Dryden inputs at every attitude tick k, stream 2 =
     position and velocity noise at every position tick (position and velocity are measured at the
     position rate: only the position controller reads them).

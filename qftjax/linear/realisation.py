@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from qftjax.errors import QFTInputError
-from qftjax.lti import TransferFunction
+from qftjax.linear.tf import TransferFunction
 
 
 def split_polynomial_part(G: TransferFunction) -> tuple[np.ndarray, TransferFunction]:

@@ -1,0 +1,1 @@
+"""Linear systems: the transfer-function pytree, discretisation kernels, margins, time responses."""

@@ -1,0 +1,1 @@
+"""The flight environment: wind (mean, shear, Dryden turbulence, gusts) and external disturbances."""
