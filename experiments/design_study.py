@@ -35,33 +35,25 @@ def provenance(cfg: ProblemConfig) -> dict:
 def tf_json(t: TransferFunction | None) -> dict | None:
     if t is None:
         return None
-    from qftjax.linear.timeresp import _trim_np
-    out = {"num": _trim_np(t.num).tolist(), "den": _trim_np(t.den).tolist()}
+    from qftjax.linear.kernels import trim
+    out = {"num": trim(np.asarray(t.num), np).tolist(), "den": trim(np.asarray(t.den), np).tolist()}
     if t.dt is not None:
         out["dt_s"] = t.dt
     return out
 
 
 def discrete_parts(cfg: ProblemConfig, G: TransferFunction, F: TransferFunction | None) -> dict | None:
-    d = cfg.verification.discrete
-    if d is None:
+    loop = cfg.loop
+    if loop is None:
         return None
-    rate = float(d.get("rate_hz", 400.0))
-    # NumPy twins of with_derivative_filter / c2d("tustin") (qftjax.verify, tested against them)
-    from qftjax.verify import _bilinear_np, with_derivative_filter_np
-    Gf = with_derivative_filter_np(G, d.get("derivative_filter_hz"))
-    pw = d.get("prewarp_rad_s")
-    dt = 1.0 / rate
-
-    def tustin(num, den, c):
-        n_, d_ = _bilinear_np(num, den, c)
-        return TransferFunction(n_ / d_[..., :1], d_ / d_[..., :1], 0.0, dt)
-    c = 2.0 / dt if pw is None else pw / np.tan(pw * dt / 2.0)
-    return {"rate_hz": rate, "method": "tustin", "prewarp_rad_s": pw,
-            "derivative_filter_hz": d.get("derivative_filter_hz"),
+    # the verifier's realisation and Tustin map (controller and prefilter through the loop's map)
+    from qftjax.linear.realisation import sampled_controller, with_derivative_filter
+    Gf = with_derivative_filter(G, loop.derivative_filter_hz, loop.filter_mode)
+    Gd, Fd = sampled_controller(G, loop, F)
+    as_tf = lambda t: None if t is None else TransferFunction(t.num, t.den, 0.0, t.dt)
+    return {**loop.to_json(), "method": "tustin",
             "controller_filtered_continuous": tf_json(TransferFunction(Gf.num, Gf.den)),
-            "controller": tf_json(tustin(Gf.num, Gf.den, c)),
-            "prefilter": tf_json(None if F is None else tustin(np.asarray(F.num, float), np.asarray(F.den, float), 2.0 / dt))}
+            "controller": tf_json(as_tf(Gd)), "prefilter": tf_json(as_tf(Fd))}
 
 
 def run_design(cfg: ProblemConfig, out: Path, svg: bool = False, progress: bool = True) -> dict:
@@ -84,7 +76,7 @@ def run_design(cfg: ProblemConfig, out: Path, svg: bool = False, progress: bool 
             from optimize.qft_tuner import tune_from_config
         except ImportError as exc:
             raise QFTInputError("design.tune", cfg.tune, f"the tuner is not available ({exc})") from None
-        result = tune_from_config(cfg, template=template, bounds=bounds, progress=progress)
+        result = tune_from_config(cfg, progress=progress)
         tune_info = result.to_json()
         G, F = result.controller, result.prefilter
     steps.update()
@@ -95,7 +87,7 @@ def run_design(cfg: ProblemConfig, out: Path, svg: bool = False, progress: bool 
     ver = verify(cfg.plant, G, F, specs, template_samples=samples, design_omegas=cfg.frequencies_rad_s,
                  n_random=cfg.verification.n_random, seed=cfg.verification.seed,
                  n_freq=cfg.verification.n_frequencies, step_time_s=cfg.verification.step_time_s,
-                 discrete=cfg.verification.discrete)
+                 loop=cfg.loop)
     vj = ver.to_json()
     steps.update()
     steps.set_postfix_str("plots")
@@ -119,13 +111,11 @@ def run_design(cfg: ProblemConfig, out: Path, svg: bool = False, progress: bool 
     }
     if tune_info is not None:
         design["hf_gain"] = design["controller_hf_gain"]
-    d = cfg.verification.discrete
-    if d is not None and vj["passed"]:
+    if cfg.loop is not None and vj["passed"]:
         from optimize.export import export_c_header, export_json
 
-        rate, fhz = float(d.get("rate_hz", 400.0)), d.get("derivative_filter_hz")
-        write_json(out / "controller_sos.json", export_json(G, F, rate, fhz, meta=prov))
-        (out / "qft_controller.h").write_text(export_c_header(G, F, rate, fhz))
+        write_json(out / "controller_sos.json", export_json(G, F, cfg.loop, meta=prov))
+        (out / "qft_controller.h").write_text(export_c_header(G, F, cfg.loop))
         design["exports"] = ["controller_sos.json", "qft_controller.h"]
     write_json(out / "design.json", design)
     write_json(out / "verification.json", {**vj, "provenance": prov})

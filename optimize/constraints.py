@@ -22,8 +22,9 @@ import numpy as np
 from qftjax.verify import _weight_db, dense_grid, freqresp_np, plant_coeffs_np
 from qftjax.bounds import compute_bounds, phase_grid
 from qftjax.templates import Template
-from optimize.loop import (Discretisation, closed_loop_poly, effective_plant, realised_freqresp,
-                           stability_margin)
+from qftjax.linear import closed_loop, kernels as K
+from qftjax.loop import SampledLoop
+from optimize.loop import closed_loop_poly, effective_plant, realised_freqresp, stability_margin
 from optimize.structures import Structure
 
 PER_PLANT = ("stability", "output_disturbance", "input_disturbance", "control_effort")
@@ -46,7 +47,7 @@ class LoopData:
     weights_db: tuple                # per spec (F,)
     nP: jnp.ndarray
     dP: jnp.ndarray
-    disc: Discretisation | None = field(default=None, metadata=dict(static=True))
+    disc: SampledLoop | None = field(default=None, metadata=dict(static=True))
     phase_span: tuple = field(default=(-360.0, 0.0, 181), metadata=dict(static=True))
     kinds: tuple = field(default=(), metadata=dict(static=True))
 
@@ -68,22 +69,22 @@ def loop_constraints(structure: Structure, theta, lp: LoopData, prefilter: Struc
     out.append(jnp.clip(m.ravel(), -200.0, 200.0))
     Cw = realised_freqresp(structure, theta, lp.w_dense, lp.disc)
     L = Cw[None] * lp.Pe_dense
-    lL = _db2(jnp.real(L) ** 2 + jnp.imag(L) ** 2)
-    l1 = _db2((1.0 + jnp.real(L)) ** 2 + jnp.imag(L) ** 2)
+    l1 = closed_loop.db(1.0 + L, jnp)         # 20·log10|1+L|, shared by every kind
     for kind, mask, wdb in zip(lp.kinds, lp.masks, lp.weights_db):
         if kind == "tracking":
-            tdb = lL - l1
+            tdb = closed_loop.magnitude_db("tracking", L, xp=jnp, one_plus_l_db=l1)
             if thF is None:
                 out.append(jnp.where(mask, wdb[0] - wdb[1] - (jnp.max(tdb, 0) - jnp.min(tdb, 0)), 200.0))
             else:
-                wF = lp.w_dense if lp.disc is None else lp.disc.warp(lp.w_dense)
+                wF = lp.w_dense if lp.disc is None else lp.disc.warp(lp.w_dense, jnp)
                 Fr = prefilter.freqresp(thF, wF)
-                ft = tdb + _db2(jnp.real(Fr) ** 2 + jnp.imag(Fr) ** 2)[None]
+                ft = tdb + closed_loop.db(Fr, jnp)[None]
                 out.append(jnp.where(mask, jnp.min(jnp.minimum(wdb[0][None] - ft, ft - wdb[1][None]), 0), 200.0))
             continue
-        val = {"stability": lambda: lL - l1, "output_disturbance": lambda: -l1,
-               "input_disturbance": lambda: lp.Pdb_dense - l1,
-               "control_effort": lambda: _db2(jnp.real(Cw) ** 2 + jnp.imag(Cw) ** 2)[None] - l1}[kind]()
+        if kind == "input_disturbance":    # |P|² precomputed (dB) on the fixed plant set
+            val = lp.Pdb_dense - l1
+        else:
+            val = closed_loop.magnitude_db(kind, L, G=Cw[None], xp=jnp, one_plus_l_db=l1)
         out.append(jnp.where(mask, jnp.min(wdb[None] - val, 0), 200.0))
     poly = closed_loop_poly(structure, theta, lp.nP, lp.dP, lp.disc)
     out.append(jnp.atleast_1d(stability_margin(poly, lp.disc is not None)))
@@ -141,13 +142,8 @@ def _db(x):
     return 10.0 * jnp.log10(jnp.abs(x) ** 2 + 1e-300)
 
 
-def _db2(x2):
-    """dB of a magnitude given its square."""
-    return (10.0 / np.log(10.0)) * jnp.log(x2 + 1e-300)
-
-
 def build_problem(structure: Structure, plant, specs, samples: dict, design_omegas,
-                  disc: Discretisation | None, n_dense: int = 200, phase_step_deg: float = 2.0,
+                  disc: SampledLoop | None, n_dense: int = 200, phase_step_deg: float = 2.0,
                   prefilter: Structure | None = None, tracking_margin_db: float = 0.5) -> Problem:
     """Precompute templates, bounds and dense responses for the plants in ``samples``
     (nominal first). With ``disc`` both the continuous and the sampled loop are constrained."""
@@ -186,9 +182,8 @@ def build_problem(structure: Structure, plant, specs, samples: dict, design_omeg
         nom = plant_coeffs_np(plant, {k: np.asarray(v)[:1] for k, v in samples.items()})
         nom_num, nom_den = np.trim_zeros(nom.num[0], "f"), np.trim_zeros(nom.den[0], "f")
         if d is not None:
-            import scipy.signal
-            nd, dd, _ = scipy.signal.cont2discrete((nom_num, nom_den), d.dt, "zoh")
-            nom_num, nom_den = np.trim_zeros(np.ravel(nd), "f"), np.ravel(dd)
+            nd, dd = K.zoh(nom_num, nom_den, d.dt, np)
+            nom_num, nom_den = np.trim_zeros(nd, "f"), dd
         labels.append((tag, "nominal_stability", "closed-loop poles", float("nan")))
         req.append(0.0)
         loops.append(LoopData(jnp.asarray(w_des), jnp.asarray(Pd[0]), arrs, jnp.asarray(w_dense), jnp.asarray(Pe),

@@ -13,6 +13,8 @@ import numpy as np
 import optax
 
 from qftjax.verify import dense_grid
+from qftjax.linear import closed_loop
+from qftjax.linear.kernels import bilinear, tustin_constant
 from qftjax.linear.tf import TransferFunction
 from qftjax.verify import freqresp_np
 from optimize.loop import controller_tf, effective_plant, realised_freqresp_np
@@ -29,14 +31,14 @@ def prefilter_bands(plant, structure: Structure, theta, specs, samples: dict, de
         P = effective_plant(plant, samples, w, d)
         C = realised_freqresp_np(structure, controller_tf(structure, theta), theta, w, d)
         L = C[None] * P
-        tdb = 20 * np.log10(np.abs(L / (1 + L)))
+        tdb = 20 * np.log10(closed_loop.magnitude("tracking", L, xp=np))
         for s in specs:
             if s.kind != "tracking":
                 continue
             m = s.applies(w)
             up = 20 * np.log10(np.abs(freqresp_np(s.upper, w)))
             lo = 20 * np.log10(np.abs(freqresp_np(s.lower, w)))
-            out.append({"w": w[m], "w_eval": (w if d is None else np.asarray(d.warp(w)))[m],
+            out.append({"w": w[m], "w_eval": (w if d is None else np.asarray(d.warp(w, np)))[m],
                         "lo_db": np.max(lo[None] - tdb, 0)[m], "hi_db": np.min(up[None] - tdb, 0)[m],
                         "loop": "continuous" if d is None else f"sampled {d.rate_hz:g} Hz", "spec": s.name})
     return out
@@ -121,8 +123,9 @@ def step_data(plant, controller: TransferFunction, specs, samples: dict, disc, n
     """Unfiltered closed-loop steps y_T (plants × time) and the TU/TL step envelope, per loop,
     as the verifier computes them (continuous: exact ZOH-sampled steps; sampled loop: the
     discrete loop's own steps)."""
-    from qftjax.verify import _closed, _series, _settle_horizon, plant_coeffs_np, sampled_loop_parts_np
+    from qftjax.verify import _closed, _series, _settle_horizon, plant_coeffs_np
     from qftjax.linear.margins import NpTF, as_np
+    from qftjax.linear.realisation import sampled_loop_parts
     from qftjax.linear.timeresp import loop_step_response, step_response
     tr = [s for s in specs if s.kind == "tracking"]
     if not tr:
@@ -134,15 +137,17 @@ def step_data(plant, controller: TransferFunction, specs, samples: dict, disc, n
     t, yu = step_response(tr.upper, horizon, n_step)
     _, yl = step_response(tr.lower, horizon, n_step)
     _, y = step_response(_closed(_series(as_np(controller), P)), horizon, n_step)
-    out.append({"dt": float(t[1] - t[0]), "yT": np.asarray(y), "yu": np.asarray(yu), "yl": np.asarray(yl), "disc": None})
+    dt = float(t[1] - t[0])
+    out.append({"dt": dt, "c": 2.0 / dt, "yT": np.asarray(y), "yu": np.asarray(yu), "yl": np.asarray(yl), "disc": None})
     if disc is not None:
-        Gd, Pd, _ = sampled_loop_parts_np(controller, P, disc.rate_hz, disc.derivative_filter_hz, None, disc.delay_samples)
+        Gd, Pd, _ = sampled_loop_parts(controller, P, disc)
         n = int(round(horizon * disc.rate_hz)) + 1
         t, yu = step_response(tr.upper, (n - 1) / disc.rate_hz, n)
         _, yl = step_response(tr.lower, (n - 1) / disc.rate_hz, n)
         one = NpTF(np.array([1.0, 0.0]), np.array([1.0, 0.0]), np.zeros(()), disc.dt)  # z/z = 1, order 1
-        _, y, _ = loop_step_response(one, Gd, Pd, n, disc.delay_samples)
-        out.append({"dt": disc.dt, "yT": np.asarray(y), "yu": np.asarray(yu), "yl": np.asarray(yl), "disc": disc})
+        _, y, _ = loop_step_response(one, Gd, Pd, n, disc.computation_delay_samples)
+        out.append({"dt": disc.dt, "c": tustin_constant(disc.dt, disc.prewarp_rad_s), "yT": np.asarray(y), "yu": np.asarray(yu),
+                    "yl": np.asarray(yl), "disc": disc})
     return out
 
 
@@ -159,7 +164,9 @@ def refine_prefilter(structure: Structure, theta0, bands: list[dict], steps_data
     # temperature, so unscaled margins there carry no gradient and the verifier fails by 1e-8 dB
     his = [jnp.stack([jnp.asarray(b["hi_db"]), jnp.asarray(1.0 / np.clip((b["hi_db"] - b["lo_db"]) / 2, 1e-12, 1.0))])
            for b in bands]
-    recs = [(float(r["dt"]), jnp.asarray(r["yT"]), jnp.asarray(r["yu"]), jnp.asarray(r["yl"])) for r in steps_data]
+    # each record's prefilter is the Tustin image with that record's constant c (2/dt, or the
+    # flown loop's prewarped constant: the verifier flies the prefilter through the loop's map)
+    recs = [(float(r["c"]), jnp.asarray(r["yT"]), jnp.asarray(r["yu"]), jnp.asarray(r["yl"])) for r in steps_data]
 
     key = (structure, tuple(r[0] for r in recs), n_iter, tau, step_scale, len(ws))
     if key not in _REFINE:
@@ -188,9 +195,8 @@ def refine_prefilter(structure: Structure, theta0, bands: list[dict], steps_data
     return np.asarray(th), float(bm), float(sm)
 
 
-def _refine_parts(structure, th, data, dts):
+def _refine_parts(structure, th, data, cs):
     """(band margins dB, step margins) of prefilter ``th`` (traced inside the refine jit)."""
-    from qftjax.linear.tf import _bilinear
     ws, los, his, ys = data
     ms = []
     for w, lo, hi in zip(ws, los, his):
@@ -199,8 +205,8 @@ def _refine_parts(structure, th, data, dts):
     band = jnp.concatenate(ms) if ms else jnp.full(1, 100.0)
     num, den = structure.coefficients(th)
     sm = []
-    for dt, (yT, yu, yl) in zip(dts, ys):
-        b, a = _bilinear(num, den, 2.0 / dt, inverse=False)
+    for c, (yT, yu, yl) in zip(cs, ys):
+        b, a = bilinear(num, den, c, False, jnp)
         y = _lfilter(b, a, yT)
         sm.append(jnp.min(jnp.minimum(yu[None] - y, y - yl[None]), 0))
     stepm = jnp.concatenate(sm) if sm else jnp.full(1, 1.0)
@@ -210,16 +216,15 @@ def _refine_parts(structure, th, data, dts):
 _REFINE: dict = {}
 
 
-def _refine_loss(structure, th, data, dts, tau, step_scale):
-    from qftjax.linear.tf import _bilinear
+def _refine_loss(structure, th, data, cs, tau, step_scale):
     ws, los, his, ys = data
     ms = []
     for w, lo, hi in zip(ws, los, his):
         f = 20 * jnp.log10(jnp.abs(structure.freqresp(th, w)))
         ms.append(jnp.minimum(f - lo, hi[0] - f) * hi[1])
     num, den = structure.coefficients(th)
-    for dt, (yT, yu, yl) in zip(dts, ys):
-        b, a = _bilinear(num, den, 2.0 / dt, inverse=False)
+    for c, (yT, yu, yl) in zip(cs, ys):
+        b, a = bilinear(num, den, c, False, jnp)
         y = _lfilter(b, a, yT)
         ms.append(step_scale * jnp.min(jnp.minimum(yu[None] - y, y - yl[None]), 0))
     allm = jnp.concatenate(ms)

@@ -24,12 +24,14 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from qftjax.config import VerificationConfig
 from qftjax.verify import _bucket, verify
 from qftjax.errors import QFTInputError
 from qftjax.linear.tf import TransferFunction
 from qftjax.uncertainty import concat_samples, n_samples
 from optimize.constraints import _constraint_fn, build_problem, describe_violation
-from optimize.loop import Discretisation, controller_tf
+from qftjax.loop import SampledLoop
+from optimize.loop import controller_tf
 from optimize.prefilter import prefilter_bands, prefilter_tf, refine_prefilter, step_data
 from optimize.seeding import classical_seeds
 from optimize.solver import SolverOptions, make_solver
@@ -49,7 +51,7 @@ class TuneOptions:
     max_rounds: int = 4
     n_sobol: int = 8                        # template: nominal + vertices + n_sobol Sobol points
     n_dense: int = 120                      # dense grid points used while tuning
-    discrete: Discretisation | None = None  # include the sampled loop (both loops are constrained)
+    discrete: SampledLoop | None = None     # the flown sampled loop (both loops are constrained, and verified)
     solver: SolverOptions = SolverOptions()
     n_verify_random: int = 1000
     worst_case_random: int = 256
@@ -57,6 +59,8 @@ class TuneOptions:
     tracking_margin_db: float = 0.5         # TU/TL tightened by this in the joint solve
     prefilter_plants: int = 64             # fresh plants for the prefilter band and step fit
     min_root_rad_s: float | None = None    # lower bound on every tuned root/natural frequency (None: none)
+    verification: VerificationConfig | None = None  # the config's [verification]: the tuner's own verify call
+                                                    # uses its seed, grid and step horizon (None: defaults)
 
     def __post_init__(self):
         if not (isinstance(self.n_starts, int) and self.n_starts >= 1):
@@ -102,8 +106,8 @@ class TuneOptions:
         if not isinstance(disc, bool):
             raise QFTInputError(f"{field}.discrete", disc, "true or false")
         if disc:
-            kw["discrete"] = Discretisation(float(d.get("rate_hz", 400.0)), float(d.get("derivative_filter_hz", 20.0)),
-                                            int(d.get("delay_samples", 1)))
+            kw["discrete"] = SampledLoop(float(d.get("rate_hz", 400.0)), float(d.get("derivative_filter_hz", 20.0)),
+                                         computation_delay_samples=int(d.get("delay_samples", 1)))
         if "prefilter" in d:
             kw["prefilter"] = Structure.from_dict(d["prefilter"], f"{field}.prefilter", kind="prefilter")
         return cls(**kw)
@@ -176,22 +180,58 @@ def reference_theta(structure: Structure, pf: Structure | None, controller, pref
     return np.concatenate([th, thF])
 
 
-def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions = TuneOptions(),
-         progress: bool = True, initial_samples: dict | None = None, verify_result: bool = True,
-         reference=None) -> TuneResult:
-    """Tune ``structure`` for ``plant`` against ``specs`` at ``design_omegas`` (rad/s).
-    ``reference = (controller, prefilter)`` (a given design, e.g. the config's hand design or the
-    vehicle's current tuning in a retuning script) becomes one extra start when it fits the
-    structure."""
-    t0 = time.perf_counter()
-    if structure.kind != "controller":
-        raise QFTInputError("structure.kind", structure.kind, "tune a controller structure")
-    samples = initial_samples if initial_samples is not None else template_samples(plant, options.n_sobol, options.seed)
-    disc = options.discrete
+@dataclass(frozen=True)
+class _TuneSetup:
+    """What a tuning run fixes before its first round."""
+
+    plant: object
+    specs: object                   # sequence of qftjax.specs.Spec
+    design_omegas: object
+    structure: Structure
+    options: TuneOptions
+    pf: Structure | None            # prefilter structure (None: no tracking spec)
+    cfn: object                     # constraints(theta, data) -> margins
+    solve: object                   # see optimize.solver.make_solver
+    evaluate: object
+    seeds: np.ndarray               # (n_starts, n) classical starts (the last one: the reference)
+    ref_theta: np.ndarray | None    # the reference design's theta, when it fits the structure
+    bounds: tuple                   # (lo, hi) per theta entry
+    loops: list                     # [None] or [None, the sampled loop]
+
+    @property
+    def nC(self) -> int:
+        return self.structure.n_params
+
+    @property
+    def disc(self) -> SampledLoop | None:
+        return self.options.discrete
+
+
+@dataclass
+class _TuneState:
+    """What one round hands to the next (and the last one to the result)."""
+
+    samples: dict                   # template plants
+    theta0: np.ndarray              # starts of the next solve
+    rounds: list = field(default_factory=list)
+    theta: np.ndarray | None = None     # last solve: every start's point, objective, min margin
+    f: np.ndarray | None = None
+    c: np.ndarray | None = None
+    best: np.ndarray | None = None      # best point (controller + prefilter theta)
+    F_theta: np.ndarray | None = None
+    ver: dict | None = None             # last verifier report
+    t_verify: float = 0.0
+    init_theta: np.ndarray | None = None
+    margin_fn: tuple | None = None      # (g, grids) of the worst-case search, built once
+
+
+def _setup(plant, specs, design_omegas, structure: Structure, options: TuneOptions, reference
+           ) -> _TuneSetup:
+    """Objective, constraints, the (cached) compiled solver, starts and box of a tuning run."""
     has_tracking = any(s.kind == "tracking" for s in specs)
     pf = options.prefilter if has_tracking else None
     nC = structure.n_params
-    objective = lambda th: 20.0 * jnp.log10(structure.hf_gain(th[:nC]))
+    objective = lambda th: 20.0 * jnp.log10(structure.hf_gain(th[:nC]))  # noqa: E731
     cfn = _constraint_fn(structure, pf)
     key = (structure, pf, options.solver)
     if key not in _SOLVERS:  # one compiled solver per structure: sweeps and rounds reuse it
@@ -203,103 +243,176 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
     ref_theta = None if reference is None else reference_theta(structure, pf, *reference, specs, options.seed)
     if ref_theta is not None and np.all(np.isfinite(ref_theta)):  # the reference replaces the last (jittered) start
         seeds[-1] = np.clip(ref_theta, -12.0, 12.0)
-    theta0 = seeds
     bounds = structure.bounds(options.min_root_rad_s)
     if pf is not None:
         bF = pf.bounds(options.min_root_rad_s)
         bounds = (np.concatenate([bounds[0], bF[0]]), np.concatenate([bounds[1], bF[1]]))
-    rounds, best, F_theta, ver, t_verify = [], None, None, None, 0.0
-    total = options.max_rounds * (options.solver.n_outer * options.solver.n_inner + options.solver.lbfgs_steps)
-    bar = tqdm(total=total, desc=f"tuning {options.n_starts} starts", unit="it", disable=not progress, leave=False)
-    init_theta = None
+    disc = options.discrete
     loops = [None] if disc is None else [None, disc]
-    for r in range(options.max_rounds):
-        tr0 = time.perf_counter()
-        # template plants padded to a bucket (16, 32, 64, ...): one compiled solver serves every
-        # round (and every problem of a sweep) with the same bucket; a round that adds plants past
-        # the bucket compiles once more
-        n_cap = _bucket(n_samples(samples))
-        problem = build_problem(structure, plant, specs, _pad(samples, n_cap), design_omegas, disc, options.n_dense, prefilter=pf,
-                                tracking_margin_db=options.tracking_margin_db)
+    return _TuneSetup(plant, specs, design_omegas, structure, options, pf, cfn, solve, evaluate,
+                      seeds, ref_theta, bounds, loops)
 
-        def cb(n, f, c):
-            bar.update(n)
-            ok = c >= 0
-            bar.set_postfix(round=r + 1, feasible=int(ok.sum()),
-                            best_khf=f"{10 ** (np.min(f[ok]) / 20):.4g}" if ok.any() else "-")
-        if init_theta is None:
-            f0, c0 = evaluate(seeds, problem.data, problem.required)
-            init_theta = seeds[int(np.argmax(c0))] if not np.any(c0 >= 0) else seeds[int(np.argmin(np.where(c0 >= 0, f0, np.inf)))]
-        tb = time.perf_counter()
-        theta, f, c = solve(theta0, problem.data, cb, bounds=bounds, required=problem.required)
-        ts = time.perf_counter()
-        feas = c >= 0
-        i = int(np.argmin(np.where(feas, f, np.inf))) if feas.any() else int(np.argmax(c))
-        best = theta[i]
-        rec = {"round": r + 1, "n_template_plants": n_samples(samples), "n_feasible_starts": int(feas.sum()),
-               "best_hf_gain": float(10 ** (f[i] / 20)), "best_min_margin_db": float(c[i]),
-               "solver": dict(getattr(solve, "last_stats", {})),
-               "reference_start": None if ref_theta is None else {"feasible": bool(feas[-1]),
-                                                                 "hf_gain": float(10 ** (f[-1] / 20))}}
-        if not feas.any():
-            rec["blocking"] = describe_violation(problem, np.asarray(cfn(jnp.asarray(best), problem.data)) - problem.required)
-            rounds.append(rec)
-            break
-        thC = best[:nC]
-        C = controller_tf(structure, thC)
-        if pf is not None:   # prefilter: band + step envelope on a fresh plant draw
-            vs = concat_samples(samples, plant.box.sample(options.prefilter_plants + n_cap - n_samples(samples),
-                                                          "uniform", seed=options.seed + 5 + r))
-            bands = prefilter_bands(plant, structure, thC, specs, vs, design_omegas, disc)
-            F_theta, bm, sm = refine_prefilter(pf, best[nC:], bands, step_data(plant, C, specs, vs, disc))
-            best = np.concatenate([thC, F_theta])
-            rec.update({"prefilter_band_margin_db": bm, "prefilter_step_margin": sm})
-        tp = time.perf_counter()
-        if r == 0:
-            g, grids = make_margin_fn(plant, structure, specs, design_omegas, disc, options.n_dense)
-        F_loops = tuple(None if pf is None else jitted(pf, "freqresp")(jnp.asarray(np.asarray(F_theta, np.float64)),
-                                                                      jnp.asarray(w if d is None else np.asarray(d.warp(w))))
-                        for w, d in zip(grids, loops))
-        bad, _, worst = worst_case_search(plant, g, jnp.asarray(thC), F_loops, options.worst_case_random,
-                                          seed=options.seed + r)
-        rec["worst_case_margin_db"] = worst
-        rec["timing_s"] = {"build": tb - tr0, "solve": ts - tb, "prefilter": tp - ts, "worst_case": time.perf_counter() - tp}
-        ver = None
-        if verify_result and (worst >= -1e-4 or r == options.max_rounds - 1):
-            tv = time.perf_counter()
-            F = None if pf is None else prefilter_tf(pf, F_theta)
-            ver = verify(plant, C, F, specs, template_samples=samples, design_omegas=design_omegas,
-                         n_random=options.n_verify_random, seed=options.seed,
-                         discrete=None if disc is None else disc.to_verify()).to_json()
-            t_verify += time.perf_counter() - tv
-            rec["verifier_passed"] = bool(ver["passed"])
-            vb = _verifier_worst(ver)
-            bad = concat_samples(bad, vb) if (n_samples(bad) and vb) else (bad if n_samples(bad) else vb)
-        n_bad = n_samples(bad) if bad and len(next(iter(bad.values()))) else 0
-        rec["added_plants"] = 0 if (ver is not None and ver["passed"]) else min(n_bad, 8)
-        rec["time_s"] = time.perf_counter() - tr0
-        rounds.append(rec)
-        if (ver is not None and ver["passed"]) or n_bad == 0 or r == options.max_rounds - 1:
-            break
-        samples = concat_samples(samples, _dedupe(bad, 8))
-        order = np.argsort(np.where(feas, f, np.inf))
-        theta0 = np.concatenate([theta[order[: options.n_starts // 2]], seeds[: options.n_starts - options.n_starts // 2]])
-    bar.close()
+
+def _search(S: _TuneSetup, st: _TuneState, r: int, bar):
+    """Round r's template problem and batched solve; sets ``st.theta/f/c/best``. Returns
+    (problem, padded template size, round record, (t_start, t_solve_start, t_solve_end))."""
+    o = S.options
+    tr0 = time.perf_counter()
+    # template plants padded to a bucket (16, 32, 64, ...): one compiled solver serves every
+    # round (and every problem of a sweep) with the same bucket; a round that adds plants past
+    # the bucket compiles once more
+    n_cap = _bucket(n_samples(st.samples))
+    problem = build_problem(S.structure, S.plant, S.specs, _pad(st.samples, n_cap), S.design_omegas, S.disc,
+                            o.n_dense, prefilter=S.pf, tracking_margin_db=o.tracking_margin_db)
+
+    def cb(n, f, c):
+        bar.update(n)
+        ok = c >= 0
+        bar.set_postfix(round=r + 1, feasible=int(ok.sum()),
+                        best_khf=f"{10 ** (np.min(f[ok]) / 20):.4g}" if ok.any() else "-")
+    if st.init_theta is None:
+        f0, c0 = S.evaluate(S.seeds, problem.data, problem.required)
+        st.init_theta = S.seeds[int(np.argmax(c0))] if not np.any(c0 >= 0) else S.seeds[int(np.argmin(np.where(c0 >= 0, f0, np.inf)))]
+    tb = time.perf_counter()
+    theta, f, c, stats = S.solve(st.theta0, problem.data, cb, bounds=S.bounds, required=problem.required)
+    ts = time.perf_counter()
+    st.theta, st.f, st.c = theta, f, c
+    feas = c >= 0
+    i = int(np.argmin(np.where(feas, f, np.inf))) if feas.any() else int(np.argmax(c))
+    st.best = theta[i]
+    rec = {"round": r + 1, "n_template_plants": n_samples(st.samples), "n_feasible_starts": int(feas.sum()),
+           "best_hf_gain": float(10 ** (f[i] / 20)), "best_min_margin_db": float(c[i]),
+           "solver": stats.to_dict(),
+           "reference_start": None if S.ref_theta is None else {"feasible": bool(feas[-1]),
+                                                                "hf_gain": float(10 ** (f[-1] / 20))}}
+    return problem, n_cap, rec, (tr0, tb, ts)
+
+
+def _fit_prefilter(S: _TuneSetup, st: _TuneState, r: int, n_cap: int, C, rec: dict):
+    """Prefilter: band + step envelope on a fresh plant draw; sets ``st.F_theta`` and ``st.best``."""
+    o, nC = S.options, S.nC
+    thC = st.best[:nC]
+    vs = concat_samples(st.samples, S.plant.box.sample(o.prefilter_plants + n_cap - n_samples(st.samples),
+                                                       "uniform", seed=o.seed + 5 + r))
+    bands = prefilter_bands(S.plant, S.structure, thC, S.specs, vs, S.design_omegas, S.disc)
+    st.F_theta, bm, sm = refine_prefilter(S.pf, st.best[nC:], bands, step_data(S.plant, C, S.specs, vs, S.disc))
+    st.best = np.concatenate([thC, st.F_theta])
+    rec.update({"prefilter_band_margin_db": bm, "prefilter_step_margin": sm})
+
+
+def _worst_case(S: _TuneSetup, st: _TuneState, r: int, thC):
+    """Worst-case plant search over the box for the round's design: (violating plants, worst
+    margin dB)."""
+    o = S.options
+    if st.margin_fn is None:
+        st.margin_fn = make_margin_fn(S.plant, S.structure, S.specs, S.design_omegas, S.disc, o.n_dense)
+    g, grids = st.margin_fn
+    F_loops = tuple(None if S.pf is None else jitted(S.pf, "freqresp")(jnp.asarray(np.asarray(st.F_theta, np.float64)),
+                                                                      jnp.asarray(w if d is None else d.warp(w, np)))
+                    for w, d in zip(grids, S.loops))
+    bad, _, worst = worst_case_search(S.plant, g, jnp.asarray(thC), F_loops, o.worst_case_random,
+                                      seed=o.seed + r)
+    return bad, worst
+
+
+def _verify_design(S: _TuneSetup, st: _TuneState, C, bad: dict, rec: dict) -> dict:
+    """Classical verification of the round's design (sets ``st.ver``); returns the violating
+    plants with the verifier's worst plants added."""
+    o = S.options
+    tv = time.perf_counter()
+    F = None if S.pf is None else prefilter_tf(S.pf, st.F_theta)
+    vc = o.verification or VerificationConfig(seed=o.seed)
+    st.ver = verify(S.plant, C, F, S.specs, template_samples=st.samples, design_omegas=S.design_omegas,
+                    n_random=o.n_verify_random, seed=vc.seed, n_freq=vc.n_frequencies,
+                    step_time_s=vc.step_time_s, loop=S.disc).to_json()
+    st.t_verify += time.perf_counter() - tv
+    rec["verifier_passed"] = bool(st.ver["passed"])
+    vb = _verifier_worst(st.ver)
+    return concat_samples(bad, vb) if (n_samples(bad) and vb) else (bad if n_samples(bad) else vb)
+
+
+def _augment(S: _TuneSetup, st: _TuneState, bad: dict):
+    """Next round: the violating plants join the template; starts = the best half of this
+    round's points plus the leading classical seeds."""
+    n = S.options.n_starts
+    st.samples = concat_samples(st.samples, _dedupe(bad, 8))
+    order = np.argsort(np.where(st.c >= 0, st.f, np.inf))
+    st.theta0 = np.concatenate([st.theta[order[: n // 2]], S.seeds[: n - n // 2]])
+
+
+def _round(S: _TuneSetup, st: _TuneState, r: int, bar, verify_result: bool) -> bool:
+    """One round (search, prefilter, worst case, verification, augmentation); True = stop."""
+    o = S.options
+    last = r == o.max_rounds - 1
+    problem, n_cap, rec, (tr0, tb, ts) = _search(S, st, r, bar)
+    if not np.any(st.c >= 0):
+        rec["blocking"] = describe_violation(problem, np.asarray(S.cfn(jnp.asarray(st.best), problem.data)) - problem.required)
+        st.rounds.append(rec)
+        return True
+    thC = st.best[:S.nC]
+    C = controller_tf(S.structure, thC)
+    if S.pf is not None:
+        _fit_prefilter(S, st, r, n_cap, C, rec)
+    tp = time.perf_counter()
+    bad, worst = _worst_case(S, st, r, thC)
+    rec["worst_case_margin_db"] = worst
+    rec["timing_s"] = {"build": tb - tr0, "solve": ts - tb, "prefilter": tp - ts, "worst_case": time.perf_counter() - tp}
+    st.ver = None
+    if verify_result and (worst >= -1e-4 or last):
+        bad = _verify_design(S, st, C, bad, rec)
+    n_bad = n_samples(bad) if bad and len(next(iter(bad.values()))) else 0
+    passed = st.ver is not None and st.ver["passed"]
+    rec["added_plants"] = 0 if passed else min(n_bad, 8)
+    rec["time_s"] = time.perf_counter() - tr0
+    st.rounds.append(rec)
+    if passed or n_bad == 0 or last:
+        return True
+    _augment(S, st, bad)
+    return False
+
+
+def _result(S: _TuneSetup, st: _TuneState, t0: float) -> TuneResult:
+    """The TuneResult of the last round (status, diagnosis, timings)."""
+    structure, pf, nC, best, F_theta, ver = S.structure, S.pf, S.nC, st.best, st.F_theta, st.ver
+    rounds = st.rounds
     passed = bool(ver is not None and ver["passed"])
     status = "verified" if passed else ("infeasible" if rounds and rounds[-1]["n_feasible_starts"] == 0 else "not_verified")
     diag = rounds[-1].get("blocking", []) if rounds else []
     if ver is not None and not passed:
         diag = diag + _verifier_failures(ver)
-    per_start = [float(v) if ok else None for v, ok in zip(f, c >= 0)]
+    per_start = [float(v) if ok else None for v, ok in zip(st.f, st.c >= 0)]
     wall = time.perf_counter() - t0
     res = TuneResult(controller_tf(structure, best[:nC]), None if F_theta is None else prefilter_tf(pf, F_theta),
                      float(np.asarray(jitted(structure, "hf_gain")(jnp.asarray(np.asarray(best[:nC], np.float64))))),
                      structure, np.asarray(best[:nC]),
                      pf if F_theta is not None else None, F_theta, passed, status, per_start, rounds,
-                     wall, ver, controller_tf(structure, init_theta[:nC]), diag)
-    res.search_time_s = wall - t_verify
-    res.verify_time_s = t_verify
+                     wall, ver, controller_tf(structure, st.init_theta[:nC]), diag)
+    res.search_time_s = wall - st.t_verify
+    res.verify_time_s = st.t_verify
     return res
+
+
+def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions = TuneOptions(),
+         progress: bool = True, initial_samples: dict | None = None, verify_result: bool = True,
+         reference=None) -> TuneResult:
+    """Tune ``structure`` for ``plant`` against ``specs`` at ``design_omegas`` (rad/s).
+    ``reference = (controller, prefilter)`` (a given design, e.g. the config's hand design or the
+    vehicle's current tuning in a retuning script) becomes one extra start when it fits the
+    structure. Stages: :func:`_setup`, then per round :func:`_search` (solve), :func:`_fit_prefilter`,
+    :func:`_worst_case`, :func:`_verify_design`, :func:`_augment`; :func:`_result`."""
+    t0 = time.perf_counter()
+    if structure.kind != "controller":
+        raise QFTInputError("structure.kind", structure.kind, "tune a controller structure")
+    samples = initial_samples if initial_samples is not None else template_samples(plant, options.n_sobol, options.seed)
+    S = _setup(plant, specs, design_omegas, structure, options, reference)
+    st = _TuneState(samples, S.seeds)
+    total = options.max_rounds * (options.solver.n_outer * options.solver.n_inner + options.solver.lbfgs_steps)
+    bar = tqdm(total=total, desc=f"tuning {options.n_starts} starts", unit="it", disable=not progress, leave=False)
+    for r in range(options.max_rounds):
+        if _round(S, st, r, bar, verify_result):
+            break
+    bar.close()
+    return _result(S, st, t0)
 
 
 def prefilter_seeds(pf: Structure, specs, n: int, seed: int) -> np.ndarray:
@@ -366,24 +479,25 @@ def _dedupe(s: dict, n: int) -> dict:
 
 def options_from_config(cfg, tune_table: dict | None = None) -> tuple[Structure, TuneOptions]:
     """Structure and options from a ``qftjax.config.ProblemConfig``'s ``[design.tune]`` table.
-    Without an explicit ``discrete`` key the tuner is discretisation-aware exactly when the
-    config verifies the sampled loop (``[verification.discrete]``), with its rate and filter."""
+    The sampled loop tuned is the config's ``[loop]`` (``cfg.loop``): without an explicit
+    ``discrete`` key the tuner is discretisation-aware exactly when the config has a ``[loop]``.
+    The options carry the whole ``[verification]`` (seed, grid, step horizon; ``n_random`` as the
+    default of ``n_verify_random``), so the tuner's verdict is the final verifier's."""
+    from dataclasses import replace
+
     from optimize.structures import _KEYS
     t = dict(cfg.tune if tune_table is None else tune_table)
     structure = Structure.from_dict({k: v for k, v in t.items() if k in _KEYS}, "design.tune")
-    vd = cfg.verification.discrete
-    if "discrete" not in t and vd is not None:
-        t["discrete"] = True
-        t.setdefault("rate_hz", float(vd.get("rate_hz", 400.0)))
-        if vd.get("derivative_filter_hz") is not None:
-            t.setdefault("derivative_filter_hz", float(vd["derivative_filter_hz"]))
-        t.setdefault("delay_samples", int(vd.get("computation_delay_samples", 1)))
+    want = t.pop("discrete", cfg.loop is not None)
+    if want and cfg.loop is None:
+        raise QFTInputError("design.tune.discrete", True, "tuning the sampled loop needs a [loop] section")
     t.setdefault("n_verify_random", cfg.verification.n_random)
-    return structure, TuneOptions.from_dict({k: v for k, v in t.items() if k not in _KEYS})
+    opts = TuneOptions.from_dict({k: v for k, v in t.items() if k not in _KEYS})
+    return structure, replace(opts, discrete=cfg.loop if want else None, verification=cfg.verification)
 
 
 def tune_config(cfg, progress: bool = True) -> TuneResult:
-    """Tune the problem of a loaded config (``qftjax.config.load_config``)."""
+    """Tune the problem of a loaded config (``qftjax.config.ProblemConfig``)."""
     if cfg.tune is None:
         raise QFTInputError("design.tune", None, "the config has no [design.tune] table")
     structure, opts = options_from_config(cfg)
@@ -391,9 +505,7 @@ def tune_config(cfg, progress: bool = True) -> TuneResult:
                 reference=(cfg.controller, cfg.prefilter))
 
 
-def tune_from_config(cfg, template=None, bounds=None, progress: bool = True) -> TuneResult:
-    """Entry point of ``qftjax design``. ``template``/``bounds`` (the design command's, for the
-    continuous loop on the config's template) are accepted but not used: the tuner builds its own
-    per round (plus worst-case plants, and the effective sampled-loop templates)."""
-    del template, bounds
+def tune_from_config(cfg, progress: bool = True) -> TuneResult:
+    """Entry point of ``qftjax design``: the tuner builds its own templates and bounds per round
+    (plus worst-case plants, and the effective sampled-loop templates)."""
     return tune_config(cfg, progress=progress)

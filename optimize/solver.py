@@ -39,6 +39,21 @@ class SolverOptions:
     n_polish: int = 8           # L-BFGS polish stops once the best n_polish starts are stationary
 
 
+@dataclass(frozen=True)
+class SolverStats:
+    """Iteration counts of one ``solve`` call (returned with its result)."""
+
+    outer_iterations: int = 0
+    adam_steps: int = 0                         # feasibility phase + every inner loop
+    lbfgs_steps: int = 0
+    best_feasible_db_per_outer: tuple = ()      # best feasible objective per outer step (None: none)
+
+    def to_dict(self) -> dict:
+        return {"outer_iterations": self.outer_iterations, "adam_steps": self.adam_steps,
+                "lbfgs_steps": self.lbfgs_steps,
+                "best_feasible_db_per_outer": list(self.best_feasible_db_per_outer)}
+
+
 def _al_term(c, lam, rho):
     active = c < lam / rho
     return jnp.sum(jnp.where(active, -lam * c + 0.5 * rho * c * c, -0.5 * lam * lam / rho))
@@ -48,12 +63,31 @@ def _f64(x):
     return jnp.asarray(np.asarray(x, dtype=np.float64))
 
 
-def make_solver(objective, constraints, opts: SolverOptions):
-    """``objective(theta)``, ``constraints(theta, data)``; returns
-    ``solve(theta0 (B, n), data, progress_cb) -> (theta, f, min_margin)`` (NumPy) and
-    ``evaluate(theta (B, n), data) -> (f, min_margin)``.
-    ``solve.last_stats`` holds the iteration counts of the last call.
-    """
+def _keep(best, theta, f, c, req):
+    """Best point per start so far: feasible (every margin >= its required value) with the
+    lowest objective, else least violating."""
+    best_th, best_f, best_c = best
+    cmin = jnp.min(c - req, -1)
+    ok = jnp.isfinite(f) & jnp.isfinite(cmin)
+    better = ok & (((cmin >= 0) & ((f < best_f) | (best_c < 0))) | ((best_c < 0) & (cmin > best_c)))
+    return (jnp.where(better[:, None], theta, best_th), jnp.where(better, f, best_f),
+            jnp.where(better, cmin, best_c))
+
+
+@dataclass(frozen=True)
+class _Kernels:
+    """The compiled pieces of one solver: the vmapped Lagrangian value-and-grad and the steps."""
+
+    opts: SolverOptions
+    constraints: object
+    vg: object              # (theta, lam, rho, data) -> ((L, (f, c)), grad), vmapped over starts
+    adam: object
+    lbfgs: object
+    adam_step: object
+    lbfgs_step: object
+
+
+def _compile(objective, constraints, opts: SolverOptions) -> _Kernels:
     m = opts.margin_db
 
     def lagr(theta, lam, rho, data):
@@ -65,118 +99,165 @@ def make_solver(objective, constraints, opts: SolverOptions):
     adam = optax.adam(opts.learning_rate)
     lbfgs = optax.lbfgs(learning_rate=opts.lbfgs_lr, linesearch=None)
 
-    def keep(best, theta, f, c, req):
-        """Best point per start so far: feasible (every margin >= its required value) with the
-        lowest objective, else least violating."""
-        best_th, best_f, best_c = best
-        cmin = jnp.min(c - req, -1)
-        ok = jnp.isfinite(f) & jnp.isfinite(cmin)
-        better = ok & (((cmin >= 0) & ((f < best_f) | (best_c < 0))) | ((best_c < 0) & (cmin > best_c)))
-        return (jnp.where(better[:, None], theta, best_th), jnp.where(better, f, best_f),
-                jnp.where(better, cmin, best_c))
-
     @jax.jit
     def adam_step(theta, g, st, f, c, best, lo, hi, req):
-        best = keep(best, theta, f, c, req)
+        best = _keep(best, theta, f, c, req)
         g = jnp.where(jnp.isfinite(g), g, 0.0)
         upd, st = jax.vmap(adam.update)(g, st, theta)
         return jnp.clip(theta + upd, lo, hi), st, best
 
     @jax.jit
     def lbfgs_step(theta, g, st, f, c, best, lo, hi, req):
-        best = keep(best, theta, f, c, req)
+        best = _keep(best, theta, f, c, req)
         g = jnp.where(jnp.isfinite(g), g, 0.0)
         upd, st = jax.vmap(lbfgs.update)(g, st, theta)
         th = jnp.clip(theta + upd, lo, hi)
         return jnp.where(jnp.isfinite(th), th, theta), st, best
 
-    def n_constraints(theta, data):
-        return jax.eval_shape(constraints, theta[0], data).shape[0]
+    return _Kernels(opts, constraints, vg, adam, lbfgs, adam_step, lbfgs_step)
 
-    def evaluate(theta, data, required=None):
-        """(objective, min over constraints of margin - required) per row of theta."""
-        theta = _f64(theta)
-        B = theta.shape[0]
-        M = n_constraints(theta, data)
-        _, (f, c) = vg(theta, _f64(np.zeros((B, M))), _f64(np.ones(B)), data)[0]
-        rq = _f64(np.zeros(M) if required is None else required)
-        return np.asarray(f), np.asarray(jnp.min(c - rq, -1))
 
-    def best_feasible(f, cmin):
-        ok = cmin >= 0
-        return float(np.min(np.where(ok, f, np.inf)))
+@dataclass(frozen=True)
+class _Problem:
+    """One solve's fixed inputs (float64 JAX arrays): data, box, required margins."""
+
+    data: object
+    lo: jax.Array
+    hi: jax.Array
+    required: jax.Array     # (M,)
+
+
+def _n_constraints(K: _Kernels, theta, data) -> int:
+    return jax.eval_shape(K.constraints, theta[0], data).shape[0]
+
+
+def _evaluate(K: _Kernels, theta, data, required=None):
+    """(objective, min over constraints of margin - required) per row of theta."""
+    theta = _f64(theta)
+    B = theta.shape[0]
+    M = _n_constraints(K, theta, data)
+    _, (f, c) = K.vg(theta, _f64(np.zeros((B, M))), _f64(np.ones(B)), data)[0]
+    rq = _f64(np.zeros(M) if required is None else required)
+    return np.asarray(f), np.asarray(jnp.min(c - rq, -1))
+
+
+def _best_feasible(f, cmin) -> float:
+    return float(np.min(np.where(cmin >= 0, f, np.inf)))
+
+
+def _adam_loop(K: _Kernels, P: _Problem, theta, best, lam, rho, n: int):
+    """``n`` projected Adam steps on the augmented Lagrangian (fresh Adam state)."""
+    st = jax.vmap(K.adam.init)(theta)
+    for _ in range(n):
+        (_, (f, c)), g = K.vg(theta, lam, rho, P.data)
+        theta, st, best = K.adam_step(theta, g, st, f, c, best, P.lo, P.hi, P.required)
+    return theta, best
+
+
+def _feasibility_phase(K: _Kernels, P: _Problem, theta, best, lam):
+    """Phase 1 (feasibility first): the quadratic penalty with rho_max and no multipliers, i.e.
+    least-squares on the violations with the objective a 1/rho_max tie-breaker; each start
+    continues from its best point when that is feasible."""
+    rf = _f64(np.full(theta.shape[0], K.opts.rho_max))
+    theta, best = _adam_loop(K, P, theta, best, lam, rf, K.opts.n_feasibility)
+    return jnp.where((best[2] >= 0)[:, None], best[0], theta), best
+
+
+def _multiplier_update(K: _Kernels, P: _Problem, theta, lam, rho, prev):
+    """λ <- max(0, λ - ρ(c-m)); ρ x4 (up to rho_max) where the worst violation did not halve."""
+    opts = K.opts
+    (_, (f, c)), _ = K.vg(theta, lam, rho, P.data)
+    cm = c - opts.margin_db
+    lam = jnp.maximum(0.0, lam - rho[:, None] * cm)
+    worst = jnp.min(cm, -1)
+    rho = jnp.where(worst < jnp.minimum(0.0, 0.5 * prev), jnp.minimum(rho * 4.0, opts.rho_max), rho)
+    return lam, rho, worst
+
+
+def _outer_phase(K: _Kernels, P: _Problem, theta, best, lam, rho, progress):
+    """Augmented-Lagrangian outer loop; stops early once the best feasible objective is
+    stationary. Returns (theta, best, lam, rho, best feasible objective per outer step)."""
+    opts = K.opts
+    prev = _f64(np.full(theta.shape[0], -np.inf))
+    hist = []
+    for k in range(opts.n_outer):
+        theta, best = _adam_loop(K, P, theta, best, lam, rho, opts.n_inner)
+        lam, rho, prev = _multiplier_update(K, P, theta, lam, rho, prev)
+        bf, bc = np.asarray(best[1]), np.asarray(best[2])
+        hist.append(_best_feasible(bf, bc))
+        if progress is not None:
+            progress(opts.n_inner, bf, bc)
+        if (k + 1 >= opts.min_outer and np.isfinite(hist[-1]) and len(hist) >= 2
+                and abs(hist[-1] - hist[-2]) < opts.stop_tol_db):
+            break
+    return theta, best, lam, rho, hist
+
+
+def _polish(K: _Kernels, P: _Problem, best, lam, rho):
+    """L-BFGS polish of the augmented Lagrangian with the final multipliers, from each start's
+    best point; stops early when the best n_polish starts' kept objectives are stationary.
+    Returns (last iterate, best, steps taken)."""
+    opts = K.opts
+    theta = best[0]
+    st = jax.vmap(K.lbfgs.init)(theta)
+    n_lb, last = 0, None
+    for i in range(opts.lbfgs_steps):
+        (_, (f, c)), g = K.vg(theta, lam, rho, P.data)
+        theta, st, best = K.lbfgs_step(theta, g, st, f, c, best, P.lo, P.hi, P.required)
+        n_lb += 1
+        if i % 5 == 4:
+            bf, bc = np.asarray(best[1]), np.asarray(best[2])
+            top = np.sort(np.where(bc >= 0, bf, np.inf))[:opts.n_polish]
+            fin = np.isfinite(top)
+            if (last is not None and fin.any() and np.array_equal(fin, np.isfinite(last))
+                    and np.max(np.abs(top[fin] - last[fin])) < 1e-3):
+                break
+            last = top
+    return theta, best, n_lb
+
+
+def _solve(K: _Kernels, theta0, data, progress=None, bounds=None, required=None):
+    """See :func:`make_solver`; returns (theta, f, min_margin, SolverStats)."""
+    opts = K.opts
+    theta = _f64(theta0)
+    B, n = theta.shape
+    lo, hi = (np.full(n, -THETA_CLIP), np.full(n, THETA_CLIP)) if bounds is None else bounds
+    lo, hi = _f64(lo), _f64(hi)
+    theta = jnp.clip(theta, lo, hi)
+    M = _n_constraints(K, theta, data)
+    P = _Problem(data, lo, hi, _f64(np.zeros(M) if required is None else required))
+    lam = _f64(np.zeros((B, M)))
+    rho = _f64(np.full(B, opts.rho0))
+    # every evaluated iterate is a candidate (Adam and L-BFGS phases alike)
+    best = (theta, _f64(np.full(B, np.inf)), _f64(np.full(B, -np.inf)))
+    n_adam = 0
+    if opts.n_feasibility:
+        theta, best = _feasibility_phase(K, P, theta, best, lam)
+        n_adam += opts.n_feasibility
+    theta, best, lam, rho, hist = _outer_phase(K, P, theta, best, lam, rho, progress)
+    n_adam += opts.n_inner * len(hist)
+    theta, best, n_lb = _polish(K, P, best, lam, rho)
+    (_, (f, c)), _ = K.vg(theta, lam, rho, P.data)
+    best = _keep(best, theta, f, c, P.required)
+    best_th, best_f, best_c = (np.asarray(x) for x in best)
+    if progress is not None:
+        progress(opts.lbfgs_steps, best_f, best_c)
+    stats = SolverStats(len(hist), n_adam, n_lb, tuple(None if not np.isfinite(h) else h for h in hist))
+    return best_th, best_f, best_c, stats
+
+
+def make_solver(objective, constraints, opts: SolverOptions):
+    """``objective(theta)``, ``constraints(theta, data)``; returns
+    ``solve(theta0 (B, n), data, progress_cb, bounds=None, required=None) -> (theta, f,
+    min_margin, SolverStats)`` (NumPy arrays) and ``evaluate(theta (B, n), data, required=None)
+    -> (f, min_margin)``. ``bounds = (lo, hi)`` per theta entry (projected steps; default
+    ±THETA_CLIP); ``required`` (M,): margins a point must have to count as feasible (default 0).
+    """
+    K = _compile(objective, constraints, opts)
 
     def solve(theta0, data, progress=None, bounds=None, required=None):
-        """``bounds = (lo, hi)`` per theta entry (projected steps); default ±THETA_CLIP.
-        ``required`` (M,): margins a point must have to count as feasible (default 0)."""
-        theta = _f64(theta0)
-        B = theta.shape[0]
-        n = theta.shape[1]
-        lo, hi = (np.full(n, -THETA_CLIP), np.full(n, THETA_CLIP)) if bounds is None else bounds
-        lo, hi = _f64(lo), _f64(hi)
-        theta = jnp.clip(theta, lo, hi)
-        M = n_constraints(theta, data)
-        rq = _f64(np.zeros(M) if required is None else required)
-        lam = _f64(np.zeros((B, M)))
-        rho = _f64(np.full(B, opts.rho0))
-        prev = _f64(np.full(B, -np.inf))
-        # every evaluated iterate is a candidate (Adam and L-BFGS phases alike)
-        best = (theta, _f64(np.full(B, np.inf)), _f64(np.full(B, -np.inf)))
-        hist, n_adam = [], 0
-        if opts.n_feasibility:
-            # phase 1 (feasibility first): the quadratic penalty with rho_max and no multipliers,
-            # i.e. least-squares on the violations with the objective a 1/rho_max tie-breaker
-            rf = _f64(np.full(B, opts.rho_max))
-            st = jax.vmap(adam.init)(theta)
-            for _ in range(opts.n_feasibility):
-                (_, (f, c)), g = vg(theta, lam, rf, data)
-                theta, st, best = adam_step(theta, g, st, f, c, best, lo, hi, rq)
-            n_adam += opts.n_feasibility
-            theta = jnp.where((best[2] >= 0)[:, None], best[0], theta)
-        for k in range(opts.n_outer):
-            st = jax.vmap(adam.init)(theta)
-            for _ in range(opts.n_inner):
-                (_, (f, c)), g = vg(theta, lam, rho, data)
-                theta, st, best = adam_step(theta, g, st, f, c, best, lo, hi, rq)
-            n_adam += opts.n_inner
-            (_, (f, c)), _ = vg(theta, lam, rho, data)
-            cm = c - m
-            lam = jnp.maximum(0.0, lam - rho[:, None] * cm)
-            worst = jnp.min(cm, -1)
-            rho = jnp.where(worst < jnp.minimum(0.0, 0.5 * prev), jnp.minimum(rho * 4.0, opts.rho_max), rho)
-            prev = worst
-            bf, bc = np.asarray(best[1]), np.asarray(best[2])
-            hist.append(best_feasible(bf, bc))
-            if progress is not None:
-                progress(opts.n_inner, bf, bc)
-            if (k + 1 >= opts.min_outer and np.isfinite(hist[-1]) and len(hist) >= 2
-                    and abs(hist[-1] - hist[-2]) < opts.stop_tol_db):
-                break
-        # L-BFGS polish of the augmented Lagrangian with the final multipliers, from each start's
-        # best point; stops early when the best n_polish starts' kept objectives are stationary.
-        theta = best[0]
-        st = jax.vmap(lbfgs.init)(theta)
-        n_lb, last = 0, None
-        for i in range(opts.lbfgs_steps):
-            (_, (f, c)), g = vg(theta, lam, rho, data)
-            theta, st, best = lbfgs_step(theta, g, st, f, c, best, lo, hi, rq)
-            n_lb += 1
-            if i % 5 == 4:
-                bf, bc = np.asarray(best[1]), np.asarray(best[2])
-                top = np.sort(np.where(bc >= 0, bf, np.inf))[:opts.n_polish]
-                fin = np.isfinite(top)
-                if (last is not None and fin.any() and np.array_equal(fin, np.isfinite(last))
-                        and np.max(np.abs(top[fin] - last[fin])) < 1e-3):
-                    break
-                last = top
-        (_, (f, c)), _ = vg(theta, lam, rho, data)
-        best = keep(best, theta, f, c, rq)
-        best_th, best_f, best_c = (np.asarray(x) for x in best)
-        if progress is not None:
-            progress(opts.lbfgs_steps, best_f, best_c)
-        solve.last_stats = {"outer_iterations": len(hist), "adam_steps": n_adam, "lbfgs_steps": n_lb,
-                            "best_feasible_db_per_outer": [None if not np.isfinite(h) else h for h in hist]}
-        return best_th, best_f, best_c
+        return _solve(K, theta0, data, progress, bounds, required)
 
-    solve.last_stats = {}
+    def evaluate(theta, data, required=None):
+        return _evaluate(K, theta, data, required)
     return solve, evaluate

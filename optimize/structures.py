@@ -23,7 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from qftjax.errors import QFTInputError
-from qftjax.linear.tf import TransferFunction, polymul
+from qftjax.linear.kernels import polymul as _polymul
+from qftjax.linear.tf import TransferFunction
 
 ZETA_MIN, ZETA_MAX = 0.02, 1.0
 _KEYS = {"integrators": "n_integrators", "real_zeros": "n_real_zeros", "real_poles": "n_real_poles",
@@ -181,10 +182,10 @@ class Structure:
         gain, zs, ps = self.factors(theta)
         num = gain[..., None]
         for z in zs:
-            num = polymul(num, z)
+            num = _polymul(num, z, jnp)
         den = jnp.ones(jnp.shape(theta)[:-1] + (1,))
         for p in ps:
-            den = polymul(den, p)
+            den = _polymul(den, p, jnp)
         if self.n_integrators:
             den = jnp.concatenate([den, jnp.zeros(den.shape[:-1] + (self.n_integrators,))], -1)
         return num, den

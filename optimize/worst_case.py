@@ -15,15 +15,18 @@ import numpy as np
 import optax
 
 from qftjax.verify import _weight_db, dense_grid, freqresp_np
-from optimize.loop import Discretisation, realised_freqresp, zoh_freqresp
+from qftjax.linear import closed_loop
+from qftjax.linear.kernels import zoh_freqresp
+from qftjax.loop import SampledLoop
+from optimize.loop import realised_freqresp
 from optimize.structures import Structure
 
 
-def _plant_response(plant, params: dict, w, disc: Discretisation | None):
+def _plant_response(plant, params: dict, w, disc: SampledLoop | None):
     t = plant.tf(params)
     if disc is None:
         return t.freqresp(w)
-    H = zoh_freqresp(t.num, t.den, w, disc.dt, disc.delay_samples)
+    H = zoh_freqresp(t.num, t.den, w, disc.dt, disc.computation_delay_samples, jnp)
     return H * jnp.exp(-1j * w[None, :] * jnp.reshape(jnp.broadcast_to(t.delay, t.num.shape[:-1]), (-1, 1)))
 
 
@@ -53,17 +56,15 @@ def make_margin_fn(plant, structure: Structure, specs, design_omegas, disc, n_de
             P = _plant_response(plant, params, w, d)
             C = realised_freqresp(structure, theta, w, d)
             L = C[None] * P
-            S = 1.0 / (1.0 + L)
+            l1 = closed_loop.db(1.0 + L, jnp)
             for kind, m, a, b in rows:
                 if kind == "tracking":
                     if Fw is None:
                         continue
-                    ft = 20 * jnp.log10(jnp.abs(Fw[None] * L * S))
+                    ft = closed_loop.magnitude_db("tracking", L, F=Fw[None], xp=jnp, one_plus_l_db=l1)
                     val = jnp.minimum(a[None] - ft, ft - b[None])
                 else:
-                    v = {"stability": L * S, "output_disturbance": S, "input_disturbance": P * S,
-                         "control_effort": C[None] * S}[kind]
-                    val = a[None] - 20 * jnp.log10(jnp.abs(v))
+                    val = a[None] - closed_loop.magnitude_db(kind, L, P, C[None], xp=jnp, one_plus_l_db=l1)
                 out.append(jnp.min(jnp.where(m[None], val, 1e3), -1))
         return jnp.min(jnp.stack(out), 0)
 

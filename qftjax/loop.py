@@ -55,6 +55,17 @@ class SampledLoop:
     def nyquist_rad_s(self) -> float:
         return math.pi * self.rate_hz
 
+    @property
+    def filter_cutoff_rad_s(self) -> float | None:
+        """ω_f = 2π·derivative_filter_hz (rad/s), None without a filter."""
+        return None if self.derivative_filter_hz is None else 2 * math.pi * self.derivative_filter_hz
+
+    def warp(self, w, xp=None):
+        """c·tan(ωT/2): the continuous frequency at which a Tustin image of this loop evaluated at
+        e^{jωT} equals the continuous system (rad/s; NumPy or JAX like ``w``)."""
+        from qftjax.linear.kernels import tustin_warp
+        return tustin_warp(w, self.dt, self.prewarp_rad_s, xp)
+
     def to_json(self) -> dict:
         return dict(rate_hz=self.rate_hz, derivative_filter_hz=self.derivative_filter_hz,
                     filter_mode=self.filter_mode,

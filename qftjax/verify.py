@@ -6,10 +6,10 @@ stability (characteristic-polynomial roots and a Nyquist count, which also cover
 phase and disk margins; step responses of F·L/(1+L) against the TU/TL step envelope; and the same
 on the sampled loop (Tustin controller, ZOH plant, computation delay) when asked.
 
-Everything after the plant coefficients is NumPy/SciPy (the sampled-loop parts are the NumPy
-twins of :func:`qftjax.linear.realisation.sampled_loop_parts`, tested against it): a verifier built from
-eager JAX operations paid one XLA compilation per operation and shape, seconds per call in a
-fresh process. The plant coefficients come from one jitted evaluation of the plant's expressions
+The loop checked is described by a :class:`qftjax.loop.SampledLoop` (the flown loop, every
+field honoured). Everything after the plant coefficients is NumPy/SciPy, through the shared
+kernels of :mod:`qftjax.linear.kernels` run with ``xp=numpy``: a verifier built from eager JAX
+operations paid one XLA compilation per operation and shape, seconds per call in a fresh process. The plant coefficients come from one jitted evaluation of the plant's expressions
 per batch-size bucket (:func:`plant_coeffs_np`).
 """
 from __future__ import annotations
@@ -20,11 +20,15 @@ import numpy as np
 
 from qftjax import require_x64
 from qftjax.errors import QFTInputError
+from qftjax.linear import closed_loop
+from qftjax.linear.kernels import polyadd, polymul, polyval, roots, trim
 from qftjax.linear.tf import TransferFunction
-from qftjax.linear.margins import NpTF, as_np, margins, nyquist_unstable_count, polyadd, polymul, stable_by_poles
+from qftjax.linear.margins import NpTF, as_np, margins, nyquist_unstable_count, stable_by_poles
+from qftjax.linear.realisation import sampled_controller, sampled_loop_parts
+from qftjax.loop import SampledLoop
 from qftjax.plants import UncertainPlant
 from qftjax.specs import Spec
-from qftjax.linear.timeresp import _trim_np, companion_np, expm_np, loop_step_response, step_response
+from qftjax.linear.timeresp import loop_step_response, step_response
 from qftjax.uncertainty import concat_samples, n_samples
 
 
@@ -55,7 +59,7 @@ def plant_coeffs_np(plant: UncertainPlant, samples: dict) -> NpTF:
     fn = _PLANT_FNS[key][1]
     padded = {k: np.concatenate([np.asarray(v, float), np.repeat(np.asarray(v, float)[:1], nb - n)]) for k, v in samples.items()}
     num, den, delay = (np.asarray(a)[:n] for a in fn(padded))
-    return NpTF(_trim_np(num), _trim_np(den), delay, None)
+    return NpTF(trim(num, np), trim(den, np), delay, None)
 
 
 def freqresp_np(sys, w, dt: float | None = None) -> np.ndarray:
@@ -64,14 +68,7 @@ def freqresp_np(sys, w, dt: float | None = None) -> np.ndarray:
     w = np.asarray(w, float)
     dt = t.dt if dt is None else dt
     x = 1j * w if dt is None else np.exp(1j * w * dt)
-    num, den = t.num[..., None, :], t.den[..., None, :]
-    acc_n = np.zeros(np.broadcast_shapes(num.shape[:-1], x.shape), complex)
-    acc_d = np.zeros(np.broadcast_shapes(den.shape[:-1], x.shape), complex)
-    for k in range(num.shape[-1]):
-        acc_n = acc_n * x + num[..., k]
-    for k in range(den.shape[-1]):
-        acc_d = acc_d * x + den[..., k]
-    val = acc_n / acc_d
+    val = polyval(t.num[..., None, :], x, np) / polyval(t.den[..., None, :], x, np)
     d = np.asarray(t.delay, float)
     if np.any(d != 0):
         d = d[..., None]
@@ -87,114 +84,13 @@ def _weight_db(spec: Spec, w) -> np.ndarray:
     return np.full(np.shape(w), 20 * np.log10(float(v)))
 
 
-def _bilinear_np(num, den, c):
-    """s = c(z-1)/(z+1) into num/den (NumPy twin of the Tustin kernel in :mod:`qftjax.linear.tf`)."""
-    num, den = np.asarray(num, float), np.asarray(den, float)
-    n = max(num.shape[-1], den.shape[-1]) - 1
-    num, den = polyadd(np.zeros(n + 1), num), polyadd(np.zeros(n + 1), den)
-    basis = []
-    for k in range(n + 1):
-        p = np.array([1.0])
-        for _ in range(n - k):
-            p = np.convolve(p, [c, -c])
-        for _ in range(k):
-            p = np.convolve(p, [1.0, 1.0])
-        basis.append(p)
-    B = np.stack(basis)
-    return num @ B, den @ B
-
-
-def _charpoly_np(A):
-    """det(zI - A), batched, Faddeev-LeVerrier (as :func:`qftjax.linear.tf.charpoly`)."""
-    n = A.shape[-1]
-    eye = np.eye(n)
-    coeffs = [np.ones(A.shape[:-2])]
-    M = np.zeros_like(A)
-    for k in range(1, n + 1):
-        M = A @ M + coeffs[-1][..., None, None] * eye
-        coeffs.append(-np.trace(A @ M, axis1=-2, axis2=-1) / k)
-    return np.stack(coeffs, axis=-1)
-
-
-def zoh_np(num, den, dt: float):
-    """ZOH equivalent (num, den in z, monic den) of batched proper continuous num/den."""
-    num, den = _trim_np(num), _trim_np(den)
-    n = den.shape[-1] - 1
-    batch = np.broadcast_shapes(num.shape[:-1], den.shape[:-1])
-    if n == 0:
-        return np.broadcast_to(num / den, batch + (1,)), np.ones(batch + (1,))
-    num = np.concatenate([np.zeros(num.shape[:-1] + (n + 1 - num.shape[-1],)), num], -1)
-    num = np.broadcast_to(num, batch + (n + 1,)).reshape(-1, n + 1)
-    den = np.broadcast_to(den, batch + (n + 1,)).reshape(-1, n + 1)
-    num, den = num / den[:, :1], den / den[:, :1]
-    A, Bv, C, D = companion_np(num, den)
-    M = np.zeros((A.shape[0], n + 1, n + 1))
-    M[:, :n, :n] = A * dt
-    M[:, :n, n] = Bv * dt
-    E = expm_np(M)
-    Ad, Bd = E[:, :n, :n], E[:, :n, n:]
-    dz = _charpoly_np(Ad)
-    nz = _charpoly_np(Ad - Bd @ C[:, None, :]) - dz + D[:, None] * dz
-    return nz.reshape(batch + (n + 1,)), dz.reshape(batch + (n + 1,))
-
-
-def with_derivative_filter_np(G, cutoff_hz: float | None) -> NpTF:
-    """NumPy twin of :func:`qftjax.linear.realisation.with_derivative_filter`."""
-    g = as_np(G)
-    if cutoff_hz is None:
-        return NpTF(_trim_np(g.num), _trim_np(g.den), g.delay, None)
-    if not (cutoff_hz > 0 and np.isfinite(cutoff_hz)):
-        raise QFTInputError("discrete.derivative_filter_hz", cutoff_hz, "a cutoff > 0 Hz (or omit it)")
-    if g.num.ndim > 1 or g.den.ndim > 1:
-        raise QFTInputError("controller", "batched", "realise one controller at a time")
-    den = _trim_np(g.den)
-    q, num = np.polydiv(_trim_np(g.num), den)   # G = q(s) + num/den (as split_polynomial_part)
-    num = num if num.size else np.zeros(1)
-    wf = 2 * np.pi * cutoff_hz
-    deg = q.size - 1
-    for i, c in enumerate(q):
-        k = deg - i
-        if c == 0:
-            continue
-        if k == 0:
-            tn, td = np.array([float(c)]), np.array([1.0])
-        else:
-            tn = np.zeros(k + 1)
-            tn[0] = c
-            td = np.array([1.0])
-            for _ in range(k):
-                td = np.convolve(td, [1.0 / wf, 1.0])
-        num, den = polyadd(polymul(num, td), polymul(tn, den)), polymul(den, td)
-    return NpTF(num, den, g.delay, None)
-
-
-def sampled_loop_parts_np(G, P, rate_hz: float, derivative_filter_hz: float | None = None,
-                          prewarp_rad_s: float | None = None, computation_delay_samples: int = 1):
-    """NumPy twin of :func:`qftjax.linear.realisation.sampled_loop_parts`: (G_d, P_d, z^-d) as
-    :class:`~qftjax.linear.margins.NpTF` (discrete, sample time 1/rate)."""
-    if not (rate_hz > 0 and np.isfinite(rate_hz)):
-        raise QFTInputError("discrete.rate_hz", rate_hz, "a sample rate > 0 Hz")
-    if computation_delay_samples < 0:
-        raise QFTInputError("discrete.computation_delay_samples", computation_delay_samples, "an integer >= 0")
-    dt = 1.0 / rate_hz
-    Gf = with_derivative_filter_np(G, derivative_filter_hz)
-    c = 2.0 / dt if prewarp_rad_s is None else prewarp_rad_s / np.tan(prewarp_rad_s * dt / 2.0)
-    gn, gd = _bilinear_np(Gf.num, Gf.den, c)
-    gn, gd = gn / gd[..., :1], gd / gd[..., :1]
-    p = as_np(P)
-    pn, pd = zoh_np(p.num, p.den, dt)
-    plant_delay = np.round(np.asarray(p.delay, float) / dt) * dt
-    return (NpTF(gn, gd, np.asarray(Gf.delay, float), dt), NpTF(pn, pd, plant_delay, dt),
-            NpTF(np.array([1.0]), np.array([1.0]), np.asarray(computation_delay_samples * dt), dt))
-
-
 def _series(a: NpTF, b: NpTF) -> NpTF:
-    return NpTF(polymul(a.num, b.num), polymul(a.den, b.den), np.asarray(a.delay) + np.asarray(b.delay), a.dt)
+    return NpTF(polymul(a.num, b.num, np), polymul(a.den, b.den, np), np.asarray(a.delay) + np.asarray(b.delay), a.dt)
 
 
 def _closed(a: NpTF) -> NpTF:
     """a/(1+a) (rational, no delay)."""
-    return NpTF(a.num, polyadd(a.den, a.num), np.zeros(np.shape(a.delay)), a.dt)
+    return NpTF(a.num, polyadd(a.den, a.num, np), np.zeros(np.shape(a.delay)), a.dt)
 
 STEP_TOL = 1e-3  # envelope tolerance, fraction of the final value
 
@@ -244,19 +140,6 @@ def verification_samples(plant: UncertainPlant, template_samples: dict, n_random
     return concat_samples(template_samples, fresh)
 
 
-def _spec_values(spec: Spec, L, P, G, F):
-    S = 1.0 / (1.0 + L)
-    if spec.kind == "stability":
-        return np.abs(L * S)
-    if spec.kind == "output_disturbance":
-        return np.abs(S)
-    if spec.kind == "input_disturbance":
-        return np.abs(P * S)
-    if spec.kind == "control_effort":
-        return np.abs(G * S)
-    raise AssertionError(spec.kind)
-
-
 def check_specs(specs, w, L, P, G, F, samples) -> list[dict]:
     """Margins (dB, positive = met) of every spec on grid ``w`` for responses (n_plants, n_w)."""
     out = []
@@ -275,12 +158,12 @@ def check_specs(specs, w, L, P, G, F, samples) -> list[dict]:
                             "worst_frequency_rad_s": None, "worst_plant": None, "n_violating_plants": None,
                             "note": "no prefilter given: tracking cannot be met without F"})
                 continue
-            FT = np.abs(F[None, m] * (L[:, m] / (1.0 + L[:, m])))
+            FT = closed_loop.magnitude("tracking", L[:, m], F=F[None, m], xp=np)
             up = np.abs(freqresp_np(spec.upper, ww))
             lo = np.abs(freqresp_np(spec.lower, ww))
             margin = np.minimum(20 * np.log10(up)[None] - 20 * np.log10(FT), 20 * np.log10(FT) - 20 * np.log10(lo)[None])
         else:
-            val = _spec_values(spec, L[:, m], P[:, m], G[None, m], F)
+            val = closed_loop.magnitude(spec.kind, L[:, m], P[:, m], G[None, m], xp=np)
             margin = _weight_db(spec, ww)[None] - 20 * np.log10(val)
         margin = np.where(np.isfinite(margin), margin, -np.inf)
         i, j = np.unravel_index(np.argmin(margin), margin.shape)
@@ -304,7 +187,7 @@ def _rational_loop(G, P) -> NpTF:
                 raise QFTInputError("plant.delay", "varies across plants", "discrete check needs one delay in samples")
             zpow = np.zeros(dmax + 1)
             zpow[0] = 1.0
-            L = NpTF(L.num, polymul(L.den, zpow), np.zeros(np.shape(L.delay)), L.dt)
+            L = NpTF(L.num, polymul(L.den, zpow, np), np.zeros(np.shape(L.delay)), L.dt)
     return L
 
 
@@ -357,10 +240,12 @@ def check_step(t, y, y_upper, y_lower, samples) -> dict:
 def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: TransferFunction | None,
            specs: list[Spec], *, template_samples: dict, design_omegas, n_random: int = 1000,
            seed: int = 0, n_freq: int = 400, step_time_s: float | None = None, n_step: int = 1201,
-           discrete: dict | None = None) -> VerificationResult:
+           loop: SampledLoop | None = None) -> VerificationResult:
     """Verify ``controller`` (and ``prefilter``) on the template plants plus ``n_random`` fresh
-    plants. ``discrete = {"rate_hz": 400, "derivative_filter_hz": 20, "computation_delay_samples": 1}``
-    adds the sampled-loop check."""
+    plants. ``loop`` (the flown :class:`~qftjax.loop.SampledLoop`) adds the sampled-loop check
+    (:func:`verify_sampled`); its result is ``.discrete`` (JSON ``"discrete"``)."""
+    if loop is not None and not isinstance(loop, SampledLoop):
+        raise QFTInputError("loop", type(loop).__name__, "a qftjax.loop.SampledLoop (or None)")
     require_x64("verify")
     if n_random < 0:
         raise QFTInputError("verification.n_random", n_random, "an integer >= 0")
@@ -386,10 +271,11 @@ def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: Trans
         _, yl = step_response(tr.lower, step_time_s, n_step)
         if np.any(np.asarray(P.delay) != 0):
             dt = step_time_s / (n_step - 1) / 8
-            Gd, Pd, _ = sampled_loop_parts_np(controller, P, 1.0 / dt, None, None, 0)
-            fn, fd = _bilinear_np(prefilter.num, prefilter.den, 2.0 / dt)
-            _, yy, _ = loop_step_response(NpTF(fn / fd[..., :1], fd / fd[..., :1], np.asarray(prefilter.delay), dt),
-                                          Gd, Pd, 8 * (n_step - 1) + 1)
+            # the continuous loop with a plant delay: stepped as a fine plain-Tustin/ZOH loop
+            fine = SampledLoop(1.0 / dt, None, "derivative", 0, None)
+            Gd, Pd, _ = sampled_loop_parts(controller, P, fine)
+            _, Fd = sampled_controller(controller, fine, prefilter)
+            _, yy, _ = loop_step_response(Fd, Gd, Pd, 8 * (n_step - 1) + 1)
             y = yy[:, ::8]
         else:
             _, y = step_response(_series(prefilter, _closed(L)), step_time_s, n_step)
@@ -398,32 +284,26 @@ def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: Trans
     passed = all(r["passed"] for r in spec_res) and stab["all_stable"] and (step is None or step["passed"])
     res = VerificationResult(bool(passed), spec_res, stab, step, n_samples(samples), int(w.size),
                              (float(w.min()), float(w.max())))
-    if discrete is not None:
+    if loop is not None:
         res.discrete = verify_sampled(plant, controller, prefilter, specs, samples, design_omegas, n_freq,
-                                      step_time_s, discrete)
+                                      step_time_s, loop)
     return res
 
 
 def verify_sampled(plant, controller, prefilter, specs, samples, design_omegas, n_freq, step_time_s,
-                   discrete: dict) -> VerificationResult:
-    """Checks of the flown, sampled loop L_d = G_d·P_zoh·z^-d on the grid up to Nyquist."""
-    unknown = set(discrete) - {"rate_hz", "derivative_filter_hz", "computation_delay_samples", "prewarp_rad_s"}
-    if unknown:
-        raise QFTInputError("discrete", sorted(unknown), "allowed: rate_hz, derivative_filter_hz, "
-                            "computation_delay_samples, prewarp_rad_s")
-    rate = float(discrete.get("rate_hz", 400.0))
-    nd = int(discrete.get("computation_delay_samples", 1))
-    Gd, Pd, dly = sampled_loop_parts_np(controller, plant_coeffs_np(plant, samples), rate,
-                                        discrete.get("derivative_filter_hz"), discrete.get("prewarp_rad_s"), nd)
+                   loop: SampledLoop) -> VerificationResult:
+    """Checks of the flown, sampled loop L_d = G_d·P_zoh·z^-d on the grid up to Nyquist, exactly
+    as ``loop`` describes it: rate, derivative filter and its mode, computation delay and prewarp.
+    The prefilter is flown through the same (prewarped) Tustin map as the controller, as the
+    flown attitude controller does."""
+    rate = float(loop.rate_hz)
+    nd = int(loop.computation_delay_samples)
+    Gd, Pd, dly = sampled_loop_parts(controller, plant_coeffs_np(plant, samples), loop)
     nyq = np.pi * rate
     w = dense_grid(design_omegas, n_freq, w_max=0.999 * nyq)
     Pw = freqresp_np(_series(Pd, dly), w)
     Gw = freqresp_np(Gd, w)
-    Fd = None
-    if prefilter is not None:
-        pf = as_np(prefilter)
-        fn, fd = _bilinear_np(pf.num, pf.den, 2.0 * rate)
-        Fd = NpTF(fn / fd[..., :1], fd / fd[..., :1], np.asarray(pf.delay, float), 1.0 / rate)
+    Fd = None if prefilter is None else sampled_controller(controller, loop, prefilter)[1]
     Fw = None if Fd is None else freqresp_np(Fd, w)
     Lw = Gw[None] * Pw
     spec_res = check_specs(specs, w, Lw, Pw, Gw, Fw, samples)
@@ -443,13 +323,11 @@ def verify_sampled(plant, controller, prefilter, specs, samples, design_omegas, 
     passed = all(r["passed"] for r in spec_res) and stab["all_stable"] and (step is None or step["passed"])
     return VerificationResult(bool(passed), spec_res, stab, step, n_samples(samples), int(w.size),
                               (float(w.min()), float(w.max())), loop=f"sampled {rate:g} Hz",
-                              extra={"rate_hz": rate, "derivative_filter_hz": discrete.get("derivative_filter_hz"),
-                                     "computation_delay_samples": nd})
+                              extra=loop.to_json())
 
 
 def _settle_horizon(T) -> float:
     """About five times the slowest time constant of T (s)."""
-    from qftjax.linear.margins import roots
-    p = roots(np.asarray(T.den, float))
+    p = roots(np.asarray(T.den, float), np)
     slow = np.min(np.abs(p.real[p.real < 0])) if np.any(p.real < 0) else 1.0
     return float(5.0 / slow)

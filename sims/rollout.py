@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sims.controllers.base import AttitudeSetpoint, Reference
+from sims.controllers.base import AttitudeSetpoint, Observation, Reference
 from sims.environment.disturbances import Disturbance
 from qftjax.errors import require
 from sims.vehicle.dynamics import Env, PlantState, euler_from_quat, hover_state, integrate_tick
@@ -89,10 +89,8 @@ class SimConfig:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "SimConfig":
-        d = dict(d or {})
-        names = set(cls.__dataclass_fields__)
-        for k, v in d.items():
-            require(k in names, f"sim.{k}", v, f"one of {sorted(names)}")
+        from qftjax.config.schema import check_keys
+        d = dict(check_keys({} if d is None else d, cls.__dataclass_fields__, "sim"))
         cfg = cls(**d)
         cfg.validate()
         return cfg
@@ -116,7 +114,7 @@ class SimConfig:
             require(isinstance(getattr(self, k), bool), f"sim.{k}", getattr(self, k), "true or false")
         r = self.att_rate_hz / self.pos_rate_hz
         require(abs(r - round(r)) < 1e-9 and round(r) >= 1, "sim.pos_rate_hz", self.pos_rate_hz,
-                f"a divisor of att_rate_hz = {self.att_rate_hz} (integer ratio)")
+                f"a divisor of the attitude rate ([loop] rate_hz = {self.att_rate_hz:g} Hz; integer ratio)")
         n = self.duration_s * self.pos_rate_hz
         require(abs(n - round(n)) < 1e-6 and round(n) >= 1, "sim.duration_s", self.duration_s,
                 "a whole number of position periods")
@@ -190,6 +188,230 @@ def _select(ok, new, old):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
 
 
+def _pytree(cls):
+    return jax.tree_util.register_dataclass(dataclass(frozen=True)(cls))
+
+
+@_pytree
+class MetricSums:
+    """Running sums over the live attitude ticks of one sample (tuples of scalars per axis)."""
+
+    att_abs: tuple          # (2,) sum |roll, pitch - setpoint|, rad
+    att_sq: tuple           # (2,) sum of squares, rad²
+    pos_abs: tuple          # (3,) sum |pos - ref|, m
+    pos_sq: tuple           # (3,) sum of squares, m²
+    sat: jax.Array          # () ticks with a saturated rotor command
+    ticks: jax.Array        # () ticks counted
+
+    @staticmethod
+    def zeros(zero) -> "MetricSums":
+        return MetricSums((zero,) * 2, (zero,) * 2, (zero,) * 3, (zero,) * 3, zero, zero)
+
+    def add(self, w, att_err, pos_err, sat) -> "MetricSums":
+        """Add one tick with weight ``w`` (1 live, 0 failed); errors as tuples of scalars."""
+        acc = lambda a, new: tuple(ai + w * ni for ai, ni in zip(a, new))  # noqa: E731
+        return MetricSums(acc(self.att_abs, [jnp.abs(e) for e in att_err]),
+                          acc(self.att_sq, [e * e for e in att_err]),
+                          acc(self.pos_abs, [jnp.abs(e) for e in pos_err]),
+                          acc(self.pos_sq, [e * e for e in pos_err]),
+                          self.sat + w * sat, self.ticks + w)
+
+    def means(self) -> dict:
+        """The ``RolloutResult.metrics`` dict: means over the ticks counted."""
+        nt = jnp.maximum(self.ticks, 1.0)
+        return dict(att_mae_rad=jnp.stack(self.att_abs) / nt, att_mse_rad2=jnp.stack(self.att_sq) / nt,
+                    pos_mae_m=jnp.stack(self.pos_abs) / nt, pos_mse_m2=jnp.stack(self.pos_sq) / nt,
+                    sat_fraction=self.sat / nt, ticks=self.ticks)
+
+
+@_pytree
+class RolloutCarry:
+    """The scan carry of one sample: plant, sensor and controller states, status, metric sums."""
+
+    x: PlantState           # true plant state
+    eu: tuple               # (3,) true Euler angles of x, rad
+    dry: tuple              # Dryden filter states (N_DRYDEN,)
+    filt: tuple             # (3,) sensor's filtered Euler angles, rad
+    att_s: object           # attitude controller state
+    pos_s: object           # position controller state
+    sp: AttitudeSetpoint    # held position-loop setpoint
+    status: jax.Array       # () int32 STATUS_* (0 while alive)
+    fail_t: jax.Array       # () time of the first failure, s (inf while alive)
+    m: MetricSums
+
+
+@_pytree
+class Health:
+    """Status of a new plant state: failure code and the tracking errors the metrics use."""
+
+    code: jax.Array         # () STATUS_* of this state (0 = fine)
+    eu: tuple               # (3,) Euler angles, rad
+    pos_err: tuple          # (3,) pos - ref, m
+
+
+@dataclass(frozen=True)
+class _SampleRun:
+    """One plant/wind sample's closed loop: the pieces ``_single`` scans (plain Python object
+    built inside the trace; its array fields are tracers)."""
+
+    cfg: SimConfig
+    scfg: SensorConfig
+    p: VehicleParams
+    wc: WindCases
+    ctrl: ControllerStack
+    dist: Disturbance
+    kw: tuple               # key words of this sample's counter-based noise
+    dir_cs: tuple           # (cos, sin) of the mean wind direction
+
+    @property
+    def dtype(self):
+        return self.cfg.jdtype
+
+    @property
+    def gimbal(self) -> bool:
+        return self.cfg.mode == "gimbal"
+
+    def init_carry(self, x0: PlantState) -> RolloutCarry:
+        dtype = self.dtype
+        zero = jnp.zeros((), dtype)
+        eu0 = euler_from_quat(x0.quat)
+        sp0 = AttitudeSetpoint(roll=zero, pitch=zero, yaw_rate=zero, thrust=self.p.mass * GRAVITY)
+        carry = RolloutCarry(x=x0, eu=tuple(eu0), dry=tuple(self.wc.x0[i] for i in range(N_DRYDEN)),
+                             filt=tuple(eu0), att_s=self.ctrl.attitude.init(),
+                             pos_s=self.ctrl.position.init(), sp=sp0,
+                             status=jnp.zeros((), jnp.int32), fail_t=jnp.asarray(jnp.inf, dtype),
+                             m=MetricSums.zeros(zero))
+        return jax.tree_util.tree_map(
+            lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a,
+            carry)
+
+    def setpoint(self, ref: Reference, sp_pos: AttitudeSetpoint) -> AttitudeSetpoint:
+        """The position loop's setpoint, or the attitude reference when the loop is bypassed."""
+        zero = jnp.zeros((), self.dtype)
+        sp_att = AttitudeSetpoint(roll=ref.euler[0], pitch=ref.euler[1], yaw_rate=zero,
+                                  thrust=self.p.mass * GRAVITY)
+        return _select(ref.use_attitude_ref, sp_att, sp_pos)
+
+    def plant_step(self, c: RolloutCarry, cmd, t) -> PlantState:
+        """Integrate the plant over one attitude tick with the rotor commands held."""
+        cfg = self.cfg
+        wind = wind_at(self.wc, c.dry, t, c.x.pos[2], turbulence=cfg.turbulence, dir_cs=self.dir_cs)
+        fw, tb, pfw, pb = self.dist.terms(t)
+        return integrate_tick(self.p, c.x, cmd, Env(wind, fw, tb, pfw, pb), cfg.dt_att, cfg.substeps,
+                              self.gimbal, cfg.gimbal_friction, unroll=cfg.unroll)
+
+    def health(self, xn: PlantState, ref: Reference) -> Health:
+        """Failure code of the new state: non-finite, tilt or (free mode) position divergence."""
+        cfg = self.cfg
+        eu = euler_from_quat(xn.quat)
+        leaves = (*xn.pos, *xn.vel, *xn.quat, *xn.omega, *xn.rotor)
+        finite = jnp.isfinite(sum(v * 0.0 for v in leaves))     # NaN iff any leaf is inf/NaN
+        max_tilt = math.radians(cfg.max_tilt_deg)
+        tilt_bad = (jnp.abs(eu[0]) > max_tilt) | (jnp.abs(eu[1]) > max_tilt)
+        pe = tuple(xn.pos[i] - ref.pos[i] for i in range(3))
+        pos_bad = (pe[0] ** 2 + pe[1] ** 2 + pe[2] ** 2 > cfg.max_pos_err_m ** 2) & (not self.gimbal) \
+            & ~ref.use_attitude_ref
+        code = jnp.where(~finite, STATUS_NONFINITE, jnp.where(tilt_bad, STATUS_ATTITUDE,
+                                                              jnp.where(pos_bad, STATUS_POSITION, 0)))
+        return Health(code, eu, pe)
+
+    def att_tick(self, c: RolloutCarry, k, ref: Reference, obs: Observation, filt):
+        """Attitude controller, mixer and plant over tick k; the state freezes at a failure."""
+        dt, dtype = self.cfg.dt_att, self.dtype
+        t = k.astype(dtype) * dt
+        sp = self.setpoint(ref, c.sp)
+        tau, att_s = self.ctrl.attitude.step(c.att_s, obs, sp, dt)
+        cmd, sat = mix(self.p, sp.thrust, (tau[0], tau[1], tau[2]))
+        xn = self.plant_step(c, cmd, t)
+        h = self.health(xn, ref)
+        alive = c.status == 0
+        fails = alive & (h.code != 0)
+        live = alive & ~fails
+        ea = (h.eu[0] - sp.roll, h.eu[1] - sp.pitch)
+        m = c.m.add(live.astype(dtype), ea, h.pos_err, sat.astype(dtype))
+        out = replace(c, x=_select(live, xn, c.x), eu=_select(live, h.eu, c.eu),
+                      filt=_select(live, filt, c.filt), att_s=_select(live, att_s, c.att_s),
+                      status=jnp.where(fails, h.code, c.status),
+                      fail_t=jnp.where(fails, t + dt, c.fail_t), m=m)
+        return out, sp
+
+    def observe(self, c: RolloutCarry, k, kp=None):
+        """Sensors at attitude tick k (kp: the position-tick index when this is one); advances the
+        Dryden filters. Returns (carry, Observation, new sensor filter state)."""
+        dtype, x = self.dtype, c.x
+        noise = None
+        if self.cfg.sensor_noise and self.scfg.noisy:
+            noise = normals(self.kw, k, 0, 6, dtype)
+            if kp is not None:
+                noise = noise + normals(self.kw, kp, 2, 6, dtype)
+        if self.cfg.turbulence:
+            c = replace(c, dry=dryden_step(self.wc, c.dry, normals(self.kw, k, 1, N_DRYDEN, dtype)))
+        obs, filt = sense(self.scfg, self.cfg.dt_att, x.pos, x.vel, c.eu, x.omega, c.filt, noise)
+        return c, obs, filt
+
+    def inner_tick(self, c: RolloutCarry, k, ref: Reference):
+        """An attitude tick without a position update."""
+        c, obs, filt = self.observe(c, k)
+        return self.att_tick(c, k, ref, obs, filt)
+
+    def pos_tick(self, c: RolloutCarry, xs):
+        """One position tick: position controller, then ``ratio`` attitude ticks."""
+        cfg = self.cfg
+        kp, refs = xs                       # kp: position-tick index, refs: (ratio,) references
+        k0 = kp * cfg.ratio
+        ref = jax.tree_util.tree_map(lambda a: a[0], refs)
+        c, obs, filt = self.observe(c, k0, kp)
+        sp_new, pos_s = self.ctrl.position.step(c.pos_s, obs, ref, cfg.dt_att * cfg.ratio)
+        live = c.status == 0
+        c = replace(c, sp=_select(live, sp_new, c.sp), pos_s=_select(live, pos_s, c.pos_s))
+        c, sp_out = self.att_tick(c, k0, ref, obs, filt)
+
+        def inner(c, j):
+            return self.inner_tick(c, k0 + j, jax.tree_util.tree_map(lambda a: a[j], refs))
+        if cfg.ratio > 1:
+            if cfg.unroll:
+                for j in range(1, cfg.ratio):
+                    c, sp_out = inner(c, j)
+            else:
+                c, sps = jax.lax.scan(inner, c, jnp.arange(1, cfg.ratio))
+                sp_out = jax.tree_util.tree_map(lambda a: a[-1], sps)
+        return c, (self.record(c, sp_out, refs) if cfg.record_every else None)
+
+    @staticmethod
+    def record(c: RolloutCarry, sp: AttitudeSetpoint, refs: Reference) -> dict:
+        """One row of ``RolloutResult.series`` (before thinning to ``record_every``)."""
+        x = c.x
+        return dict(pos=jnp.stack(x.pos), vel=jnp.stack(x.vel), euler=jnp.stack(c.eu),
+                    rates=jnp.stack(x.omega), rotor=jnp.stack(x.rotor),
+                    sp=jnp.stack([sp.roll, sp.pitch, sp.yaw_rate, sp.thrust]), ref_pos=refs.pos[-1])
+
+    def scan(self, carry: RolloutCarry, ref_tab: Reference):
+        """Every position tick, in segments (``remat_segment_s``) of checkpointed ticks."""
+        cfg = self.cfg
+        n_pos, seg = cfg.n_pos, cfg.seg_len
+        refs = jax.tree_util.tree_map(lambda a: a.reshape((n_pos // seg, seg, cfg.ratio) + a.shape[1:]),
+                                      ref_tab)
+        kps = jnp.arange(n_pos, dtype=jnp.int32).reshape(n_pos // seg, seg)
+        # remat per position tick: the backward pass recomputes each tick from its carry, so the
+        # saved residuals are one carry per tick instead of every RK4 intermediate (no effect
+        # without grad)
+        tick_fn = jax.checkpoint(self.pos_tick) if cfg.remat_tick else self.pos_tick
+
+        def segment(c, xs):
+            return jax.lax.scan(tick_fn, c, xs)
+        if cfg.remat_segment_s > 0:
+            segment = jax.checkpoint(segment)
+        return jax.lax.scan(segment, carry, (kps, refs))
+
+    def series(self, rec):
+        """Recorded rows thinned to every ``record_every`` position ticks, with their times."""
+        cfg = self.cfg
+        n_pos, k = cfg.n_pos, cfg.record_every
+        rec = jax.tree_util.tree_map(lambda a: a.reshape((n_pos,) + a.shape[2:])[k - 1::k], rec)
+        rec["t"] = (jnp.arange(n_pos, dtype=self.dtype)[k - 1::k] + 1) * (cfg.dt_att * cfg.ratio)
+        return rec
+
+
 def _single(cfg: SimConfig, scfg: SensorConfig, p: VehicleParams, wc: WindCases,
             ctrl: ControllerStack, ref_tab: Reference, dist: Disturbance, key, x0: PlantState):
     """Rollout of one plant/wind sample (vmapped by ``rollout``).
@@ -199,140 +421,15 @@ def _single(cfg: SimConfig, scfg: SensorConfig, p: VehicleParams, wc: WindCases,
     position and velocity noise at every position tick (position and velocity are measured at the
     position rate: only the position controller reads them).
     """
-    dt = cfg.dt_att
-    dtp = dt * cfg.ratio
-    dtype = cfg.jdtype
-    gimbal = cfg.mode == "gimbal"
-    noisy = cfg.sensor_noise and scfg.noisy
-    turb = cfg.turbulence
-    max_tilt = math.radians(cfg.max_tilt_deg)
-    zero = jnp.zeros((), dtype)
-    kw = key_words(key)
-    dir_cs = (jnp.cos(wc.mean_dir), jnp.sin(wc.mean_dir))
-
-    def att_tick(c, k, ref, sp_pos, obs, filt):
-        x = c["x"]
-        t = k.astype(dtype) * dt
-        sp_att = AttitudeSetpoint(roll=ref.euler[0], pitch=ref.euler[1], yaw_rate=zero,
-                                  thrust=p.mass * GRAVITY)
-        sp = _select(ref.use_attitude_ref, sp_att, sp_pos)
-        tau, att_s = ctrl.attitude.step(c["att_s"], obs, sp, dt)
-        cmd, sat = mix(p, sp.thrust, (tau[0], tau[1], tau[2]))
-        wind = wind_at(wc, c["dry"], t, x.pos[2], turbulence=turb, dir_cs=dir_cs)
-        fw, tb, pfw, pb = dist.terms(t)
-        env = Env(wind, fw, tb, pfw, pb)
-        xn = integrate_tick(p, x, cmd, env, dt, cfg.substeps, gimbal, cfg.gimbal_friction,
-                            unroll=cfg.unroll)
-        # status / metrics on the new state
-        eu = euler_from_quat(xn.quat)
-        leaves = (*xn.pos, *xn.vel, *xn.quat, *xn.omega, *xn.rotor)
-        finite = jnp.isfinite(sum(v * 0.0 for v in leaves))     # NaN iff any leaf is inf/NaN
-        tilt_bad = (jnp.abs(eu[0]) > max_tilt) | (jnp.abs(eu[1]) > max_tilt)
-        pe = tuple(xn.pos[i] - ref.pos[i] for i in range(3))
-        pos_bad = (pe[0] ** 2 + pe[1] ** 2 + pe[2] ** 2 > cfg.max_pos_err_m ** 2) & (not gimbal) \
-            & ~ref.use_attitude_ref
-        code = jnp.where(~finite, STATUS_NONFINITE, jnp.where(tilt_bad, STATUS_ATTITUDE,
-                                                              jnp.where(pos_bad, STATUS_POSITION, 0)))
-        alive = c["status"] == 0
-        fails = alive & (code != 0)
-        live = alive & ~fails
-        lf = live.astype(dtype)
-        ea = (eu[0] - sp.roll, eu[1] - sp.pitch)
-        m = c["m"]
-        acc = lambda a, new: tuple(ai + lf * ni for ai, ni in zip(a, new))  # noqa: E731
-        m = dict(att_abs=acc(m["att_abs"], [jnp.abs(e) for e in ea]),
-                 att_sq=acc(m["att_sq"], [e * e for e in ea]),
-                 pos_abs=acc(m["pos_abs"], [jnp.abs(e) for e in pe]),
-                 pos_sq=acc(m["pos_sq"], [e * e for e in pe]),
-                 sat=m["sat"] + lf * sat.astype(dtype), ticks=m["ticks"] + lf)
-        out = dict(x=_select(live, xn, x), eu=_select(live, eu, c["eu"]), dry=c["dry"],
-                   filt=_select(live, filt, c["filt"]),
-                   att_s=_select(live, att_s, c["att_s"]), pos_s=c["pos_s"], sp=c["sp"],
-                   status=jnp.where(fails, code, c["status"]),
-                   fail_t=jnp.where(fails, t + dt, c["fail_t"]), m=m)
-        return out, sp
-
-    def observe(c, k, kp=None):
-        """Sensors at attitude tick k (kp: the position-tick index when this is one)."""
-        x = c["x"]
-        noise = None
-        if noisy:
-            noise = normals(kw, k, 0, 6, dtype)
-            if kp is not None:
-                noise = noise + normals(kw, kp, 2, 6, dtype)
-        if turb:
-            c = dict(c, dry=dryden_step(wc, c["dry"], normals(kw, k, 1, N_DRYDEN, dtype)))
-        obs, filt = sense(scfg, dt, x.pos, x.vel, c["eu"], x.omega, c["filt"], noise)
-        return c, obs, filt
-
-    def pos_tick(c, xs):
-        kp, refs = xs                       # kp: position-tick index, refs: (ratio,) references
-        k0 = kp * cfg.ratio
-        ref = jax.tree_util.tree_map(lambda a: a[0], refs)
-        c, obs, filt = observe(c, k0, kp)
-        sp_new, pos_s = ctrl.position.step(c["pos_s"], obs, ref, dtp)
-        live = c["status"] == 0
-        c = dict(c, sp=_select(live, sp_new, c["sp"]), pos_s=_select(live, pos_s, c["pos_s"]))
-        c, sp_out = att_tick(c, k0, ref, c["sp"], obs, filt)
-
-        def inner(c, j):
-            ref = jax.tree_util.tree_map(lambda a: a[j], refs)
-            c, obs, filt = observe(c, k0 + j)
-            c, sp = att_tick(c, k0 + j, ref, c["sp"], obs, filt)
-            return c, sp
-        if cfg.ratio > 1:
-            if cfg.unroll:
-                for j in range(1, cfg.ratio):
-                    c, sp_out = inner(c, j)
-            else:
-                c, sps = jax.lax.scan(inner, c, jnp.arange(1, cfg.ratio))
-                sp_out = jax.tree_util.tree_map(lambda a: a[-1], sps)
-        rec = None
-        if cfg.record_every:
-            x = c["x"]
-            rec = dict(pos=jnp.stack(x.pos), vel=jnp.stack(x.vel),
-                       euler=jnp.stack(c["eu"]), rates=jnp.stack(x.omega),
-                       rotor=jnp.stack(x.rotor),
-                       sp=jnp.stack([sp_out.roll, sp_out.pitch, sp_out.yaw_rate, sp_out.thrust]),
-                       ref_pos=refs.pos[-1])
-        return c, rec
-
-    eu0 = euler_from_quat(x0.quat)
-    sp0 = AttitudeSetpoint(roll=zero, pitch=zero, yaw_rate=zero, thrust=p.mass * GRAVITY)
-    carry = dict(x=x0, eu=tuple(eu0), dry=tuple(wc.x0[i] for i in range(N_DRYDEN)),
-                 filt=tuple(eu0), att_s=ctrl.attitude.init(), pos_s=ctrl.position.init(), sp=sp0,
-                 status=jnp.zeros((), jnp.int32), fail_t=jnp.asarray(jnp.inf, dtype),
-                 m=dict(att_abs=(zero,) * 2, att_sq=(zero,) * 2, pos_abs=(zero,) * 3,
-                        pos_sq=(zero,) * 3, sat=zero, ticks=zero))
-    carry = jax.tree_util.tree_map(
-        lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a,
-        carry)
-    n_pos, seg = cfg.n_pos, cfg.seg_len
-    refs = jax.tree_util.tree_map(lambda a: a.reshape((n_pos // seg, seg, cfg.ratio) + a.shape[1:]),
-                                  ref_tab)
-    kps = jnp.arange(n_pos, dtype=jnp.int32).reshape(n_pos // seg, seg)
-
-    # remat per position tick: the backward pass recomputes each tick from its carry, so the saved
-    # residuals are one carry per tick instead of every RK4 intermediate (no effect without grad)
-    tick_fn = jax.checkpoint(pos_tick) if cfg.remat_tick else pos_tick
-
-    def segment(c, xs):
-        return jax.lax.scan(tick_fn, c, xs)
-    if cfg.remat_segment_s > 0:
-        segment = jax.checkpoint(segment)
-    carry, rec = jax.lax.scan(segment, carry, (kps, refs))
+    run = _SampleRun(cfg, scfg, p, wc, ctrl, dist, key_words(key),
+                     (jnp.cos(wc.mean_dir), jnp.sin(wc.mean_dir)))
+    carry, rec = run.scan(run.init_carry(x0), ref_tab)
     if rec is not None:
-        rec = jax.tree_util.tree_map(
-            lambda a: a.reshape((n_pos,) + a.shape[2:])[cfg.record_every - 1::cfg.record_every], rec)
-        rec["t"] = (jnp.arange(n_pos, dtype=dtype)[cfg.record_every - 1::cfg.record_every] + 1) * dtp
-    m = {k: jnp.stack(v) if isinstance(v, tuple) else v for k, v in carry["m"].items()}
-    nt = jnp.maximum(m["ticks"], 1.0)
-    metrics = dict(att_mae_rad=m["att_abs"] / nt, att_mse_rad2=m["att_sq"] / nt,
-                   pos_mae_m=m["pos_abs"] / nt, pos_mse_m2=m["pos_sq"] / nt,
-                   sat_fraction=m["sat"] / nt, ticks=m["ticks"])
-    status = jnp.where((carry["status"] == 0) & (metrics["sat_fraction"] > cfg.max_sat_fraction),
-                       STATUS_SATURATED, carry["status"])
-    return status, carry["fail_t"], metrics, carry["x"], rec
+        rec = run.series(rec)
+    metrics = carry.m.means()
+    status = jnp.where((carry.status == 0) & (metrics["sat_fraction"] > cfg.max_sat_fraction),
+                       STATUS_SATURATED, carry.status)
+    return status, carry.fail_t, metrics, carry.x, rec
 
 
 def rollout(params: VehicleParams, wind: WindCases, ctrl: ControllerStack, ref_tab: Reference,

@@ -6,10 +6,11 @@ Scenarios (``SCENARIOS``): ``step`` (gimbal attitude steps, 5°/15°/25° by def
 ``arducopter`` (AC_PosControl + AC_AttitudeControl as shipped). Both fly the *same* reference
 (same trajectory generator, same speed and acceleration), so the comparison is fair.
 
-``run_scenario(name, raw_config, n_plants=, n_wind=, seed=)`` returns ``{"summary": JSON-able dict,
-"series": {stack: {case: numpy arrays of sample 0}}}``. Settings come from ``[scenarios.<name>]``
-(keys below, defaults in ``DEFAULTS``) on top of the ``[vehicle]``, ``[wind]``, ``[sensors]``,
-``[sim]``, ``[fuzzy]``, ``[attitude]``, ``[design]`` and ``[arducopter]`` sections.
+``run_scenario(name, study, n_plants=, n_wind=, seed=)`` (``study``: a ``sims.study.StudyConfig``)
+returns ``{"summary": JSON-able dict, "series": {stack: {case: numpy arrays of sample 0}}}``.
+Settings are the study's typed ``[scenarios.<name>]`` (:func:`scenario_settings`, defaults in
+``DEFAULTS``) on top of its ``vehicle``, ``wind``, ``sensors``, ``sim``, ``loop``, ``fuzzy``,
+``attitude``, ``arducopter`` sections and the design's controller, prefilter and tracking spec.
 
 Metrics per stack and case (means over samples whose status is ok; peaks are maxima over them):
 ``att_aad_deg`` (roll, pitch) mean |angle − attitude setpoint|; ``pos_aad_m`` (x, y, z) mean
@@ -20,22 +21,20 @@ Metrics per stack and case (means over samples whose status is ok; peaks are max
 from __future__ import annotations
 
 import math
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import jax
 import numpy as np
 
 from sims.controllers import arducopter as ac
-from sims.controllers.fuzzy_position import FuzzyPositionConfig
 from sims.controllers.qft_attitude import QFTAttitudeController
 from sims.environment.disturbances import Disturbance, hanging_mass
 from qftjax.errors import QFTInputError, require
-from sims.vehicle.params import GRAVITY, VehicleConfig
-from sims.rollout import STATUS_OK, ControllerStack, SimConfig, cross, simulate, status_counts
-from sims.sensors import SensorConfig
+from sims.vehicle.params import GRAVITY
+from sims.rollout import STATUS_OK, ControllerStack, cross, simulate, status_counts
 from sims.trajectory import TrajectoryBuilder, square_waypoints
-from sims.environment.wind import WindConfig, make_wind_cases
+from sims.environment.wind import make_wind_cases
 
 STACKS = ("qft_fuzzy", "arducopter")
 _COMMON = dict(n_plants=4, n_wind=2, seed=0, sampling="uniform", stacks=list(STACKS))
@@ -53,11 +52,45 @@ SCENARIOS = tuple(DEFAULTS)
 _INT_KEYS = {"n_plants", "n_wind", "seed", "rotor"}
 
 
-def scenario_settings(name: str, raw: dict | None = None, **override) -> dict:
-    """Validated settings of scenario ``name``: defaults < ``[scenarios.<name>]`` < overrides."""
+@dataclass(frozen=True)
+class ScenarioSettings:
+    """Validated settings of one scenario (``[scenarios.<name>]`` over ``DEFAULTS[name]``);
+    read like a mapping (``s["n_plants"]``) or by attribute."""
+
+    name: str
+    values: tuple          # ((key, value), ...) in DEFAULTS order
+
+    def __getitem__(self, k):
+        return dict(self.values)[k]
+
+    def __getattr__(self, k):
+        d = dict(object.__getattribute__(self, "values"))
+        if k in d:
+            return d[k]
+        raise AttributeError(k)
+
+    def get(self, k, default=None):
+        return dict(self.values).get(k, default)
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.values}
+
+    def with_overrides(self, **override) -> "ScenarioSettings":
+        """Copy with some keys replaced (``None`` = keep), validated again."""
+        return scenario_settings(self.name, {**self.to_dict(), **{k: v for k, v in override.items()
+                                                                   if v is not None}})
+
+
+def scenario_settings(name: str, table: dict | None = None, **override) -> ScenarioSettings:
+    """Validated settings of scenario ``name``: defaults < ``table`` (the ``[scenarios.<name>]``
+    table) < overrides (``None`` = not given)."""
+    from qftjax.config.schema import check_keys
     if name not in DEFAULTS:
-        raise QFTInputError("scenario", name, f"one of {list(SCENARIOS)}")
-    sec = dict(((raw or {}).get("scenarios") or {}).get(name) or {})
+        import difflib
+        close = difflib.get_close_matches(str(name), SCENARIOS, n=1)
+        raise QFTInputError("scenario", name, (f"did you mean {close[0]!r}? " if close else "")
+                            + f"one of {list(SCENARIOS)}")
+    sec = dict(check_keys({} if table is None else table, DEFAULTS[name], f"scenarios.{name}"))
     out = dict(DEFAULTS[name])
     for k, v in {**sec, **{k: v for k, v in override.items() if v is not None}}.items():
         f = f"scenarios.{name}.{k}"
@@ -74,14 +107,18 @@ def scenario_settings(name: str, raw: dict | None = None, **override) -> dict:
                     and v > 0, f, v, "a finite number > 0")
             v = float(v)
         elif isinstance(d, list):
-            require(isinstance(v, list) and len(v) > 0, f, v, "a non-empty list")
+            require(isinstance(v, (list, tuple)) and len(v) > 0, f, v, "a non-empty list")
+            v = list(v)
+        elif isinstance(d, str):
+            require(isinstance(v, str), f, v, "a string")
         out[k] = v
     for s in out["stacks"]:
         require(s in STACKS, f"scenarios.{name}.stacks", s, f"entries from {list(STACKS)}")
     if name == "step":
         require(out["axis"] in ("roll", "pitch"), "scenarios.step.axis", out["axis"], "roll or pitch")
         for a in out["amplitudes_deg"]:
-            require(isinstance(a, (int, float)) and 0 < abs(a) < 45, "scenarios.step.amplitudes_deg",
+            require(isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a)
+                    and 0 < abs(a) < 45, "scenarios.step.amplitudes_deg",
                     a, "angles with 0 < |a| < 45 deg (the gimbal's range)")
         require(0 < out["band"] < 1, "scenarios.step.band", out["band"], "a fraction in (0, 1)")
     if name == "disturbance":
@@ -90,7 +127,8 @@ def scenario_settings(name: str, raw: dict | None = None, **override) -> dict:
         require(out["rotor"] in (1, 2, 3, 4), "scenarios.disturbance.rotor", out["rotor"], "1..4")
     require(out["sampling"] in ("uniform", "sobol", "grid", "vertices", "edges"),
             f"scenarios.{name}.sampling", out["sampling"], "uniform, sobol, grid, vertices or edges")
-    return out
+    return ScenarioSettings(name, tuple((k, tuple(v) if isinstance(v, list) else v)
+                                        for k, v in out.items()))
 
 
 def load_param_file(path) -> tuple[dict, list[str]]:
@@ -100,25 +138,23 @@ def load_param_file(path) -> tuple[dict, list[str]]:
     return ac.parse_param_text(p.read_text(), str(p))
 
 
-def build_stacks(raw: dict, vehicle: VehicleConfig) -> tuple[dict, dict]:
-    """Both controller stacks from the config; also returns notes (e.g. unknown .param names)."""
+def build_stacks(study) -> tuple[dict, dict]:
+    """Both controller stacks of a study; also returns notes (e.g. unknown .param names)."""
+    vehicle = study.vehicle
     nom = vehicle.nominal_dict()
     veh = dict(mass=nom["mass"], arm=nom["arm"], b=nom["b"], d=nom["d"],
                omega_max=nom["omega_max"], frame=vehicle.frame)
-    fuzzy = FuzzyPositionConfig.from_dict(raw.get("fuzzy")).build(nom["mass"])
+    fuzzy = study.fuzzy.build()
     from sims.controllers.limits import authority
-    att_sec = dict(raw.get("attitude") or {})
-    att_sec.setdefault("torque_max_nm", list(authority(**veh)["torque_max_nm"]))
-    qft = QFTAttitudeController.from_config(att_sec, raw.get("design"))
-    sec = dict(raw.get("arducopter") or {})
+    att = study.attitude.with_torque_limits(authority(**veh)["torque_max_nm"])
+    qft = QFTAttitudeController.from_config(att, study.loop, study.problem.controller,
+                                            study.problem.prefilter)
     notes = {}
-    values = None
-    if "param_file" in sec:
-        values, unknown = load_param_file(sec["param_file"])
-        notes["arducopter_param_file_unknown"] = unknown
-    pos, att = ac.from_config(sec, veh, values)
+    if study.arducopter.param_file is not None:
+        notes["arducopter_param_file_unknown"] = list(study.arducopter.param_file_unknown)
+    pos, att_ac = ac.from_config(study.arducopter, veh)
     return {"qft_fuzzy": ControllerStack(fuzzy, qft),
-            "arducopter": ControllerStack(pos, att)}, notes
+            "arducopter": ControllerStack(pos, att_ac)}, notes
 
 
 def _cases(name: str, s: dict):
@@ -207,15 +243,13 @@ _TU = ([25.0 / 6.0, 25.0], [1.0, 8.0, 25.0])
 _TL = ([100.0], [1.0, 17.0, 80.0, 100.0])
 
 
-def tracking_envelope(raw: dict | None):
-    """(TU, TL) as (num, den) from the config's tracking spec, else the NOTES.md [RECON] models."""
-    for sp in (raw or {}).get("specs") or []:
-        if isinstance(sp, dict) and sp.get("type") == "tracking":
-            try:
-                return ((sp["upper"]["num"], sp["upper"]["den"]),
-                        (sp["lower"]["num"], sp["lower"]["den"]))
-            except (KeyError, TypeError):
-                break
+def tracking_envelope(specs=None):
+    """(TU, TL) as (num, den) from the first tracking spec of ``specs`` (typed
+    ``qftjax.specs.Spec``), else the NOTES.md [RECON] models."""
+    for sp in specs or ():
+        if sp.kind == "tracking":
+            return ((np.asarray(sp.upper.num, float), np.asarray(sp.upper.den, float)),
+                    (np.asarray(sp.lower.num, float), np.asarray(sp.lower.den, float)))
     return _TU, _TL
 
 
@@ -251,20 +285,17 @@ def _peak(v, ok):
     return v[ok].max(axis=0).tolist() if ok.any() else None
 
 
-def run_scenario(name: str, raw: dict | None = None, n_plants: int | None = None,
-                 n_wind: int | None = None, seed: int | None = None, progress=None) -> dict:
-    """Fly scenario ``name`` with both stacks; see the module docstring for the result."""
-    raw = dict(raw or {})
-    s = scenario_settings(name, raw, n_plants=n_plants, n_wind=n_wind, seed=seed)
-    vehicle = VehicleConfig.from_dict(raw.get("vehicle"))
-    wind_cfg = WindConfig.from_dict(raw.get("wind"))
-    sensors = SensorConfig.from_dict(raw.get("sensors"))
-    base = SimConfig.from_dict(raw.get("sim"))
-    stacks, notes = build_stacks(raw, vehicle)
-    s_run = dict(s, _envelope=tracking_envelope(raw))
+def run_scenario(name: str, study, n_plants: int | None = None, n_wind: int | None = None,
+                 seed: int | None = None, progress=None) -> dict:
+    """Fly scenario ``name`` of ``study`` (``sims.study.StudyConfig``) with both stacks; see the
+    module docstring for the result."""
+    s = study.scenario(name).with_overrides(n_plants=n_plants, n_wind=n_wind, seed=seed)
+    vehicle, wind_cfg, sensors, base = study.vehicle, study.wind, study.sensors, study.sim
+    stacks, notes = build_stacks(study)
+    env = tracking_envelope(study.problem.specs)
     params = vehicle.sample_params(s["n_plants"], seed=s["seed"], method=s["sampling"],
                                    dtype=base.jdtype)
-    summary = dict(scenario=name, settings=s, notes=notes, cases={},
+    summary = dict(scenario=name, settings=s.to_dict(), notes=notes, cases={},
                    reference_speed_m_s=s.get("speed_m_s"), reference=(
                        "both stacks follow the same reference trajectory (same waypoints, speed "
                        "and acceleration limit); ArduCopter's WPNAV_SPEED is not used for the "
@@ -285,7 +316,7 @@ def run_scenario(name: str, raw: dict | None = None, n_plants: int | None = None
             r = simulate(p, w, stacks[st], traj, dist, cfg, key=jax.random.key(s["seed"]),
                          sensors=sensors)
             r = jax.tree_util.tree_map(np.asarray, r)
-            case_out[st] = _metrics(name, case, ev, s_run, r)
+            case_out[st] = _metrics(name, case, ev, s, r, env)
             ser = r.series
             series[st][case] = {k: np.asarray(v[0]) for k, v in ser.items()}
             if progress is not None:
@@ -299,7 +330,7 @@ def _round_duration(d, rate):
     return math.ceil(d * rate - 1e-9) / rate
 
 
-def _metrics(name, case, ev, s, r) -> dict:
+def _metrics(name, case, ev, s, r, env) -> dict:
     ser = r.series
     t = np.asarray(ser["t"])
     t = t[0] if t.ndim == 2 else t
@@ -319,7 +350,7 @@ def _metrics(name, case, ev, s, r) -> dict:
     m = r.metrics
     extra = {}
     if name == "step":
-        extra["envelope"] = _envelope(ev, s, t, att_err, ser["sp"], ok, s["_envelope"])
+        extra["envelope"] = _envelope(ev, s, t, att_err, ser["sp"], ok, env)
         extra["envelope_definition"] = (
             "normalised step response y/step vs the unit-step responses of TL and TU (tracking "
             "spec of the config); max_violation = max distance outside [TL, TU]; inside_fraction "

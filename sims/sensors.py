@@ -29,10 +29,8 @@ class SensorConfig:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "SensorConfig":
-        d = dict(d or {})
-        names = set(cls.__dataclass_fields__)
-        for k, v in d.items():
-            require(k in names, f"sensors.{k}", v, f"one of {sorted(names)}")
+        from qftjax.config.schema import check_keys
+        d = dict(check_keys({} if d is None else d, cls.__dataclass_fields__, "sensors"))
         cfg = cls(**d)
         cfg.validate()
         return cfg

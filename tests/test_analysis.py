@@ -10,7 +10,9 @@ from qftjax.verify import dense_grid, verify
 from qftjax.linear.tf import TransferFunction, tf
 from qftjax.linear.margins import margins, nyquist_unstable_count, stable_by_poles
 from qftjax.plants import UncertainPlant
+from qftjax.errors import QFTInputError
 from qftjax.linear.realisation import with_derivative_filter
+from qftjax.loop import SampledLoop
 from qftjax.specs import Spec, Weight
 from qftjax.linear.timeresp import loop_step_response, step_response
 from qftjax.uncertainty import ParameterBox
@@ -138,7 +140,7 @@ def test_verify_reference_hand_design(small_problem):
     plant, specs, samples = small_problem
     G, F = tf([0.38, 0.76, 0.38], [1.0, 0.0]), tf([3.0], [1.0, 3.0])
     r = verify(plant, G, F, specs, template_samples=samples, design_omegas=[0.1, 100.0], n_random=30, seed=0,
-               n_freq=400, discrete={"rate_hz": 400, "derivative_filter_hz": 20})
+               n_freq=400, loop=SampledLoop(400.0, 20.0))
     j = r.to_json()
     assert j["n_plants_checked"] == 17 + 30 and j["n_frequencies_checked"] >= 400
     assert j["stability"]["all_stable"] and j["stability"]["n_pole_nyquist_disagreements"] == 0
@@ -169,30 +171,51 @@ def test_dense_grid_spans_two_decades_beyond():
     assert w.min() == pytest.approx(1e-3) and w.max() == pytest.approx(1e4) and w.size >= 400
 
 
-def test_numpy_sampled_loop_parts_match_jax_realisation():
-    """The verifier's NumPy twins (ZOH, Tustin, derivative filter) against qftjax.linear.realisation/lti."""
-    from qftjax.verify import freqresp_np, plant_coeffs_np, sampled_loop_parts_np
-    from qftjax.linear.realisation import sampled_loop_parts
-    box = ParameterBox.from_dict({"k": {"nominal": 35.0, "range": [28.6, 43.5]}, "tau": {"nominal": 0.03, "range": [0.02, 0.04]}})
-    plant = UncertainPlant.from_expressions(["k"], ["tau", "1", "0", "0"], box)
-    samples = box.sample(3, "grid", include_nominal=True)
-    P = plant.tf(samples)
-    Pn = plant_coeffs_np(plant, samples)
-    np.testing.assert_allclose(Pn.num, np.asarray(P.num), rtol=1e-14)
-    np.testing.assert_allclose(Pn.den, np.asarray(P.den), rtol=1e-14)
+def test_sampled_loop_parts_match_scipy():
+    """The flown loop's parts (qftjax.linear.realisation) against scipy: ZOH plant
+    (cont2discrete), Tustin (bilinear, prewarped) of the filtered controller in both modes."""
+    import scipy.signal
+    from qftjax.verify import freqresp_np
+    from qftjax.linear.margins import NpTF
+    from qftjax.linear.realisation import sampled_controller, sampled_loop_parts
+    G, F = tf([0.38, 0.76, 0.38], [1.0, 0.0]), tf([3.0], [1.0, 3.0])
+    P = NpTF(np.array([[35.0], [30.0]]), np.array([[0.03, 1.0, 0.0, 0.0], [0.02, 1.0, 0.0, 0.0]]), np.zeros(2), None)
     w = np.logspace(-1, np.log10(0.99 * np.pi * 400), 50)
-    for G, fhz, pw in ((tf([0.38, 0.76, 0.38], [1.0, 0.0]), 20.0, None), (tf([2.0, 3.0], [1.0, 10.0]), None, 30.0)):
-        ref = sampled_loop_parts(G, P, 400.0, fhz, pw, 1)
-        got = sampled_loop_parts_np(G, Pn, 400.0, fhz, pw, 1)
-        for r, g in zip(ref, got):
-            np.testing.assert_allclose(freqresp_np(g, w), np.asarray(r.freqresp(w)), rtol=1e-9)
+    wf = 2 * np.pi * 20.0
+    # C = Kp + Ki/s + Kd·s·F (derivative mode) or IC·F (error mode), F = wf/(s + wf), over s(s + wf)
+    refs = {"derivative": (np.polyadd(np.polymul([0.76, 0.38], [1.0, wf]), [0.38 * wf, 0.0, 0.0]), [1.0, wf, 0.0]),
+            "error": (np.array([0.38, 0.76, 0.38]) * wf, [1.0, wf, 0.0])}
+    for mode, pw in (("derivative", None), ("error", 30.0), ("derivative", 50.0)):
+        loop = SampledLoop(400.0, 20.0, mode, 2, pw)
+        Gd, Pd, dly = sampled_loop_parts(G, P, loop)
+        fs = 400.0 if pw is None else pw / np.tan(pw / 800.0) / 2
+        nr, dr = scipy.signal.bilinear(*refs[mode], fs)
+        _, h = scipy.signal.freqz(nr, dr, worN=w / 400.0)
+        np.testing.assert_allclose(freqresp_np(Gd, w), h, rtol=1e-9)
+        _, Fd = sampled_controller(G, loop, F)     # the prefilter through the same (prewarped) map
+        fr, fdr = scipy.signal.bilinear([3.0], [1.0, 3.0], fs)
+        np.testing.assert_allclose(freqresp_np(Fd, w), scipy.signal.freqz(fr, fdr, worN=w / 400.0)[1], rtol=1e-10)
+        nz, dz, _ = scipy.signal.cont2discrete(([35.0], [0.03, 1.0, 0.0, 0.0]), 1 / 400.0, "zoh")
+        np.testing.assert_allclose(Pd.den[0], dz, rtol=1e-10)
+        np.testing.assert_allclose(np.trim_zeros(Pd.num[0], "f"), np.trim_zeros(np.ravel(nz), "f"), rtol=1e-8)
+        assert float(dly.delay) == pytest.approx(2 / 400.0)
 
 
-def test_expm_np_matches_scipy():
-    import scipy.linalg
-    from qftjax.linear.timeresp import expm_np
-    rng = np.random.default_rng(3)
-    for scale in (1e-3, 0.2, 5.0, 60.0):
-        M = scale * rng.standard_normal((7, 4, 4))
-        ref = np.stack([scipy.linalg.expm(m) for m in M])
-        np.testing.assert_allclose(expm_np(M), ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
+def test_verify_honours_every_loop_field(small_problem):
+    """verify(loop=...) checks exactly the loop given: the JSON reports its fields, the
+    computation delay and the filter mode change the sampled result, a 3-sample delay fails."""
+    plant, specs, samples = small_problem
+    G, F = tf([0.3, 0.6, 0.3], [1.0, 0.0]), tf([3.0], [1.0, 3.0])
+    kw = dict(template_samples=samples, design_omegas=[0.1, 100.0], n_random=10, seed=0, n_freq=200)
+    peaks = {}
+    for loop in (SampledLoop(400.0, 20.0, "derivative", 0), SampledLoop(400.0, 20.0, "derivative", 3),
+                 SampledLoop(400.0, 20.0, "error", 0), SampledLoop(400.0, 20.0, "derivative", 0, 30.0)):
+        j = verify(plant, G, F, specs, loop=loop, **kw).to_json()["discrete"]
+        assert {k: j[k] for k in loop.to_json()} == loop.to_json()
+        peaks[loop] = j["stability"]["max_peak_T"]
+        if loop.computation_delay_samples == 3:
+            assert not j["passed"] and not {x["name"]: x for x in j["specs"]}["stability"]["passed"]
+    p = list(peaks.values())
+    assert p[1] > p[0] + 0.05 and abs(p[2] - p[0]) > 1e-3 and 0 < abs(p[3] - p[0]) < 0.05
+    with pytest.raises(QFTInputError, match="loop"):
+        verify(plant, G, F, specs, loop={"rate_hz": 400}, **kw)

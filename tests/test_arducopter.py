@@ -112,7 +112,7 @@ def test_presets_and_overrides():
     with pytest.raises(QFTInputError):
         ac.make_params(overrides={"ATC_RAT_PIT_P": "fast"})
     with pytest.raises(QFTInputError):
-        ac.from_config({"preset": "iris_plus", "gains": {}})
+        ac.ArduCopterConfig.from_dict({"preset": "iris_plus", "gains": {}})
 
 
 def test_param_file_parser():
@@ -126,7 +126,7 @@ SERIAL0_BAUD 115
     vals, unknown = ac.parse_param_text(text)
     assert vals == {"ATC_RAT_PIT_P": 0.126, "ATC_RAT_PIT_I": 0.126, "ATC_RAT_PIT_D": 0.008325}
     assert unknown == ["FRAME_CLASS", "SERIAL0_BAUD"]
-    pos, att = ac.from_config({"preset": "arducopter_default"}, param_values=vals)
+    pos, att = ac.from_config(ac.ArduCopterConfig.from_dict({"preset": "arducopter_default"}, vals))
     assert float(att.params["ATC_RAT_PIT_D"]) == 0.008325
     with pytest.raises(QFTInputError) as ei:
         ac.parse_param_text("ATC_RAT_PIT_P,abc\n")
@@ -172,7 +172,7 @@ def test_input_shaping_limits_acceleration_and_follows_time_constant():
     def run(att):
         def body(s, _):
             _, s = att.step(s, _obs(), sp, DT)    # attitude held at 0 (measurement), open loop
-            return s, (s["att_target"][0], s["rate_ff"][0])
+            return s, (s.att_target[0], s.rate_ff[0])
         return jax.lax.scan(body, att.init(), None, length=400)[1]
     tgt, rate = map(np.asarray, jax.jit(run)(att))
     acc_max = 110000 * math.pi / 18000
@@ -214,7 +214,7 @@ def test_gradient_through_simulator_matches_finite_difference():
     w = make_wind_cases(WindConfig(), 2, cfg.dt_att, dtype=jnp.float64)
     tab = reference_table(TrajectoryBuilder((0, 0, 5)).move_to((1, 0, 5), 1.5, 2.5)
                           .build(jnp.float64), cfg)
-    pos, att = ac.from_config({})
+    pos, att = ac.from_config(ac.ArduCopterConfig())
 
     def loss(g):
         P = {**ac.make_params(), "ATC_RAT_PIT_P": g}

@@ -75,7 +75,7 @@ def test_config_show_and_list(capsys):
     assert "paper" in capsys.readouterr().out.split()
     assert main(["config", "show", "paper"]) == 0
     text = capsys.readouterr().out
-    assert "[RECON]" in text and "[plant]" in text
+    assert "[RECON]" in text and "[vehicle]" in text and "[loop]" in text
     assert main(["config", "show", "nope"]) == 2
     assert main(["config", "check", "paper"]) == 0
 

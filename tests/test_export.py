@@ -8,6 +8,7 @@ import pytest
 import scipy.signal
 
 from qftjax.linear.tf import TransferFunction as TF
+from qftjax.loop import SampledLoop
 from optimize.export import discrete_parts, export_c_header, export_json, sos_step, to_sos
 
 C = TF([0.2, 0.5, 0.1], [1.0, 0.0])
@@ -15,7 +16,7 @@ F = TF([8.0, 20.0], [1.0, 17.0, 20.0])
 
 
 def _ref(x_ref, y_meas):
-    Gd, Fd = discrete_parts(C, F, 400.0, 20.0)
+    Gd, Fd = discrete_parts(C, F, SampledLoop(400.0, 20.0))
     rf = scipy.signal.lfilter(np.asarray(Fd.num), np.asarray(Fd.den), x_ref)
     return scipy.signal.lfilter(np.asarray(Gd.num), np.asarray(Gd.den), rf - y_meas)
 
@@ -31,7 +32,7 @@ def test_sos_reproduces_transfer_function():
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="no system C compiler")
 def test_c_header_matches_python(tmp_path):
-    (tmp_path / "qft_controller.h").write_text(export_c_header(C, F, 400.0, 20.0))
+    (tmp_path / "qft_controller.h").write_text(export_c_header(C, F, SampledLoop(400.0, 20.0)))
     rng = np.random.default_rng(3)
     r, y = rng.normal(size=500), rng.normal(size=500)
     np.savetxt(tmp_path / "in.txt", np.stack([r, y], 1), fmt="%.17g")

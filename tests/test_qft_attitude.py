@@ -10,7 +10,7 @@ import pytest
 from scipy import signal
 
 from sims.controllers.base import AttitudeSetpoint, Observation
-from sims.controllers.discrete import tustin
+from qftjax.linear.kernels import tustin
 from sims.controllers.qft_attitude import QFTAttitudeController, pid_form
 from qftjax.errors import QFTInputError
 
@@ -57,7 +57,7 @@ def test_discrete_tf_equals_scipy_bilinear(mode):
     np.testing.assert_allclose(np.asarray(tn), bz.ravel(), rtol=1e-10, atol=1e-12)
 
 
-@pytest.mark.parametrize("prewarp", [0.0, 12.0])
+@pytest.mark.parametrize("prewarp", [None, 12.0])
 def test_freqresp_matches_exact_tustin_map_and_continuous(prewarp):
     c = QFTAttitudeController.from_design(prewarp_rad_s=prewarp)
     num, den = c.realised_tf()
@@ -65,7 +65,7 @@ def test_freqresp_matches_exact_tustin_map_and_continuous(prewarp):
     w = np.logspace(-1, np.log10(0.9 * np.pi / DT), 200)
     z = np.exp(1j * w * DT)
     hd = np.polyval(nz, z) / np.polyval(dz, z)
-    cst = 2 / DT if prewarp == 0 else prewarp / np.tan(prewarp * DT / 2)
+    cst = 2 / DT if prewarp is None else prewarp / np.tan(prewarp * DT / 2)
     s_map = cst * (z - 1) / (z + 1)           # exact Tustin map
     hc_mapped = np.polyval(num, s_map) / np.polyval(den, s_map)
     np.testing.assert_allclose(hd, hc_mapped, rtol=1e-9)
@@ -91,18 +91,21 @@ def test_pid_form_and_bad_structures():
         QFTAttitudeController.from_design(prefilter=([1.0], [1.0, -3.0]))   # unstable
     with pytest.raises(QFTInputError):
         QFTAttitudeController.from_design(filter_mode="both")
+    from sims.controllers.qft_attitude import AttitudeConfig
     with pytest.raises(QFTInputError) as ei:
-        QFTAttitudeController.from_config({"filter_hzz": 20})
+        AttitudeConfig.from_dict({"filter_hzz": 20})
     assert ei.value.field == "attitude.filter_hzz"
     with pytest.raises(QFTInputError):
-        QFTAttitudeController.from_config({}, {"controller": {"num": [1, 2, 3]}})
+        QFTAttitudeController.from_config(None, None, ([1, 2, 3], [1.0]))
 
 
-def test_from_config_reads_design():
-    c = QFTAttitudeController.from_config({"filter_hz": 30.0},
-                                          {"controller": {"num": [0.5, 1.0, 0.5], "den": [1, 0]},
-                                           "prefilter": {"num": [4.0], "den": [1, 4.0]}})
-    assert float(c.kp) == 1.0 and float(c.filter_hz) == 30.0
+def test_from_config_reads_design_and_loop():
+    from qftjax.linear.tf import TransferFunction
+    from qftjax.loop import SampledLoop
+    c = QFTAttitudeController.from_config(None, SampledLoop(derivative_filter_hz=30.0),
+                                          TransferFunction([0.5, 1.0, 0.5], [1.0, 0.0]),
+                                          TransferFunction([4.0], [1.0, 4.0]))
+    assert float(c.kp) == 1.0 and float(c.filter_hz) == 30.0 and c.filter_mode == "derivative"
     np.testing.assert_allclose(np.asarray(c.pf_num), [0.0, 4.0])
 
 
@@ -129,7 +132,7 @@ def test_time_domain_realisation_equals_dlsim(mode):
 def _integ_trace(c, refs):
     def body(st, ref):
         tq, st = c.step(st, _obs(), _sp(ref[0], ref[1]), DT)
-        return st, (tq[0], st["integ"][0])
+        return st, (tq[0], st.integ[0])
     return jax.lax.scan(body, c.init(), refs)[1]
 
 

@@ -7,13 +7,14 @@ import pytest
 from qftjax.bounds import compute_bounds, loop_margins_db, phase_grid
 from qftjax.linear.tf import TransferFunction as TF
 from qftjax.plants import UncertainPlant
+from qftjax.linear.kernels import zoh_freqresp
 from qftjax.linear.realisation import sampled_loop_parts
+from qftjax.loop import SampledLoop
 from qftjax.specs import Spec, Weight
 from qftjax.templates import compute_template
 from qftjax.uncertainty import ParameterBox
 from optimize.constraints import bound_margins_db
-from optimize.loop import (Discretisation, closed_loop_poly, realised_coefficients, realised_freqresp,
-                           stability_margin, zoh_freqresp, zoh_freqresp_np)
+from optimize.loop import closed_loop_poly, realised_coefficients, realised_freqresp, stability_margin
 from optimize.structures import PAPER_CONTROLLER, Structure
 
 W = [0.1, 0.5, 1, 2, 5, 10, 20, 50, 100]
@@ -32,18 +33,19 @@ def paper():
 
 @pytest.mark.parametrize("mode", ["derivative", "error"])
 def test_realised_discrete_controller_matches_tustin_of_filtered(mode):
-    d = Discretisation(400.0, 20.0, 1, mode)
+    d = SampledLoop(400.0, 20.0, mode, 1)
     th = PAPER_CONTROLLER.from_roots(0.38, [1.0, 2.0])
     w = np.logspace(-1, np.log10(0.99 * np.pi * 400), 60)
     num, den = (np.asarray(c) for c in realised_coefficients(PAPER_CONTROLLER, th, d))
     Gd = TF(num, den).c2d(d.dt, "tustin")
     np.testing.assert_allclose(np.asarray(realised_freqresp(PAPER_CONTROLLER, th, w, d)), np.asarray(Gd.freqresp(w)), rtol=1e-8)
-    if mode == "derivative":  # the lead's realisation (used by the verifier) is the derivative mode
-        G = PAPER_CONTROLLER.to_tf(th)
-        P = TF([35.0], [0.03, 1, 0, 0])
-        Gd_ref, _, _ = sampled_loop_parts(TF(np.asarray(G.num), np.asarray(G.den)), P, 400.0, 20.0)
-        np.testing.assert_allclose(np.asarray(realised_freqresp(PAPER_CONTROLLER, th, w, d)),
-                                   np.asarray(Gd_ref.freqresp(w)), rtol=1e-8)
+    # the verifier's realisation of the same loop (both modes)
+    from qftjax.verify import freqresp_np
+    G = PAPER_CONTROLLER.to_tf(th)
+    P = TF([35.0], [0.03, 1, 0, 0])
+    Gd_ref, _, _ = sampled_loop_parts(TF(np.asarray(G.num), np.asarray(G.den)), P, d)
+    np.testing.assert_allclose(np.asarray(realised_freqresp(PAPER_CONTROLLER, th, w, d)),
+                               freqresp_np(Gd_ref, w), rtol=1e-8)
 
 
 def test_zoh_response_matches_c2d():
@@ -51,7 +53,7 @@ def test_zoh_response_matches_c2d():
     den = np.array([[0.03, 1, 0, 0], [0.02, 1, 0.5, 0]])
     w = np.logspace(-1, 3, 25)
     ref = np.asarray(TF(num, den).c2d(1 / 400, "zoh").freqresp(w)) * np.exp(-1j * w / 400)
-    for got in (zoh_freqresp_np(num, den, w, 1 / 400, 1), np.asarray(zoh_freqresp(num, den, w, 1 / 400, 1))):
+    for got in (zoh_freqresp(num, den, w, 1 / 400, 1, np), np.asarray(zoh_freqresp(jnp.asarray(num), jnp.asarray(den), w, 1 / 400, 1))):
         np.testing.assert_allclose(got, ref, rtol=1e-6)
 
 
@@ -80,7 +82,7 @@ def test_stability_margin_sign():
 def test_paper_problem_verified_below_hand_design(paper):
     from optimize.qft_tuner import TuneOptions, tune
     plant, specs = paper
-    opts = TuneOptions(discrete=Discretisation(), prefilter=Structure(0, 1, 2, kind="prefilter"))
+    opts = TuneOptions(discrete=SampledLoop(), prefilter=Structure(0, 1, 2, kind="prefilter"))
     res = tune(plant, specs, W, PAPER_CONTROLLER, opts, progress=False)
     assert res.passed and res.verification["passed"] and res.verification["discrete"]["passed"]
     assert res.hf_gain < 0.38
@@ -102,19 +104,13 @@ def test_infeasible_structure_is_diagnosed(paper):
     assert res.to_json()["passed"] is False
 
 
-def test_expm_taylor_and_numpy_effective_plant_match_references(paper):
-    """The tuner's JAX Taylor expm against scipy, and its NumPy effective (ZOH + delay) plant
-    against the JAX solve-based ZOH response (itself tested against c2d above)."""
-    import scipy.linalg
-    from optimize.loop import effective_plant, expm_taylor, plant_coeffs
-    rng = np.random.default_rng(5)
-    for scale in (1e-3, 0.3, 4.0, 100.0):
-        M = scale * rng.standard_normal((6, 4, 4))
-        ref = np.stack([scipy.linalg.expm(m) for m in M])
-        np.testing.assert_allclose(np.asarray(expm_taylor(jnp.asarray(M))), ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+def test_numpy_effective_plant_matches_jax_zoh_response(paper):
+    """The tuner's NumPy effective (ZOH + delay) plant against the JAX solve-based ZOH response
+    (itself tested against c2d above; expm vs scipy in tests/test_kernels.py)."""
+    from optimize.loop import effective_plant, plant_coeffs
     plant, _ = paper
     samples = plant.box.sample(3, "grid", include_nominal=True)
-    d = Discretisation(400.0, 20.0, 1)
+    d = SampledLoop(400.0, 20.0, computation_delay_samples=1)
     w = np.logspace(-2, np.log10(0.99 * np.pi * 400), 40)
     num, den, _ = plant_coeffs(plant, samples)
     ref = np.asarray(zoh_freqresp(num, den, w, d.dt, 1))

@@ -115,7 +115,7 @@ def test_config_sections_parse_to_recon_defaults():
     from sims.rollout import SimConfig
     from sims.sensors import SensorConfig
     from sims.environment.wind import WindConfig
-    d = tomllib.loads((resources.files("qftjax") / "configs" / "paper.toml").read_text())
+    d = tomllib.loads((resources.files("sims") / "configs" / "paper.toml").read_text())
     assert VehicleConfig.from_dict(d["vehicle"]).box == RECON_VEHICLE
     assert WindConfig.from_dict(d["wind"]) == WindConfig()
     assert SensorConfig.from_dict(d["sensors"]) == SensorConfig()
@@ -127,8 +127,8 @@ def test_config_sections_parse_to_recon_defaults():
 
 
 @pytest.mark.parametrize("d,field", [({"mass": {"nominal": 1.5, "range": [1.6, 1.7]}}, "vehicle.mass.range"),
-                                     ({"ixx": {"nominal": -1.0}}, "vehicle.ixx"),
-                                     ({"tau_m": {"nominal": 0.03, "range": [-0.01, 0.04]}}, "vehicle.tau_m"),
+                                     ({"ixx": {"nominal": -1.0}}, "vehicle.ixx.nominal"),
+                                     ({"tau_m": {"nominal": 0.03, "range": [-0.01, 0.04]}}, "vehicle.tau_m.range[0]"),
                                      ({"frame": "y"}, "vehicle.frame"),
                                      ({"wingspan": 1.0}, "vehicle.wingspan")])
 def test_bad_vehicle_config(d, field):

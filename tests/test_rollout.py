@@ -65,7 +65,7 @@ def _reference_closed_loop(p, w, cfg):
         ref = jax.tree_util.tree_map(lambda a: a[k], tab)
         sp2, pos_s2 = CTRL.position.step(pos_s, obs, ref, dt * cfg.ratio)
         sp = jax.tree_util.tree_map(lambda a, b: jnp.where(do_pos, a, b), sp2, sp)
-        pos_s = jnp.where(do_pos, pos_s2, pos_s)
+        pos_s = jax.tree_util.tree_map(lambda a, b: jnp.where(do_pos, a, b), pos_s2, pos_s)
         tau, att_s = CTRL.attitude.step(att_s, obs, sp, dt)
         cmd, _ = mix(p, sp.thrust, (tau[0], tau[1], tau[2]))
         return filt, pos_s, att_s, sp, jnp.stack(cmd)

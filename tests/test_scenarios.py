@@ -11,8 +11,9 @@ from experiments.cli import main
 from qftjax.config import shipped_config_text
 from qftjax.errors import QFTInputError
 from sims.scenarios import DEFAULTS, SCENARIOS, build_stacks, scenario_settings
+from sims.study import STUDY_PRESETS, load_study, parse_study
 
-# A minimal problem (the sections load_config requires); everything else takes the code defaults,
+# A minimal problem (the sections load_study requires); everything else takes the code defaults,
 # which equal the shipped paper.toml (checked below).
 BASE = """
 [plant]
@@ -140,23 +141,23 @@ def test_cli_bad_input_exit_2(small_config, tmp_path, capsys):
     bad.write_text(BASE + "\n[scenarios.step]\nstep_seconds = 2.0\n")
     assert main(["simulate", "--config", str(bad), "--scenario", "step", "--out", str(out)]) == 2
     assert "scenarios.step.step_seconds" in capsys.readouterr().err
-    bad.write_text(shipped_config_text("paper").replace('preset = "arducopter_default"',
-                                                         'preset = "solo"'))
+    bad.write_text(shipped_config_text("paper", STUDY_PRESETS).replace('preset = "arducopter_default"',
+                                                                        'preset = "solo"'))
     assert main(["simulate", "--config", str(bad), "--scenario", "hover", "--out", str(out)]) == 2
     assert not out.exists()
 
 
 def test_shipped_config_sections_equal_code_defaults():
-    from qftjax.config import load_config
-    from sims.vehicle.params import VehicleConfig
-    raw = load_config("paper").raw
+    import tomllib
+    st = load_study("paper")
     for name in SCENARIOS:
-        assert scenario_settings(name, raw) == DEFAULTS[name]
-    stacks, _ = build_stacks(raw, VehicleConfig.from_dict(raw.get("vehicle")))
-    default, _ = build_stacks({}, VehicleConfig())
-    for st in ("qft_fuzzy", "arducopter"):
-        a = jax.tree_util.tree_leaves(stacks[st])
-        b = jax.tree_util.tree_leaves(default[st])
+        assert st.scenario(name).to_dict() == DEFAULTS[name]
+    stacks, _ = build_stacks(st)
+    minimal = tomllib.loads("[design]\n" + BASE.split("[design]\n")[1])   # no [plant], no [vehicle]
+    default, _ = build_stacks(parse_study(minimal))
+    for st_name in ("qft_fuzzy", "arducopter"):
+        a = jax.tree_util.tree_leaves(stacks[st_name])
+        b = jax.tree_util.tree_leaves(default[st_name])
         assert len(a) == len(b) and all(np.allclose(x, y) for x, y in zip(a, b))
 
 
@@ -177,40 +178,40 @@ def test_envelope_check_on_synthetic_responses():
     out = _envelope(ev, dict(axis="pitch", step_s=3.0), t, att, sp, np.array([True, True]), env)
     assert out["5.0"]["max_violation"] == pytest.approx(0.1, abs=1e-9)
     assert out["5.0"]["inside_fraction"] == 0.5
-    raw = {"specs": [{"type": "tracking", "upper": {"num": [1], "den": [1, 1]},
-                      "lower": {"num": [1], "den": [1, 2, 1]}}]}
-    assert tracking_envelope(raw)[0] == ([1], [1, 1])
+    from qftjax.specs import Spec
+    specs = (Spec.from_dict({"type": "tracking", "upper": {"num": [1], "den": [1, 1]},
+                             "lower": {"num": [1], "den": [1, 2, 1]}}),)
+    np.testing.assert_array_equal(tracking_envelope(specs)[0][1], [1, 1])
 
 
 def test_settings_validation_and_defaults():
     assert set(SCENARIOS) == {"step", "disturbance", "square", "hover"}
     s = scenario_settings("square")
     assert s["side_m"] == 20.0 and s["z_m"] == 5.0 and s["speed_m_s"] == 1.5
-    assert scenario_settings("step")["amplitudes_deg"] == [5.0, 15.0, 25.0]
+    assert scenario_settings("step")["amplitudes_deg"] == (5.0, 15.0, 25.0)     # frozen: a tuple
     assert scenario_settings("hover", n_plants=7)["n_plants"] == 7
     for name, kw in [("step", {"amplitudes_deg": [50.0]}), ("step", {"axis": "yaw"}),
                      ("disturbance", {"modes": ["tether"]}), ("hover", {"duration_s": -1.0}),
                      ("square", {"stacks": ["pid"]}), ("hover", {"n_plants": 0})]:
         with pytest.raises(QFTInputError):
-            scenario_settings(name, {"scenarios": {name: kw}})
+            scenario_settings(name, kw)
     assert DEFAULTS["disturbance"]["mass_kg"] == 0.1
 
 
 def test_param_file_in_config(tmp_path):
-    from sims.vehicle.params import VehicleConfig
+    import tomllib
     pf = tmp_path / "iris.param"
     pf.write_text("ATC_RAT_PIT_P,0.2\nSYSID_THISMAV,1\n")
-    stacks, notes = build_stacks({"arducopter": {"preset": "iris_plus",
-                                                 "param_file": str(pf),
-                                                 "overrides": {"ATC_RAT_PIT_I": 0.3}}},
-                                 VehicleConfig())
+    doc = tomllib.loads(BASE)
+    st = parse_study({**doc, "arducopter": {"preset": "iris_plus", "param_file": str(pf),
+                                            "overrides": {"ATC_RAT_PIT_I": 0.3}}})
+    stacks, notes = build_stacks(st)
     P = stacks["arducopter"].attitude.params
     assert float(P["ATC_RAT_PIT_P"]) == 0.2 and float(P["ATC_RAT_PIT_I"]) == 0.3
     assert float(P["ATC_RAT_RLL_P"]) == 0.18225
     assert notes["arducopter_param_file_unknown"] == ["SYSID_THISMAV"]
     with pytest.raises(QFTInputError):
-        build_stacks({"arducopter": {"param_file": str(tmp_path / "missing.param")}},
-                     VehicleConfig())
+        parse_study({**doc, "arducopter": {"param_file": str(tmp_path / "missing.param")}})
 
 
 @pytest.mark.slow

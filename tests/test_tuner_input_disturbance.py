@@ -4,12 +4,12 @@ must come back verified, checked again here by an independent verifier run on fr
 import numpy as np
 
 from qftjax.verify import verify
-from qftjax.config import load_config
+from sims.study import load_study
 from optimize.qft_tuner import options_from_config, tune
 
 
 def test_paper_with_input_disturbance_is_tuned_and_verified():
-    cfg = load_config("paper_input_disturbance")
+    cfg = load_study("paper_input_disturbance").problem
     specs = list(cfg.specs)
     assert any(s.kind == "input_disturbance" for s in specs)
     # the hand design meets every frequency-domain spec of this problem (so it is feasible)

@@ -45,14 +45,14 @@ def _one(name: str, quick: bool) -> dict:
     from scipy.optimize import differential_evolution
 
     from qftjax.verify import _bucket, verify
-    from qftjax.config import load_config
+    from sims.study import load_study
     from optimize.constraints import _constraint_fn, build_problem
     from optimize.loop import controller_tf
     from optimize.prefilter import prefilter_tf
     from optimize.qft_tuner import _pad, options_from_config, prefilter_seeds, template_samples, tune
     from optimize.seeding import classical_seeds
 
-    cfg = load_config(name)
+    cfg = load_study(name).problem
     tune_table = cfg.tune or {"integrators": 1, "real_zeros": 2, "prefilter": {"real_zeros": 2, "real_poles": 2}}
     structure, opts = options_from_config(cfg, tune_table)
     specs = list(cfg.specs)
@@ -126,7 +126,7 @@ def _one(name: str, quick: bool) -> dict:
         F = None if pf is None else prefilter_tf(pf, r.x[nC:])
         v = verify(cfg.plant, C, F, specs, template_samples=samples, design_omegas=cfg.frequencies_rad_s,
                    n_random=opts.n_verify_random, seed=opts.seed,
-                   discrete=None if opts.discrete is None else opts.discrete.to_verify()).to_json()
+                   loop=opts.discrete).to_json()
         de["verified"] = bool(v["passed"])
     else:
         de["verified"] = False

@@ -1,7 +1,8 @@
 """``qftjax config``: list and print the shipped configurations."""
 from __future__ import annotations
 
-from qftjax.config import load_config, shipped_config_text, shipped_configs
+from qftjax.config import shipped_config_text
+from sims.study import STUDY_PRESETS, load_study, shipped_studies
 
 NAME = "config"
 HELP = "list, show or check configurations (shipped presets or your own TOML)"
@@ -10,21 +11,30 @@ HELP = "list, show or check configurations (shipped presets or your own TOML)"
 def add_arguments(p):
     sub = p.add_subparsers(dest="action", metavar="ACTION")
     sub.required = True
-    sub.add_parser("list", help="names of the shipped configs")
+    sub.add_parser("list", help="names of the shipped configs (quadrotor studies and QFT textbook problems)")
     s = sub.add_parser("show", help="print a shipped config (copy it to start your own)")
     s.add_argument("name")
-    c = sub.add_parser("check", help="validate a config file and report the first error")
+    c = sub.add_parser("check", help="validate a whole config file (every section) and report the first error")
     c.add_argument("path")
 
 
 def run(args) -> int:
     if args.action == "list":
-        for n in shipped_configs():
+        for n in shipped_studies():
             print(n)
     elif args.action == "show":
-        print(shipped_config_text(args.name), end="")
+        print(shipped_config_text(args.name, STUDY_PRESETS), end="")
     else:
-        cfg = load_config(args.path)
+        st = load_study(args.path)
+        cfg = st.problem
+        plant = "derived from [vehicle], " + st.axis + " axis" if "plant" not in _tables(st.text) else "[plant]"
         print(f"{args.path}: OK ({cfg.name}: {len(cfg.specs)} specs, {len(cfg.frequencies_rad_s)} design "
-              f"frequencies, parameters {list(cfg.plant.box.names)})")
+              f"frequencies, plant {plant}, parameters {list(cfg.plant.box.names)}, "
+              f"loop {'continuous only' if cfg.loop is None else f'{cfg.loop.rate_hz:g} Hz'}, "
+              f"sha256 {st.sha256[:12]})")
     return 0
+
+
+def _tables(text: str) -> set:
+    import tomllib
+    return set(tomllib.loads(text)) if text else set()

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from qftjax.config import load_config
+from sims.study import load_study
 
 from experiments.output import atomic_output_dir
 
@@ -26,7 +26,7 @@ def run(args) -> int:
     enable(args.compile_cache)
     from experiments.design_study import run_design
 
-    cfg = load_config(args.config)
+    cfg = load_study(args.config).problem       # the whole file is validated first
     with atomic_output_dir(Path(args.out)) as tmp:
         design = run_design(cfg, tmp, svg=args.svg, progress=not args.no_progress)
     verdict = "PASSED" if design["passed"] else "FAILED"

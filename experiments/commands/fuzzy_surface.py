@@ -9,10 +9,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import hashlib
 import math
-import tomllib
-from importlib import resources
 from pathlib import Path
 
 import jax
@@ -20,7 +17,6 @@ import numpy as np
 
 import qftjax
 from experiments.output import atomic_output_dir, write_json
-from sims.controllers.fuzzy_position import resolve_config
 from qftjax.errors import QFTInputError
 from qftjax.fuzzy import LABELS, mf_vertices, universe
 
@@ -38,29 +34,24 @@ _AXES = {
 def add_arguments(parser):
     parser.add_argument("--config", default=None,
                         help="TOML config file (reads [fuzzy] and the [vehicle] mass); "
-                             "default: the shipped paper.toml, or the built-in [RECON] defaults")
+                             "default: the shipped paper study")
     parser.add_argument("--out", required=True, help="output directory (replaced atomically)")
     parser.add_argument("--points", type=int, default=101,
                         help="grid points per input (default 101)")
 
 
 def _load(path):
+    """(typed [fuzzy] with the thrust-universe mass resolved, source, sha256)."""
+    from qftjax.config import parse_toml, read_config_text, text_sha256
+    from sims.study import STUDY_PRESETS, parse_sections
     if path is None:
-        try:
-            text = resources.files("qftjax.configs").joinpath("paper.toml").read_text()
-            source = "shipped:paper"
-        except (FileNotFoundError, ModuleNotFoundError):
-            return {}, "defaults", ""
+        text, source = read_config_text("paper", STUDY_PRESETS)
     else:
-        p = Path(path)
-        if not p.is_file():
+        if not Path(path).is_file():
             raise QFTInputError("--config", str(path), "an existing TOML file")
-        text, source = p.read_text(), str(p)
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise QFTInputError("--config", source, f"valid TOML ({exc})") from None
-    return raw, source, hashlib.sha256(text.encode()).hexdigest()
+        text, source = read_config_text(str(path), STUDY_PRESETS)
+    raw = parse_toml(text, source)
+    return parse_sections(raw, ("vehicle", "fuzzy"))["fuzzy"], source, text_sha256(text)
 
 
 def _variable(bp, gain, offset, unit, scale, lo=None, hi=None):
@@ -136,9 +127,9 @@ def _plot(path, axis, e, r, out, unit, title):
 def run(args) -> int:
     if not (isinstance(args.points, int) and 2 <= args.points <= 1001):
         raise QFTInputError("--points", args.points, "an integer 2..1001")
-    raw, source, sha = _load(args.config)
-    cfg, mass = resolve_config(raw)
-    ctrl = cfg.build(mass)
+    cfg, source, sha = _load(args.config)
+    mass = cfg.mass_kg
+    ctrl = cfg.build()
     with atomic_output_dir(args.out) as tmp:
         write_json(tmp / "config.json", {
             "source": source, "sha256": sha, "qftjax_version": qftjax.__version__,

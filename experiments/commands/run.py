@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from qftjax.config import load_config
+from sims.study import load_study
 
 from experiments.output import atomic_output_dir, write_json
 
@@ -34,17 +34,16 @@ def stages():
     simulator with both controller stacks (QFT-fuzzy and ArduCopter)."""
     from experiments.design_study import run_design
 
-    def design(cfg, tmp, args, results):
-        d = run_design(cfg, tmp, progress=not args.no_progress)
+    def design(study, tmp, args, results):
+        d = run_design(study.problem, tmp, progress=not args.no_progress)
         return {"passed": d["passed"], "controller": d["controller"], "prefilter": d["prefilter"],
                 "hf_gain": d["controller_hf_gain"]}
 
     def scenario(name):
-        def fly(cfg, tmp, args, results):
+        def fly(study, tmp, args, results):
             from experiments.commands.simulate import simulate_into
 
-            raw = _with_design(cfg.raw, results.get("design"))
-            summary = simulate_into(cfg, name, tmp, raw=raw)
+            summary = simulate_into(_with_design(study, results.get("design")), name, tmp)
             return {"cases": {case: {st: _headline(m) for st, m in out.items() if st != "comparison"}
                               for case, out in summary["cases"].items()}}
         return fly
@@ -52,17 +51,14 @@ def stages():
     return [("design", design)] + [(f"simulate_{n}", scenario(n)) for n in SCENARIO_STAGES]
 
 
-def _with_design(raw: dict, design: dict | None) -> dict:
-    """The config tables with ``[design]`` replaced by the design stage's controller/prefilter."""
+def _with_design(study, design: dict | None):
+    """The study flying the design stage's controller/prefilter (its JSON coefficients)."""
     if not design or not design.get("controller"):
-        return raw
-    new = dict(raw)
-    d = dict(raw.get("design", {}))
-    d["controller"] = {k: design["controller"][k] for k in ("num", "den")}
-    if design.get("prefilter"):
-        d["prefilter"] = {k: design["prefilter"][k] for k in ("num", "den")}
-    new["design"] = d
-    return new
+        return study
+    from qftjax.linear.tf import TransferFunction
+    tf = lambda d: TransferFunction(d["num"], d["den"])  # noqa: E731
+    return study.with_design(tf(design["controller"]),
+                             tf(design["prefilter"]) if design.get("prefilter") else None)
 
 
 def _headline(m: dict) -> dict:
@@ -79,7 +75,7 @@ def _done(stage_dir: Path, sha: str) -> dict | None:
 
 
 def run(args) -> int:
-    cfg = load_config(args.config)
+    cfg = load_study(args.config)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summary = {"config": cfg.source, "config_sha256": cfg.sha256, "stages": {}}

@@ -31,9 +31,9 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from qftjax.config import load_config
     from qftjax.errors import QFTInputError
-    from sims.scenarios import SCENARIOS, scenario_settings
+    from sims.scenarios import SCENARIOS
+    from sims.study import load_study
 
     if args.scenario not in SCENARIOS:
         raise QFTInputError("--scenario", args.scenario, f"one of {list(SCENARIOS)}")
@@ -42,9 +42,9 @@ def run(args) -> int:
             raise QFTInputError(flag, v, "a positive integer")
     if args.seed is not None and args.seed < 0:
         raise QFTInputError("--seed", args.seed, "an integer >= 0")
-    cfg = load_config(args.config)
-    scenario_settings(args.scenario, cfg.raw, n_plants=args.n_plants, n_wind=args.n_wind,
-                      seed=args.seed)                     # validate before any heavy work
+    cfg = load_study(args.config)                         # the whole file, validated once
+    cfg.scenario(args.scenario).with_overrides(n_plants=args.n_plants, n_wind=args.n_wind,
+                                               seed=args.seed)   # validate before any heavy work
     with atomic_output_dir(args.out) as tmp:
         summary = simulate_into(cfg, args.scenario, tmp, args.n_plants, args.n_wind, args.seed)
     _print(summary)
@@ -52,13 +52,13 @@ def run(args) -> int:
     return 0
 
 
-def simulate_into(cfg, scenario: str, out_dir, n_plants=None, n_wind=None, seed=None, raw=None) -> dict:
-    """Fly ``scenario`` and write summary.json and plots into the (temporary) ``out_dir``.
-    ``raw`` overrides the config tables (e.g. a tuned controller in ``raw["design"]``)."""
+def simulate_into(cfg, scenario: str, out_dir, n_plants=None, n_wind=None, seed=None) -> dict:
+    """Fly ``scenario`` of study ``cfg`` (``sims.study.StudyConfig``; e.g. ``study.with_design(...)``
+    for a tuned controller) and write summary.json and plots into the (temporary) ``out_dir``."""
     from sims.scenarios import run_scenario
 
     t0 = time.time()
-    res = run_scenario(scenario, cfg.raw if raw is None else raw, n_plants, n_wind, seed,
+    res = run_scenario(scenario, cfg, n_plants, n_wind, seed,
                        progress=lambda m: print(f"  done {m} ({time.time() - t0:.1f} s)"))
     summary = res["summary"]
     import jax

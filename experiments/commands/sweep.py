@@ -1,7 +1,8 @@
 """``qftjax sweep``: tune a family of design problems and tabulate the results.
 
 ``--vary KEY=START:STOP:COUNT`` (repeatable; the family is the Cartesian product) sets a dotted
-key of the config (``plant.parameters.Iyy.range.1``, ``specs.0.weight``, ``design.tune.real_poles``;
+key of the config (``vehicle.iyy.range.1``, ``plant.parameters.k.range.1``, ``specs.0.weight``,
+``design.tune.real_poles``;
 list indices are integers) to ``COUNT`` values from START to STOP (linear; integers stay integers
 when the key holds an integer). Every variant is tuned with the config's ``[design.tune]`` table
 (or the paper structure K(s+z1)(s+z2)/s when it has none) and verified by the classical
@@ -16,7 +17,6 @@ import copy
 import csv
 import itertools
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -91,11 +91,12 @@ def set_key(raw: dict, key: str, value):
 def run(args) -> int:
     from optimize.compile_cache import enable
     enable(args.compile_cache)
-    from qftjax.config import parse_config, read_config_text
+    from qftjax.config import parse_toml, read_config_text
     from optimize.qft_tuner import options_from_config, tune
+    from sims.study import STUDY_PRESETS, parse_study
 
-    text, source = read_config_text(args.config)
-    base = tomllib.loads(text)
+    text, source = read_config_text(args.config, STUDY_PRESETS)
+    base = parse_toml(text, source)
     varies = [parse_vary(v) for v in args.vary]
     base.setdefault("design", {}).setdefault("tune", dict(DEFAULT_TUNE))
     if args.n_starts is not None:
@@ -105,7 +106,8 @@ def run(args) -> int:
         raw = copy.deepcopy(base)
         for (key, _), v in zip(varies, combo):
             set_key(raw, key, v)
-        variants.append((dict(zip([k for k, _ in varies], map(float, combo))), parse_config(raw)))  # validate all first
+        variants.append((dict(zip([k for k, _ in varies], map(float, combo))),
+                         parse_study(raw, source=source).problem))  # validate all first (the whole file)
     rows, details = [], []
     t_all = time.perf_counter()
     for values, cfg in variants:

@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from qftjax.linear.tf import TransferFunction, roots, trim_np as _trim_np  # noqa: F401 (re-exported)
+from qftjax.linear.kernels import polyadd, polyval, roots
+from qftjax.linear.tf import TransferFunction
 
 
 @dataclass(frozen=True)
@@ -34,40 +35,12 @@ def as_np(L) -> NpTF:
     return NpTF(np.asarray(L.num, float), np.asarray(L.den, float), np.asarray(L.delay, float), L.dt)
 
 
-def polyadd(a, b) -> np.ndarray:
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    n = max(a.shape[-1], b.shape[-1])
-    a = np.concatenate([np.zeros(a.shape[:-1] + (n - a.shape[-1],)), a], -1)
-    b = np.concatenate([np.zeros(b.shape[:-1] + (n - b.shape[-1],)), b], -1)
-    return a + b
-
-
-def polymul(a, b) -> np.ndarray:
-    """Product of batched polynomials (descending, last axis), NumPy."""
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    na, nb = a.shape[-1], b.shape[-1]
-    out = np.zeros(np.broadcast_shapes(a.shape[:-1], b.shape[:-1]) + (na + nb - 1,))
-    for i in range(na):
-        out[..., i:i + nb] += a[..., i:i + 1] * b
-    return out
-
-
-def horner(coeffs, x):
-    """NumPy Horner evaluation of batched polynomials (descending, last axis) at x."""
-    coeffs = np.asarray(coeffs)
-    acc = np.zeros(np.broadcast_shapes(coeffs.shape[:-1], np.shape(x)), dtype=complex)
-    for k in range(coeffs.shape[-1]):   # in place: large (plants x frequencies) temporaries are slow
-        np.multiply(acc, x, out=acc)
-        acc += coeffs[..., k]
-    return acc
-
-
 def _eval(sys: TransferFunction, s: np.ndarray) -> np.ndarray:
     """Evaluate a batched TF at per-member points s (batch..., M) (complex), including delay."""
     sys = as_np(sys)
     num = sys.num[..., None, :]
     den = sys.den[..., None, :]
-    val = np.asarray(horner(num, s)) / np.asarray(horner(den, s))
+    val = polyval(num, s, np) / polyval(den, s, np)
     delay = np.asarray(sys.delay)
     if np.any(delay != 0):
         d = delay[..., None] if delay.ndim else delay
@@ -77,11 +50,11 @@ def _eval(sys: TransferFunction, s: np.ndarray) -> np.ndarray:
 
 def characteristic_polynomial(L: TransferFunction) -> np.ndarray:
     """den + num of the loop (delay ignored): closed-loop poles are its roots."""
-    return polyadd(np.asarray(L.den, float), np.asarray(L.num, float))
+    return polyadd(np.asarray(L.den, float), np.asarray(L.num, float), np)
 
 
 def closed_loop_poles(L: TransferFunction) -> np.ndarray:
-    return roots(characteristic_polynomial(L))
+    return roots(characteristic_polynomial(L), np)
 
 
 def stable_by_poles(L: TransferFunction, tol: float = 1e-9) -> np.ndarray:
@@ -99,7 +72,7 @@ def nyquist_unstable_count(L: TransferFunction, w_max: float, n: int = 6000) -> 
     imaginary-axis poles; pure delays are part of L. Returns float counts (integers up to
     numerical error; NaN where the grid was too coarse to track the phase)."""
     L = as_np(L)
-    den_roots = roots(L.den)
+    den_roots = roots(L.den, np)
     if L.dt is None:
         scale = max(w_max, 1.0)
         sigma = 1e-7 * scale
@@ -238,7 +211,7 @@ def _pointwise(flat: NpTF, members: np.ndarray, dt):
 
     def f(wq):
         x = 1j * wq if dt is None else np.exp(1j * wq * dt)
-        val = np.asarray(horner(num, x)) / np.asarray(horner(den, x))
+        val = polyval(num, x, np) / polyval(den, x, np)
         if np.any(delay != 0):
             val = val * np.exp(-1j * wq * delay)
         return val

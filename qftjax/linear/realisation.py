@@ -1,66 +1,68 @@
-"""How a continuous controller is flown: derivative filtering and the sampled loop."""
+"""How a continuous controller is flown: derivative filtering and the sampled loop.
+
+One realisation (:func:`qftjax.linear.kernels.derivative_filter`) serves the verifier, the
+tuner, the exports and the design plots; the sampled loop is described by
+:class:`qftjax.loop.SampledLoop`. Everything here is NumPy on concrete coefficients.
+"""
 from __future__ import annotations
 
 import numpy as np
 
 from qftjax.errors import QFTInputError
+from qftjax.linear import kernels as K
+from qftjax.linear.margins import NpTF, as_np
 from qftjax.linear.tf import TransferFunction
 
 
-def split_polynomial_part(G: TransferFunction) -> tuple[np.ndarray, TransferFunction]:
-    """G = q(s) + G_p(s) with q a polynomial (descending coefficients) and G_p strictly proper
-    (or biproper constant absorbed in q)."""
-    t = G.trimmed()
-    num, den = np.asarray(t.num, float), np.asarray(t.den, float)
-    if num.ndim > 1:
+def split_polynomial_part(G) -> tuple[np.ndarray, TransferFunction]:
+    """G = q(s) + G_p(s) with q a polynomial (descending coefficients) and G_p strictly proper."""
+    g = as_np(G)
+    if g.num.ndim > 1 or g.den.ndim > 1:
         raise QFTInputError("controller", "batched", "realise one controller at a time")
-    q, r = np.polydiv(num, den)
-    r = r if r.size else np.zeros(1)
-    return q, TransferFunction(r, den)
+    q, r = K.polydiv(K.trim(g.num, np), K.trim(g.den, np), np)
+    return q, TransferFunction(r, K.trim(g.den, np))
 
 
-def with_derivative_filter(G: TransferFunction, cutoff_hz: float | None) -> TransferFunction:
-    """Realise the polynomial (derivative) part of ``G`` through a first-order low-pass at
-    ``cutoff_hz``: each term c_k·s^k becomes c_k·s^k / (s/ω_f + 1)^k, as when the error is
-    filtered before it is differentiated. Proper controllers and ``cutoff_hz=None`` pass through."""
-    if cutoff_hz is None:
-        return G
-    if not (cutoff_hz > 0 and np.isfinite(cutoff_hz)):
-        raise QFTInputError("discrete.derivative_filter_hz", cutoff_hz, "a cutoff > 0 Hz (or omit it)")
-    q, Gp = split_polynomial_part(G)
-    wf = 2 * np.pi * cutoff_hz
-    out = Gp
-    deg = q.size - 1
-    for i, c in enumerate(q):
-        k = deg - i
-        if c == 0:
-            continue
-        if k == 0:
-            out = out + float(c)
-            continue
-        num = np.zeros(k + 1)
-        num[0] = c
-        den = np.array([1.0])
-        for _ in range(k):
-            den = np.convolve(den, [1.0 / wf, 1.0])
-        out = out + TransferFunction(num, den)
-    return TransferFunction(out.num, out.den, G.delay, None)
+def with_derivative_filter(G, cutoff_hz: float | None, filter_mode: str = "derivative",
+                           field: str = "loop.derivative_filter_hz"):
+    """The controller as flown with a first-order low-pass F(s) = 1/(s/ω_f + 1) at ``cutoff_hz``
+    (:func:`qftjax.linear.kernels.derivative_filter`: ``"derivative"``: only the polynomial part
+    through F, c_k·s^k -> c_k·s^k·F^k; ``"error"``: C = G·F^m). Proper controllers and
+    ``cutoff_hz=None`` pass through. Returns the type given (TransferFunction or NpTF)."""
+    g = as_np(G)
+    if cutoff_hz is not None and not (cutoff_hz > 0 and np.isfinite(cutoff_hz)):
+        raise QFTInputError(field, cutoff_hz, "a cutoff > 0 Hz (or omit it)")
+    if g.num.ndim > 1 or g.den.ndim > 1:
+        raise QFTInputError("controller", "batched", "realise one controller at a time")
+    num, den = K.trim(g.num, np), K.trim(g.den, np)
+    if cutoff_hz is not None:
+        num, den = K.derivative_filter(num, den, 2 * np.pi * float(cutoff_hz), filter_mode, np)
+    if isinstance(G, TransferFunction):
+        return TransferFunction(num, den, G.delay, None)
+    return NpTF(num, den, g.delay, None)
 
 
-def sampled_loop_parts(G: TransferFunction, P: TransferFunction, rate_hz: float,
-                       derivative_filter_hz: float | None = None, prewarp_rad_s: float | None = None,
-                       computation_delay_samples: int = 1):
-    """Discrete controller (Tustin of the filtered G), ZOH plant (batched) and the loop
-    L_d = G_d·P_d·z^-(delay), all at ``rate_hz``. The plant's own delay is rounded to samples."""
-    if not (rate_hz > 0 and np.isfinite(rate_hz)):
-        raise QFTInputError("discrete.rate_hz", rate_hz, "a sample rate > 0 Hz")
-    if computation_delay_samples < 0:
-        raise QFTInputError("discrete.computation_delay_samples", computation_delay_samples, "an integer >= 0")
-    dt = 1.0 / rate_hz
-    Gf = with_derivative_filter(G, derivative_filter_hz)
-    Gd = Gf.c2d(dt, "tustin", prewarp_rad_s)
-    plant_delay = np.round(np.asarray(P.delay) / dt) * dt
-    Pd = TransferFunction(P.num, P.den, 0.0).c2d(dt, "zoh")
-    Pd = TransferFunction(Pd.num, Pd.den, plant_delay, dt)
-    delay = TransferFunction(np.array([1.0]), np.array([1.0]), computation_delay_samples * dt, dt)
-    return Gd, Pd, delay
+def sampled_controller(G, loop, F=None):
+    """(G_d, F_d) as flown in ``loop`` (a :class:`qftjax.loop.SampledLoop`): the Tustin image
+    (prewarped when ``loop.prewarp_rad_s`` is set) of the filtered controller, and of the
+    prefilter with the same map (None without one). NpTF, sample time ``loop.dt``."""
+    Gf = with_derivative_filter(as_np(G), loop.derivative_filter_hz, loop.filter_mode)
+    gn, gd = K.tustin(Gf.num, Gf.den, loop.dt, loop.prewarp_rad_s, "loop.prewarp_rad_s", np)
+    Gd = NpTF(gn, gd, np.asarray(Gf.delay, float), loop.dt)
+    if F is None:
+        return Gd, None
+    f = as_np(F)
+    fn, fd = K.tustin(f.num, f.den, loop.dt, loop.prewarp_rad_s, "loop.prewarp_rad_s", np)
+    return Gd, NpTF(fn, fd, np.asarray(f.delay, float), loop.dt)
+
+
+def sampled_loop_parts(G, P, loop):
+    """(G_d, P_d, z^-d) of the flown loop L_d = G_d·P_d·z^-d: :func:`sampled_controller`, the ZOH
+    plant (batched; its own delay rounded to samples) and the computation delay, as NpTF."""
+    dt = loop.dt
+    Gd, _ = sampled_controller(G, loop)
+    p = as_np(P)
+    pn, pd = K.zoh(p.num, p.den, dt, np)
+    plant_delay = np.round(np.asarray(p.delay, float) / dt) * dt
+    return (Gd, NpTF(pn, pd, plant_delay, dt),
+            NpTF(np.array([1.0]), np.array([1.0]), np.asarray(loop.computation_delay_samples * dt), dt))

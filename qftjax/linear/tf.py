@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qftjax.errors import QFTInputError
+from qftjax.linear import kernels as K
 
 
 def _is_concrete(x) -> bool:
@@ -83,7 +84,7 @@ class TransferFunction:
 
     def trimmed(self) -> "TransferFunction":
         """Drop leading coefficients that are zero for every batch member."""
-        return TransferFunction(_trim(self.num), _trim(self.den), self.delay, self.dt)
+        return TransferFunction(K.trim(self.num, jnp), K.trim(self.den, jnp), self.delay, self.dt)
 
     def __getitem__(self, idx) -> "TransferFunction":
         """Select batch members (index on the leading axes)."""
@@ -101,7 +102,7 @@ class TransferFunction:
         x = jnp.asarray(x)
         num = self.num.reshape(self.num.shape[:-1] + (1,) * x.ndim + self.num.shape[-1:])
         den = self.den.reshape(self.den.shape[:-1] + (1,) * x.ndim + self.den.shape[-1:])
-        val = horner(num, x) / horner(den, x)
+        val = K.polyval(num, x, jnp) / K.polyval(den, x, jnp)
         delay = jnp.asarray(self.delay)
         d = delay.reshape(delay.shape + (1,) * x.ndim)
         # continuous: e^{-s·τ}; discrete: z^{-τ/dt}
@@ -117,22 +118,22 @@ class TransferFunction:
 
     def dc_gain(self) -> jax.Array:
         x = 0.0 if self.dt is None else 1.0
-        n = horner(self.num, jnp.asarray(x))
-        d = horner(self.den, jnp.asarray(x))
+        n = K.polyval(self.num, jnp.asarray(x), jnp)
+        d = K.polyval(self.den, jnp.asarray(x), jnp)
         return jnp.where(d == 0, jnp.inf * jnp.sign(jnp.where(n == 0, 1.0, n)), n / jnp.where(d == 0, 1.0, d))
 
     def hf_gain(self) -> jax.Array:
         """High-frequency gain k_hf = lim s^r·G(s), r the relative degree (continuous)."""
-        num, den = _trim(self.num), _trim(self.den)
+        num, den = K.trim(self.num, jnp), K.trim(self.den, jnp)
         return num[..., 0] / den[..., 0]
 
     def poles(self) -> np.ndarray:
         """Roots of the denominator, shape batch + (deg,) (complex)."""
-        return roots(self.den)
+        return K.roots(self.den, np)
 
     def zeros(self) -> np.ndarray:
         """Roots of the numerator, shape batch + (deg,) (complex)."""
-        return roots(self.num)
+        return K.roots(self.num, np)
 
     # ----------------------------------------------------------------- algebra
     def _coerce(self, other) -> "TransferFunction":
@@ -144,7 +145,7 @@ class TransferFunction:
 
     def series(self, other) -> "TransferFunction":
         o = self._coerce(other)
-        return TransferFunction(polymul(self.num, o.num), polymul(self.den, o.den),
+        return TransferFunction(K.polymul(self.num, o.num, jnp), K.polymul(self.den, o.den, jnp),
                                 jnp.asarray(self.delay) + jnp.asarray(o.delay), self.dt)
 
     __mul__ = series
@@ -155,8 +156,8 @@ class TransferFunction:
     def parallel(self, other) -> "TransferFunction":
         o = self._coerce(other)
         _require_same_delay(self, o)
-        return TransferFunction(polyadd(polymul(self.num, o.den), polymul(o.num, self.den)),
-                                polymul(self.den, o.den), self.delay, self.dt)
+        return TransferFunction(K.polyadd(K.polymul(self.num, o.den, jnp), K.polymul(o.num, self.den, jnp), jnp),
+                                K.polymul(self.den, o.den, jnp), self.delay, self.dt)
 
     __add__ = parallel
 
@@ -178,8 +179,8 @@ class TransferFunction:
         if not (np.all(np.asarray(o.delay) == 0) and np.all(np.asarray(self.delay) == 0)):
             raise QFTInputError("delay", "nonzero", "feedback of systems with a pure delay has no "
                                 "rational form; evaluate L/(1+L) on the frequency response instead")
-        num = polymul(self.num, o.den)
-        den = polyadd(polymul(self.den, o.den), -sign * polymul(self.num, o.num))
+        num = K.polymul(self.num, o.den, jnp)
+        den = K.polyadd(K.polymul(self.den, o.den, jnp), -sign * K.polymul(self.num, o.num, jnp), jnp)
         return TransferFunction(num, den, 0.0, self.dt)
 
     # ----------------------------------------------------------------- discretisation
@@ -192,11 +193,10 @@ class TransferFunction:
         if not (dt > 0):
             raise QFTInputError("dt", dt, "sample time must be > 0 s")
         if method == "tustin":
-            c = 2.0 / dt if prewarp_rad_s is None else prewarp_rad_s / np.tan(prewarp_rad_s * dt / 2.0)
-            num, den = _bilinear(self.num, self.den, c, inverse=False)
+            num, den = K.bilinear(self.num, self.den, K.tustin_constant(dt, prewarp_rad_s, "prewarp_rad_s"), False, jnp)
         elif method == "zoh":
             self.require_proper("c2d(zoh)")
-            num, den = _zoh(self.trimmed(), dt)
+            num, den = K.zoh(self.num, self.den, dt, jnp)
         else:
             raise QFTInputError("method", method, "allowed: 'tustin', 'zoh'")
         lead = den[..., :1]
@@ -208,11 +208,11 @@ class TransferFunction:
             raise QFTInputError("d2c", None, "system is already continuous")
         dt = self.dt
         if method == "tustin":
-            c = 2.0 / dt if prewarp_rad_s is None else prewarp_rad_s / np.tan(prewarp_rad_s * dt / 2.0)
-            num, den = _bilinear(self.num, self.den, c, inverse=True)
+            num, den = K.bilinear(self.num, self.den, K.tustin_constant(dt, prewarp_rad_s, "prewarp_rad_s"), True, jnp)
             t = TransferFunction(num, den, self.delay, None).trimmed()
         elif method == "zoh":
-            t = _d2c_zoh(self, dt)
+            _require_unbatched(self)
+            t = TransferFunction(*K.d2c_zoh(self.num, self.den, dt))
         else:
             raise QFTInputError("method", method, "allowed: 'tustin', 'zoh'")
         lead = t.den[..., :1]
@@ -223,7 +223,7 @@ class TransferFunction:
         import scipy.signal as sig
 
         _require_unbatched(self)
-        num, den = np.asarray(_trim(self.num)), np.asarray(_trim(self.den))
+        num, den = K.trim(np.asarray(self.num), np), K.trim(np.asarray(self.den), np)
         return sig.TransferFunction(num, den) if self.dt is None else sig.TransferFunction(num, den, dt=self.dt)
 
     @classmethod
@@ -238,7 +238,7 @@ class TransferFunction:
         import control
 
         _require_unbatched(self)
-        num, den = np.asarray(_trim(self.num)), np.asarray(_trim(self.den))
+        num, den = K.trim(np.asarray(self.num), np), K.trim(np.asarray(self.den), np)
         dt = 0 if self.dt is None else self.dt
         return control.tf(num, den, dt)
 
@@ -272,168 +272,11 @@ def zpk(zeros, poles, gain, dt: float | None = None) -> TransferFunction:
     return TransferFunction(np.real(num), np.real(den), 0.0, dt)
 
 
-# --------------------------------------------------------------------- polynomial kernels
-def horner(coeffs: jax.Array, x: jax.Array) -> jax.Array:
-    """Evaluate batched polynomials (descending, last axis) at ``x`` (broadcasting)."""
-    acc = jnp.zeros(jnp.broadcast_shapes(coeffs.shape[:-1], jnp.shape(x)), dtype=jnp.result_type(coeffs, x))
-    for k in range(coeffs.shape[-1]):
-        acc = acc * x + coeffs[..., k]
-    return acc
-
-
-def polymul(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Product of batched polynomials (descending, last axis)."""
-    a, b = jnp.asarray(a), jnp.asarray(b)
-    na, nb = a.shape[-1], b.shape[-1]
-    batch = jnp.broadcast_shapes(a.shape[:-1], b.shape[:-1])
-    out = jnp.zeros(batch + (na + nb - 1,), dtype=jnp.result_type(a, b))
-    for i in range(na):
-        out = out.at[..., i:i + nb].add(a[..., i:i + 1] * b)
-    return out
-
-
-def polyadd(a: jax.Array, b: jax.Array) -> jax.Array:
-    a, b = jnp.asarray(a), jnp.asarray(b)
-    n = max(a.shape[-1], b.shape[-1])
-    a = jnp.pad(a, [(0, 0)] * (a.ndim - 1) + [(n - a.shape[-1], 0)])
-    b = jnp.pad(b, [(0, 0)] * (b.ndim - 1) + [(n - b.shape[-1], 0)])
-    return a + b
-
-
 def _degree(c) -> int:
     c = np.asarray(c)
     nz = np.any(c.reshape(-1, c.shape[-1]) != 0, axis=0)
     idx = np.flatnonzero(nz)
     return int(c.shape[-1] - 1 - idx[0]) if idx.size else 0
-
-
-def trim_np(c) -> np.ndarray:
-    """Drop leading coefficients that are zero for every batch member (NumPy, float)."""
-    c = np.asarray(c, float)
-    nz = np.any(c.reshape(-1, c.shape[-1]) != 0, axis=0)
-    idx = np.flatnonzero(nz)
-    start = int(idx[0]) if idx.size else c.shape[-1] - 1
-    return c[..., start:]
-
-
-def _trim(c):
-    """Remove leading coefficients that are zero for all batch members (concrete arrays only)."""
-    if isinstance(c, jax.core.Tracer):
-        return c
-    arr = np.asarray(c)
-    nz = np.any(arr.reshape(-1, arr.shape[-1]) != 0, axis=0)
-    idx = np.flatnonzero(nz)
-    start = int(idx[0]) if idx.size else arr.shape[-1] - 1
-    return jnp.asarray(c)[..., start:]
-
-
-def roots(c) -> np.ndarray:
-    """Polynomial roots via companion-matrix eigenvalues, batched; shape batch + (deg,)."""
-    c = trim_np(c)
-    n = c.shape[-1] - 1
-    batch = c.shape[:-1]
-    if n == 0:
-        return np.zeros(batch + (0,), complex)
-    flat = c.reshape(-1, n + 1)
-    if np.any(flat[:, 0] == 0):
-        out = np.full((flat.shape[0], n), np.nan + 0j)
-        for i, row in enumerate(flat):
-            r = np.roots(row)
-            out[i, : r.size] = r
-        return out.reshape(batch + (n,))
-    comp = np.zeros((flat.shape[0], n, n))
-    comp[:, 0, :] = -flat[:, 1:] / flat[:, :1]
-    comp[:, np.arange(1, n), np.arange(n - 1)] = 1.0
-    return np.linalg.eigvals(comp).reshape(batch + (n,))
-
-
-def _bilinear(num, den, c, inverse: bool):
-    """Substitute s = c(z-1)/(z+1) (or its inverse z = (1+s/c)/(1-s/c)) into num/den."""
-    num, den = jnp.asarray(num), jnp.asarray(den)
-    n = max(num.shape[-1], den.shape[-1]) - 1
-    num = polyadd(jnp.zeros(n + 1), num)
-    den = polyadd(jnp.zeros(n + 1), den)
-    # basis[k] = polynomial of x^(n-k) after substitution, times the common factor
-    if not inverse:
-        a, b = np.array([c, -c]), np.array([1.0, 1.0])  # c(z-1), (z+1)
-    else:
-        a, b = np.array([1.0 / c, 1.0]), np.array([-1.0 / c, 1.0])  # (1+s/c), (1-s/c)
-    basis = []
-    for k in range(n + 1):
-        p = np.array([1.0])
-        for _ in range(n - k):
-            p = np.convolve(p, a)
-        for _ in range(k):
-            p = np.convolve(p, b)
-        basis.append(p)
-    B = jnp.asarray(np.stack(basis))  # (n+1, n+1)
-    return num @ B, den @ B
-
-
-def companion_ss(num, den):
-    """Controllable canonical state space of a proper SISO TF (unbatched or batched)."""
-    num, den = jnp.asarray(num), jnp.asarray(den)
-    n = den.shape[-1] - 1
-    num = polyadd(jnp.zeros(n + 1), num)
-    lead = den[..., :1]
-    den, num = den / lead, num / lead
-    D = num[..., 0]
-    Cfull = num[..., 1:] - D[..., None] * den[..., 1:]
-    batch = den.shape[:-1]
-    A = jnp.zeros(batch + (n, n))
-    A = A.at[..., 0, :].set(-den[..., 1:])
-    if n > 1:
-        A = A.at[..., jnp.arange(1, n), jnp.arange(n - 1)].set(1.0)
-    B = jnp.zeros(batch + (n, 1)).at[..., 0, 0].set(1.0)
-    C = Cfull[..., None, :]
-    return A, B, C, D
-
-
-def charpoly(A: jax.Array) -> jax.Array:
-    """Characteristic polynomial coefficients det(zI - A) by Faddeev-LeVerrier (differentiable)."""
-    n = A.shape[-1]
-    eye = jnp.eye(n, dtype=A.dtype)
-    coeffs = [jnp.ones(A.shape[:-2], dtype=A.dtype)]
-    M = jnp.zeros_like(A)
-    for k in range(1, n + 1):
-        M = A @ M + coeffs[-1][..., None, None] * eye
-        ck = -jnp.trace(A @ M, axis1=-2, axis2=-1) / k
-        coeffs.append(ck)
-    return jnp.stack(coeffs, axis=-1)
-
-
-def ss2tf(A, B, C, D):
-    """SISO state space to (num, den), batched, via det identities (differentiable)."""
-    den = charpoly(A)
-    num = charpoly(A - B @ C) - den + D[..., None] * den
-    return num, den
-
-
-def _zoh(sys: TransferFunction, dt: float):
-    n = sys.den.shape[-1] - 1
-    if n == 0:
-        return sys.num / sys.den, jnp.ones_like(sys.den)
-    A, B, C, D = companion_ss(sys.num, sys.den)
-    batch = A.shape[:-2]
-    M = jnp.zeros(batch + (n + 1, n + 1))
-    M = M.at[..., :n, :n].set(A * dt).at[..., :n, n:].set(B * dt)
-    E = jax.scipy.linalg.expm(M) if not batch else jax.vmap(jax.scipy.linalg.expm)(M.reshape((-1, n + 1, n + 1))).reshape(M.shape)
-    Ad, Bd = E[..., :n, :n], E[..., :n, n:]
-    return ss2tf(Ad, Bd, C, D)
-
-
-def _d2c_zoh(sys: TransferFunction, dt: float) -> TransferFunction:
-    import scipy.linalg
-
-    _require_unbatched(sys)
-    t = sys.trimmed()
-    n = t.den.shape[-1] - 1
-    A, B, C, D = (np.asarray(x) for x in companion_ss(t.num, t.den))
-    M = np.zeros((n + 1, n + 1))
-    M[:n, :n], M[:n, n:], M[n, n] = A, B, 1.0
-    L = np.real(scipy.linalg.logm(M)) / dt
-    num, den = ss2tf(jnp.asarray(L[:n, :n]), jnp.asarray(L[:n, n:]), jnp.asarray(C), jnp.asarray(D))
-    return TransferFunction(num, den, 0.0, None).trimmed()
 
 
 def _require_unbatched(sys: TransferFunction):
@@ -447,4 +290,4 @@ def _require_same_delay(a: TransferFunction, b: TransferFunction):
                             "parallel connection needs equal delays")
 
 
-__all__ = ["TransferFunction", "tf", "zpk", "horner", "polymul", "polyadd", "roots", "charpoly", "ss2tf", "companion_ss"]
+__all__ = ["TransferFunction", "tf", "zpk"]

@@ -10,57 +10,16 @@ from __future__ import annotations
 import numpy as np
 
 from qftjax.errors import QFTInputError
-from qftjax.linear.tf import TransferFunction, trim_np as _trim_np
+from qftjax.linear import kernels as K
+from qftjax.linear.tf import TransferFunction
 
 
-def _proper_np(num, den):
-    """Batched (num, den) padded to the same length and normalised to a monic denominator;
-    flattened to (B, n+1)."""
-    num, den = np.asarray(num, float), np.asarray(den, float)
-    n = den.shape[-1] - 1
-    if num.shape[-1] > n + 1:
-        raise QFTInputError("step response system", f"numerator degree {num.shape[-1] - 1} > {n}",
-                            "the transfer function must be proper (deg num <= deg den)")
-    batch = np.broadcast_shapes(num.shape[:-1], den.shape[:-1])
-    num = np.concatenate([np.zeros(num.shape[:-1] + (n + 1 - num.shape[-1],)), num], -1)
-    num = np.broadcast_to(num, batch + (n + 1,)).reshape(-1, n + 1)
-    den = np.broadcast_to(den, batch + (n + 1,)).reshape(-1, n + 1)
-    lead = den[:, :1]
-    return num / lead, den / lead, batch
-
-
-def companion_np(num, den):
-    """Controllable canonical form of monic, same-length (B, n+1) num/den: A (B,n,n), B (n,),
-    C (B,n), D (B,) — the NumPy twin of :func:`qftjax.linear.tf.companion_ss`."""
-    n = den.shape[-1] - 1
-    D = num[:, 0]
-    C = num[:, 1:] - D[:, None] * den[:, 1:]
-    A = np.zeros((den.shape[0], n, n))
-    A[:, 0, :] = -den[:, 1:]
-    if n > 1:
-        A[:, np.arange(1, n), np.arange(n - 1)] = 1.0
-    Bv = np.zeros(n)
-    if n:
-        Bv[0] = 1.0
-    return A, Bv, C, D
-
-
-def expm_np(M: np.ndarray, order: int = 18) -> np.ndarray:
-    """Matrix exponential of a batch (B, n, n): Taylor series of order 18 after scaling to
-    ||M/2^s||_1 <= 0.25 (truncation < 1e-28 relative), then s squarings. Vectorised over the
-    batch (scipy.linalg.expm loops over the batch in Python-level Pade calls)."""
-    M = np.asarray(M, float)
-    nrm = np.max(np.sum(np.abs(M), -2), -1)
-    s = np.maximum(0, np.ceil(np.log2(np.maximum(nrm, 1e-300) / 0.25))).astype(int)
-    A = M / (2.0 ** s)[:, None, None]
-    E = np.broadcast_to(np.eye(M.shape[-1]), M.shape).copy()
-    term = E.copy()
-    for k in range(1, order + 1):
-        term = term @ A / k
-        E += term
-    for j in range(int(s.max()) if s.size else 0):
-        E = np.where((s > j)[:, None, None], E @ E, E)
-    return E
+def _flat_ss(num, den):
+    """Controllable canonical form of batched proper num/den, flattened over the batch:
+    A (B, n, n), B (B, n), C (B, n), D (B,), and the batch shape."""
+    A, Bv, C, D = K.companion(K.trim(num, np), K.trim(den, np), np)
+    batch, n = A.shape[:-2], A.shape[-1]
+    return (A.reshape(-1, n, n), Bv.reshape(-1, n), C.reshape(-1, n), D.reshape(-1)), batch
 
 
 def _run_ss(Ad, Bd, C, D, u):
@@ -86,20 +45,19 @@ def step_response(sys: TransferFunction, t_final_s: float, n_points: int = 1001)
     if sys.dt is not None:
         y = discrete_step(sys, n_points)
         return np.arange(n_points) * sys.dt, y
-    num, den = _trim_np(sys.num), _trim_np(sys.den)
+    num, den = K.trim(sys.num, np), K.trim(sys.den, np)
     if num.shape[-1] > den.shape[-1]:
         raise QFTInputError("step response system", f"numerator degree {num.shape[-1] - 1} > denominator degree "
                             f"{den.shape[-1] - 1}", "the transfer function must be proper (deg num <= deg den)")
-    num, den, batch = _proper_np(num, den)
-    n = den.shape[-1] - 1
+    (A, Bv, C, D), batch = _flat_ss(num, den)
+    n = A.shape[-1]
     if n == 0:
-        y = np.broadcast_to((num[:, -1] / den[:, -1])[:, None], (num.shape[0], n_points)).reshape(batch + (n_points,))
+        y = np.broadcast_to(D[:, None], (D.shape[0], n_points)).reshape(batch + (n_points,))
     else:
-        A, Bv, C, D = companion_np(num, den)
         M = np.zeros((A.shape[0], n + 1, n + 1))
         M[:, :n, :n] = A * dt
         M[:, :n, n] = Bv * dt
-        E = expm_np(M)
+        E = K.expm(M, np)
         y = _run_ss(E[:, :n, :n], E[:, :n, n], C, D, np.ones(n_points)).reshape(batch + (n_points,))
     d = np.round(np.asarray(sys.delay, float) / dt).astype(int)
     if np.any(d > 0):
@@ -119,12 +77,11 @@ def _delay_rows(y, d):
 
 
 def discrete_step(sys: TransferFunction, n_points: int) -> np.ndarray:
-    num, den = _trim_np(sys.num), _trim_np(sys.den)
+    num, den = K.trim(sys.num, np), K.trim(sys.den, np)
     if num.shape[-1] > den.shape[-1]:
         raise QFTInputError("discrete step system", f"numerator degree {num.shape[-1] - 1} > denominator degree "
                             f"{den.shape[-1] - 1}", "the transfer function must be proper (deg num <= deg den)")
-    num, den, batch = _proper_np(num, den)
-    A, Bv, C, D = companion_np(num, den)
+    (A, Bv, C, D), batch = _flat_ss(num, den)
     y = _run_ss(A, Bv, C, D, np.ones(n_points)).reshape(batch + (n_points,))
     k = np.round(np.asarray(sys.delay, float) / sys.dt).astype(int)
     return _delay_rows(y, k) if np.any(k > 0) else y
@@ -144,8 +101,7 @@ def loop_step_response(F: TransferFunction, G: TransferFunction, P: TransferFunc
     d = int(extra_delay_samples + np.max(np.round(np.asarray(P.delay, float) / dt)))
     parts = []
     for s in (F, G, P):
-        num, den, batch = _proper_np(_trim_np(s.num), _trim_np(s.den))
-        parts.append((companion_np(num, den), batch))
+        parts.append(_flat_ss(s.num, s.den))
     batch = np.broadcast_shapes(*(b for _, b in parts))
     nb = int(np.prod(batch)) if batch else 1
 
@@ -154,8 +110,8 @@ def loop_step_response(F: TransferFunction, G: TransferFunction, P: TransferFunc
         k = A.shape[0]
         if k == nb:
             return A, Bv, C, D
-        return (np.broadcast_to(A, (nb,) + A.shape[1:]), Bv, np.broadcast_to(C, (nb,) + C.shape[1:]),
-                np.broadcast_to(D, (nb,)))
+        return (np.broadcast_to(A, (nb,) + A.shape[1:]), np.broadcast_to(Bv, (nb,) + Bv.shape[1:]),
+                np.broadcast_to(C, (nb,) + C.shape[1:]), np.broadcast_to(D, (nb,)))
     (Af, Bf, Cf, Df), (Ag, Bg, Cg, Dg), (Ap, Bp, Cp, _) = (expand(ss) for ss, _ in parts)
     xf, xg, xp = np.zeros(Cf.shape), np.zeros(Cg.shape), np.zeros(Cp.shape)
     buf = np.zeros((nb, d + 1))

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from sims.controllers.ac_pid import PIDGains, pid_init, pid_step
+from sims.controllers.ac_pid import PIDGains, PIDState, pid_init, pid_step
 from sims.controllers.base import AttitudeSetpoint, Observation, Reference
 from sims.controllers.discrete import lowpass_alpha, match_dtypes, sqrt_controller
 from sims.controllers.limits import GRAVITY_MSS, RECON, authority
@@ -142,6 +142,34 @@ def _wrap_pi(a):
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
+class ArduAttitudeState:
+    """State of :class:`ArduAttitudeController` (axes roll, pitch, yaw)."""
+
+    att_target: jax.Array   # (3,) shaped attitude target, rad
+    rate_ff: jax.Array      # (3,) shaped Euler-rate feed-forward, rad/s
+    started: jax.Array      # () bool: False until the first tick (target snaps to the attitude)
+    pids: tuple             # three PIDState: rate PIDs roll, pitch, yaw
+    sat: jax.Array          # (3,) bool: rate-PID output saturated on the last tick
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class ArduPositionState:
+    """State of :class:`ArduPositionController`."""
+
+    err: jax.Array          # (2,) filtered horizontal velocity error, m/s
+    deriv: jax.Array        # (2,) filtered derivative of err, m/s²
+    integ: jax.Array        # (2,) velocity integrator, m/s²
+    started: jax.Array      # () bool: False until the first tick (filter reset)
+    limited: jax.Array      # () bool: lean limit active on the last tick
+    vz_prev: jax.Array      # () previous observed vertical velocity, m/s
+    accz: PIDState          # vertical-acceleration PID
+    thr_limit: jax.Array    # () bool: throttle at a limit on the last tick
+    thr_f: jax.Array        # () low-passed throttle (motors' 2 Hz filter)
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
 class ArduAttitudeController:
     """ArduCopter attitude + rate controller. params: ArduPilot-named dict; torque_max_nm (3,)."""
 
@@ -154,18 +182,18 @@ class ArduAttitudeController:
         return ArduAttitudeController(params if params is not None else make_params(),
                                       jnp.asarray(auth["torque_max_nm"], dtype=float))
 
-    def init(self):
+    def init(self) -> ArduAttitudeState:
         z = jnp.zeros(3)
-        return dict(att_target=z, rate_ff=z, started=jnp.zeros((), bool),
-                    pids=tuple(pid_init() for _ in range(3)), sat=jnp.zeros(3, bool))
+        return ArduAttitudeState(att_target=z, rate_ff=z, started=jnp.zeros((), bool),
+                                 pids=tuple(pid_init() for _ in range(3)), sat=jnp.zeros(3, bool))
 
-    def step(self, state, obs: Observation, sp: AttitudeSetpoint, dt: float):
+    def step(self, state: ArduAttitudeState, obs: Observation, sp: AttitudeSetpoint, dt: float):
         P = self.params
         dtype = jnp.result_type(obs.euler)
         att = obs.euler
-        started = state["started"]
-        tgt = jnp.where(started, state["att_target"], att)
-        rate_ff = jnp.where(started, state["rate_ff"], jnp.zeros_like(state["rate_ff"]))
+        started = state.started
+        tgt = jnp.where(started, state.att_target, att)
+        rate_ff = jnp.where(started, state.rate_ff, jnp.zeros_like(state.rate_ff))
         acc = jnp.stack([P["ATC_ACCEL_R_MAX"], P["ATC_ACCEL_P_MAX"], P["ATC_ACCEL_Y_MAX"]]) * CDEG
         tc = jnp.maximum(P["ATC_INPUT_TC"], 0.01)
         ff_on = P["ATC_RATE_FF_ENAB"] > 0.5
@@ -190,13 +218,13 @@ class ArduAttitudeController:
         # rate loop
         outs, pids = [], []
         for i, ax in enumerate(("ATC_RAT_RLL", "ATC_RAT_PIT", "ATC_RAT_YAW")):
-            o, s = pid_step(_pid(P, ax), state["pids"][i], rate_target[i], obs.rates[i], dt,
-                            limit=state["sat"][i])
+            o, s = pid_step(_pid(P, ax), state.pids[i], rate_target[i], obs.rates[i], dt,
+                            limit=state.sat[i])
             outs.append(o)
             pids.append(s)
         out = jnp.stack(outs)
         torques = jnp.clip(out, -1.0, 1.0) * self.torque_max_nm
-        new = dict(att_target=tgt, rate_ff=new_ff, started=jnp.ones((), bool), pids=tuple(pids),
+        new = ArduAttitudeState(att_target=tgt, rate_ff=new_ff, started=jnp.ones((), bool), pids=tuple(pids),
                    sat=jnp.abs(out) >= 1.0)
         return torques.astype(dtype), match_dtypes(new, state)
 
@@ -250,17 +278,17 @@ class ArduPositionController:
                                       jnp.asarray(auth["thrust_max_n"], dtype=float),
                                       jnp.asarray(2.0))
 
-    def init(self):
+    def init(self) -> ArduPositionState:
         z2 = jnp.zeros(2)
-        return dict(err=z2, deriv=z2, integ=z2, started=jnp.zeros((), bool), limited=jnp.zeros((), bool),
-                    vz_prev=jnp.zeros(()), accz=pid_init(), thr_limit=jnp.zeros((), bool),
-                    thr_f=jnp.zeros(()))
+        return ArduPositionState(err=z2, deriv=z2, integ=z2, started=jnp.zeros((), bool),
+                                 limited=jnp.zeros((), bool), vz_prev=jnp.zeros(()), accz=pid_init(),
+                                 thr_limit=jnp.zeros((), bool), thr_f=jnp.zeros(()))
 
-    def step(self, state, obs: Observation, ref: Reference, dt: float):
+    def step(self, state: ArduPositionState, obs: Observation, ref: Reference, dt: float):
         P = self.params
         pos, vel = obs.pos, obs.vel
         rpos, rvel, racc = ref.pos, ref.vel, ref.acc
-        started = state["started"]
+        started = state.started
         # --- horizontal: P (sqrt) -> velocity PID_2D -> acceleration -> lean angles
         vcorr = _sqrt_controller_vec(rpos[:2] - pos[:2], P["PSC_POSXY_P"],
                                      P["WPNAV_ACCEL"] / 100.0, dt)
@@ -270,14 +298,14 @@ class ArduPositionController:
         verr_raw = vcorr + rvel[:2] - vel[:2]
         a_e = lowpass_alpha(dt, P["PSC_VELXY_FLTE"])
         a_d = lowpass_alpha(dt, P["PSC_VELXY_FLTD"])
-        err = jnp.where(started, state["err"] + a_e * (verr_raw - state["err"]), verr_raw)
-        deriv = jnp.where(started, state["deriv"] + a_d * ((err - state["err"]) / dt - state["deriv"]),
-                          jnp.zeros_like(state["deriv"]))
+        err = jnp.where(started, state.err + a_e * (verr_raw - state.err), verr_raw)
+        deriv = jnp.where(started, state.deriv + a_d * ((err - state.err) / dt - state.deriv),
+                          jnp.zeros_like(state.deriv))
         delta = err * P["PSC_VELXY_I"] * dt
-        integ_prev = state["integ"]
+        integ_prev = state.integ
         # integrator held when the lean limit is active and the step would grow the integrator
         grow = jnp.sum(delta * integ_prev) > 0
-        integ = jnp.where(state["limited"] & grow, integ_prev, integ_prev + delta)
+        integ = jnp.where(state.limited & grow, integ_prev, integ_prev + delta)
         imax = P["PSC_VELXY_IMAX"] / 100.0
         inorm = jnp.sqrt(jnp.sum(integ ** 2) + 1e-30)
         integ = integ * jnp.minimum(1.0, imax / inorm)
@@ -288,41 +316,60 @@ class ArduPositionController:
         vz_t = sqrt_controller(rpos[2] - pos[2], P["PSC_POSZ_P"], P["WPNAV_ACCEL_Z"] / 100.0, dt)
         vz_t = jnp.clip(vz_t + rvel[2], -P["WPNAV_SPEED_DN"] / 100.0, P["WPNAV_SPEED_UP"] / 100.0)
         az_t = P["PSC_VELZ_P"] * (vz_t - vel[2]) + racc[2]
-        az_meas = jnp.where(started, (vel[2] - state["vz_prev"]) / dt, 0.0)
+        az_meas = jnp.where(started, (vel[2] - state.vz_prev) / dt, 0.0)
         # AC_PID_ACCZ works in cm/s² with output ×0.001: in m/s² the gains scale by 0.1
         g = PIDGains(P["PSC_ACCZ_P"] * 0.1, P["PSC_ACCZ_I"] * 0.1, P["PSC_ACCZ_D"] * 0.1,
                      P["PSC_ACCZ_IMAX"] * 0.001, P["PSC_ACCZ_FLTT"], P["PSC_ACCZ_FLTE"],
                      P["PSC_ACCZ_FLTD"], jnp.zeros_like(P["PSC_ACCZ_P"]))
-        thr_pid, accz = pid_step(g, state["accz"], az_t, az_meas, dt, limit=state["thr_limit"])
+        thr_pid, accz = pid_step(g, state.accz, az_t, az_meas, dt, limit=state.thr_limit)
         thr = thr_pid + self.thr_hover
         cos_tilt = jnp.cos(obs.euler[0]) * jnp.cos(obs.euler[1])
         boost = 1.0 / jnp.clip(cos_tilt, 0.5, 1.0) * jnp.clip(10.0 * cos_tilt, 0.0, 1.0)
         thr_b = thr * boost
         a_thr = lowpass_alpha(dt, self.throttle_cutoff_hz)     # motors' throttle filter
-        thr_f = jnp.where(started, state["thr_f"] + a_thr * (thr_b - state["thr_f"]), thr_b)
+        thr_f = jnp.where(started, state.thr_f + a_thr * (thr_b - state.thr_f), thr_b)
         thr_out = jnp.clip(thr_f, 0.0, 1.0)
         dtype = jnp.result_type(obs.pos)
         sp = AttitudeSetpoint(roll=roll.astype(dtype), pitch=pitch.astype(dtype),
                               yaw_rate=jnp.zeros((), dtype),
                               thrust=(thr_out * self.thrust_max_n).astype(dtype))
-        new = dict(err=err, deriv=deriv, integ=integ, started=jnp.ones((), bool), limited=limited,
-                   vz_prev=vel[2], accz=accz, thr_limit=(thr_f >= 1.0) | (thr_f <= 0.0), thr_f=thr_f)
+        new = ArduPositionState(err=err, deriv=deriv, integ=integ, started=jnp.ones((), bool),
+                                limited=limited, vz_prev=vel[2], accz=accz,
+                                thr_limit=(thr_f >= 1.0) | (thr_f <= 0.0), thr_f=thr_f)
         return sp, match_dtypes(new, state)
 
 
-def from_config(section: dict | None = None, vehicle: dict | None = None, param_values=None):
-    """(position, attitude) controllers from an ``[arducopter]`` section.
+@dataclass(frozen=True)
+class ArduCopterConfig:
+    """``[arducopter]``: ``preset`` (arducopter_default | iris_plus), ``param_file`` (an ArduPilot
+    .param file, read by the study loader: ``param_values`` / ``param_file_unknown``) applied over
+    the preset, then ``overrides`` (ArduPilot names → values)."""
 
-    Keys: ``preset`` (arducopter_default | iris_plus), ``overrides`` (ArduPilot names → values),
-    ``param_file`` (a path; read by ``sims.scenarios.load_param_file``, since the library does no
-    file I/O, and passed here as ``param_values``, applied before the overrides).
-    """
-    sec = dict(section or {})
-    for k in sec:
-        if k not in ("preset", "overrides", "param_file"):
-            raise QFTInputError(f"arducopter.{k}", sec[k], "one of preset, overrides, param_file")
-    ov = sec.get("overrides", {}) or {}
-    if not isinstance(ov, dict):
-        raise QFTInputError("arducopter.overrides", ov, "a table NAME = value")
-    params = make_params(sec.get("preset", "arducopter_default"), {**(param_values or {}), **ov})
+    preset: str = "arducopter_default"
+    overrides: tuple = ()            # ((NAME, value), ...)
+    param_file: str | None = None
+    param_values: tuple = ()         # ((NAME, value), ...) read from param_file
+    param_file_unknown: tuple = ()   # names in param_file this model does not use
+
+    @classmethod
+    def from_dict(cls, d: dict | None, param_values: dict | None = None,
+                  param_file_unknown=()) -> "ArduCopterConfig":
+        from qftjax.config.schema import check_keys, choice, number, table
+        d = check_keys({} if d is None else d, ("preset", "overrides", "param_file"), "arducopter")
+        preset = choice(d.get("preset", "arducopter_default"), "arducopter.preset", sorted(PRESETS))
+        ov = table(d.get("overrides", {}), "arducopter.overrides")
+        check_keys(ov, ARDUCOPTER_DEFAULT, "arducopter.overrides")
+        overrides = tuple((k, number(v, f"arducopter.overrides.{k}")) for k, v in ov.items())
+        pf = d.get("param_file")
+        if pf is not None and not isinstance(pf, str):
+            raise QFTInputError("arducopter.param_file", pf, "a path to an ArduPilot .param file")
+        return cls(preset, overrides, pf, tuple((param_values or {}).items()), tuple(param_file_unknown))
+
+    def params(self) -> dict:
+        return make_params(self.preset, {**dict(self.param_values), **dict(self.overrides)})
+
+
+def from_config(cfg: "ArduCopterConfig | None" = None, vehicle: dict | None = None):
+    """(position, attitude) controllers of a typed ``[arducopter]`` section."""
+    params = (cfg or ArduCopterConfig()).params()
     return ArduPositionController.make(params, vehicle), ArduAttitudeController.make(params, vehicle)

@@ -61,8 +61,8 @@ class FuzzyAxisConfig:
         base = cls.default(axis)
         allowed = ("error_range_m", "rate_range_m_s", out_key, "error_breakpoints",
                    "rate_breakpoints", "output_breakpoints", "rules", "defuzz")
-        for k in d:
-            require(k in allowed, f"{prefix}.{k}", d[k], f"one of {allowed}")
+        from qftjax.config.schema import check_keys
+        check_keys(d, allowed, prefix)
         kw = {}
         for k in ("error_range_m", "rate_range_m_s"):
             v = d.get(k, getattr(base, k))
@@ -125,9 +125,8 @@ class FuzzyPositionConfig:
     def from_dict(cls, d: dict | None) -> "FuzzyPositionConfig":
         d = {} if d is None else d
         require(isinstance(d, dict), "fuzzy", d, "a table")
-        allowed = ("x", "y", "z", "yaw_p", "mass_kg")
-        for k in d:
-            require(k in allowed, f"fuzzy.{k}", d[k], f"one of {allowed}")
+        from qftjax.config.schema import check_keys
+        check_keys(d, ("x", "y", "z", "yaw_p", "mass_kg"), "fuzzy")
         kw = {a: FuzzyAxisConfig.from_dict(d.get(a, {}), a) for a in ("x", "y", "z")}
         yaw_p = d.get("yaw_p", 0.0)
         require(_is_num(yaw_p) and math.isfinite(yaw_p) and yaw_p >= 0, "fuzzy.yaw_p", yaw_p,
@@ -152,6 +151,12 @@ def wrap_angle(a):
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
+class FuzzyPositionState:
+    """State of :class:`FuzzyPositionController`: none (the Mamdani maps are static)."""
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
 class FuzzyPositionController:
     """PositionController: x → pitch (rad), y → roll (rad), z → thrust (N); stateless."""
 
@@ -160,8 +165,8 @@ class FuzzyPositionController:
     z: FuzzyController
     yaw_p: jax.Array           # 1/s
 
-    def init(self):
-        return ()
+    def init(self) -> FuzzyPositionState:
+        return FuzzyPositionState()
 
     def commands(self, obs: Observation, ref: Reference):
         """(roll rad, pitch rad, thrust N) from the position loop alone."""
@@ -172,7 +177,7 @@ class FuzzyPositionController:
         vx, vy = c * v[0] + s * v[1], -s * v[0] + c * v[1]
         return -self.y(ey, vy), self.x(ex, vx), self.z(e[2], v[2])
 
-    def step(self, state, obs: Observation, ref: Reference, dt: float):
+    def step(self, state: FuzzyPositionState, obs: Observation, ref: Reference, dt: float):
         roll, pitch, thrust = self.commands(obs, ref)
         att = ref.use_attitude_ref
         roll = jnp.where(att, ref.euler[0], roll)
@@ -189,25 +194,15 @@ class FuzzyPositionController:
         return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), self)
 
 
-def resolve_config(raw: dict | None) -> tuple[FuzzyPositionConfig, float]:
-    """(fuzzy config, thrust-universe mass) from a whole config document (TOML dict).
-
-    The mass is ``[fuzzy] mass_kg`` if given, else the ``[vehicle]`` nominal mass if that
-    section exists, else the 1.5 kg [RECON] default.
-    """
-    raw = {} if raw is None else raw
-    fz = raw.get("fuzzy", {})
-    cfg = FuzzyPositionConfig.from_dict(fz)
-    mass = cfg.mass_kg
-    if isinstance(fz, dict) and "mass_kg" not in fz and "vehicle" in raw:
-        from sims.vehicle.params import VehicleConfig
-        mass = float(VehicleConfig.from_dict(raw["vehicle"]).nominal_dict()["mass"])
-    return cfg, mass
+def resolve_config(study) -> tuple[FuzzyPositionConfig, float]:
+    """(fuzzy config, thrust-universe mass) of a ``sims.study.StudyConfig``: the study resolved
+    the mass at load (``[fuzzy] mass_kg`` if given, else the ``[vehicle]`` nominal mass)."""
+    return study.fuzzy, study.fuzzy.mass_kg
 
 
-def controller_from_config(raw: dict | None) -> FuzzyPositionController:
-    """The fuzzy position controller of a whole config document (see :func:`resolve_config`)."""
-    cfg, mass = resolve_config(raw)
+def controller_from_config(study) -> FuzzyPositionController:
+    """The fuzzy position controller of a study (see :func:`resolve_config`)."""
+    cfg, mass = resolve_config(study)
     return cfg.build(mass)
 
 
@@ -216,5 +211,5 @@ def default_controller(mass_kg: float | None = None) -> FuzzyPositionController:
     return FuzzyPositionConfig().build(mass_kg)
 
 
-__all__ = ["FuzzyAxisConfig", "FuzzyPositionConfig", "FuzzyPositionController",
+__all__ = ["FuzzyAxisConfig", "FuzzyPositionConfig", "FuzzyPositionController", "FuzzyPositionState",
            "controller_from_config", "default_controller", "resolve_config", "wrap_angle"]

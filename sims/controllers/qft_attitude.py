@@ -10,15 +10,16 @@ up to two zeros", ``IC(s) = (a2·s² + a1·s + a0)/(c·s)``, i.e. the PID form
 derivative makes IC improper, which is why the paper low-passes the angle error at 20 Hz,
 F(s) = ω_f/(s+ω_f), before differentiating. Realised continuous controller (``realised_tf``):
 
-* ``filter_mode="error"`` (default; the whole error is filtered, as the paper words it)
+* ``filter_mode="error"`` (the whole error is filtered, as the paper words it)
   C(s) = IC(s)·F(s) = (Kd·s² + Kp·s + Ki)·ω_f / (s·(s + ω_f))
-* ``filter_mode="derivative"`` (only the derivative term is filtered)
+* ``filter_mode="derivative"`` (default, the loop the QFT verifier checks: only the derivative
+  term is filtered)
   C(s) = Kp + Ki/s + Kd·s·ω_f/(s + ω_f)
 
 Discretisation: each parallel branch is mapped by Tustin s = c(z-1)/(z+1), c = 2/T (or prewarped,
-c = ω_p/tan(ω_pT/2)); the map is a ring homomorphism, so the sum of the mapped branches *is* the
-Tustin image of C(s) (``discrete_tf`` returns it as one biquad). The branches are first-order
-recurrences (a = ω_f/c):
+c = ω_p/tan(ω_pT/2); :func:`qftjax.linear.kernels.tustin_constant`, the verifier's map); the map
+is a ring homomorphism, so the sum of the mapped branches *is* the Tustin image of C(s)
+(``discrete_tf`` returns it as one biquad). The branches are first-order recurrences (a = ω_f/c):
 
     filtered error   e_f[k] = ((1-a)·e_f[k-1] + a·(e[k] + e[k-1]))/(1+a)     Tustin(F)
     filtered deriv.  d[k]   = (ω_f·(e[k]-e[k-1]) + (1-a)·d[k-1])/(1+a)       Tustin(s·F)
@@ -47,9 +48,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sims.controllers.ac_pid import PIDGains, pid_init, pid_step
+from sims.controllers.ac_pid import PIDGains, PIDState, pid_init, pid_step
 from sims.controllers.base import AttitudeSetpoint, Observation
-from sims.controllers.discrete import match_dtypes, tustin, tustin_constant
+from sims.controllers.discrete import match_dtypes
+from qftjax.linear.kernels import tustin, tustin_constant
 from sims.controllers.limits import max_torques_nm
 from qftjax.errors import QFTInputError
 
@@ -62,13 +64,29 @@ FILTER_MODES = ("error", "derivative")
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
+class QFTAttitudeState:
+    """State of :class:`QFTAttitudeController` (roll, pitch along the (2,) axes)."""
+
+    pf: jax.Array           # (2, n) prefilter DF2T states
+    e_prev: jax.Array       # (2,) previous angle error, rad
+    ef_prev: jax.Array      # (2,) previous filtered error, rad
+    d: jax.Array            # (2,) filtered derivative of the error, rad/s
+    integ: jax.Array        # (2,) integrator outputs, N·m
+    sat: jax.Array          # (2,) bool: output saturated on the last tick
+    started: jax.Array      # () bool: False until the first tick (steady-state prefilter start)
+    yaw: PIDState           # yaw-rate AC_PID state
+    yaw_sat: jax.Array      # () bool: yaw torque saturated on the last tick
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
 class QFTAttitudeController:
     """QFT roll/pitch + PID yaw-rate controller. Every number is a pytree leaf.
 
     kp, ki, kd:        PID form of IC (N·m/rad, N·m/(rad·s), N·m·s/rad)
     pf_num, pf_den:    prefilter IPF(s), descending powers, order ≤ 2
     filter_hz:         error low-pass before derivative action (Hz)
-    prewarp_rad_s:     Tustin prewarp frequency (0 = plain Tustin)
+    prewarp_rad_s:     Tustin prewarp frequency (rad/s, 0 < ω_p < Nyquist; None = plain Tustin)
     torque_max_nm:     (3,) output limits roll, pitch, yaw
     integrator_max_nm: clamp of the roll/pitch integrators
     yaw:               AC_PID gains of the yaw-rate loop (normalised units)
@@ -82,17 +100,17 @@ class QFTAttitudeController:
     pf_num: jax.Array
     pf_den: jax.Array
     filter_hz: jax.Array
-    prewarp_rad_s: jax.Array
+    prewarp_rad_s: jax.Array | None
     torque_max_nm: jax.Array
     integrator_max_nm: jax.Array
     yaw: PIDGains
     yaw_torque_nm: jax.Array
-    filter_mode: str = field(default="error", metadata=dict(static=True))
+    filter_mode: str = field(default="derivative", metadata=dict(static=True))
 
     # ---------------------------------------------------------------- construction
     @staticmethod
     def from_design(controller=DEFAULT_IC, prefilter=DEFAULT_IPF, *, filter_hz=20.0,
-                    filter_mode="error", prewarp_rad_s=0.0, torque_max_nm=_TAU_MAX,
+                    filter_mode="derivative", prewarp_rad_s=None, torque_max_nm=_TAU_MAX,
                     integrator_max_nm=None, yaw=None, yaw_torque_nm=None
                     ) -> "QFTAttitudeController":
         """Build from continuous (num, den) pairs; raises QFTInputError on a wrong structure."""
@@ -101,8 +119,9 @@ class QFTAttitudeController:
         if filter_mode not in FILTER_MODES:
             raise QFTInputError("attitude.filter_mode", filter_mode, f"one of {FILTER_MODES}")
         _positive("attitude.filter_hz", filter_hz)
-        if not (np.isfinite(prewarp_rad_s) and prewarp_rad_s >= 0):
-            raise QFTInputError("attitude.prewarp_rad_s", prewarp_rad_s, "a number ≥ 0 (0 = off)")
+        if prewarp_rad_s is not None and not (np.isfinite(prewarp_rad_s) and prewarp_rad_s > 0):
+            raise QFTInputError("attitude.prewarp_rad_s", prewarp_rad_s,
+                                "a frequency > 0 rad/s below Nyquist, or None (plain Tustin)")
         tau = np.asarray(torque_max_nm, dtype=float)
         if tau.shape != (3,) or not np.all(tau > 0):
             raise QFTInputError("attitude.torque_max_nm", torque_max_nm, "three positive numbers")
@@ -113,49 +132,50 @@ class QFTAttitudeController:
         ytq = tau[2] if yaw_torque_nm is None else yaw_torque_nm
         f = lambda v: jnp.asarray(v, dtype=float)
         return QFTAttitudeController(f(kp), f(ki), f(kd), f(pf_num), f(pf_den), f(filter_hz),
-                                     f(prewarp_rad_s), f(tau), f(imax), yaw, f(ytq), filter_mode)
+                                     None if prewarp_rad_s is None else f(prewarp_rad_s), f(tau), f(imax), yaw,
+                                     f(ytq), filter_mode)
 
     # ---------------------------------------------------------------- interface
-    def init(self):
+    def init(self) -> QFTAttitudeState:
         z2 = jnp.zeros(2)
         n_pf = self.pf_den.shape[0] - 1
-        return dict(pf=jnp.zeros((2, n_pf)), e_prev=z2, ef_prev=z2, d=z2, integ=z2,
-                    sat=jnp.zeros(2, dtype=bool), started=jnp.zeros((), dtype=bool),
-                    yaw=pid_init(), yaw_sat=jnp.zeros((), dtype=bool))
+        return QFTAttitudeState(pf=jnp.zeros((2, n_pf)), e_prev=z2, ef_prev=z2, d=z2, integ=z2,
+                                sat=jnp.zeros(2, dtype=bool), started=jnp.zeros((), dtype=bool),
+                                yaw=pid_init(), yaw_sat=jnp.zeros((), dtype=bool))
 
-    def step(self, state, obs: Observation, sp: AttitudeSetpoint, dt: float):
+    def step(self, state: QFTAttitudeState, obs: Observation, sp: AttitudeSetpoint, dt: float):
         """One control tick: torques (3,) N·m and the new state."""
         dtype = jnp.result_type(obs.euler)
-        c = _tustin_c(dt, self.prewarp_rad_s)
+        c = tustin_constant(dt, self.prewarp_rad_s, "attitude.prewarp_rad_s", jnp)
         wf = 2.0 * jnp.pi * self.filter_hz
         a = wf / c
         ref_in = jnp.stack([sp.roll, sp.pitch])
-        bz, az = tustin(self.pf_num, self.pf_den, dt, self.prewarp_rad_s)
-        pf = jnp.where(state["started"], state["pf"], _df2t_steady(bz, az, ref_in))
+        bz, az = tustin(self.pf_num, self.pf_den, dt, self.prewarp_rad_s, "attitude.prewarp_rad_s", jnp)
+        pf = jnp.where(state.started, state.pf, _df2t_steady(bz, az, ref_in))
         r, pf = _df2t_step(bz, az, pf, ref_in)
         e = r - obs.euler[:2]
-        e_prev = jnp.where(state["started"], state["e_prev"], e)
-        ef_prev = jnp.where(state["started"], state["ef_prev"], e)
+        e_prev = jnp.where(state.started, state.e_prev, e)
+        ef_prev = jnp.where(state.started, state.ef_prev, e)
         e_f = ((1 - a) * ef_prev + a * (e + e_prev)) / (1 + a)
-        d = ((wf * (e - e_prev) + (1 - a) * state["d"]) / (1 + a))
+        d = ((wf * (e - e_prev) + (1 - a) * state.d) / (1 + a))
         x, x_prev = (e_f, ef_prev) if self.filter_mode == "error" else (e, e_prev)
         di = self.ki / c * (x + x_prev)
         u_lin = self.kp * x + self.kd * d
         tau = self.torque_max_nm[:2]
-        u_try = u_lin + state["integ"] + di
+        u_try = u_lin + state.integ + di
         hold = (jnp.abs(u_try) > tau) & (jnp.sign(di) == jnp.sign(u_try))
-        integ = jnp.clip(jnp.where(hold, state["integ"], state["integ"] + di),
+        integ = jnp.clip(jnp.where(hold, state.integ, state.integ + di),
                          -self.integrator_max_nm, self.integrator_max_nm)
         u_rp_raw = u_lin + integ
         u_rp = jnp.clip(u_rp_raw, -tau, tau)
-        y_out, ystate = pid_step(self.yaw, state["yaw"], sp.yaw_rate, obs.rates[2], dt,
-                                 limit=state["yaw_sat"])
+        y_out, ystate = pid_step(self.yaw, state.yaw, sp.yaw_rate, obs.rates[2], dt,
+                                 limit=state.yaw_sat)
         u_y_raw = y_out * self.yaw_torque_nm
         u_y = jnp.clip(u_y_raw, -self.torque_max_nm[2], self.torque_max_nm[2])
         torques = jnp.concatenate([u_rp, u_y[None]]).astype(dtype)
-        new = dict(pf=pf, e_prev=e, ef_prev=e_f, d=d, integ=integ,
-                   sat=jnp.abs(u_rp_raw) >= tau, started=jnp.ones((), dtype=bool),
-                   yaw=ystate, yaw_sat=jnp.abs(u_y_raw) >= self.torque_max_nm[2])
+        new = QFTAttitudeState(pf=pf, e_prev=e, ef_prev=e_f, d=d, integ=integ,
+                               sat=jnp.abs(u_rp_raw) >= tau, started=jnp.ones((), dtype=bool),
+                               yaw=ystate, yaw_sat=jnp.abs(u_y_raw) >= self.torque_max_nm[2])
         return torques, match_dtypes(new, state)
 
     # ---------------------------------------------------------------- analysis
@@ -172,7 +192,7 @@ class QFTAttitudeController:
 
     def discrete_tf(self, dt: float):
         """Discrete (num_z, den_z) of the realised controller, assembled from the branch maps."""
-        c = float(_tustin_c(dt, self.prewarp_rad_s))
+        c = float(tustin_constant(dt, self.prewarp_rad_s, "attitude.prewarp_rad_s", jnp))
         wf = 2 * np.pi * float(self.filter_hz)
         a = wf / c
         kp, ki, kd = float(self.kp), float(self.ki), float(self.kd)
@@ -191,42 +211,30 @@ class QFTAttitudeController:
         return num / den[0], den / den[0]
 
     def prefilter_discrete(self, dt: float):
-        bz, az = tustin(self.pf_num, self.pf_den, dt, self.prewarp_rad_s)
+        bz, az = tustin(self.pf_num, self.pf_den, dt, self.prewarp_rad_s, "attitude.prewarp_rad_s", jnp)
         return np.asarray(bz), np.asarray(az)
 
     # ---------------------------------------------------------------- config
     @staticmethod
-    def from_config(attitude: dict | None = None, design: dict | None = None
-                    ) -> "QFTAttitudeController":
-        """Build from the ``[attitude]`` section and the ``[design]`` section (coefficients)."""
-        att = dict(attitude or {})
-        allowed = {"filter_hz", "filter_mode", "prewarp_rad_s", "torque_max_nm",
-                   "integrator_max_nm", "yaw_rate_p", "yaw_rate_i", "yaw_rate_d",
-                   "yaw_rate_imax", "yaw_rate_fltt_hz", "yaw_rate_flte_hz", "yaw_rate_fltd_hz",
-                   "yaw_torque_nm"}
-        for k in att:
-            if k not in allowed:
-                raise QFTInputError(f"attitude.{k}", att[k], f"one of {sorted(allowed)}")
-        for k, v in att.items():
-            if k != "filter_mode" and not _is_numberlike(v):
-                raise QFTInputError(f"attitude.{k}", v, "a number (torque_max_nm: 3 numbers)")
-        des = dict(design or {})
-        ctrl = _tf_from(des.get("controller"), DEFAULT_IC, "design.controller")
-        pf = _tf_from(des.get("prefilter"), DEFAULT_IPF, "design.prefilter")
-        y = {k: float(att.get(f"yaw_rate_{k}", v)) for k, v in
-             dict(p=0.18, i=0.018, d=0.0, imax=0.5, fltt_hz=20.0, flte_hz=2.5, fltd_hz=0.0).items()}
-        for k, v in y.items():
-            if v < 0:
-                raise QFTInputError(f"attitude.yaw_rate_{k}", v, "a number ≥ 0")
-        yaw = PIDGains.make(y["p"], y["i"], y["d"], y["imax"], y["fltt_hz"], y["flte_hz"],
-                            y["fltd_hz"])
+    def from_config(attitude: "AttitudeConfig | None" = None, loop=None, controller=None,
+                    prefilter=None) -> "QFTAttitudeController":
+        """Build from the typed ``[attitude]`` section, the flown loop (``qftjax.loop.SampledLoop``:
+        derivative filter, filter mode, prewarp; None = its defaults) and the design's controller
+        and prefilter (``TransferFunction`` or (num, den); None = the [RECON] hand design)."""
+        from qftjax.loop import SampledLoop
+        att = AttitudeConfig() if attitude is None else attitude
+        loop = SampledLoop() if loop is None else loop
+        if loop.derivative_filter_hz is None:
+            raise QFTInputError("loop.derivative_filter_hz", None, "the flown QFT attitude controller "
+                                "realises its derivative through a low-pass: give a cutoff in Hz")
+        yaw = PIDGains.make(att.yaw_rate_p, att.yaw_rate_i, att.yaw_rate_d, att.yaw_rate_imax,
+                            att.yaw_rate_fltt_hz, att.yaw_rate_flte_hz, att.yaw_rate_fltd_hz)
         return QFTAttitudeController.from_design(
-            ctrl, pf, filter_hz=float(att.get("filter_hz", 20.0)),
-            filter_mode=att.get("filter_mode", "error"),
-            prewarp_rad_s=float(att.get("prewarp_rad_s", 0.0)),
-            torque_max_nm=att.get("torque_max_nm", _TAU_MAX),
-            integrator_max_nm=att.get("integrator_max_nm"), yaw=yaw,
-            yaw_torque_nm=att.get("yaw_torque_nm"))
+            _num_den(controller, DEFAULT_IC), _num_den(prefilter, DEFAULT_IPF),
+            filter_hz=float(loop.derivative_filter_hz), filter_mode=loop.filter_mode,
+            prewarp_rad_s=loop.prewarp_rad_s,
+            torque_max_nm=_TAU_MAX if att.torque_max_nm is None else att.torque_max_nm,
+            integrator_max_nm=att.integrator_max_nm, yaw=yaw, yaw_torque_nm=att.yaw_torque_nm)
 
 
 # -------------------------------------------------------------------- helpers
@@ -280,10 +288,6 @@ def _positive(name, v):
         raise QFTInputError(name, v, "a positive number")
 
 
-def _tustin_c(dt, prewarp):
-    return tustin_constant(dt, prewarp)
-
-
 def _df2t_step(b, a, s, x):
     """Direct form II transposed, vectorised over the leading axis of s (shape (m, n))."""
     y = b[0] * x + (s[:, 0] if s.shape[1] else 0.0)
@@ -306,3 +310,58 @@ def _df2t_steady(b, a, x):
         nxt = nxt + b[i + 1] * x - a[i + 1] * y
         cols[i] = nxt
     return jnp.stack(cols, axis=1) if n else jnp.zeros((x.shape[0], 0))
+
+
+def _num_den(tf, default):
+    if tf is None:
+        return default
+    if isinstance(tf, tuple):
+        return tf
+    return (np.asarray(tf.num, dtype=float), np.asarray(tf.den, dtype=float))
+
+
+_YAW_DEFAULTS = dict(yaw_rate_p=0.18, yaw_rate_i=0.018, yaw_rate_d=0.0, yaw_rate_imax=0.5,
+                     yaw_rate_fltt_hz=20.0, yaw_rate_flte_hz=2.5, yaw_rate_fltd_hz=0.0)
+_MOVED_TO_LOOP = {"filter_hz": "[loop] derivative_filter_hz", "filter_mode": "[loop] filter_mode",
+                  "prewarp_rad_s": "[loop] prewarp_rad_s (omit it for plain Tustin)"}
+
+
+@dataclass(frozen=True)
+class AttitudeConfig:
+    """``[attitude]``: output limits (N·m; None = the vehicle's full-command torques), integrator
+    clamp (N·m; None = half the roll/pitch limit), the yaw-rate AC_PID (normalised units) and the
+    yaw torque at a unit command (N·m; None = the frame's full-yaw torque). The loop itself (rate,
+    derivative filter, mode, prewarp) is ``[loop]``."""
+
+    torque_max_nm: tuple | None = None
+    integrator_max_nm: float | None = None
+    yaw_rate_p: float = 0.18
+    yaw_rate_i: float = 0.018
+    yaw_rate_d: float = 0.0
+    yaw_rate_imax: float = 0.5
+    yaw_rate_fltt_hz: float = 20.0
+    yaw_rate_flte_hz: float = 2.5
+    yaw_rate_fltd_hz: float = 0.0
+    yaw_torque_nm: float | None = None
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "AttitudeConfig":
+        from qftjax.config.schema import check_keys, number, number_list
+        d = check_keys({} if d is None else d, cls.__dataclass_fields__, "attitude", moved=_MOVED_TO_LOOP)
+        kw = {}
+        for k, v in d.items():
+            f = f"attitude.{k}"
+            if k == "torque_max_nm":
+                kw[k] = number_list(v, f, length=3, lo=0.0, lo_open=True, unit="N·m")
+            elif k in ("integrator_max_nm", "yaw_torque_nm"):
+                kw[k] = number(v, f, lo=0.0, lo_open=True, unit="N·m")
+            else:
+                kw[k] = number(v, f, lo=0.0)
+        return cls(**kw)
+
+    def with_torque_limits(self, torque_max_nm) -> "AttitudeConfig":
+        """Copy with ``torque_max_nm`` filled in when the config left it out."""
+        if self.torque_max_nm is not None:
+            return self
+        from dataclasses import replace
+        return replace(self, torque_max_nm=tuple(float(t) for t in torque_max_nm))

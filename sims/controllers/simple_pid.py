@@ -20,6 +20,18 @@ from sims.vehicle.params import GRAVITY
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
+class PIDPositionState:
+    integ: jax.Array        # (3,) position-error integral, m s
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class PIDAttitudeState:
+    integ: jax.Array        # (2,) roll, pitch angle-error integral, rad s
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
 class PIDPosition:
     kp_xy: jax.Array = 1.2
     kd_xy: jax.Array = 1.8
@@ -32,13 +44,13 @@ class PIDPosition:
     max_lean: jax.Array = 0.6      # rad
     i_limit: jax.Array = 2.0       # integrator limit, m s
 
-    def init(self):
-        return jnp.zeros(3)
+    def init(self) -> PIDPositionState:
+        return PIDPositionState(jnp.zeros(3))
 
-    def step(self, state, obs: Observation, ref: Reference, dt: float):
+    def step(self, state: PIDPositionState, obs: Observation, ref: Reference, dt: float):
         e = ref.pos - obs.pos
         ev = ref.vel - obs.vel
-        integ = jnp.clip(state + e * dt, -self.i_limit, self.i_limit)
+        integ = jnp.clip(state.integ + e * dt, -self.i_limit, self.i_limit)
         kp = jnp.stack([self.kp_xy, self.kp_xy, self.kp_z])
         kd = jnp.stack([self.kd_xy, self.kd_xy, self.kd_z])
         ki = jnp.stack([self.ki_xy, self.ki_xy, self.ki_z])
@@ -51,7 +63,7 @@ class PIDPosition:
         thrust = self.mass * (GRAVITY + a[2]) / tilt
         dyaw = jnp.arctan2(jnp.sin(ref.yaw - yaw), jnp.cos(ref.yaw - yaw))
         return AttitudeSetpoint(roll=roll_d, pitch=pitch_d, yaw_rate=self.k_yaw * dyaw,
-                                thrust=thrust), integ
+                                thrust=thrust), PIDPositionState(integ)
 
 
 @jax.tree_util.register_dataclass
@@ -66,13 +78,13 @@ class PIDAttitude:
     izz: jax.Array = 0.055
     i_limit: jax.Array = 0.2   # rad s
 
-    def init(self):
-        return jnp.zeros(2)
+    def init(self) -> PIDAttitudeState:
+        return PIDAttitudeState(jnp.zeros(2))
 
-    def step(self, state, obs: Observation, sp: AttitudeSetpoint, dt: float):
+    def step(self, state: PIDAttitudeState, obs: Observation, sp: AttitudeSetpoint, dt: float):
         e = jnp.stack([sp.roll, sp.pitch]) - obs.euler[:2]
-        integ = jnp.clip(state + e * dt, -self.i_limit, self.i_limit)
+        integ = jnp.clip(state.integ + e * dt, -self.i_limit, self.i_limit)
         u = self.kp * e - self.kd * obs.rates[:2] + self.ki * integ
         tau = jnp.stack([self.ixx * u[0], self.iyy * u[1],
                          self.izz * self.kr_yaw * (sp.yaw_rate - obs.rates[2])])
-        return tau, integ
+        return tau, PIDAttitudeState(integ)

@@ -154,15 +154,17 @@ class WindConfig:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "WindConfig":
-        d = dict(d or {})
-        names = set(cls.__dataclass_fields__)
-        for k in d:
-            require(k in names, f"wind.{k}", d[k], f"one of {sorted(names)}")
+        from qftjax.config.schema import check_keys, number_list
+        d = dict(check_keys({} if d is None else d, cls.__dataclass_fields__, "wind"))
         for k in ("sigma_m_s", "gust_amplitude_m_s"):
             if d.get(k) is not None:
                 v = d[k]
-                d[k] = tuple(float(x) for x in (v if isinstance(v, (list, tuple)) else [v] * 3))
-                require(len(d[k]) == 3, f"wind.{k}", v, "3 numbers (m/s)")
+                d[k] = number_list(v if isinstance(v, (list, tuple)) else [v] * 3, f"wind.{k}",
+                                   length=3, unit="m/s")
+        if isinstance(d.get("direction_deg"), str):
+            require(d["direction_deg"] == "uniform", "wind.direction_deg", d["direction_deg"],
+                    '"uniform" or a heading in degrees')
+
         cfg = cls(**d)
         cfg.validate()
         return cfg

@@ -1,9 +1,37 @@
-"""Nonlinear quadrotor model: parameters, rigid-body dynamics, mixer, hover linearisation."""
-from .params import (GRAVITY, RECON_VEHICLE, VehicleConfig, VehicleParams, make_params,
-                     validate_params)
-from .dynamics import (Env, PlantState, derivative, euler_from_quat, hover_state, integrate_tick,
-                       quat_from_euler, rk4_step, state_to_vec, vec_to_state)
-from .mixer import mix, mix_unclipped, wrench
+"""Nonlinear quadrotor model: parameters, rigid-body dynamics, mixer, hover linearisation.
+
+Public API: vehicle parameters (``VehicleParams`` pytree, ``VehicleConfig`` section,
+``make_params``), the rigid-body state and RK4 integration (``PlantState``, ``integrate_tick``,
+``derivative``, ...) and the motor mixer (``mix``); :mod:`sims.vehicle.linearise` for the hover
+linearisation.
+"""
+from __future__ import annotations
+
+_TARGETS = {
+    "GRAVITY": "sims.vehicle.params", "RECON_VEHICLE": "sims.vehicle.params",
+    "VehicleConfig": "sims.vehicle.params", "VehicleParams": "sims.vehicle.params",
+    "make_params": "sims.vehicle.params", "validate_params": "sims.vehicle.params",
+    "Env": "sims.vehicle.dynamics", "PlantState": "sims.vehicle.dynamics",
+    "derivative": "sims.vehicle.dynamics", "euler_from_quat": "sims.vehicle.dynamics",
+    "hover_state": "sims.vehicle.dynamics", "integrate_tick": "sims.vehicle.dynamics",
+    "quat_from_euler": "sims.vehicle.dynamics", "rk4_step": "sims.vehicle.dynamics",
+    "state_to_vec": "sims.vehicle.dynamics", "vec_to_state": "sims.vehicle.dynamics",
+    "mix": "sims.vehicle.mixer", "mix_unclipped": "sims.vehicle.mixer",
+    "wrench": "sims.vehicle.mixer",
+}
+
+
+def __getattr__(name):
+    # imported lazily so importing the package stays cheap and side-effect free
+    if name in _TARGETS:
+        import importlib
+        return getattr(importlib.import_module(_TARGETS[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))
+
 
 __all__ = ["GRAVITY", "RECON_VEHICLE", "VehicleConfig", "VehicleParams", "make_params",
            "validate_params", "Env", "PlantState", "derivative", "euler_from_quat", "hover_state",

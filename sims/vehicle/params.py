@@ -156,28 +156,35 @@ class VehicleConfig:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "VehicleConfig":
-        d = dict(d or {})
+        """Parse ``[vehicle]``: every key checked (type, unit range, nominal inside its range)."""
+        from qftjax.config.schema import boolean, check_keys, number
+        d = dict(check_keys({} if d is None else d, PARAM_NAMES + ("frame", "tie_roll_pitch"), "vehicle"))
         frame = d.pop("frame", "+")
+        require(isinstance(frame, str), "vehicle.frame", frame, 'use "+" or "x"')
         rotor_geometry(frame)
-        tie = d.pop("tie_roll_pitch", True)
-        require(isinstance(tie, bool), "vehicle.tie_roll_pitch", tie, "true or false")
+        tie = boolean(d.pop("tie_roll_pitch", True), "vehicle.tie_roll_pitch")
         box = dict(RECON_VEHICLE)
         for k, v in d.items():
-            require(k in PARAM_NAMES, f"vehicle.{k}", v, f"one of {PARAM_NAMES}, frame, tie_roll_pitch")
+            lo = 0.0
+            strict = k in _POSITIVE
             if isinstance(v, dict):
-                extra = set(v) - {"nominal", "range"}
-                require(not extra, f"vehicle.{k}", v, "keys nominal and range only")
-                nom = v.get("nominal", RECON_VEHICLE[k][0])
+                check_keys(v, ("nominal", "range"), f"vehicle.{k}")
+                nom = number(v.get("nominal", RECON_VEHICLE[k][0]), f"vehicle.{k}.nominal", lo=lo,
+                             lo_open=strict)
                 rng = v.get("range")
                 if rng is not None:
-                    require(len(rng) == 2 and float(rng[0]) <= float(nom) <= float(rng[1]),
-                            f"vehicle.{k}.range", rng, "[lo, hi] with lo <= nominal <= hi")
-                    rng = (float(rng[0]), float(rng[1]))
-                box[k] = (float(nom), rng)
+                    require(isinstance(rng, list) and len(rng) == 2, f"vehicle.{k}.range", rng,
+                            "[lo, hi] (two numbers)")
+                    a = number(rng[0], f"vehicle.{k}.range[0]", lo=lo, lo_open=strict)
+                    b = number(rng[1], f"vehicle.{k}.range[1]", lo=lo, lo_open=strict)
+                    require(a <= nom <= b, f"vehicle.{k}.range", rng,
+                            f"[lo, hi] with lo <= nominal ({nom:g}) <= hi")
+                    rng = (a, b)
+                box[k] = (nom, rng)
             else:
                 require(isinstance(v, (int, float)) and not isinstance(v, bool), f"vehicle.{k}",
                         v, "a number or {nominal, range}")
-                box[k] = (float(v), None)
+                box[k] = (number(v, f"vehicle.{k}", lo=lo, lo_open=strict), None)
         cfg = cls(box=box, frame=frame, tie_roll_pitch=tie)
         cfg.nominal_params(validate=True)
         for k, (nom, rng) in box.items():

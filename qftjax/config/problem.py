@@ -1,0 +1,245 @@
+"""The QFT sections of a config, parsed into a frozen :class:`ProblemConfig`."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from qftjax.config.files import QFT_PRESETS, parse_toml, read_config_text, text_sha256
+from qftjax.config.schema import (boolean, check_keys, choice, integer, number, numeric_leaves,
+                                  table)
+from qftjax.errors import QFTInputError
+from qftjax.linear.tf import TransferFunction
+from qftjax.loop import FILTER_MODES, SampledLoop
+from qftjax.plants import UncertainPlant
+from qftjax.specs import Spec
+from qftjax.templates import check_frequencies
+from qftjax.uncertainty import SAMPLING_METHODS, ParameterBox
+
+QFT_SECTIONS = ("name", "description", "plant", "template", "design", "specs", "verification", "loop")
+
+# [design.tune]: structure counts (optimize.structures) and tuner options (optimize.qft_tuner)
+TUNE_STRUCTURE_KEYS = ("integrators", "real_zeros", "real_poles", "complex_zeros", "complex_poles",
+                       "lead_lag", "notch", "proper")
+_TUNE_INT = ("n_starts", "seed", "max_rounds", "n_sobol", "n_dense", "n_verify_random",
+             "worst_case_random", "prefilter_plants", "n_outer", "n_inner", "lbfgs_steps")
+_TUNE_KEYS = TUNE_STRUCTURE_KEYS + _TUNE_INT + ("margin_db", "learning_rate", "min_root_rad_s",
+                                                "tracking_margin_db", "discrete", "prefilter")
+_MOVED_TO_LOOP = {"rate_hz": "[loop] rate_hz", "derivative_filter_hz": "[loop] derivative_filter_hz",
+                  "delay_samples": "[loop] computation_delay_samples",
+                  "computation_delay_samples": "[loop] computation_delay_samples",
+                  "filter_mode": "[loop] filter_mode", "prewarp_rad_s": "[loop] prewarp_rad_s"}
+
+
+@dataclass(frozen=True)
+class TemplateConfig:
+    method: str = "grid"
+    n: int = 10
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class VerificationConfig:
+    """``[verification]``: fresh random plants (and their seed), dense-grid size, step horizon (s;
+    None = from TL's settling time)."""
+
+    n_random: int = 1000
+    seed: int = 1
+    n_frequencies: int = 400
+    step_time_s: float | None = None
+
+
+@dataclass(frozen=True)
+class ProblemConfig:
+    name: str
+    plant: UncertainPlant
+    specs: tuple[Spec, ...]
+    frequencies_rad_s: np.ndarray
+    phase_step_deg: float
+    controller: TransferFunction | None
+    prefilter: TransferFunction | None
+    tune: dict | None                     # [design.tune], key/type-validated (optimize builds it)
+    template: TemplateConfig
+    verification: VerificationConfig
+    loop: SampledLoop | None = None       # [loop]: the flown sampled loop (None: continuous only)
+    source: str = ""
+    sha256: str = ""
+    text: str = ""
+    contains_recon: bool = False  # the file tags values as [RECON] (reconstructions, not the paper's)
+
+    def template_samples(self) -> dict:
+        t = self.template
+        return self.plant.box.sample(t.n, t.method, t.seed, include_nominal=True)
+
+
+def load_config(path_or_name: str = "textbook_integrator", packages=QFT_PRESETS) -> ProblemConfig:
+    """A QFT problem (file or shipped name) with an explicit ``[plant]``; simulator studies (a
+    ``[vehicle]`` instead of ``[plant]``) load through ``sims.study.load_study``."""
+    text, source = read_config_text(path_or_name, packages)
+    return parse_config(parse_toml(text, source), text=text, source=source)
+
+
+def _tf_field(d, field_name: str, proper: bool = False) -> TransferFunction:
+    if not (isinstance(d, dict) and set(d) == {"num", "den"}):
+        raise QFTInputError(field_name, d, "a table {num = [...], den = [...]} (descending powers)")
+    for k in ("num", "den"):
+        if not isinstance(d[k], list) or not d[k]:
+            raise QFTInputError(f"{field_name}.{k}", d[k], "a non-empty list of numbers")
+    numeric_leaves(d, field_name)
+    num, den = np.asarray(d["num"], float), np.asarray(d["den"], float)
+    if not np.any(den):
+        raise QFTInputError(f"{field_name}.den", d["den"], "the denominator must not be zero")
+    t = TransferFunction(num, den)
+    return t.require_proper(field_name) if proper else t
+
+
+def parse_loop(d) -> SampledLoop:
+    """``[loop]`` → SampledLoop; omit ``derivative_filter_hz``/``prewarp_rad_s`` for none."""
+    check_keys(d, ("rate_hz", "derivative_filter_hz", "filter_mode", "computation_delay_samples",
+                   "prewarp_rad_s"), "loop")
+    kw = {}
+    if "rate_hz" in d:
+        kw["rate_hz"] = number(d["rate_hz"], "loop.rate_hz", lo=0, lo_open=True, unit="Hz")
+    if "derivative_filter_hz" in d:
+        kw["derivative_filter_hz"] = number(d["derivative_filter_hz"], "loop.derivative_filter_hz", lo=0,
+                                            lo_open=True, unit="Hz")
+    if "filter_mode" in d:
+        kw["filter_mode"] = choice(d["filter_mode"], "loop.filter_mode", FILTER_MODES)
+    if "computation_delay_samples" in d:
+        kw["computation_delay_samples"] = integer(d["computation_delay_samples"],
+                                                  "loop.computation_delay_samples", lo=0, hi=10)
+    if "prewarp_rad_s" in d:
+        v = d["prewarp_rad_s"]
+        if v == 0 and not isinstance(v, bool):
+            raise QFTInputError("loop.prewarp_rad_s", v, "a prewarp frequency > 0 rad/s; omit the key "
+                                "for plain Tustin (0 is not accepted as 'off')")
+        kw["prewarp_rad_s"] = number(v, "loop.prewarp_rad_s", lo=0, lo_open=True, unit="rad/s")
+    return SampledLoop(**kw)
+
+
+def _parse_plant(plant_d) -> UncertainPlant:
+    check_keys(plant_d, ("num", "den", "delay", "uncertainty_radius", "parameters"), "plant")
+    params = plant_d.get("parameters")
+    if isinstance(params, dict):
+        for k, v in params.items():
+            if isinstance(v, dict):
+                check_keys(v, ("nominal", "range"), f"plant.parameters.{k}")
+                if "range" in v and not (isinstance(v["range"], list) and len(v["range"]) == 2):
+                    raise QFTInputError(f"plant.parameters.{k}.range", v["range"], "[lower, upper]")
+            numeric_leaves(v, f"plant.parameters.{k}")
+    box = ParameterBox.from_dict(params, "plant.parameters")
+    radius = plant_d.get("uncertainty_radius", 0.0)
+    if isinstance(radius, dict):
+        radius = _tf_field(radius, "plant.uncertainty_radius")
+    else:
+        radius = number(radius, "plant.uncertainty_radius", lo=0.0)
+    return UncertainPlant.from_expressions(plant_d.get("num"), plant_d.get("den"), box,
+                                           plant_d.get("delay", 0.0), radius, "plant")
+
+
+def _parse_tune(tune, loop: SampledLoop | None) -> dict:
+    check_keys(tune, _TUNE_KEYS, "design.tune", moved=_MOVED_TO_LOOP)
+    for k, v in tune.items():
+        f = f"design.tune.{k}"
+        if k == "proper" or k == "discrete":
+            boolean(v, f)
+        elif k in TUNE_STRUCTURE_KEYS:
+            integer(v, f, lo=0, hi=8)
+        elif k in _TUNE_INT:
+            integer(v, f, lo=1 if k in ("n_starts", "max_rounds") else 0)
+        elif k in ("margin_db", "learning_rate"):
+            number(v, f, lo=0.0)
+        elif k == "min_root_rad_s":
+            number(v, f, lo=0.0, lo_open=True, unit="rad/s")
+        elif k == "tracking_margin_db":
+            number(v, f, lo=0.0, hi=6.0, hi_open=True, unit="dB")
+        elif k == "prefilter":
+            check_keys(v, TUNE_STRUCTURE_KEYS, f)
+            for kk, vv in v.items():
+                boolean(vv, f"{f}.{kk}") if kk == "proper" else integer(vv, f"{f}.{kk}", lo=0, hi=8)
+    if tune.get("discrete") and loop is None:
+        raise QFTInputError("design.tune.discrete", True, "tuning the sampled loop needs a [loop] section "
+                            "(rate_hz, derivative_filter_hz, ...); or set discrete = false")
+    return dict(tune)
+
+
+def _parse_verification(v) -> VerificationConfig:
+    check_keys(v, ("n_random", "seed", "n_frequencies", "step_time_s"), "verification",
+               moved={"discrete": "the flown loop is described once, in [loop] (rate_hz, "
+                                  "derivative_filter_hz, computation_delay_samples, prewarp_rad_s)"})
+    kw = {}
+    if "n_random" in v:
+        kw["n_random"] = integer(v["n_random"], "verification.n_random", lo=0)
+    if "seed" in v:
+        kw["seed"] = integer(v["seed"], "verification.seed", lo=0)
+    if "n_frequencies" in v:
+        kw["n_frequencies"] = integer(v["n_frequencies"], "verification.n_frequencies", lo=10)
+    if "step_time_s" in v:
+        kw["step_time_s"] = number(v["step_time_s"], "verification.step_time_s", lo=0, lo_open=True, unit="s")
+    return VerificationConfig(**kw)
+
+
+def parse_config(raw: dict, *, plant: UncertainPlant | None = None, extra_sections=(), text: str = "",
+                 source: str = "") -> ProblemConfig:
+    """Parse the QFT sections of ``raw``. ``plant``: a plant set the caller derived (then the file
+    must not have ``[plant]``); ``extra_sections``: top-level names a caller parses itself."""
+    check_keys(raw, tuple(QFT_SECTIONS) + tuple(extra_sections), "")
+    for k in ("name", "description"):
+        if k in raw and not isinstance(raw[k], str):
+            raise QFTInputError(k, raw[k], "a string")
+    if plant is None:
+        if raw.get("plant") is None:
+            raise QFTInputError("plant", None, "a [plant] section with num, den and [plant.parameters] is "
+                                "required (a quadrotor study describes its [vehicle] instead: sims.study)")
+        plant = _parse_plant(raw["plant"])
+    elif "plant" in raw:
+        raise QFTInputError("plant", "[plant]", "the plant set is derived here; remove [plant]")
+
+    loop = parse_loop(raw["loop"]) if "loop" in raw else None
+
+    t_d = check_keys(raw.get("template", {}), ("method", "n", "seed"), "template")
+    tcfg = TemplateConfig(choice(t_d.get("method", "grid"), "template.method", SAMPLING_METHODS),
+                          integer(t_d.get("n", 10), "template.n", lo=1),
+                          integer(t_d.get("seed", 0), "template.seed", lo=0))
+
+    specs_d = raw.get("specs")
+    if not isinstance(specs_d, list) or not specs_d:
+        raise QFTInputError("specs", specs_d, "at least one [[specs]] table")
+    for i, sd in enumerate(specs_d):
+        table(sd, f"specs[{i}]")
+        for k in ("weight", "upper", "lower"):
+            if k in sd:
+                numeric_leaves(sd[k], f"specs[{i}].{k}")
+        if "freq_range" in sd and isinstance(sd["freq_range"], list) and len(sd["freq_range"]) == 2:
+            lo, hi = sd["freq_range"]
+            number(lo, f"specs[{i}].freq_range[0]", lo=0.0, unit="rad/s")
+            if not (isinstance(hi, (int, float)) and not isinstance(hi, bool) and hi > lo):
+                raise QFTInputError(f"specs[{i}].freq_range", sd["freq_range"], "[low, high] rad/s with low < high")
+    specs = tuple(Spec.from_dict(d, i) for i, d in enumerate(specs_d))
+    names = [s.name for s in specs]
+    if len(set(names)) != len(names):
+        raise QFTInputError("specs.name", names, "spec names must be unique (set name = ... on repeats)")
+
+    d = raw.get("design")
+    if d is None:
+        raise QFTInputError("design", None, "a [design] section with frequencies_rad_s is required")
+    check_keys(d, ("frequencies_rad_s", "phase_step_deg", "controller", "prefilter", "tune"), "design")
+    if "frequencies_rad_s" not in d:
+        raise QFTInputError("design.frequencies_rad_s", None, "a list of design frequencies in rad/s")
+    if not isinstance(d["frequencies_rad_s"], list):
+        raise QFTInputError("design.frequencies_rad_s", d["frequencies_rad_s"], "a list of numbers (rad/s)")
+    numeric_leaves(d["frequencies_rad_s"], "design.frequencies_rad_s")
+    freqs = check_frequencies(np.asarray(d["frequencies_rad_s"], float), "design.frequencies_rad_s")
+    step = number(d.get("phase_step_deg", 1.0), "design.phase_step_deg", lo=0, lo_open=True, hi=30, unit="deg")
+    ctrl = _tf_field(d["controller"], "design.controller") if "controller" in d else None
+    pre = _tf_field(d["prefilter"], "design.prefilter", proper=True) if "prefilter" in d else None
+    tune = d.get("tune")
+    if tune is not None:
+        tune = _parse_tune(table(tune, "design.tune"), loop)
+    if ctrl is None and tune is None:
+        raise QFTInputError("design.controller", None, "give a controller {num, den} or a [design.tune] table")
+
+    vcfg = _parse_verification(raw.get("verification", {}))
+    return ProblemConfig(str(raw.get("name", "unnamed")), plant, specs, freqs, step, ctrl, pre, tune,
+                         tcfg, vcfg, loop, source, text_sha256(text) if text else "", text,
+                         "[RECON]" in text)

@@ -1,0 +1,161 @@
+"""One typed study configuration: the QFT problem plus every simulator section, parsed and
+validated once at load (:func:`load_study`), frozen, and handed to the modules as typed objects.
+
+Layering: :mod:`qftjax.config` parses the QFT sections (``[plant]``, ``[template]``, ``[design]``,
+``[design.tune]``, ``[[specs]]``, ``[verification]``, ``[loop]``); this module adds ``[vehicle]``,
+``[wind]``, ``[sensors]``, ``[sim]``, ``[attitude]``, ``[fuzzy]``, ``[arducopter]`` and
+``[scenarios.*]``. The vehicle is described once: without ``[plant]`` the attitude-axis QFT
+plant set is derived from ``[vehicle]`` (:func:`sims.vehicle.axis_model.attitude_plant`,
+``[design] axis = "pitch"`` or ``"roll"``); a file with both is refused. The flown loop is
+``[loop]`` (``qftjax.loop.SampledLoop``): the verifier, the tuner, the flown QFT controller and
+the simulator's attitude tick all read that one object.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from qftjax.config import ProblemConfig, parse_config, parse_toml, read_config_text, shipped_configs
+from qftjax.config.schema import check_keys, choice, table
+from qftjax.errors import QFTInputError
+from qftjax.loop import SampledLoop
+from sims.controllers.arducopter import ArduCopterConfig
+from sims.controllers.fuzzy_position import FuzzyPositionConfig
+from sims.controllers.qft_attitude import AttitudeConfig
+from sims.environment.wind import WindConfig
+from sims.rollout import SimConfig
+from sims.scenarios import SCENARIOS, ScenarioSettings, load_param_file, scenario_settings
+from sims.sensors import SensorConfig
+from sims.vehicle.axis_model import AXIS_INERTIA, attitude_plant
+from sims.vehicle.params import VehicleConfig
+
+SIM_SECTIONS = ("vehicle", "wind", "sensors", "sim", "attitude", "fuzzy", "arducopter", "scenarios")
+STUDY_PRESETS = ("sims.configs", "qftjax.configs")   # quadrotor studies, then QFT textbook problems
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """A whole study. ``loop`` is the flown loop: ``problem.loop`` ([loop]), or the SampledLoop
+    defaults when the file has none (then the QFT design is checked in continuous time only);
+    ``sim.att_rate_hz`` equals ``loop.rate_hz``. ``fuzzy.mass_kg`` is resolved (the [vehicle]
+    nominal mass unless [fuzzy] sets it). ``scenarios``: ((name, settings), ...) for every
+    scenario, defaults filled in."""
+
+    problem: ProblemConfig
+    loop: SampledLoop
+    vehicle: VehicleConfig
+    wind: WindConfig
+    sensors: SensorConfig
+    sim: SimConfig
+    attitude: AttitudeConfig
+    fuzzy: FuzzyPositionConfig
+    arducopter: ArduCopterConfig
+    scenarios: tuple
+    axis: str = "pitch"
+    source: str = ""
+    sha256: str = ""
+    text: str = ""
+    contains_recon: bool = False
+
+    @property
+    def name(self) -> str:
+        return self.problem.name
+
+    def scenario(self, name: str) -> ScenarioSettings:
+        d = dict(self.scenarios)
+        if name not in d:
+            return scenario_settings(name)       # raises with the list of scenarios
+        return d[name]
+
+    def with_design(self, controller, prefilter=None) -> "StudyConfig":
+        """Copy flying another controller/prefilter (``TransferFunction``; None keeps the config's)."""
+        p = replace(self.problem, controller=controller,
+                    prefilter=self.problem.prefilter if prefilter is None else prefilter)
+        return replace(self, problem=p)
+
+
+def shipped_studies() -> list[str]:
+    return shipped_configs(STUDY_PRESETS)
+
+
+def load_study(path_or_name: str = "paper") -> StudyConfig:
+    """Read, parse and validate a whole config file (or a shipped preset by name)."""
+    text, source = read_config_text(path_or_name, STUDY_PRESETS)
+    return parse_study(parse_toml(text, source), text=text, source=source)
+
+
+def parse_study(raw: dict, text: str = "", source: str = "") -> StudyConfig:
+    table(raw, "config")
+    check_keys(raw, tuple(_qft_names()) + SIM_SECTIONS, "")
+    design = dict(table(raw.get("design", {}), "design"))
+    axis = choice(design.pop("axis", "pitch"), "design.axis", sorted(AXIS_INERTIA))
+    if "plant" in raw and "vehicle" in raw:
+        raise QFTInputError("plant", "[plant] and [vehicle]", "describe the vehicle once: drop [plant] "
+                            "(the attitude-axis plant set is derived from [vehicle]: I (iyy or ixx) and "
+                            "tau_m), or drop [vehicle] for a problem that is not this quadrotor")
+    vehicle = VehicleConfig.from_dict(raw.get("vehicle"))
+    plant = None if "plant" in raw else attitude_plant(vehicle, axis)
+    qft = {k: v for k, v in raw.items() if k not in SIM_SECTIONS}
+    if "design" in raw:
+        qft["design"] = design
+    problem = parse_config(qft, plant=plant, text=text, source=source)
+    loop = problem.loop if problem.loop is not None else SampledLoop()
+    sec = _simulator_sections(raw, vehicle, loop)
+    return StudyConfig(problem, loop, vehicle, sec["wind"], sec["sensors"], sec["sim"], sec["attitude"],
+                       sec["fuzzy"], sec["arducopter"], sec["scenarios"], axis, source, problem.sha256,
+                       text, problem.contains_recon)
+
+
+def parse_sections(raw: dict, names=SIM_SECTIONS) -> dict:
+    """Only some simulator sections of a document (e.g. ``("vehicle", "fuzzy")`` for the fuzzy
+    surfaces); every top-level name is still checked, the named sections fully validated."""
+    table(raw, "config")
+    check_keys(raw, tuple(_qft_names()) + SIM_SECTIONS, "")
+    vehicle = VehicleConfig.from_dict(raw.get("vehicle"))
+    loop = SampledLoop()
+    if "loop" in raw:
+        from qftjax.config import parse_loop
+        loop = parse_loop(raw["loop"])
+    sec = _simulator_sections(raw, vehicle, loop, names)
+    sec["vehicle"] = vehicle
+    return {k: v for k, v in sec.items() if k in names}
+
+
+def _qft_names():
+    from qftjax.config import QFT_SECTIONS
+    return QFT_SECTIONS
+
+
+def _simulator_sections(raw: dict, vehicle: VehicleConfig, loop: SampledLoop, names=SIM_SECTIONS) -> dict:
+    out = {}
+    if "wind" in names:
+        out["wind"] = WindConfig.from_dict(raw.get("wind"))
+    if "sensors" in names:
+        out["sensors"] = SensorConfig.from_dict(raw.get("sensors"))
+    if "sim" in names:
+        sim = dict(table(raw.get("sim", {}), "sim"))
+        if "att_rate_hz" in sim:
+            raise QFTInputError("sim.att_rate_hz", sim["att_rate_hz"], "this key moved: the attitude tick "
+                                "is the flown loop's rate, [loop] rate_hz")
+        out["sim"] = SimConfig.from_dict({**sim, "att_rate_hz": loop.rate_hz})
+    if "attitude" in names:
+        out["attitude"] = AttitudeConfig.from_dict(raw.get("attitude"))
+    if "fuzzy" in names:
+        fz = raw.get("fuzzy")
+        fuzzy = FuzzyPositionConfig.from_dict(fz)
+        if not (isinstance(fz, dict) and "mass_kg" in fz):
+            fuzzy = replace(fuzzy, mass_kg=float(vehicle.nominal_dict()["mass"]))
+        out["fuzzy"] = fuzzy
+    if "arducopter" in names:
+        ac = table(raw.get("arducopter", {}), "arducopter")
+        values, unknown = None, ()
+        if isinstance(ac.get("param_file"), str):
+            values, unknown = load_param_file(ac["param_file"])
+        out["arducopter"] = ArduCopterConfig.from_dict(ac, values, unknown)
+    if "scenarios" in names:
+        sc = check_keys(raw.get("scenarios", {}), SCENARIOS, "scenarios")
+        out["scenarios"] = tuple((n, scenario_settings(n, sc.get(n))) for n in SCENARIOS)
+    return out
+
+
+__all__ = ["StudyConfig", "load_study", "parse_study", "parse_sections", "shipped_studies",
+           "SIM_SECTIONS", "STUDY_PRESETS"]
