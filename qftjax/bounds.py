@@ -17,12 +17,12 @@ Per-point specs (stability, output/input disturbance, control effort) are exact:
 x = |L0|·ρ_i and ψ = φ + θ_i for template point P_i/P_0 = ρ_i·e^{jθ_i}, each spec is a quadratic
 inequality a·x² + b·x + c ≤ 0 solved in closed form. The per-point forbidden bands are merged into
 one band per phase (their hull: conservative, and exact whenever they overlap, as they do for
-templates of connected parameter boxes). Tracking bounds the spread max_i|T_i| / min_i|T_i| by
-|TU|/|TL|; it is found by a scan over |L0| in ``tracking_step_db`` steps (0.5 dB; features of the
-bound narrower than a step can be missed) over a range where the answer can change, refined by
-bisection, on the
-template reduced to its Nichols outline (column and row extremes) when it has more than
-``max_tracking_points`` points.
+templates of connected parameter boxes). Tracking bounds the spread max_i|T_i| / min_i|T_j| by
+|TU|/|TL| exactly (no magnitude scan): every ordered pair of template points forbids one bounded
+interval of |L0|, the roots of a quadratic (:func:`tracking_bounds`); the lower bound is the exact
+end of the union's component reaching |L0| = 0, the band the hull of the rest. It runs on the
+template reduced to its Nichols outline when it has more than ``max_tracking_points`` points
+(O(R²) pairs per phase).
 """
 from __future__ import annotations
 
@@ -215,85 +215,86 @@ def reduce_template(rel: np.ndarray, max_points: int) -> np.ndarray:
     return np.stack([np.concatenate([_extremes(ph[k], mg[k], nb), _extremes(mg[k], ph[k], nb)]) for k in range(K)])
 
 
-def _violation(r, c, d2, mag):
-    """max_i |T_i|^2 - d2 * min_i |T_i|^2 for |L0| = mag (linear), template points r (linear
-    relative magnitude) with c = cos(phase + θ_i); > 0 where the spread exceeds sqrt(d2)."""
-    x = mag[..., None] * r
-    t2 = x * x / jnp.maximum(1.0 + 2.0 * x * c + x * x, 1e-300)
-    return jnp.max(t2, -1) - d2 * jnp.min(t2, -1)
+EDGE_REL = 1e-9  # relative widening of computed tracking edges (x), towards the forbidden side
 
 
-def tracking_grid(rel_mag_db, delta_db, step_db: float):
-    """Per-frequency scan grids (K, G): from where the spread surely exceeds the allowed one (or
-    120 dB below the top when small loops are allowed) up to where it surely falls below it."""
-    d = 10.0 ** (np.maximum(delta_db, 1e-9) / 20.0)
-    top = 20 * np.log10((d + 1) / (d - 1)) - rel_mag_db.min(1) + 1.0
-    spread_r = rel_mag_db.max(1) - rel_mag_db.min(1)
-    g = 10.0 ** ((spread_r - delta_db) / 40.0)
-    x_lo = np.where(spread_r > delta_db, (g - 1) / (g + 1), np.nan)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        bottom = np.where(np.isfinite(x_lo) & (x_lo > 0), 20 * np.log10(x_lo) - rel_mag_db.max(1) - 1.0, top - 120.0)
-    bottom = np.maximum(bottom, top - 200.0)
-    n = int(np.ceil(np.max(top - bottom) / step_db)) + 2
-    return bottom[:, None] + step_db * np.arange(n)[None, :]
+def tracking_pair_coeffs(r, d2):
+    """Phase-independent coefficients of the pair inequalities |T_i|² − d2·|T_j|² ≤ 0, multiplied
+    out by |1 + L_i|²·|1 + L_j|²/x² (x = |L0| > 0, c_i = cos(φ + θ_i)):
+
+        −na·x² + b·x + cc ≤ 0,   na = r_i² r_j² (d2 − 1),  b = u·c_j − v·c_i,  cc = r_i² − d2·r_j²,
+        u = 2 r_i² r_j,  v = 2 d2 r_i r_j².
+
+    r: (R,) relative magnitudes |P_i/P_0|; d2 > 1: allowed spread squared. Returns na, cc, u, v,
+    each (R, R) with rows i, columns j."""
+    ri, rj = r[:, None], r[None, :]
+    return (ri * ri) * (rj * rj) * (d2 - 1.0), ri * ri - d2 * (rj * rj), 2.0 * ri * ri * rj, 2.0 * d2 * ri * rj * rj
 
 
-@partial(jax.jit, static_argnames=("n_bisect",))
-def tracking_bounds(rel_mag_db, theta, delta_db, applies, phases_rad, grid_db, n_bisect: int = 22):
-    """Tracking bounds (K, P) from reduced template points (K, R), allowed spread (K,) dB and
-    per-frequency scan grids (K, G) dB."""
-    G = grid_db.shape[1]
-    r = jnp.power(10.0, rel_mag_db / 20.0)[:, None, :]               # (K, 1, R)
+def _pair_hull(half_inv_na, minus_2cc, four_na_cc, u, v, cp):
+    """The union of the forbidden open intervals (in x) of every ordered pair at one phase
+    (cp: (R,) cos(φ + θ_i)), as (lo, band start, band end): lo the end of the union's component
+    that starts at x = 0 (0: none) and the band the hull of the other intervals ((inf, 0): none).
+    The phase-independent
+    (R, R) inputs are 1/(2na), −2cc, 4na·cc, u, v of :func:`tracking_pair_coeffs`."""
+    b = u * cp[None, :] - v * cp[:, None]
+    disc = b * b + four_na_cc
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    pos = b >= 0
+    s = b + jnp.where(pos, sq, -sq)                 # |s| = |b| + sq: no cancellation
+    s = jnp.where(s == 0, 1.0, s)
+    big, other = s * half_inv_na, minus_2cc / s     # the roots: big·other = −cc/na
+    r1, r2 = jnp.where(pos, other, big), jnp.where(pos, big, other)
+    has = (disc > 0) & (r2 > 0)
+    # the connected component of the union that contains x = 0 (a lower bound), exactly: grow its
+    # end over the intervals that start inside it until none does
+    grow = lambda lo: jnp.max(jnp.where(has & (r1 <= lo), r2, lo))
+    lo = jax.lax.while_loop(lambda lo2: lo2[1] > lo2[0], lambda lo2: (lo2[1], grow(lo2[1])),
+                            (0.0, grow(0.0)))[1]
+    rest = has & (r1 > lo)
+    return lo, jnp.min(jnp.where(rest, r1, jnp.inf)), jnp.max(jnp.where(rest, r2, 0.0))
+
+
+@jax.jit
+def tracking_bounds(rel_mag_db, theta, delta_db, applies, phases_rad):
+    """Tracking bounds (K, P) in dB from template points (K, R) (relative magnitude dB, phase rad),
+    allowed spread |TU|/|TL| (K,) dB and the phase grid (P,) rad.
+
+    Exact pair formulation: each ordered pair (i, j) of template points forbids the open interval
+    of x = |L0| between the roots of its quadratic (:func:`tracking_pair_coeffs`), and the spread
+    spec max_i|T_i| <= (|TU|/|TL|)·min_j|T_j| holds exactly where no pair forbids x. The union of
+    the pair intervals is stored as a lower bound (the end of its component reaching x = 0, exact)
+    and one band, the hull of the other intervals (conservative only where the union has several
+    components above the lower bound); no upper bound (every |T_i| → 1 as x → ∞).
+    Edges are widened by ``EDGE_REL`` (relative) so rounding never puts a forbidden x in the
+    allowed set. Where TU <= TL (spread <= 0 dB) no magnitude is allowed. Runs as a loop over
+    (frequency, phase) with the R² pairs vectorised (R² doubles of working set)."""
+    K, R = rel_mag_db.shape
+    P = phases_rad.shape[0]
+    r = jnp.power(10.0, rel_mag_db / 20.0)                                           # (K, R)
     c = (jnp.cos(phases_rad)[None, :, None] * jnp.cos(theta)[:, None, :]
          - jnp.sin(phases_rad)[None, :, None] * jnp.sin(theta)[:, None, :])          # (K, P, R)
-    d2 = jnp.power(10.0, delta_db / 10.0)[:, None]                    # (K, 1)
-    M = jnp.power(10.0, grid_db / 20.0)                               # (K, G)
-    # the scan only classifies grid points, so it runs in float32 (twice the SIMD width); the
-    # bisection below refines every edge in float64
-    f32 = jnp.float32
-    viol = _violation(r[:, :, None, :].astype(f32), c[:, :, None, :].astype(f32), d2[:, :, None].astype(f32),
-                      M[:, None, :].astype(f32))  # (K, P, G)
-    ok = viol <= 0
-    any_ok = jnp.any(ok, -1)
-    first = jnp.argmax(ok, -1)
-    last = G - 1 - jnp.argmax(ok[..., ::-1], -1)
-    idx = jnp.arange(G)
-    inside = (idx >= first[..., None]) & (idx <= last[..., None])
-    bad_inside = inside & ~ok
-    has_band = jnp.any(bad_inside, -1)
-    band_first = jnp.argmax(bad_inside, -1)
-    band_last = G - 1 - jnp.argmax(bad_inside[..., ::-1], -1)
-
-    def f(m_db):  # > 0 means violating; m_db (K, P)
-        return _violation(r, c, d2, jnp.power(10.0, m_db / 20.0))
-
-    def bisect(a, b, a_bad):
-        def body(_, ab):
-            lo_, hi_ = ab
-            mid = 0.5 * (lo_ + hi_)
-            move_lo = (f(mid) > 0) == a_bad
-            return jnp.where(move_lo, mid, lo_), jnp.where(move_lo, hi_, mid)
-        lo_, hi_ = jax.lax.fori_loop(0, n_bisect, body, (a, b))
-        return jnp.where(a_bad, hi_, lo_)  # the allowed side
-
-    g = lambda i: jnp.take_along_axis(grid_db, jnp.clip(i, 0, G - 1), axis=1)
-    t_, f_ = jnp.ones_like(any_ok), jnp.zeros_like(any_ok)
-    lo = jnp.where(first > 0, bisect(g(first - 1), g(first), t_), -BIG_DB)
-    hi = jnp.where(last < G - 1, bisect(g(last), g(last + 1), f_), BIG_DB)
-    blo = bisect(g(band_first - 1), g(band_first), f_)
-    bhi = bisect(g(band_last), g(band_last + 1), t_)
-    lo = jnp.where(any_ok, lo, BIG_DB)
-    hi = jnp.where(any_ok, hi, -BIG_DB)
-    blo = jnp.where(has_band & any_ok, blo, -BIG_DB)
-    bhi = jnp.where(has_band & any_ok, bhi, -BIG_DB)
+    d2 = jnp.power(10.0, delta_db / 10.0)                                             # (K,)
+    feasible = d2 > 1.0
+    na, cc, u, v = jax.vmap(tracking_pair_coeffs)(r, jnp.where(feasible, d2, 2.0))    # (K, R, R)
+    kk = jnp.repeat(jnp.arange(K), P)
+    pre = (0.5 / na, -2.0 * cc, 4.0 * na * cc, u, v)
+    low, start, end = (o.reshape(K, P) for o in jax.lax.map(
+        lambda a: _pair_hull(*(x[a[0]] for x in pre), a[1]), (kk, c.reshape(K * P, R))))
+    band = end > 0
+    lo = jnp.where(low > 0, _db(jnp.where(low > 0, low, 1.0) * (1.0 + EDGE_REL)), -BIG_DB)
+    blo = jnp.where(band, _db(jnp.where(band, start, 1.0) * (1.0 - EDGE_REL)), -BIG_DB)
+    bhi = jnp.where(band, _db(jnp.where(band, end, 1.0) * (1.0 + EDGE_REL)), -BIG_DB)
+    fe = feasible[:, None]
+    lo, hi = jnp.where(fe, lo, BIG_DB), jnp.where(fe, BIG_DB + 0.0 * lo, -BIG_DB)
+    blo, bhi = jnp.where(fe, blo, -BIG_DB), jnp.where(fe, bhi, -BIG_DB)
     ap = applies[:, None]
     return (jnp.where(ap, lo, -BIG_DB), jnp.where(ap, hi, BIG_DB),
             jnp.where(ap, blo, -BIG_DB), jnp.where(ap, bhi, -BIG_DB))
 
 
 # ------------------------------------------------------------------- driver
-def compute_bounds(template: Template, specs: list[Spec], phases_deg=None,
-                   tracking_step_db: float = 0.5, max_tracking_points: int = 128,
+def compute_bounds(template: Template, specs: list[Spec], phases_deg=None, max_tracking_points: int = 128,
                    max_points: int = 512) -> Bounds:
     """Bounds of every spec at every template frequency on the nominal-phase grid (deg).
 
@@ -320,9 +321,7 @@ def compute_bounds(template: Template, specs: list[Spec], phases_deg=None,
             keep = reduce_template(rel, max_tracking_points)
             rm = np.take_along_axis(_np_db(rho), keep, 1)
             th = np.take_along_axis(theta, keep, 1)
-            grid = tracking_grid(rm, delta, tracking_step_db)
-            out = tracking_bounds(jnp.asarray(rm), jnp.asarray(th), jnp.asarray(delta), applies, ph_rad,
-                                  jnp.asarray(grid))
+            out = tracking_bounds(jnp.asarray(rm), jnp.asarray(th), jnp.asarray(delta), applies, ph_rad)
         else:
             W = jnp.asarray(spec.weight_at(w))
             keep = point_keep

@@ -159,3 +159,179 @@ def test_outline_reduction_matches_every_point_bounds():
         both = (np.abs(a) < BIG_DB) & (np.abs(b) < BIG_DB)
         assert np.array_equal(np.abs(a) < BIG_DB, np.abs(b) < BIG_DB)
         assert np.max(np.abs(a - b)[both], initial=0.0) < 0.1
+
+
+# ------------------------------------------------------------------- exact tracking bounds
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+from qftjax.bounds import EDGE_REL  # noqa: E402
+
+
+def _spread_violation(rel, L0, d2):
+    """max_i|T_i|² − d2·min_j|T_j|² (relative to d2·min_j|T_j|²) for nominal loops L0 (M,) and
+    template points rel (N,), straight from T = L/(1 + L) (brute force)."""
+    L = L0[:, None] * rel[None, :]
+    t2 = np.abs(L) ** 2 / np.abs(1 + L) ** 2
+    return (t2.max(1) - d2 * t2.min(1)) / (d2 * t2.min(1))
+
+
+def _const_tracking(delta_db):
+    """Tracking spec with a constant allowed spread |TU|/|TL| = delta_db."""
+    return Spec("tracking", upper=tf([10 ** (delta_db / 20)], [1.0]), lower=tf([1.0], [1.0]))
+
+
+def _pair_peaks(rel, phi, d2):
+    """Per ordered pair (i, j) that forbids something at phase phi: an x = |L0| inside its
+    forbidden interval (where |T_i|² − d2|T_j|² peaks, or 1e-12 when it starts at x = 0), from
+    the multiplied-out quadratic (used only to bracket the roots)."""
+    r, th = np.abs(rel), np.angle(rel)
+    c = np.cos(phi + th)
+    out = []
+    for i in range(rel.size):
+        for j in range(rel.size):
+            a = r[i] ** 2 * r[j] ** 2 * (1 - d2)
+            b = 2 * r[i] * r[j] * (r[i] * c[j] - d2 * r[j] * c[i])
+            cc = r[i] ** 2 - d2 * r[j] ** 2
+            xs = -b / (2 * a)
+            if i != j and xs <= 0 and cc > 0:  # forbidden from x = 0 up
+                out.append((i, j, 1e-12))
+            elif i != j and xs > 0 and a * xs * xs + b * xs + cc > 0:
+                out.append((i, j, xs))
+    return out
+
+
+def _pair_edges(rel, phi, d2, i, j, xs):
+    """Edges (x) of pair (i, j)'s forbidden interval by root-finding on |T_i|² − d2|T_j|² itself."""
+    from scipy.optimize import brentq
+
+    def g(lx):
+        L = np.exp(lx) * np.exp(1j * phi) * rel[[i, j]]
+        t2 = np.abs(L) ** 2 / np.abs(1 + L) ** 2
+        return t2[0] / t2[1] - d2
+    lxs = np.log(xs)
+    if g(lxs) <= 0:  # the quadratic's peak is positive only by rounding: nothing forbidden
+        return None
+    lo = brentq(g, lxs - 60, lxs, xtol=1e-15, rtol=1e-15) if g(lxs - 60) < 0 else -np.inf
+    hi = brentq(g, lxs, lxs + 60, xtol=1e-15, rtol=1e-15)
+    return np.exp(lo), np.exp(hi)
+
+
+def test_tracking_critical_point_is_forbidden():
+    """Regression: type-1 plant k/(s(s+a)), k, a in [1, 10], textbook TU/TL at 100 rad/s. The old
+    0.5 dB scan stepped over the narrow forbidden region around L0 = -1 (the nominal T is
+    unbounded there) and reported phase -180 deg, 0 dB as allowed."""
+    w = np.array([100.0])
+    k, a = (g.ravel() for g in np.meshgrid(np.linspace(1, 10, 10), np.linspace(1, 10, 10)))
+    s = 1j * w[:, None]
+    pts = np.concatenate([3.0 / (s * (s + 3.0)), k / (s * (s + a))], axis=1)
+    T = template_from_points(w, pts)
+    B = compute_bounds(T, [Spec("tracking", upper=TU, lower=TL)], phase_grid(1.0))
+    assert not B.allowed(0, np.array([-180.0]), np.array([0.0]))[0]
+    d2 = Spec("tracking", upper=TU, lower=TL).weight_at(w)[0] ** 2
+    mags = np.linspace(-60, 60, 24001)
+    for phi in (-190.0, -180.0, -175.0):
+        ok = B.allowed(0, np.full(mags.shape, phi), mags)
+        L0 = 10 ** (mags[ok] / 20) * np.exp(1j * np.radians(phi))
+        assert np.all(_spread_violation(T.relative[0], L0, d2) <= 1e-9), phi
+
+
+@st.composite
+def narrow_gap_case(draw):
+    """A few-point template and a spread for which the widest pair band at one grid phase is
+    0.01-0.5 dB wide (the narrowest features a magnitude scan steps over)."""
+    n = draw(st.integers(2, 5))
+    mag = draw(st.lists(st.floats(-6.0, 6.0), min_size=n - 1, max_size=n - 1))
+    ph = draw(st.lists(st.floats(-0.6, 0.6), min_size=n - 1, max_size=n - 1))
+    rel = np.concatenate([[1.0], 10 ** (np.array(mag) / 20) * np.exp(1j * np.array(ph))])
+    phi = np.radians(draw(st.sampled_from(np.arange(-360.0, 1.0, 5.0))))
+    width = draw(st.floats(0.01, 0.5))
+    return rel, phi, width
+
+
+def _widest_band_db(rel, phi, d2):
+    widths = [0.0]
+    for i, j, xs in _pair_peaks(rel, phi, d2):
+        e = _pair_edges(rel, phi, d2, i, j, xs)
+        if e is None:
+            continue
+        lo, hi = e
+        widths.append(20 * np.log10(hi / lo) if lo > 0 else np.inf)
+    return max(widths)
+
+
+def _delta_for_width(rel, phi, width_db):
+    """Allowed spread (dB) at which the widest pair band at phi is width_db wide (bisection: the
+    band shrinks as the allowed spread grows)."""
+    a, b = 0.01, 200.0
+    if _widest_band_db(rel, phi, 10 ** (b / 10)) >= width_db:
+        return None
+    for _ in range(60):
+        m = 0.5 * (a + b)
+        a, b = (m, b) if _widest_band_db(rel, phi, 10 ** (m / 10)) > width_db else (a, m)
+    return 0.5 * (a + b)
+
+
+@settings(max_examples=25, deadline=None)
+@given(narrow_gap_case())
+def test_tracking_never_allows_a_violating_magnitude(case):
+    """Brute force: every magnitude the bounds call allowed meets the spread spec, on templates
+    with 0.01-0.5 dB wide forbidden bands, sampled at 0.001 dB near every edge and pair band."""
+    rel, phi, width = case
+    delta = _delta_for_width(rel, phi, width)
+    if delta is None:
+        return
+    d2 = 10 ** (delta / 10)
+    T = template_from_points(np.array([1.0]), rel[None, :])
+    phases = phase_grid(5.0)
+    B = compute_bounds(T, [_const_tracking(delta)], phases)
+    fine = np.arange(-1.0, 1.0, 0.001)
+    for p in np.flatnonzero(np.abs(phases - np.degrees(phi)) <= 10.0):
+        ph = np.radians(phases[p])
+        centres = [20 * np.log10(xs) for *_, xs in _pair_peaks(rel, ph, d2)]
+        edges = [e for e in (B.lo_db[0, 0, p], B.band_lo_db[0, 0, p], B.band_hi_db[0, 0, p]) if abs(e) < BIG_DB]
+        mags = np.concatenate([np.linspace(-80, 80, 16001), *[cm + fine for cm in centres + edges],
+                               np.array(edges), np.array(edges) + 1e-12, np.array(edges) - 1e-12])
+        ok = B.allowed(0, np.full(mags.shape, phases[p]), mags)
+        L0 = 10 ** (mags[ok] / 20) * np.exp(1j * ph)
+        worst = _spread_violation(rel, L0, d2)
+        assert np.all(worst <= 1e-12), (phases[p], mags[ok][np.argmax(worst)], worst.max())
+
+
+def test_tracking_two_point_edges_are_the_pair_roots():
+    """A 2-point template's bound edges equal the pair roots (found by root-finding on
+    |T_i|² − d2|T_j|² itself, merged by sorting), widened by EDGE_REL towards the forbidden side:
+    the lower bound is exact and the band is the hull of the rest, not conservative beyond that."""
+    rng = np.random.default_rng(5)
+    n_checked = 0
+    for _ in range(20):
+        rel = np.array([1.0, 10 ** (rng.uniform(-6, 6) / 20) * np.exp(1j * rng.uniform(-0.6, 0.6))])
+        delta = rng.uniform(0.5, 20.0)
+        d2 = 10 ** (delta / 10)
+        phases = phase_grid(10.0)
+        B = compute_bounds(template_from_points(np.array([1.0]), rel[None, :]), [_const_tracking(delta)], phases)
+        for p, phd in enumerate(phases):
+            pk = _pair_peaks(rel, np.radians(phd), d2)
+            if not pk:
+                assert B.lo_db[0, 0, p] == -BIG_DB and B.band_lo_db[0, 0, p] == -BIG_DB
+                continue
+            ivals = [e for e in (_pair_edges(rel, np.radians(phd), d2, i, j, xs) for i, j, xs in pk) if e]
+            if not ivals:
+                continue
+            pieces = []  # the union, merged after sorting
+            for s0, e0 in sorted(ivals):
+                if pieces and s0 <= pieces[-1][1]:
+                    pieces[-1][1] = max(pieces[-1][1], e0)
+                else:
+                    pieces.append([s0, e0])
+            if pieces[0][0] == 0:
+                assert abs(B.lo_db[0, 0, p] - 20 * np.log10(pieces[0][1] * (1 + EDGE_REL))) < 1e-9
+                pieces = pieces[1:]
+            else:
+                assert B.lo_db[0, 0, p] == -BIG_DB
+            if pieces:  # the band: the hull of the rest
+                assert abs(B.band_lo_db[0, 0, p] - 20 * np.log10(pieces[0][0] * (1 - EDGE_REL))) < 1e-9
+                assert abs(B.band_hi_db[0, 0, p] - 20 * np.log10(pieces[-1][1] * (1 + EDGE_REL))) < 1e-9
+            else:
+                assert B.band_lo_db[0, 0, p] == -BIG_DB
+            n_checked += 1
+    assert n_checked > 50

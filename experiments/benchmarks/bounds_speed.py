@@ -1,13 +1,14 @@
 """QFT bounds: 10 design frequencies x 10,000 template points x 5 spec types x 361 phases,
-qftjax (jitted JAX) against a straightforward NumPy implementation of the same algorithm, timed
-in the same run."""
+qftjax (jitted JAX) against a straightforward NumPy implementation of the same algorithm (the
+exact pair tracking bound included), timed in the same run, plus plain-Python per-phase,
+per-point loops of the textbook algorithm timed on a subsample and extrapolated."""
 from __future__ import annotations
 
 import time
 
 import numpy as np
 
-from qftjax.bounds import BIG_DB, compute_bounds, phase_grid, reduce_template, tracking_grid
+from qftjax.bounds import BIG_DB, compute_bounds, phase_grid, reduce_template
 from qftjax.linear.tf import tf
 from qftjax.plants import UncertainPlant
 from qftjax.specs import Spec, Weight
@@ -79,48 +80,53 @@ def _np_point_spec(kind, rho, theta, pim, W, phases):
     return out
 
 
-def _np_violation(r, c, d2, mag):
-    x = mag[..., None] * r
-    t2 = x * x / np.maximum(1 + 2 * x * c + x * x, 1e-300)
-    return t2.max(-1) - d2 * t2.min(-1)
-
-
-def _np_tracking(rm, th, delta, phases, grid, n_bisect=22):
-    K, G = rm.shape[0], grid.shape[1]
-    out = np.zeros((4, K, phases.size))
+def _np_tracking(rm, th, delta, phases, chunk=16):
+    """Exact pair algorithm of :func:`qftjax.bounds.tracking_bounds` in NumPy (per frequency,
+    phases in chunks, pairs vectorised; same lower-component growth and band hull)."""
+    from qftjax.bounds import EDGE_REL
+    K, P = rm.shape[0], phases.size
+    out = np.zeros((4, K, P))
     for k in range(K):
         r = 10 ** (rm[k] / 20)
-        c = np.cos(phases)[:, None] * np.cos(th[k])[None] - np.sin(phases)[:, None] * np.sin(th[k])[None]
         d2 = 10 ** (delta[k] / 10)
-        viol = _np_violation(r[None, None], c[:, None, :], d2, 10 ** (grid[k] / 20)[None, :])
-        ok = viol <= 0
-        any_ok = ok.any(1)
-        first = ok.argmax(1)
-        last = G - 1 - ok[:, ::-1].argmax(1)
-        idx = np.arange(G)
-        bad = (idx >= first[:, None]) & (idx <= last[:, None]) & ~ok
-        has_band = bad.any(1)
-        bf, bl = bad.argmax(1), G - 1 - bad[:, ::-1].argmax(1)
-        f = lambda m: _np_violation(r[None], c, d2, 10 ** (m / 20))
-        g = lambda i: grid[k][np.clip(i, 0, G - 1)]
-
-        def bisect(a, b, a_bad):
-            for _ in range(n_bisect):
-                mid = 0.5 * (a + b)
-                mv = (f(mid) > 0) == a_bad
-                a, b = np.where(mv, mid, a), np.where(mv, b, mid)
-            return np.where(a_bad, b, a)
-        t_, f_ = np.ones(phases.size, bool), np.zeros(phases.size, bool)
-        lo = np.where(first > 0, bisect(g(first - 1), g(first), t_), -BIG_DB)
-        hi = np.where(last < G - 1, bisect(g(last), g(last + 1), f_), BIG_DB)
-        blo = bisect(g(bf - 1), g(bf), f_)
-        bhi = bisect(g(bl), g(bl + 1), t_)
-        out[:, k] = (np.where(any_ok, lo, BIG_DB), np.where(any_ok, hi, -BIG_DB),
-                     np.where(has_band & any_ok, blo, -BIG_DB), np.where(has_band & any_ok, bhi, -BIG_DB))
+        if not d2 > 1:
+            out[:, k] = BIG_DB, -BIG_DB, -BIG_DB, -BIG_DB
+            continue
+        ri, rj = r[:, None], r[None, :]
+        na, cc = ri ** 2 * rj ** 2 * (d2 - 1), ri ** 2 - d2 * rj ** 2
+        u, v = 2 * ri ** 2 * rj, 2 * d2 * ri * rj ** 2
+        c = np.cos(phases)[:, None] * np.cos(th[k])[None] - np.sin(phases)[:, None] * np.sin(th[k])[None]
+        for p0 in range(0, P, chunk):
+            cp = c[p0:p0 + chunk]
+            b = u * cp[:, None, :] - v * cp[:, :, None]
+            disc = b * b + 4 * na * cc
+            sq = np.sqrt(np.maximum(disc, 0))
+            s = b + np.where(b >= 0, sq, -sq)
+            s[s == 0] = 1.0
+            big, other = s / (2 * na), -2 * cc / s
+            r1, r2 = np.minimum(big, other), np.maximum(big, other)
+            has = (disc > 0) & (r2 > 0)
+            r1, r2 = r1.reshape(len(cp), -1), r2.reshape(len(cp), -1)
+            has = has.reshape(len(cp), -1)
+            lo = np.zeros(len(cp))
+            while True:
+                new = np.max(np.where(has & (r1 <= lo[:, None]), r2, lo[:, None]), 1)
+                if np.all(new <= lo):
+                    break
+                lo = new
+            rest = has & (r1 > lo[:, None])
+            st = np.where(rest, r1, np.inf).min(1)
+            en = np.where(rest, r2, 0).max(1)
+            band = en > 0
+            with np.errstate(divide="ignore"):
+                out[0, k, p0:p0 + chunk] = np.where(lo > 0, 20 * np.log10(np.where(lo > 0, lo, 1) * (1 + EDGE_REL)), -BIG_DB)
+                out[1, k, p0:p0 + chunk] = BIG_DB
+                out[2, k, p0:p0 + chunk] = np.where(band, 20 * np.log10(np.where(band, st, 1) * (1 - EDGE_REL)), -BIG_DB)
+                out[3, k, p0:p0 + chunk] = np.where(band, 20 * np.log10(np.where(band, en, 1) * (1 + EDGE_REL)), -BIG_DB)
     return out
 
 
-def numpy_bounds(template, specs, phases_deg, max_tracking_points=128, step_db=0.5, max_points=512):
+def numpy_bounds(template, specs, phases_deg, max_tracking_points=128, max_points=512):
     """NumPy implementation of :func:`qftjax.bounds.compute_bounds` (before normalisation)."""
     rel = template.relative
     rho, theta, pim = np.abs(rel), np.angle(rel), np.abs(template.points)
@@ -134,10 +140,99 @@ def numpy_bounds(template, specs, phases_deg, max_tracking_points=128, step_db=0
             rm = np.take_along_axis(20 * np.log10(rho), keep, 1)
             th = np.take_along_axis(theta, keep, 1)
             delta = 20 * np.log10(s.weight_at(template.omegas))
-            res.append(_np_tracking(rm, th, delta, ph, tracking_grid(rm, delta, step_db)))
+            res.append(_np_tracking(rm, th, delta, ph))
         else:
             res.append(_np_point_spec(s.kind, prho, ptheta, ppim, s.weight_at(template.omegas), ph))
     return np.stack(res, 1)  # (4, S, K, P)
+
+
+# ------------------------------------------- textbook per-phase, per-point loops (QFT2-style)
+def _loop_point_spec(kind, rho, theta, pim, W, phases):
+    """Plain-Python per-phase, per-point loop (the published textbook algorithm: one scalar
+    quadratic per template point, intersected as the loop goes), one frequency."""
+    import math
+    out = []
+    W2 = W * W
+    for phi in phases:
+        lo, hi, blo, bhi = 0.0, math.inf, math.inf, 0.0
+        for r, t, pm in zip(rho, theta, pim):
+            xc = math.cos(phi + t)
+            a, b, c = {"stability": (1 - W2, -2 * W2 * xc, -W2), "output_disturbance": (-W2, -2 * W2 * xc, 1 - W2),
+                       "input_disturbance": (-W2, -2 * W2 * xc, pm * pm - W2),
+                       "control_effort": (1 / (pm * pm) - W2, -2 * W2 * xc, -W2)}[kind]
+            disc = b * b - 4 * a * c
+            if disc < 0:
+                if a > 0:
+                    lo, hi = math.inf, 0.0
+                continue
+            sq = math.sqrt(disc)
+            r1, r2 = sorted(((-b - sq) / (2 * a), (-b + sq) / (2 * a)))
+            if a > 0:
+                lo, hi = max(lo, max(r1, 0) / r), min(hi, r2 / r)
+            elif r2 > 0:
+                blo, bhi = min(blo, max(r1, 0) / r), max(bhi, r2 / r)
+        out.append((lo, hi, blo, bhi))
+    return out
+
+
+def _loop_tracking(rm, th, delta_db, phases):
+    """Plain-Python per-phase, per-pair loop of the exact tracking bound (O(N²) per phase)."""
+    import math
+    d2 = 10 ** (delta_db / 10)
+    r = [10 ** (m / 20) for m in rm]
+    out = []
+    for phi in phases:
+        c = [math.cos(phi + t) for t in th]
+        iv = []
+        for i in range(len(r)):
+            for j in range(len(r)):
+                na = r[i] ** 2 * r[j] ** 2 * (d2 - 1)
+                b = 2 * r[i] * r[j] * (r[i] * c[j] - d2 * r[j] * c[i])
+                cc = r[i] ** 2 - d2 * r[j] ** 2
+                disc = b * b + 4 * na * cc
+                if disc > 0:
+                    sq = math.sqrt(disc)
+                    r1, r2 = (b - sq) / (2 * na), (b + sq) / (2 * na)
+                    if r2 > 0:
+                        iv.append((r1, r2))
+        iv.sort()
+        lo = 0.0
+        for a, b in iv:
+            if a <= lo:
+                lo = max(lo, b)
+        rest = [(a, b) for a, b in iv if a > lo]
+        out.append((lo, min((a for a, _ in rest), default=math.inf), max((b for _, b in rest), default=0.0)))
+    return out
+
+
+def textbook_loop_estimate(template, specs, phases_deg, n_points=300, n_phases=37, n_track=24):
+    """Time the per-point / per-pair loops on a subsample (one frequency) and extrapolate
+    linearly in points x phases x frequencies (per-point specs) and in pairs (tracking)."""
+    rel = template.relative[:1]
+    K, N = template.points.shape
+    P = len(phases_deg)
+    ph = np.radians(np.linspace(phases_deg[0], phases_deg[-1], n_phases))
+    idx = np.linspace(0, N - 1, n_points).astype(int)
+    rho, theta, pim = np.abs(rel[0, idx]), np.angle(rel[0, idx]), np.abs(template.points[0, idx])
+    per_spec = {}
+    for s in specs:
+        t0 = time.perf_counter()
+        if s.kind == "tracking":
+            tid = np.linspace(0, N - 1, n_track).astype(int)
+            _loop_tracking(20 * np.log10(np.abs(rel[0, tid])), np.angle(rel[0, tid]),
+                           float(20 * np.log10(s.weight_at(template.omegas[:1])[0])), ph)
+            dt = time.perf_counter() - t0
+            per_pair = dt / (n_phases * n_track ** 2)
+            per_spec[s.kind] = {"measured_s": dt, "subsample": f"{n_track} points ({n_track ** 2} pairs) x {n_phases} phases x 1 frequency",
+                                "extrapolated_128_outline_points_s": per_pair * 128 ** 2 * P * K,
+                                "extrapolated_all_points_s": per_pair * N ** 2 * P * K}
+        else:
+            _loop_point_spec(s.kind, rho, theta, pim, float(s.weight_at(template.omegas[:1])[0]), ph)
+            dt = time.perf_counter() - t0
+            per = dt / (n_phases * n_points)
+            per_spec[s.kind] = {"measured_s": dt, "subsample": f"{n_points} points x {n_phases} phases x 1 frequency",
+                                "extrapolated_all_points_s": per * N * P * K}
+    return per_spec
 
 
 def _time(fn, repeat):
@@ -168,17 +263,43 @@ def run(quick: bool = False) -> dict:
     ratio = t_np / t_ours
     t_exact = _time(lambda: compute_bounds(template, specs, phases, max_points=None), 1)
     t_np_exact = _time(lambda: numpy_bounds(template, specs, phases, max_points=n_points), 1)
+    track = [s for s in specs if s.kind == "tracking"]
+    compute_bounds(template, track, phases)
+    t_track = _time(lambda: compute_bounds(template, track, phases), 3)
+    loops = textbook_loop_estimate(template, specs, phases)
+    loop_point = sum(v["extrapolated_all_points_s"] for k, v in loops.items() if k != "tracking")
+    loop_track = loops["tracking"]["extrapolated_128_outline_points_s"]
+    tol = 1e-6
+    assert max_diff <= tol, f"qftjax and the NumPy reference differ by {max_diff:.3g} dB"
     return {
         "size": {"design_frequencies": len(template.omegas), "template_points": int(template.points.shape[1]),
-                 "spec_types": len(specs), "phases": int(phases.size)},
-        "qftjax_s": t_ours, "qftjax_first_call_including_compile_s": first_call, "numpy_reference_s": t_np,
-        "speedup_vs_numpy": ratio, "max_abs_difference_db": max_diff,
+                 "spec_types": len(specs), "phases": int(phases.size),
+                 "tracking_points_used": int(ours.meta["n_points_used"]["tracking"]),
+                 "per_point_spec_points_used": int(ours.meta["n_points_used"]["per_point_specs"])},
+        "tracking_algorithm": "exact ordered-pair quadratics (no magnitude scan), O(R^2) per phase",
+        "qftjax_s": t_ours, "qftjax_tracking_only_s": t_track,
+        "qftjax_first_call_including_compile_s": first_call, "numpy_reference_s": t_np,
+        "speedup_vs_numpy": ratio, "max_abs_difference_db": max_diff, "agreement_tolerance_db": tol,
+        "agree": bool(max_diff <= tol),
         "every_point_variant": {"note": "max_points=None: no outline reduction for the per-point specs",
                                 "qftjax_s": t_exact, "numpy_reference_s": t_np_exact,
                                 "speedup_vs_numpy": t_np_exact / t_exact},
-        "targets": {"qftjax_s_below": 1.0, "speedup_at_least": 20.0},
-        "met": {"time": bool(t_ours < 1.0), "speedup": bool(ratio >= 20.0)},
-        "summary": f"qftjax {t_ours:.3f} s vs NumPy {t_np:.2f} s: {ratio:.1f}x (max |diff| {max_diff:.2e} dB)",
+        "textbook_loops": {
+            "note": ("plain-Python per-phase, per-point (per-pair for tracking) loops of the same closed forms, "
+                     "timed on a subsample and EXTRAPOLATED linearly (not run at full size)"),
+            "per_spec": loops,
+            "extrapolated_point_specs_all_points_s": loop_point,
+            "extrapolated_tracking_128_points_s": loop_track,
+            "extrapolated_total_s": loop_point + loop_track,
+            "speedup_vs_extrapolated_loops": (loop_point + loop_track) / t_ours},
+        "qft2_octave_published": {
+            "note": "QFT2 toolbox (Octave) cost as quoted in issue 10: about 15 s per non-tracking spec at 1e4 "
+                    "points and 361 phases, tracking O(N^2); NOT measured here (no Octave)",
+            "per_non_tracking_spec_s": 15.0},
+        "targets": {"qftjax_s_below": 0.5, "speedup_at_least": 20.0},
+        "met": {"time": bool(t_ours < 0.5), "speedup": bool(ratio >= 20.0)},
+        "summary": (f"qftjax {t_ours:.3f} s (tracking {t_track:.3f} s) vs NumPy {t_np:.2f} s: {ratio:.1f}x "
+                    f"(max |diff| {max_diff:.2e} dB); textbook loops extrapolated {loop_point + loop_track:.0f} s"),
     }
 
 
