@@ -1,0 +1,122 @@
+"""On-disk store of per-sample results, one Parquet file per chunk (pyarrow), written atomically.
+
+A chunk is a dict of equal-length 1-D (or 2-D: stored as fixed-size list columns) NumPy arrays
+keyed by column name, covering global sample indices [start, stop). A run directory holds
+``chunk_<start>_<stop>.parquet`` files and a ``manifest.json`` naming the run's hash; a resumed
+run reuses every chunk already written for the same hash, whatever chunk size wrote it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from qftjax.errors import QFTInputError
+
+_NAME = re.compile(r"chunk_(\d{9})_(\d{9})\.parquet$")
+
+
+def _pa():
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:  # pragma: no cover - pyarrow is a runtime dependency
+        raise QFTInputError("store", "pyarrow", "pyarrow installed (pip install pyarrow)") from None
+    return pa, pq
+
+
+class ChunkStore:
+    """Chunks of one run under ``root``; ``run_hash`` guards against mixing runs."""
+
+    def __init__(self, root, run_hash: str):
+        self.root = Path(root)
+        self.run_hash = run_hash
+        self.root.mkdir(parents=True, exist_ok=True)
+        man = self.root / "manifest.json"
+        if man.exists():
+            old = json.loads(man.read_text()).get("run_hash")
+            if old != run_hash:
+                raise QFTInputError("store", str(self.root),
+                                    f"a directory of the same run (it holds run {old!r}, this is "
+                                    f"{run_hash!r}); choose another --out or delete it")
+        else:
+            _atomic_write_text(man, json.dumps({"run_hash": run_hash}))
+
+    def chunks(self) -> list[tuple[int, int]]:
+        """(start, stop) of every complete chunk on disk, sorted."""
+        out = []
+        for p in self.root.iterdir():
+            m = _NAME.match(p.name)
+            if m:
+                out.append((int(m.group(1)), int(m.group(2))))
+        return sorted(out)
+
+    def missing(self, n: int, chunk_size: int) -> list[tuple[int, int]]:
+        """Ranges of [0, n) not yet covered, cut into pieces of at most ``chunk_size``."""
+        covered = np.zeros(n, bool)
+        for a, b in self.chunks():
+            covered[a:min(b, n)] = True
+        out, i = [], 0
+        while i < n:
+            if covered[i]:
+                i += 1
+                continue
+            j = i
+            while j < n and not covered[j] and j - i < chunk_size:
+                j += 1
+            out.append((i, j))
+            i = j
+        return out
+
+    def write(self, start: int, stop: int, columns: dict) -> Path:
+        pa, pq = _pa()
+        arrays, names = [], []
+        for k, v in columns.items():
+            a = np.asarray(v)
+            if a.shape[0] != stop - start:
+                raise ValueError(f"column {k}: {a.shape[0]} rows for chunk [{start}, {stop})")
+            if a.ndim == 1:
+                arrays.append(pa.array(a))
+            else:
+                flat = pa.array(a.reshape(a.shape[0], -1).ravel())
+                arrays.append(pa.FixedSizeListArray.from_arrays(flat, int(np.prod(a.shape[1:]))))
+            names.append(k)
+        table = pa.Table.from_arrays(arrays, names=names)
+        path = self.root / f"chunk_{start:09d}_{stop:09d}.parquet"
+        tmp = path.with_suffix(".parquet.tmp")
+        pq.write_table(table, tmp)
+        os.replace(tmp, path)
+        return path
+
+    def read(self, n: int | None = None) -> dict:
+        """Every chunk concatenated in sample order (rows [0, n) when n is given)."""
+        pa, pq = _pa()
+        parts = []
+        for a, b in self.chunks():
+            t = pq.read_table(self.root / f"chunk_{a:09d}_{b:09d}.parquet")
+            cols = {}
+            for name in t.column_names:
+                col = t.column(name).combine_chunks()
+                if pa.types.is_fixed_size_list(col.type):
+                    cols[name] = col.values.to_numpy(zero_copy_only=False).reshape(len(col), -1)
+                else:
+                    cols[name] = col.to_numpy(zero_copy_only=False)
+            parts.append((a, b, cols))
+        if not parts:
+            return {}
+        idx = np.concatenate([np.arange(a, b) for a, b, _ in parts])
+        order = np.argsort(idx, kind="stable")
+        if n is not None:
+            if not np.array_equal(idx[order][:n], np.arange(n)):
+                raise ValueError(f"store {self.root} does not cover samples 0..{n - 1}")
+            order = order[:n]
+        return {k: np.concatenate([c[k] for _, _, c in parts])[order] for k in parts[0][2]}
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
