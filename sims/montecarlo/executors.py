@@ -19,8 +19,11 @@ def run_local(fn: Callable, ranges) -> Iterator[tuple[int, int, dict]]:
 
 
 def run_ray(fn: Callable, ranges, address: str | None = None, num_cpus: int | None = None,
-            max_in_flight: int | None = None) -> Iterator[tuple[int, int, dict]]:
-    """Each chunk a Ray task (``ray.init(address)``; local cluster when ``address`` is None)."""
+            max_in_flight: int | None = None, setup: Callable | None = None
+            ) -> Iterator[tuple[int, int, dict]]:
+    """Each chunk a Ray task (``ray.init(address)``; local cluster when ``address`` is None).
+    ``setup()`` runs in the worker before each task (e.g. ``qftjax.enable_x64``: a worker is a
+    fresh process with none of the caller's runtime choices)."""
     try:
         import ray
     except ImportError:
@@ -39,7 +42,7 @@ def run_ray(fn: Callable, ranges, address: str | None = None, num_cpus: int | No
     while i < len(ranges) or pending:
         while i < len(ranges) and len(pending) < cap:
             a, b = ranges[i]
-            ref = remote.remote(fn_ref, a, b)
+            ref = remote.remote(fn_ref, a, b, setup)
             pending.append(ref)
             meta[ref] = (a, b)
             i += 1
@@ -49,14 +52,16 @@ def run_ray(fn: Callable, ranges, address: str | None = None, num_cpus: int | No
             yield a, b, ray.get(ref)
 
 
-def _call(fn, a, b):
+def _call(fn, a, b, setup=None):
+    if setup is not None:
+        setup()
     return fn(a, b)
 
 
 def run_tasks(fn: Callable, ranges, executor: str = "local", address: str | None = None,
-              num_cpus: int | None = None):
+              num_cpus: int | None = None, setup: Callable | None = None):
     if executor not in EXECUTORS:
         raise QFTInputError("executor", executor, f"one of {list(EXECUTORS)}")
     if executor == "ray":
-        return run_ray(fn, ranges, address, num_cpus)
+        return run_ray(fn, ranges, address, num_cpus, setup=setup)
     return run_local(fn, ranges)

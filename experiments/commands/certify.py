@@ -1,0 +1,266 @@
+"""``qftjax certify``: Monte Carlo (ε, β) robustness certificate of a design on fresh samples."""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from qftjax.errors import QFTInputError
+from sims.study import load_study
+
+from experiments.output import atomic_output_dir, write_json
+
+NAME = "certify"
+HELP = "Monte Carlo robustness certificate (epsilon, beta) of a design on samples never used to tune it"
+
+
+def add_arguments(p):
+    p.add_argument("--config", default="paper", help="TOML file or shipped config name (default: paper)")
+    p.add_argument("--out", required=True, help="output directory (re-running resumes from its chunks)")
+    p.add_argument("--design", default=None, metavar="PATH",
+                   help="design.json (or a directory holding one: a `qftjax design`/`run` output) or a tuning.json "
+                        "to certify; default: the config's controller, tuned first when it has [design.tune]")
+    p.add_argument("--n", type=int, default=None, help="samples (default: [certify] n_samples, or ln(1/b)/ln(1/(1-e)))")
+    p.add_argument("--eps", type=float, default=None, help="violation probability epsilon (default 0.01)")
+    p.add_argument("--beta", type=float, default=None, help="confidence 1 - beta (default beta = 1e-6)")
+    p.add_argument("--seed", type=int, default=None, help="fresh-sample seed (default: [certify] seed)")
+    p.add_argument("--chunk-size", type=int, default=None, help="samples per chunk (default: [certify] chunk_size)")
+    p.add_argument("--executor", choices=("local", "ray"), default=None, help="where chunks run (default local)")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray)")
+    p.add_argument("--no-worst-case", action="store_true", help="skip the adversarial worst-case search")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _overrides(study, args):
+    from sims.montecarlo.config import CertifyConfig
+    d = study.certify.to_json()
+    for k, v in (("n_samples", args.n), ("epsilon", args.eps), ("beta", args.beta), ("seed", args.seed),
+                 ("chunk_size", args.chunk_size), ("executor", args.executor), ("address", args.address)):
+        if v is not None:
+            d[k] = v
+    d = {k: v for k, v in d.items() if v is not None}
+    flag = {"n_samples": "--n", "epsilon": "--eps", "beta": "--beta", "seed": "--seed",
+            "chunk_size": "--chunk-size", "address": "--address"}
+    try:
+        return replace(study, certify=CertifyConfig.from_dict(d))
+    except QFTInputError as e:
+        k = e.field.split(".")[-1]
+        raise QFTInputError(flag.get(k, e.field), e.value, e.allowed) from None
+
+
+def _design_from(path: str | None, study):
+    """(controller, prefilter, recorded seeds, source) of the design to certify."""
+    from qftjax.linear.tf import TransferFunction
+    if path is None:
+        return None
+    p = Path(path)
+    if p.is_dir():
+        for name in ("design.json", "design/design.json", "tuning.json", "tune/tuning.json"):
+            if (p / name).is_file():
+                p = p / name
+                break
+    if not p.is_file():
+        raise QFTInputError("--design", path, "a design.json/tuning.json file or a directory holding one")
+    try:
+        d = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise QFTInputError("--design", str(p), "a JSON file written by qftjax design, run or tune") from None
+    src = d.get("design", d)
+    c = src.get("controller") or (src.get("final", {}) or {}).get("controller")
+    if not (isinstance(c, dict) and "num" in c and "den" in c):
+        raise QFTInputError("--design", str(p), "a JSON with a controller {num, den}")
+    f = src.get("prefilter")
+    tfc = lambda t: TransferFunction(np.asarray(t["num"], float), np.asarray(t["den"], float))  # noqa: E731
+    seeds = d.get("seeds", {})
+    return tfc(c), (tfc(f) if isinstance(f, dict) else None), seeds, str(p)
+
+
+def _flat_seeds(seeds: dict, prefix="recorded") -> dict:
+    out = {}
+    for k, v in (seeds or {}).items():
+        if isinstance(v, dict):
+            out.update(_flat_seeds(v, f"{prefix}.{k}"))
+        elif isinstance(v, (int, list, tuple)) and not isinstance(v, bool):
+            out[f"{prefix}.{k}"] = v
+    return out
+
+
+def run(args) -> int:
+    from sims.montecarlo.certify import check_fresh_seed, certify_seeds
+    study = _overrides(load_study(args.config), args)     # every input checked before any work
+    cfg = study.certify
+    used = certify_seeds(study)
+    given = _design_from(args.design, study)
+    if given is not None:
+        used.update(_flat_seeds(given[2]))
+    check_fresh_seed(cfg.seed, used)
+    if cfg.executor == "ray":
+        import importlib.util
+        if importlib.util.find_spec("ray") is None:
+            raise QFTInputError("--executor", "ray", "the distributed extra: pip install -e '.[distributed]'")
+    out = Path(args.out)
+    t0 = time.time()
+    design_note = "config"
+    if given is not None:
+        study = study.with_design(given[0], given[1])
+        design_note = given[3]
+    elif study.problem.tune is not None:
+        study, design_note = _tuned(study, out, not args.no_progress)
+    return _certify(study, cfg, used, out, args, t0, design_note)
+
+
+def _tuned(study, out: Path, progress: bool):
+    """Tune the config's structure (as `qftjax design` does), kept under OUT/design for resume."""
+    from experiments.design_study import run_design
+    from qftjax.linear.tf import TransferFunction
+    ddir = out / "design"
+    dj = ddir / "design.json"
+    if dj.is_file() and json.loads(dj.read_text()).get("config_sha256") == study.sha256:
+        d = json.loads(dj.read_text())
+    else:
+        with atomic_output_dir(ddir) as tmp:
+            d = run_design(study.problem, tmp, progress=progress)
+    if not d["passed"]:
+        raise QFTInputError("design", study.source, "a design that passes classical verification "
+                            "(the tuned design failed it; see design/verification.json)")
+    tfc = lambda t: TransferFunction(np.asarray(t["num"], float), np.asarray(t["den"], float))  # noqa: E731
+    return study.with_design(tfc(d["controller"]), tfc(d["prefilter"]) if d.get("prefilter") else None), str(dj)
+
+
+def _design_hash(study) -> str:
+    p = study.problem
+    blob = json.dumps([np.asarray(p.controller.num).tolist(), np.asarray(p.controller.den).tolist(),
+                       None if p.prefilter is None else [np.asarray(p.prefilter.num).tolist(),
+                                                         np.asarray(p.prefilter.den).tolist()]])
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _certify(study, cfg, used, out, args, t0, design_note) -> int:
+    from qftjax.stats import certificate_statement
+    from sims.montecarlo.certify import failures_by_requirement, run_certificate
+    from sims.montecarlo.store import ChunkStore
+    n = cfg.sample_count
+    dh = _design_hash(study)
+    run_hash = hashlib.sha256(f"{study.sha256}|{dh}|{n}|{cfg.seed}|{cfg.requirements}".encode()).hexdigest()[:16]
+    store = ChunkStore(out / ".samples", run_hash)
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+        bar = tqdm(total=n, desc="certify", unit="sample")
+
+    def progress(done, total, fails):
+        if bar is not None:
+            from qftjax.stats import clopper_pearson_upper
+            bar.n = done
+            ub = clopper_pearson_upper(fails, done, cfg.beta) if done else 1.0
+            bar.set_postfix(failures=fails, upper_bound=f"{ub:.3g}")
+            bar.refresh()
+    try:
+        cols = run_certificate(study, n, cfg.seed, store, cfg.executor, cfg.address, progress)
+    finally:
+        if bar is not None:
+            bar.close()
+    k = int(np.sum(~np.asarray(cols["passed"], bool)))
+    cert = certificate_statement(k, n, cfg.epsilon, cfg.beta)
+    worst = None
+    if not args.no_worst_case and "hanging_mass" in cfg.requirements and cfg.worst_case_starts > 0:
+        from sims.montecarlo.worst_case import hanging_mass_worst_case
+        worst = hanging_mass_worst_case(study, cfg.worst_case_starts, cfg.worst_case_steps, seed=cfg.seed)
+    from experiments.output import provenance
+    result = dict(cert, failures_per_requirement=failures_by_requirement(cols, cfg.requirements),
+                  requirements=list(cfg.requirements), thresholds=cfg.to_json(),
+                  seeds={"certify": cfg.seed, "refused_if_equal_to": used},
+                  design_hash=dh, design_source=design_note, config_sha256=study.sha256,
+                  executor=cfg.executor, wall_time_s=time.time() - t0, worst_case_search=worst,
+                  metrics_summary=_summary(cols), provenance=provenance(study),
+                  note="samples are fresh draws (vehicle box x wind) never used for design or tuning; "
+                       "vehicle, wind and thresholds are [RECON] unless marked [PAPER]")
+    with atomic_output_dir(out / "report") as tmp:
+        write_json(tmp / "certificate.json", result)
+        _plots(cols, cfg, tmp)
+        _write_csv(cols, tmp / "samples.csv")
+    write_json(out / "certificate.json", result)
+    verdict = "CERTIFIED" if cert["certified"] else "NOT certified"
+    print(f"{study.name}: {verdict}: {cert['statement']}; results in {out}")
+    return 0 if cert["certified"] else 1
+
+
+def _summary(cols) -> dict:
+    out = {}
+    for k, v in cols.items():
+        a = np.asarray(v)
+        if a.ndim == 1 and a.dtype.kind == "f" and not k.startswith("param_"):
+            fin = a[np.isfinite(a)]
+            out[k] = dict(mean=float(fin.mean()) if fin.size else None, min=float(fin.min()) if fin.size else None,
+                          max=float(fin.max()) if fin.size else None, n_nonfinite=int(a.size - fin.size))
+    return out
+
+
+def _write_csv(cols, path):
+    keys = [k for k, v in cols.items() if np.asarray(v).ndim == 1]
+    rows = [",".join(keys)]
+    for i in range(len(cols["sample"])):
+        rows.append(",".join(str(np.asarray(cols[k])[i]) for k in keys))
+    path.write_text("\n".join(rows) + "\n")
+
+
+_THRESH = {"hanging_peak_deg": "hanging_peak_deg", "hanging_recovery_s": "hanging_recovery_s",
+           "step_envelope_violation": "step_envelope_tol", "square_sat_fraction": "max_sat_fraction"}
+
+
+def _plots(cols, cfg, out: Path):
+    from matplotlib.figure import Figure
+    metrics = [k for k in cols if np.asarray(cols[k]).dtype.kind == "f" and not k.startswith("param_")
+               and not k.startswith("wind_")]
+    n = len(metrics)
+    if n:
+        ncol = 4
+        fig = Figure(figsize=(4 * ncol, 2.6 * (-(-n // ncol))))
+        axs = fig.subplots(-(-n // ncol), ncol, squeeze=False).ravel()
+        thr = dict(_THRESH)
+        for i, a in enumerate("xyz"):
+            thr[f"square_pos_aad_{a}_m"] = ("square_pos_aad_m", i)
+        for i, a in enumerate(("roll", "pitch")):
+            thr[f"square_att_aad_{a}_deg"] = ("square_att_aad_deg", i)
+        for ax, k in zip(axs, metrics):
+            v = np.asarray(cols[k], float)
+            v = v[np.isfinite(v)]
+            ax.hist(v, bins=40, color="0.4")
+            t = thr.get(k)
+            if t is not None:
+                val = getattr(cfg, t) if isinstance(t, str) else getattr(cfg, t[0])[t[1]]
+                ax.axvline(val, color="r", lw=1.2, label="threshold")
+            if k.endswith("_margin_db"):
+                ax.axvline(cfg.freq_margin_db, color="r", lw=1.2)
+            ax.set_title(k, fontsize=7)
+        for ax in axs[n:]:
+            ax.set_axis_off()
+        fig.suptitle("Monte Carlo metrics (red: threshold) — [RECON] configuration", fontsize=9)
+        fig.tight_layout()
+        fig.savefig(out / "histograms.png", dpi=90)
+    params = [k for k in cols if k.startswith("param_") and np.ptp(np.asarray(cols[k], float)) > 0]
+    params += ["wind_speed_m_s"]
+    fail = ~np.asarray(cols["passed"], bool)
+    m = len(params)
+    fig = Figure(figsize=(2.2 * m, 2.2 * m))
+    axs = fig.subplots(m, m, squeeze=False)
+    for i, a in enumerate(params):
+        for j, b in enumerate(params):
+            ax = axs[i, j]
+            if i == j:
+                ax.hist(np.asarray(cols[a], float), bins=20, color="0.6")
+            else:
+                ax.scatter(cols[b][~fail], cols[a][~fail], s=2, c="0.6")
+                ax.scatter(cols[b][fail], cols[a][fail], s=4, c="r")
+            if i == m - 1:
+                ax.set_xlabel(b.replace("param_", ""), fontsize=7)
+            if j == 0:
+                ax.set_ylabel(a.replace("param_", ""), fontsize=7)
+            ax.tick_params(labelsize=5)
+    fig.suptitle(f"failing samples (red, {int(fail.sum())} of {fail.size}) in parameter space", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out / "failures_scatter.png", dpi=90)

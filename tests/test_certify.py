@@ -1,0 +1,95 @@
+"""Monte Carlo certificate: fresh-seed refusal, identical results whatever the chunk size and
+executor, resume from written chunks, the CLI's certificate.json."""
+import json
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from qftjax.errors import QFTInputError
+from sims.montecarlo.certify import certify_seeds, check_fresh_seed, run_certificate
+from sims.montecarlo.store import ChunkStore
+from sims.study import load_study
+
+
+def _study(requirements, chunk):
+    st = load_study("paper")
+    return replace(st, certify=replace(st.certify, requirements=tuple(requirements), chunk_size=chunk))
+
+
+def test_seed_overlapping_design_is_refused():
+    st = load_study("paper")
+    used = certify_seeds(st)
+    assert used["verification.seed"] == st.problem.verification.seed
+    with pytest.raises(QFTInputError, match="verification.seed"):
+        check_fresh_seed(st.problem.verification.seed, used)
+    check_fresh_seed(987654, used)
+
+
+def test_frequency_requirements_independent_of_chunking_and_executor(tmp_path):
+    a = run_certificate(_study(["frequency"], 7), 20, 4242, ChunkStore(tmp_path / "a", "h"))
+    b = run_certificate(_study(["frequency"], 3), 20, 4242, ChunkStore(tmp_path / "b", "h"))
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_resume_continues_from_chunks(tmp_path):
+    st = _study(["frequency"], 5)
+    store = ChunkStore(tmp_path / "s", "h")
+    full = run_certificate(st, 12, 99, ChunkStore(tmp_path / "full", "h"))
+    store.write(0, 5, {k: v[:5] for k, v in full.items()})    # as if killed after one chunk
+    calls = []
+    got = run_certificate(st, 12, 99, store, progress=lambda d, n, f: calls.append(d))
+    assert calls[0] == 5 and calls[-1] == 12
+    for k in full:
+        np.testing.assert_array_equal(full[k], got[k])
+
+
+def test_ray_executor_equals_local(tmp_path):
+    pytest.importorskip("ray")
+    import ray
+    st = _study(["frequency"], 4)
+    loc = run_certificate(st, 10, 31, ChunkStore(tmp_path / "l", "h"))
+    try:
+        ray_ = run_certificate(st, 10, 31, ChunkStore(tmp_path / "r", "h"), executor="ray", num_cpus=2)
+    finally:
+        ray.shutdown()
+    for k in loc:
+        np.testing.assert_array_equal(loc[k], ray_[k], err_msg=k)
+
+
+@pytest.mark.slow
+def test_time_domain_independent_of_chunking(tmp_path):
+    a = run_certificate(_study(["hanging_mass"], 4), 6, 555, ChunkStore(tmp_path / "a", "h"))
+    b = run_certificate(_study(["hanging_mass"], 6), 6, 555, ChunkStore(tmp_path / "b", "h"))
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert np.all(np.isfinite(a["hanging_peak_deg"])) and np.all(a["hanging_peak_deg"] > 1.0)
+
+
+def test_cli_certificate(tmp_path):
+    cfg = tmp_path / "c.toml"
+    body = load_study("paper").text     # certify the hand design (no tuning), frequency checks only
+    start = body.index("[design.tune]")
+    nxt = body.index("\n[", start + 5)
+    while body[nxt + 1:nxt + 8] == "[design":   # drop [design.tune] and its sub-tables
+        nxt = body.index("\n[", nxt + 5)
+    body = body[:start] + body[nxt + 1:]
+    body += '\n[certify]\nn_samples = 30\nrequirements = ["frequency"]\nchunk_size = 16\n'
+    cfg.write_text(body)
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "qftjax", "certify", "--config", str(cfg), "--out", str(out),
+                        "--no-progress", "--no-worst-case"], capture_output=True, text=True)
+    assert r.returncode in (0, 1), r.stderr[-2000:]
+    c = json.loads((out / "certificate.json").read_text())
+    for k in ("n_samples", "n_failures", "epsilon", "beta", "violation_upper_bound", "certified",
+              "failures_per_requirement", "seeds", "design_hash", "wall_time_s"):
+        assert k in c
+    assert c["n_samples"] == 30 and (c["n_failures"] == 0) == c["certified"] or c["n_failures"] > 0
+    assert (out / "report" / "histograms.png").is_file() and (out / "report" / "failures_scatter.png").is_file()
+    bad = subprocess.run([sys.executable, "-m", "qftjax", "certify", "--config", str(cfg), "--out",
+                          str(tmp_path / "o2"), "--seed", "1", "--no-progress"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "certify.seed" in bad.stderr.strip().splitlines()[-1]
+    assert not (tmp_path / "o2" / "certificate.json").exists()
