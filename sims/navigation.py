@@ -47,6 +47,9 @@ N_INIT_NORMALS = 7    # stationary initial biases: GPS (3), baro (1), accel (3)
 class NavigationConfig:
     """[navigation] section. SI units; noise values are 1σ per axis.
 
+    enabled               false  fly both stacks' position loops on the estimate (code default
+                                 off so configs without the section keep their numbers;
+                                 sims/configs/paper.toml sets true)
     rate_hz               100    estimator rate = position-controller rate [PAPER rate]
     gps_rate_hz           5      GPS update rate (ArduPilot GPS_RATE_MS 200) [RECON]
     gps_h_noise_m         0.3    GPS horizontal white position noise [RECON]
@@ -69,6 +72,7 @@ class NavigationConfig:
     position error as white with variance σ_white² + σ_bias² (the bias is not a state).
     """
 
+    enabled: bool = False
     rate_hz: float = 100.0
     gps_rate_hz: float = 5.0
     gps_h_noise_m: float = 0.3
@@ -98,7 +102,10 @@ class NavigationConfig:
     def validate(self) -> "NavigationConfig":
         positive = {"rate_hz", "gps_rate_hz", "baro_rate_hz", "gps_bias_tau_s", "baro_bias_tau_s",
                     "accel_bias_tau_s", "init_pos_sigma_m", "init_vel_sigma_m_s"}
+        require(isinstance(self.enabled, bool), "navigation.enabled", self.enabled, "true or false")
         for f in fields(self):
+            if f.name == "enabled":
+                continue
             v = getattr(self, f.name)
             ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
             strict = f.name in positive
@@ -125,8 +132,8 @@ class NavigationConfig:
     def build(self, dtype=jnp.float64) -> "NavigationModel":
         """The numeric model (pytree of scalars, differentiable) with static update periods."""
         f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
-        names = [fl.name for fl in fields(self) if fl.name not in ("rate_hz", "gps_rate_hz",
-                                                                   "baro_rate_hz")]
+        names = [fl.name for fl in fields(self) if fl.name not in ("enabled", "rate_hz",
+                                                                   "gps_rate_hz", "baro_rate_hz")]
         return NavigationModel(**{k: f(getattr(self, k)) for k in names}, dt=self.dt,
                                gps_every=int(round(self.rate_hz / self.gps_rate_hz)),
                                baro_every=int(round(self.rate_hz / self.baro_rate_hz)))

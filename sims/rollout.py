@@ -46,6 +46,8 @@ from qftjax.errors import require
 from sims.vehicle.dynamics import Env, PlantState, euler_from_quat, hover_state, integrate_tick
 from sims.vehicle.mixer import mix
 from sims.vehicle.params import GRAVITY, VehicleParams, validate_params
+from sims import navigation as navm
+from sims.navigation import NavigationConfig, NavState
 from sims.rng import key_words, normals
 from sims.sensors import SensorConfig, sense
 from sims.environment.wind import N_DRYDEN, WindCases, dryden_step, wind_at
@@ -155,7 +157,7 @@ class RolloutResult:
     att_mae_rad (B, 2) |roll, pitch - setpoint|, att_mse_rad2 (B, 2), pos_mae_m (B, 3) |pos - ref|,
     pos_mse_m2 (B, 3), sat_fraction (B,), ticks (B,) ticks counted. ``series`` (dict or None):
     arrays (B, T, ...) recorded every ``record_every`` position ticks (t, pos, vel, euler, rates,
-    rotor, sp = (roll, pitch, yaw_rate, thrust), ref_pos)."""
+    rotor, sp = (roll, pitch, yaw_rate, thrust), ref_pos; est_pos with navigation)."""
 
     status: jax.Array
     fail_time_s: jax.Array
@@ -238,6 +240,16 @@ class RolloutCarry:
     status: jax.Array       # () int32 STATUS_* (0 while alive)
     fail_t: jax.Array       # () time of the first failure, s (inf while alive)
     m: MetricSums
+    nav: object = None      # NavCarry with a navigation model, else None (empty pytree)
+
+
+@_pytree
+class NavCarry:
+    """Navigation model state and the true velocity of the previous position tick (the true
+    acceleration fed to the IMU model is its backward difference over one position period)."""
+
+    s: NavState
+    vel_prev: tuple         # (3,) m/s
 
 
 @_pytree
@@ -262,6 +274,7 @@ class _SampleRun:
     dist: Disturbance
     kw: tuple               # key words of this sample's counter-based noise
     dir_cs: tuple           # (cos, sin) of the mean wind direction
+    nav: object = None      # sims.navigation.NavigationModel or None (white-noise pos/vel)
 
     @property
     def dtype(self):
@@ -280,10 +293,30 @@ class _SampleRun:
                              filt=tuple(eu0), att_s=self.ctrl.attitude.init(),
                              pos_s=self.ctrl.position.init(), sp=sp0,
                              status=jnp.zeros((), jnp.int32), fail_t=jnp.asarray(jnp.inf, dtype),
-                             m=MetricSums.zeros(zero))
+                             m=MetricSums.zeros(zero), nav=self.init_nav(x0))
         return jax.tree_util.tree_map(
             lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a,
             carry)
+
+    def init_nav(self, x0: PlantState):
+        """Navigation state at the true initial state (stream 4: stationary sensor biases)."""
+        if self.nav is None:
+            return None
+        n0 = jnp.stack(normals(self.kw, 0, 4, navm.N_INIT_NORMALS, self.dtype))
+        s = navm.init(self.nav, jnp.stack(x0.pos), jnp.stack(x0.vel), n0)
+        return NavCarry(s, tuple(x0.vel))
+
+    def navigate(self, c: RolloutCarry, kp, obs: Observation):
+        """One estimator tick (stream 3) at the true state; the estimate replaces the observed
+        position and velocity and adds the estimated acceleration."""
+        x, dtype = c.x, self.dtype
+        dtp = self.cfg.dt_att * self.cfg.ratio
+        vel = jnp.stack(x.vel)
+        acc = (vel - jnp.stack(c.nav.vel_prev)) / dtp
+        w = jnp.stack(normals(self.kw, kp, 3, navm.N_NORMALS, dtype))
+        (pe, ve, ae), ns = navm.step(self.nav, c.nav.s, jnp.stack(x.pos), vel, acc, w)
+        obs = replace(obs, pos=pe.astype(dtype), vel=ve.astype(dtype), acc=ae.astype(dtype))
+        return replace(c, nav=NavCarry(ns, tuple(x.vel))), obs
 
     def setpoint(self, ref: Reference, sp_pos: AttitudeSetpoint) -> AttitudeSetpoint:
         """The position loop's setpoint, or the attitude reference when the loop is bypassed."""
@@ -342,7 +375,7 @@ class _SampleRun:
         noise = None
         if self.cfg.sensor_noise and self.scfg.noisy:
             noise = normals(self.kw, k, 0, 6, dtype)
-            if kp is not None:
+            if kp is not None and self.nav is None:
                 noise = noise + normals(self.kw, kp, 2, 6, dtype)
         if self.cfg.turbulence:
             c = replace(c, dry=dryden_step(self.wc, c.dry, normals(self.kw, k, 1, N_DRYDEN, dtype)))
@@ -361,6 +394,8 @@ class _SampleRun:
         k0 = kp * cfg.ratio
         ref = jax.tree_util.tree_map(lambda a: a[0], refs)
         c, obs, filt = self.observe(c, k0, kp)
+        if self.nav is not None:
+            c, obs = self.navigate(c, kp, obs)
         sp_new, pos_s = self.ctrl.position.step(c.pos_s, obs, ref, cfg.dt_att * cfg.ratio)
         live = c.status == 0
         c = replace(c, sp=_select(live, sp_new, c.sp), pos_s=_select(live, pos_s, c.pos_s))
@@ -379,11 +414,15 @@ class _SampleRun:
 
     @staticmethod
     def record(c: RolloutCarry, sp: AttitudeSetpoint, refs: Reference) -> dict:
-        """One row of ``RolloutResult.series`` (before thinning to ``record_every``)."""
+        """One row of ``RolloutResult.series`` (before thinning to ``record_every``); with a
+        navigation model also ``est_pos`` (the position estimate after this tick's update)."""
         x = c.x
-        return dict(pos=jnp.stack(x.pos), vel=jnp.stack(x.vel), euler=jnp.stack(c.eu),
-                    rates=jnp.stack(x.omega), rotor=jnp.stack(x.rotor),
-                    sp=jnp.stack([sp.roll, sp.pitch, sp.yaw_rate, sp.thrust]), ref_pos=refs.pos[-1])
+        out = dict(pos=jnp.stack(x.pos), vel=jnp.stack(x.vel), euler=jnp.stack(c.eu),
+                   rates=jnp.stack(x.omega), rotor=jnp.stack(x.rotor),
+                   sp=jnp.stack([sp.roll, sp.pitch, sp.yaw_rate, sp.thrust]), ref_pos=refs.pos[-1])
+        if c.nav is not None:
+            out["est_pos"] = c.nav.s.x[:, 0]
+        return out
 
     def scan(self, carry: RolloutCarry, ref_tab: Reference):
         """Every position tick, in segments (``remat_segment_s``) of checkpointed ticks."""
@@ -413,16 +452,20 @@ class _SampleRun:
 
 
 def _single(cfg: SimConfig, scfg: SensorConfig, p: VehicleParams, wc: WindCases,
-            ctrl: ControllerStack, ref_tab: Reference, dist: Disturbance, key, x0: PlantState):
+            ctrl: ControllerStack, ref_tab: Reference, dist: Disturbance, key, x0: PlantState,
+            navigation: NavigationConfig | None = None):
     """Rollout of one plant/wind sample (vmapped by ``rollout``).
 
     Noise: counter-based Threefry draws (:mod:`sims.rng`) from this sample's key; stream 0 =
     attitude and rate noise and stream 1 = Dryden inputs at every attitude tick k, stream 2 =
     position and velocity noise at every position tick (position and velocity are measured at the
-    position rate: only the position controller reads them).
+    position rate: only the position controller reads them). With ``navigation`` (enabled) the
+    position controller reads the navigation estimate instead (stream 3 = GPS/baro/IMU draws at
+    every position tick, stream 4 = initial sensor biases) and stream 2 is not drawn.
     """
+    nav = navigation.build(cfg.jdtype) if navigation is not None and navigation.enabled else None
     run = _SampleRun(cfg, scfg, p, wc, ctrl, dist, key_words(key),
-                     (jnp.cos(wc.mean_dir), jnp.sin(wc.mean_dir)))
+                     (jnp.cos(wc.mean_dir), jnp.sin(wc.mean_dir)), nav)
     carry, rec = run.scan(run.init_carry(x0), ref_tab)
     if rec is not None:
         rec = run.series(rec)
@@ -434,9 +477,13 @@ def _single(cfg: SimConfig, scfg: SensorConfig, p: VehicleParams, wc: WindCases,
 
 def rollout(params: VehicleParams, wind: WindCases, ctrl: ControllerStack, ref_tab: Reference,
             dist: Disturbance, cfg: SimConfig, key, sensors: SensorConfig = SensorConfig(),
-            x0: PlantState | None = None, sample_ids=None, controller_batched: bool = False
-            ) -> RolloutResult:
+            x0: PlantState | None = None, sample_ids=None, controller_batched: bool = False,
+            navigation: NavigationConfig | None = None) -> RolloutResult:
     """Pure, differentiable batched rollout (no validation; call inside jit/grad).
+
+    ``navigation`` (static; None or ``enabled = false``: the position loop reads true state plus
+    the [sensors] white noise, as before): GPS/baro/IMU and the Kalman estimator of
+    :mod:`sims.navigation` at the position rate feed both stacks' position loops.
 
     ``ref_tab`` from :func:`reference_table`; ``key`` a PRNG key; sample ``i`` uses
     ``fold_in(key, sample_ids[i])`` so results do not depend on chunking. ``x0`` defaults to hover
@@ -453,15 +500,22 @@ def rollout(params: VehicleParams, wind: WindCases, ctrl: ControllerStack, ref_t
         x0 = jax.vmap(lambda pp: hover_state(pp, pos=pos0, yaw=ref_tab.yaw[0], dtype=dtype))(params)
     ids = jnp.arange(B) if sample_ids is None else sample_ids
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(ids)
-    f = lambda p, w, c, k, x: _single(cfg, sensors, p, w, c, ref_tab, dist, k, x)  # noqa: E731
+    f = lambda p, w, c, k, x: _single(cfg, sensors, p, w, c, ref_tab, dist, k, x,  # noqa: E731
+                                      navigation)
     out = jax.vmap(f, in_axes=(0, 0, 0 if controller_batched else None, 0, 0))(
         params, wind, ctrl, keys, x0)
     return RolloutResult(*out)
 
 
-def check_inputs(params: VehicleParams, wind: WindCases, cfg: SimConfig, dist: Disturbance):
+def check_inputs(params: VehicleParams, wind: WindCases, cfg: SimConfig, dist: Disturbance,
+                 navigation: NavigationConfig | None = None):
     """Host-side validation before any simulation (raises QFTInputError)."""
     cfg.validate()
+    if navigation is not None:
+        navigation.validate()
+        require(not navigation.enabled or abs(navigation.rate_hz - cfg.pos_rate_hz) < 1e-9,
+                "navigation.rate_hz", navigation.rate_hz,
+                f"the position-loop rate sim.pos_rate_hz = {cfg.pos_rate_hz:g} Hz")
     validate_params(params)
     require(params.batch_size is not None, "params", "unbatched", "a leading batch axis (use make_params "
             "with arrays, or jax.tree_util.tree_map(lambda a: a[None], p))")
@@ -481,13 +535,18 @@ def n_workers(cfg: SimConfig) -> int:
     return cfg.workers or os.cpu_count() or 1
 
 
-def _jitted(cfg: SimConfig, sensors: SensorConfig, controller_batched: bool):
+def _nav_key(navigation):
+    return navigation if navigation is not None and navigation.enabled else None
+
+
+def _jitted(cfg: SimConfig, sensors: SensorConfig, controller_batched: bool, navigation=None):
     """One compiled rollout per static configuration (``workers`` does not change the program)."""
-    key = (replace(cfg, workers=0), sensors, controller_batched)
+    navigation = _nav_key(navigation)
+    key = (replace(cfg, workers=0), sensors, controller_batched, navigation)
     fn = _JIT_CACHE.get(key)
     if fn is None:
         fn = jax.jit(lambda p, w, c, r, d, k, ids: rollout(p, w, c, r, d, cfg, k, sensors, None, ids,
-                                                           controller_batched))
+                                                           controller_batched, navigation))
         _JIT_CACHE[key] = fn
     return fn
 
@@ -523,15 +582,16 @@ def _run_shards(fn, params, wind, ctrl, tab, dist, key, controller_batched, star
 
 def simulate(params: VehicleParams, wind: WindCases, ctrl: ControllerStack, reference,
              dist: Disturbance | None = None, cfg: SimConfig = SimConfig(), key=None,
-             sensors: SensorConfig = SensorConfig(), controller_batched: bool = False
-             ) -> RolloutResult:
+             sensors: SensorConfig = SensorConfig(), controller_batched: bool = False,
+             navigation: NavigationConfig | None = None) -> RolloutResult:
     """Validate, then run the batched rollout (see module docstring), split into one shard per
-    worker (``cfg.workers``) run concurrently; returns JAX arrays."""
+    worker (``cfg.workers``) run concurrently; returns JAX arrays. ``navigation``: see
+    :func:`rollout`."""
     dist = Disturbance() if dist is None else dist
-    check_inputs(params, wind, cfg, dist)
+    check_inputs(params, wind, cfg, dist, navigation)
     key = jax.random.key(0) if key is None else key
     tab = reference_table(reference, cfg)
-    fn = _jitted(cfg, sensors, controller_batched)
+    fn = _jitted(cfg, sensors, controller_batched, navigation)
     B = params.batch_size
     n = max(1, min(n_workers(cfg), B // MIN_SHARD))
     if n == 1:
@@ -543,18 +603,19 @@ def simulate(params: VehicleParams, wind: WindCases, ctrl: ControllerStack, refe
 
 def simulate_chunked(params: VehicleParams, wind: WindCases, ctrl: ControllerStack, reference,
                      dist: Disturbance | None = None, cfg: SimConfig = SimConfig(), key=None,
-                     sensors: SensorConfig = SensorConfig(), progress=None) -> RolloutResult:
+                     sensors: SensorConfig = SensorConfig(), progress=None,
+                     navigation: NavigationConfig | None = None) -> RolloutResult:
     """Run B samples in chunks of ``cfg.chunk_size`` (last chunk padded, one compilation), up to
     ``cfg.workers`` chunks at a time, returning numpy results; memory is bounded by the chunk size
     times the number of workers. Time series are not kept (record_every = 0). ``progress(done,
     total)`` is called in order as chunks finish."""
     dist = Disturbance() if dist is None else dist
     cfg = replace(cfg, record_every=0)
-    check_inputs(params, wind, cfg, dist)
+    check_inputs(params, wind, cfg, dist, navigation)
     key = jax.random.key(0) if key is None else key
     tab = reference_table(reference, cfg)
     B, C = params.batch_size, min(cfg.chunk_size, params.batch_size)
-    fn = _jitted(cfg, sensors, False)
+    fn = _jitted(cfg, sensors, False, navigation)
     return _run_shards(fn, params, wind, ctrl, tab, dist, key, False, list(range(0, B, C)), C, B,
                        n_workers(cfg), to_numpy=True, progress=progress)
 

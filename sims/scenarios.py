@@ -32,7 +32,9 @@ from sims.controllers.qft_attitude import QFTAttitudeController
 from sims.environment.disturbances import Disturbance, hanging_mass
 from qftjax.errors import QFTInputError, require
 from sims.vehicle.params import GRAVITY
-from sims.rollout import STATUS_OK, ControllerStack, cross, simulate, status_counts
+from sims.rollout import (STATUS_OK, ControllerStack, cross, n_workers, simulate, simulate_chunked,
+                          status_counts)
+from sims.scurve import square_scurve_reference
 from sims.trajectory import TrajectoryBuilder, square_waypoints
 from sims.environment.wind import make_wind_cases
 
@@ -44,12 +46,14 @@ DEFAULTS = {
     "disturbance": dict(_COMMON, n_wind=1, modes=["gimbal", "hover"], mass_kg=0.1,
                         string_m=0.63, rotor=3, release_s=2.0, hang_s=1.0, removal_s=1.0,
                         duration_s=6.0, z_m=5.0, wind=False),
-    "square": dict(_COMMON, side_m=20.0, z_m=5.0, speed_m_s=1.5, accel_m_s2=2.5,
-                   start_hold_s=3.0, end_hold_s=3.0),
+    "square": dict(_COMMON, n_plants=1, n_wind=5, side_m=20.0, z_m=5.0, speed_m_s=1.5,
+                   accel_m_s2=2.5, jerk_m_s3=1.0, corner="blend", radius_m=2.0,
+                   start_hold_s=3.0, end_hold_s=3.0, mc_flights=1000),
     "hover": dict(_COMMON, duration_s=20.0, z_m=5.0),
 }
 SCENARIOS = tuple(DEFAULTS)
-_INT_KEYS = {"n_plants", "n_wind", "seed", "rotor"}
+_INT_KEYS = {"n_plants", "n_wind", "seed", "rotor", "mc_flights"}
+_NONNEG_KEYS = {"seed", "mc_flights", "radius_m"}   # may be 0
 
 
 @dataclass(frozen=True)
@@ -100,11 +104,14 @@ def scenario_settings(name: str, table: dict | None = None, **override) -> Scena
         if isinstance(d, bool):
             require(isinstance(v, bool), f, v, "true or false")
         elif k in _INT_KEYS:
-            require(isinstance(v, int) and not isinstance(v, bool) and v >= (0 if k == "seed" else 1),
-                    f, v, "a positive integer" if k != "seed" else "an integer >= 0")
+            nonneg = k in _NONNEG_KEYS
+            require(isinstance(v, int) and not isinstance(v, bool) and v >= (0 if nonneg else 1),
+                    f, v, "a positive integer" if not nonneg else "an integer >= 0")
         elif isinstance(d, float):
+            nonneg = k in _NONNEG_KEYS
             require(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                    and v > 0, f, v, "a finite number > 0")
+                    and (v >= 0 if nonneg else v > 0), f, v,
+                    "a finite number >= 0" if nonneg else "a finite number > 0")
             v = float(v)
         elif isinstance(d, list):
             require(isinstance(v, (list, tuple)) and len(v) > 0, f, v, "a non-empty list")
@@ -121,6 +128,9 @@ def scenario_settings(name: str, table: dict | None = None, **override) -> Scena
                     and 0 < abs(a) < 45, "scenarios.step.amplitudes_deg",
                     a, "angles with 0 < |a| < 45 deg (the gimbal's range)")
         require(0 < out["band"] < 1, "scenarios.step.band", out["band"], "a fraction in (0, 1)")
+    if name == "square":
+        require(out["corner"] in ("blend", "stop"), "scenarios.square.corner", out["corner"],
+                '"blend" (ArduPilot fast waypoints) or "stop"')
     if name == "disturbance":
         for m in out["modes"]:
             require(m in ("gimbal", "hover"), "scenarios.disturbance.modes", m, "gimbal and/or hover")
@@ -181,10 +191,11 @@ def _cases(name: str, s: dict):
             out.append((m, "gimbal" if m == "gimbal" else "free", tb.build(), dist,
                         bool(s["wind"]) and m == "hover", s["duration_s"], dict(onset=onset)))
     elif name == "square":
-        tb = TrajectoryBuilder((0.0, 0.0, s["z_m"])).hold(s["start_hold_s"])
-        tb.waypoints(square_waypoints(s["side_m"], s["z_m"]), s["speed_m_s"], s["accel_m_s2"])
-        tr = tb.hold(s["end_hold_s"]).build()
-        out.append(("square", "free", tr, Disturbance(), True, tr.duration, {}))
+        # AUTO-mode reference (AC_WPNav S-curves, WPNAV_JERK/WPNAV_RADIUS blending) for both stacks
+        tr = square_scurve_reference(s, jerk=s["jerk_m_s3"], radius=s["radius_m"], corner=s["corner"])
+        wps = [[0.0, 0.0, s["z_m"]]] + [list(map(float, w))
+                                        for w in square_waypoints(s["side_m"], s["z_m"])]
+        out.append(("square", "free", tr, Disturbance(), True, tr.duration, dict(waypoints=wps)))
     else:
         tr = TrajectoryBuilder((0.0, 0.0, s["z_m"])).hold(s["duration_s"]).build()
         out.append(("hover", "free", tr, Disturbance(), True, s["duration_s"], dict(onset=0.0)))
@@ -292,6 +303,8 @@ def run_scenario(name: str, study, n_plants: int | None = None, n_wind: int | No
     s = study.scenario(name).with_overrides(n_plants=n_plants, n_wind=n_wind, seed=seed)
     vehicle, wind_cfg, sensors, base = study.vehicle, study.wind, study.sensors, study.sim
     stacks, notes = build_stacks(study)
+    nav = getattr(study, "navigation", None)
+    nav = nav if nav is not None and nav.enabled else None
     env = tracking_envelope(study.problem.specs)
     params = vehicle.sample_params(s["n_plants"], seed=s["seed"], method=s["sampling"],
                                    dtype=base.jdtype)
@@ -299,7 +312,13 @@ def run_scenario(name: str, study, n_plants: int | None = None, n_wind: int | No
                    reference_speed_m_s=s.get("speed_m_s"), reference=(
                        "both stacks follow the same reference trajectory (same waypoints, speed "
                        "and acceleration limit); ArduCopter's WPNAV_SPEED is not used for the "
-                       "reference so the comparison is fair"),
+                       "reference so the comparison is fair" + (
+                           "; square: the jerk-limited S-curve AUTO mode plans (sims.scurve: "
+                           "speed_m_s = WPNAV_SPEED, accel_m_s2 = WPNAV_ACCEL, jerk_m_s3 = "
+                           "WPNAV_JERK, corners blended within radius_m = WPNAV_RADIUS), "
+                           "position, velocity and acceleration fed to both position loops"
+                           if name == "square" else "")),
+                   navigation=_nav_summary(nav),
                    provenance="vehicle, uncertainty, wind, fuzzy and QFT defaults are [RECON] "
                               "reconstructions (NOTES.md), not the paper's numbers")
     series = {st: {} for st in s["stacks"]}
@@ -314,7 +333,7 @@ def run_scenario(name: str, study, n_plants: int | None = None, n_wind: int | No
         case_out = {}
         for st in s["stacks"]:
             r = simulate(p, w, stacks[st], traj, dist, cfg, key=jax.random.key(s["seed"]),
-                         sensors=sensors)
+                         sensors=sensors, navigation=nav)
             r = jax.tree_util.tree_map(np.asarray, r)
             case_out[st] = _metrics(name, case, ev, s, r, env)
             ser = r.series
@@ -323,7 +342,71 @@ def run_scenario(name: str, study, n_plants: int | None = None, n_wind: int | No
                 progress(f"{name}/{case}/{st}")
         case_out["comparison"] = _compare(case_out)
         summary["cases"][case] = case_out
-    return dict(summary=summary, series=series)
+        if ev.get("waypoints"):
+            summary["waypoints_m"] = ev["waypoints"]
+    mc = None
+    if name == "square" and s["mc_flights"] > 0:
+        case, mode, traj, dist, windy, dur, ev = _cases(name, s)[0]
+        cfg = replace(base, duration_s=_round_duration(dur, base.pos_rate_hz), mode=mode)
+        mc = monte_carlo(s, study, stacks, traj, cfg, nav, progress)
+        summary["monte_carlo"] = {k: v for k, v in mc.items() if k != "flights"}
+    summary["tables"] = paper_tables(summary)
+    return dict(summary=summary, series=series, monte_carlo=mc)
+
+
+def _nav_summary(nav) -> dict:
+    from dataclasses import asdict
+    if nav is None:
+        return dict(enabled=False, note="position loops read true position/velocity plus the "
+                    "[sensors] white noise")
+    return dict(enabled=True, config=asdict(nav), provenance="every [navigation] value [RECON]",
+                note="both stacks' position loops read the navigation estimate (GPS 5 Hz with "
+                     "Gauss-Markov bias, baro, IMU, per-axis Kalman filter: sims.navigation); "
+                     "pos_* metrics are against the true position, pos_*_est against the "
+                     "estimate (what a GPS/EKF-based flight log records)")
+
+
+def monte_carlo(s, study, stacks, traj, cfg, nav, progress=None) -> dict:
+    """``mc_flights`` flights per stack, each its own plant (the [vehicle] box, ``sampling``) and
+    wind case ([wind]: mean speed, direction, turbulence), paired index by index; per-axis AAD
+    (against truth) mean and spread over the flights that stay ok. Runs in shards of
+    ``ceil(n / workers)`` samples (one per core)."""
+    import time
+    n = s["mc_flights"]
+    params = study.vehicle.sample_params(n, seed=s["seed"] + 101, method=s["sampling"],
+                                         dtype=cfg.jdtype)
+    wind = make_wind_cases(study.wind, n, cfg.dt_att, seed=s["seed"] + 102, dtype=cfg.jdtype)
+    cfg = replace(cfg, chunk_size=max(1, -(-n // n_workers(cfg))), turbulence=cfg.turbulence)
+    out = dict(n_flights=n, sampling=s["sampling"], duration_s=cfg.duration_s,
+               definition="per flight: mean over the flight of |roll|, |pitch| - setpoint (deg) "
+                          "and |x|, |y|, |z| - reference (m, against the true position); "
+                          "statistics over the flights with status ok",
+               stacks={}, flights={})
+    for st in s["stacks"]:
+        t0 = time.time()
+        r = simulate_chunked(params, wind, stacks[st], traj, None, cfg,
+                             key=jax.random.key(s["seed"] + 103), sensors=study.sensors,
+                             navigation=nav)
+        wall = time.time() - t0
+        ok = np.asarray(r.status) == STATUS_OK
+        att = np.degrees(np.asarray(r.metrics["att_mae_rad"], float))
+        pos = np.asarray(r.metrics["pos_mae_m"], float)
+        per = {}
+        for metric, v, axes in (("att_aad_deg", att, ("roll", "pitch")),
+                                ("pos_aad_m", pos, ("x", "y", "z"))):
+            vv = v[ok]
+            per[metric] = {ax: dict(mean=float(vv[:, i].mean()), std=float(vv[:, i].std(ddof=1))
+                                    if vv.shape[0] > 1 else 0.0,
+                                    p05=float(np.percentile(vv[:, i], 5)),
+                                    p50=float(np.percentile(vv[:, i], 50)),
+                                    p95=float(np.percentile(vv[:, i], 95)))
+                           for i, ax in enumerate(axes)} if vv.size else None
+        out["stacks"][st] = dict(status=status_counts(r.status), n_ok=int(ok.sum()),
+                                 wall_time_s=round(wall, 2), workers=n_workers(cfg), **per)
+        out["flights"][st] = dict(att_aad_deg=att, pos_aad_m=pos, ok=ok)
+        if progress is not None:
+            progress(f"square/monte_carlo/{st} ({n} flights, {wall:.1f} s)")
+    return out
 
 
 def _round_duration(d, rate):
@@ -335,6 +418,9 @@ def _metrics(name, case, ev, s, r, env) -> dict:
     t = np.asarray(ser["t"])
     t = t[0] if t.ndim == 2 else t
     ok = np.asarray(r.status) == STATUS_OK
+    from qftjax.errors import require_finite          # a sample flagged ok must have finite metrics
+    for key in ("att_mae_rad", "pos_mae_m", "sat_fraction"):
+        require_finite(r.metrics[key], f"simulate {name}/{case}", f"metric {key} of a sample with status ok", ok)
     att_err = ser["euler"][..., :2] - ser["sp"][..., :2]         # (B, T, 2)
     pos_err = ser["pos"] - ser["ref_pos"]                          # (B, T, 3)
     pnorm = np.linalg.norm(pos_err, axis=-1)
@@ -348,7 +434,17 @@ def _metrics(name, case, ev, s, r, env) -> dict:
         rec_out = dict(mean=_stat(rec, ok), max=_peak(rec, ok),
                        n_recovered=int(np.sum(np.isfinite(rec[ok]))))
     m = r.metrics
-    extra = {}
+    yaw_err = np.abs(np.mod(ser["euler"][..., 2] + np.pi, 2 * np.pi) - np.pi)   # yaw ref = 0
+    extra = dict(yaw_aad_deg=_deg(_stat(yaw_err.mean(1), ok)),
+                 yaw_peak_deg=_deg(_peak(yaw_err.max(1), ok)),
+                 tilt_peak_deg=_deg(_peak(np.abs(ser["euler"][..., :2]).max(1), ok)),
+                 pos_peak_axis_m=_peak(np.abs(pos_err).max(1), ok))
+    if "est_pos" in ser:
+        est_err = ser["est_pos"] - ser["ref_pos"]
+        extra.update(pos_aad_est_m=_stat(np.abs(est_err).mean(1), ok),
+                     pos_aad_norm_est_m=_stat(np.linalg.norm(est_err, axis=-1).mean(1), ok),
+                     pos_peak_est_m=_peak(np.linalg.norm(est_err, axis=-1).max(1), ok),
+                     nav_err_aad_m=_stat(np.abs(ser["est_pos"] - ser["pos"]).mean(1), ok))
     if name == "step":
         extra["envelope"] = _envelope(ev, s, t, att_err, ser["sp"], ok, env)
         extra["envelope_definition"] = (
@@ -361,6 +457,71 @@ def _metrics(name, case, ev, s, r, env) -> dict:
         pos_aad_m=_stat(m["pos_mae_m"], ok), pos_aad_norm_m=_stat(pnorm.mean(1), ok),
         pos_peak_m=_peak(pnorm.max(1), ok), sat_fraction=_stat(m["sat_fraction"], ok),
         recovery_time_s=rec_out, recovery_definition=rec_def)
+
+
+# The paper's flight results (square mission in wind, five flights per stack): one number per
+# quantity survives (the per-axis tables were lost), reported in the tables' ``mean`` column.
+PAPER_FLIGHT = {"qft_fuzzy": dict(att_aad_deg=0.51, pos_aad_m=0.66),
+                "arducopter": dict(att_aad_deg=1.28, pos_aad_m=1.05)}
+TABLE_AXES = ("roll", "pitch", "yaw", "x", "y", "z")
+
+
+def paper_tables(summary) -> list[dict]:
+    """Rows of the per-axis tables in the paper's layout (axes roll, pitch, yaw, x, y, z; None =
+    not applicable): ``source`` ("paper flight" or "simulation [RECON] config"), ``case``,
+    ``stack``, ``metric``, the six axes and ``mean`` (the mean over the row's axes, or the
+    paper's single number)."""
+    rows = []
+
+    def row(source, case, stack, metric, vals=None, mean=None):
+        d = dict(source=source, case=case, stack=stack, metric=metric,
+                 **{a: None for a in TABLE_AXES})
+        for a, v in (vals or {}).items():
+            d[a] = None if v is None else float(v)
+        got = [d[a] for a in TABLE_AXES if d[a] is not None and math.isfinite(d[a])]
+        d["mean"] = float(mean) if mean is not None else (float(np.mean(got)) if got else None)
+        rows.append(d)
+    sim = "simulation ([RECON] configuration)"
+    for case, out in summary["cases"].items():
+        for st, m in out.items():
+            if st == "comparison":
+                continue
+            ad, pk = m.get("att_aad_deg"), m.get("att_peak_deg")
+            if ad is not None:
+                row(sim, case, st, "att_aad_deg", dict(roll=ad[0], pitch=ad[1], yaw=m["yaw_aad_deg"]))
+                row(sim, case, st, "att_peak_deg", dict(roll=pk[0], pitch=pk[1], yaw=m["yaw_peak_deg"]))
+                tp = m["tilt_peak_deg"]
+                row(sim, case, st, "tilt_peak_deg", dict(roll=tp[0], pitch=tp[1]))
+            if m.get("pos_aad_m") is not None and case != "gimbal":
+                row(sim, case, st, "pos_aad_m", dict(zip("xyz", m["pos_aad_m"])))
+                row(sim, case, st, "pos_peak_m", dict(zip("xyz", m["pos_peak_axis_m"])))
+                if m.get("pos_aad_est_m") is not None:
+                    row(sim, case, st, "pos_aad_est_m", dict(zip("xyz", m["pos_aad_est_m"])))
+            rec = m.get("recovery_time_s")
+            if isinstance(rec, dict) and "mean" in rec and rec["mean"] is not None:
+                row(sim, case, st, "recovery_time_s", mean=rec["mean"])
+            elif isinstance(rec, dict):
+                for amp, v in rec.items():
+                    if isinstance(v, dict) and v.get("mean") is not None:
+                        row(sim, case, st, f"settling_time_s@{amp}deg", mean=v["mean"])
+            for amp, v in (m.get("envelope") or {}).items():
+                if v.get("max_violation") is not None:
+                    row(sim, case, st, f"envelope_violation@{amp}deg", mean=v["max_violation"])
+    mc = summary.get("monte_carlo")
+    if mc:
+        for st, d in mc["stacks"].items():
+            for metric, axes in (("att_aad_deg", ("roll", "pitch")), ("pos_aad_m", tuple("xyz"))):
+                if d.get(metric) is None:
+                    continue
+                for stat in ("mean", "std", "p95"):
+                    row(sim, "square_monte_carlo", st, f"{metric}_{stat}",
+                        {a: d[metric][a][stat] for a in axes})
+    if summary["scenario"] == "square":
+        for st, d in PAPER_FLIGHT.items():
+            for metric, v in d.items():
+                row("paper flight data (5 flights; per-axis values lost)", "square", st, metric,
+                    mean=v)
+    return rows
 
 
 def _deg(v):

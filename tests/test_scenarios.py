@@ -30,8 +30,12 @@ prefilter = { num = [3], den = [1, 3] }
 type = "stability"
 weight = 1.2
 """
-# Tiny versions of every scenario (one compilation per stack and case; sensor noise on).
+# Tiny versions of every scenario (one compilation per stack and case; sensor noise and the
+# navigation model on).
 SMALL = """
+[navigation]
+enabled = true
+
 [scenarios.step]
 amplitudes_deg = [5.0, 15.0]
 step_s = 0.8
@@ -50,6 +54,7 @@ start_hold_s = 0.2
 end_hold_s = 0.2
 n_plants = 1
 n_wind = 2
+mc_flights = 2
 stacks = ["qft_fuzzy"]
 
 [scenarios.hover]
@@ -122,7 +127,29 @@ def test_cli_square_and_hover(small_config, tmp_path):
                  "--out", str(out), "--seed", "3"]) == 0
     s = _check_summary(out, "square", ("qft_fuzzy",))
     assert s["settings"]["seed"] == 3 and s["reference_speed_m_s"] == 1.5
-    assert s["cases"]["square"]["qft_fuzzy"]["n_samples"] == 2
+    m = s["cases"]["square"]["qft_fuzzy"]
+    assert m["n_samples"] == 2
+    # navigation on: deviation against the estimate too, and the estimate differs from truth
+    assert len(m["pos_aad_est_m"]) == 3 and min(m["nav_err_aad_m"]) > 0.0
+    assert s["navigation"]["enabled"] and "estimate" in s["position_deviation_measurable_in_flight"]
+    assert len(s["waypoints_m"]) == 9
+    mc = s["monte_carlo"]
+    assert mc["n_flights"] == 2 and mc["stacks"]["qft_fuzzy"]["n_ok"] == 2
+    assert set(mc["stacks"]["qft_fuzzy"]["pos_aad_m"]) == {"x", "y", "z"}
+    import csv
+    rows = list(csv.DictReader((out / "tables.csv").open()))
+    assert list(rows[0]) == ["source", "case", "stack", "metric", "roll", "pitch", "yaw", "x", "y",
+                             "z", "mean"]
+    paper = {(r["stack"], r["metric"]): float(r["mean"]) for r in rows if r["source"].startswith("paper")}
+    assert paper == {("qft_fuzzy", "att_aad_deg"): 0.51, ("arducopter", "att_aad_deg"): 1.28,
+                     ("qft_fuzzy", "pos_aad_m"): 0.66, ("arducopter", "pos_aad_m"): 1.05}
+    aad = next(r for r in rows if r["metric"] == "att_aad_deg" and r["case"] == "square")
+    assert float(aad["roll"]) == pytest.approx(m["att_aad_deg"][0], rel=1e-5)
+    assert float(aad["yaw"]) == pytest.approx(m["yaw_aad_deg"], rel=1e-5)
+    tab = json.loads((out / "tables.json").read_text())
+    assert len(tab["rows"]) == len(rows)
+    for name in ("square_deviation.png", "monte_carlo_distributions.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     out = tmp_path / "hv"
     assert main(["simulate", "--config", str(small_config), "--scenario", "hover",
                  "--out", str(out), "--n-plants", "1"]) == 0
@@ -192,10 +219,13 @@ def test_settings_validation_and_defaults():
     assert scenario_settings("hover", n_plants=7)["n_plants"] == 7
     for name, kw in [("step", {"amplitudes_deg": [50.0]}), ("step", {"axis": "yaw"}),
                      ("disturbance", {"modes": ["tether"]}), ("hover", {"duration_s": -1.0}),
-                     ("square", {"stacks": ["pid"]}), ("hover", {"n_plants": 0})]:
+                     ("square", {"stacks": ["pid"]}), ("hover", {"n_plants": 0}),
+                     ("square", {"corner": "round"}), ("square", {"mc_flights": -1}),
+                     ("square", {"jerk_m_s3": 0.0})]:
         with pytest.raises(QFTInputError):
             scenario_settings(name, kw)
     assert DEFAULTS["disturbance"]["mass_kg"] == 0.1
+    assert scenario_settings("square", {"mc_flights": 0, "radius_m": 0.0})["radius_m"] == 0.0
 
 
 def test_param_file_in_config(tmp_path):
@@ -222,7 +252,7 @@ def test_cli_all_scenarios_both_stacks(scenario, tmp_path):
 [scenarios.{scenario}]
 n_plants = 2
 """ + ("duration_s = 3.0\n" if scenario == "hover" else "")
-        + ("side_m = 6.0\n" if scenario == "square" else ""))
+        + ("side_m = 6.0\nmc_flights = 0\n" if scenario == "square" else ""))
     out = tmp_path / scenario
     assert main(["simulate", "--config", str(cfg), "--scenario", scenario, "--out", str(out)]) == 0
     _check_summary(out, scenario, ("qft_fuzzy", "arducopter"))
@@ -239,3 +269,30 @@ def test_recovery_time_helpers():
     tb = _first_below_after_peak(t, err, 0.1, 0.1)
     assert tb == pytest.approx(t[30 + np.flatnonzero(err[30:] <= 0.1)[0]] - 0.1)
     assert _first_below_after_peak(t, np.ones(100), 0.1, 0.0) == math.inf
+
+
+def test_square_reference_is_the_scurve_and_navigation_section_is_typed():
+    from sims.scenarios import _cases
+    from sims.scurve import SCurveTrajectory
+    s = scenario_settings("square")
+    (case, mode, tr, _, windy, dur, ev), = _cases("square", s)
+    assert isinstance(tr, SCurveTrajectory) and windy and dur == tr.duration
+    t = np.linspace(0.0, dur, 20001)
+    acc = np.asarray(jax.vmap(lambda x: tr.at(x).acc)(t))
+    a = np.linalg.norm(acc[:, :2], axis=1)
+    # jerk-limited, corners blended: the reference acceleration never steps and stays within
+    # sqrt(2) WPNAV_ACCEL (the 90° blend peak); the old rest-to-rest planner stepped to 2.5 m/s²
+    assert a.max() <= np.sqrt(2) * s["accel_m_s2"] + 1e-6
+    assert np.abs(np.diff(acc[:, :2], axis=0)).max() <= s["jerk_m_s3"] * (t[1] - t[0]) * 1.5 + 1e-6
+    assert len(ev["waypoints"]) == 9
+    st = load_study("paper")
+    assert st.navigation.enabled and st.navigation.gps_rate_hz == 5.0
+    import tomllib
+    raw = tomllib.loads("[design]\n" + BASE.split("[design]\n")[1])
+    assert not parse_study(raw).navigation.enabled                  # code default: off
+    for nav, field in ((dict(gps_h_nois=1.0), "navigation.gps_h_nois"),
+                       (dict(enabled=True, rate_hz=50.0, gps_rate_hz=5.0, baro_rate_hz=10.0),
+                        "navigation.rate_hz"),
+                       (dict(enabled="yes"), "navigation.enabled")):
+        with pytest.raises(QFTInputError, match=field):
+            parse_study({**raw, "navigation": nav})

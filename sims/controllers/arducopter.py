@@ -33,8 +33,10 @@ Position (``ArduPositionController``, 100 Hz; AC_PosControl):
       throttle = AC_PID_ACCZ(accel_target, accel) (cm/s² in, ×0.001 → throttle) + hover
       throttle; angle boost 1/clamp(cosφcosθ, 0.5, 1); the motors' 2 Hz throttle low-pass
       (POSCONTROL_THROTTLE_CUTOFF_FREQ_HZ); thrust = throttle × 4·f_max.
-      The vertical acceleration is the backward difference of the observed vertical velocity
-      (the Observation carries no accelerometer); the 20 Hz ACCZ error filter smooths it.
+      The vertical acceleration is ``Observation.acc[2]`` (the navigation model's bias-corrected
+      IMU acceleration, as AC_PosControl reads the AHRS's) when the observation carries one, else
+      the backward difference of the observed vertical velocity; the 20 Hz ACCZ error filter
+      smooths it.
   Hover throttle: the learned value m_nominal·g/(4·f_max) (MOT_HOVER_LEARN), not the 0.35 default.
 """
 from __future__ import annotations
@@ -316,7 +318,10 @@ class ArduPositionController:
         vz_t = sqrt_controller(rpos[2] - pos[2], P["PSC_POSZ_P"], P["WPNAV_ACCEL_Z"] / 100.0, dt)
         vz_t = jnp.clip(vz_t + rvel[2], -P["WPNAV_SPEED_DN"] / 100.0, P["WPNAV_SPEED_UP"] / 100.0)
         az_t = P["PSC_VELZ_P"] * (vz_t - vel[2]) + racc[2]
-        az_meas = jnp.where(started, (vel[2] - state.vz_prev) / dt, 0.0)
+        if obs.acc is None:        # no accelerometer in the observation: differentiate velocity
+            az_meas = jnp.where(started, (vel[2] - state.vz_prev) / dt, 0.0)
+        else:                      # AC_PosControl: the AHRS (EKF) vertical acceleration
+            az_meas = obs.acc[2]
         # AC_PID_ACCZ works in cm/s² with output ×0.001: in m/s² the gains scale by 0.1
         g = PIDGains(P["PSC_ACCZ_P"] * 0.1, P["PSC_ACCZ_I"] * 0.1, P["PSC_ACCZ_D"] * 0.1,
                      P["PSC_ACCZ_IMAX"] * 0.001, P["PSC_ACCZ_FLTT"], P["PSC_ACCZ_FLTE"],
@@ -339,6 +344,23 @@ class ArduPositionController:
         return sp, match_dtypes(new, state)
 
 
+_POSITIVE_PARAMS = ("ANGLE_MAX", "WPNAV_SPEED", "WPNAV_ACCEL", "WPNAV_SPEED_UP", "WPNAV_SPEED_DN",
+                    "WPNAV_ACCEL_Z")
+
+
+def param_value(name: str, v, field: str) -> float:
+    """An ArduCopter parameter value: finite, >= 0 (gains, limits, filter cut-offs), > 0 for the
+    navigation speeds/accelerations and ANGLE_MAX (<= 8000 cdeg), ATC_RATE_FF_ENAB 0 or 1."""
+    from qftjax.config.schema import number
+    if name in _POSITIVE_PARAMS:
+        x = number(v, field, lo=0.0, lo_open=True, hi=8000.0 if name == "ANGLE_MAX" else None)
+    else:
+        x = number(v, field, lo=0.0)
+    if name == "ATC_RATE_FF_ENAB" and x not in (0.0, 1.0):
+        raise QFTInputError(field, v, "0 or 1")
+    return x
+
+
 @dataclass(frozen=True)
 class ArduCopterConfig:
     """``[arducopter]``: ``preset`` (arducopter_default | iris_plus), ``param_file`` (an ArduPilot
@@ -359,10 +381,12 @@ class ArduCopterConfig:
         preset = choice(d.get("preset", "arducopter_default"), "arducopter.preset", sorted(PRESETS))
         ov = table(d.get("overrides", {}), "arducopter.overrides")
         check_keys(ov, ARDUCOPTER_DEFAULT, "arducopter.overrides")
-        overrides = tuple((k, number(v, f"arducopter.overrides.{k}")) for k, v in ov.items())
+        overrides = tuple((k, param_value(k, v, f"arducopter.overrides.{k}")) for k, v in ov.items())
         pf = d.get("param_file")
         if pf is not None and not isinstance(pf, str):
             raise QFTInputError("arducopter.param_file", pf, "a path to an ArduPilot .param file")
+        for k, v in (param_values or {}).items():
+            param_value(k, v, f"arducopter.param_file ({pf}): {k}")
         return cls(preset, overrides, pf, tuple((param_values or {}).items()), tuple(param_file_unknown))
 
     def params(self) -> dict:

@@ -28,6 +28,8 @@ class Observation:
     euler: jax.Array        # (3,) roll, pitch, yaw, rad
     rates: jax.Array        # (3,) body rates p, q, r, rad/s
     euler_filt: jax.Array   # (3,) low-pass filtered Euler angles (for derivative action), rad
+    acc: jax.Array | None = None  # (3,) estimated world acceleration (gravity removed), m/s²;
+                                  # None when no navigation model runs (static: pytree structure)
 
 
 @_pytree
