@@ -2,16 +2,21 @@
 
 Sub-commands live in :mod:`experiments.commands`, one module each, discovered at start-up. A
 module defines ``NAME`` (the sub-command), ``HELP`` (one line), ``add_arguments(parser)`` and
-``run(args) -> int``. Bad input (:class:`qftjax.errors.QFTInputError`) exits with code 2.
+``run(args) -> int``. Bad input (:class:`qftjax.errors.QFTInputError`) exits with code 2 and
+one line on stderr (the last: open progress bars are closed first) naming the file, the key,
+the value and what is allowed. Ctrl-C (exit 130) and SIGTERM (exit 143) raise KeyboardInterrupt
+in the command, which stops after its current chunk or stage, keeping what is complete.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import pkgutil
+import signal
 import sys
 
-from qftjax.errors import QFTInputError
+from qftjax.errors import NumericalError, QFTInputError
 
 import experiments.commands as _commands
 
@@ -50,19 +55,66 @@ def _configure_runtime() -> None:
     qftjax.enable_x64()
 
 
+class _Stop:
+    """The signal that stopped the command (SIGINT or SIGTERM), for the exit status."""
+    signum = signal.SIGINT
+
+
+@contextlib.contextmanager
+def interrupt_signals():
+    """SIGTERM raises KeyboardInterrupt (like Ctrl-C) while the command runs, so the same
+    clean-exit path runs: atomic outputs are discarded, completed chunks and stages are kept."""
+    def on_term(signum, frame):
+        _Stop.signum = signum
+        raise KeyboardInterrupt
+    _Stop.signum = signal.SIGINT
+    try:
+        old = signal.signal(signal.SIGTERM, on_term)
+    except ValueError:             # not the main thread (e.g. called from a test thread)
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _close_progress_bars() -> None:
+    """Close open tqdm bars now, so none writes after the final message."""
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        return
+    for bar in list(getattr(tqdm, "_instances", ())):
+        with contextlib.suppress(Exception):
+            bar.close()
+
+
+def _final(message: str) -> None:
+    _close_progress_bars()
+    sys.stdout.flush()
+    sys.stderr.write(message + "\n")
+    sys.stderr.flush()
+
+
 def main(argv: list[str] | None = None) -> int:
     _configure_runtime()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args._run(args) or 0)
+        with interrupt_signals():
+            return int(args._run(args) or 0)
     except QFTInputError as exc:
-        print(f"qftjax {args.command}: error: {exc}", file=sys.stderr)
+        _final(f"qftjax {args.command}: error: {exc.one_line()}")
         return 2
+    except NumericalError as exc:
+        _final(f"qftjax {args.command}: numerical failure: {' '.join(str(exc).split())}")
+        return 3
     except KeyboardInterrupt:
-        print(f"qftjax {args.command}: interrupted; completed work is kept and a re-run resumes",
-              file=sys.stderr)
-        return 130
+        name = "SIGTERM" if _Stop.signum == signal.SIGTERM else "interrupt"
+        _final(f"qftjax {args.command}: stopped ({name}); completed work is kept and a re-run "
+               "(with --resume where the command has it) continues")
+        return 128 + int(_Stop.signum)
 
 
 if __name__ == "__main__":

@@ -20,12 +20,13 @@ from qftjax.linear.tf import TransferFunction
 from qftjax.templates import compute_template
 from qftjax.linear.timeresp import step_response
 
+from experiments.output import provenance as run_provenance
 from experiments.output import write_json
 
 
 def provenance(cfg: ProblemConfig) -> dict:
     """What produced a result: config (name, source, hash), versions, and the [RECON] flag."""
-    return {"config_name": cfg.name, "config_source": cfg.source, "config_sha256": cfg.sha256,
+    return {**run_provenance(cfg), "config_name": cfg.name, "config_source": cfg.source, "config_sha256": cfg.sha256,
             "qftjax_version": qftjax.__version__, "jax_version": jax.__version__, "numpy_version": np.__version__,
             "python": platform.python_version(), "reconstructed_values": cfg.contains_recon,
             "note": ("the config contains values tagged [RECON]: reconstructions, not the paper's numbers"
@@ -87,7 +88,7 @@ def run_design(cfg: ProblemConfig, out: Path, svg: bool = False, progress: bool 
     ver = verify(cfg.plant, G, F, specs, template_samples=samples, design_omegas=cfg.frequencies_rad_s,
                  n_random=cfg.verification.n_random, seed=cfg.verification.seed,
                  n_freq=cfg.verification.n_frequencies, step_time_s=cfg.verification.step_time_s,
-                 loop=cfg.loop)
+                 loop=cfg.loop, step_envelope=cfg.verification.step_envelope)
     vj = ver.to_json()
     steps.update()
     steps.set_postfix_str("plots")

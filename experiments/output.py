@@ -1,10 +1,15 @@
-"""Output directories that are either complete or absent, and JSON writing."""
+"""Output directories that are either complete or absent, JSON writing (atomic), and the
+provenance every JSON output records (config hash, seeds, package versions, git revision,
+platform)."""
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
+import platform
 import shutil
+import subprocess
 import tempfile
 from pathlib import Path
 
@@ -41,7 +46,10 @@ def _finite(obj):
 def write_json(path: str | os.PathLike, data) -> None:
     """Write ``data`` as indented JSON (numpy arrays become lists, inf/NaN become null)."""
     text = json.dumps(_finite(json.loads(json.dumps(data, default=_default, allow_nan=True))), indent=2)
-    Path(path).write_text(text + "\n")
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text + "\n")
+    os.replace(tmp, path)           # a reader sees the old file or the new one, never half of one
 
 
 @contextlib.contextmanager
@@ -52,12 +60,16 @@ def atomic_output_dir(out: str | os.PathLike):
     failed run never leaves a half-written result behind.
     """
     out = Path(out)
+    created = [p for p in reversed(out.parents) if not p.exists()]
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
         yield tmp
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        for p in reversed(created):            # parents this call made, if still empty
+            with contextlib.suppress(OSError):
+                p.rmdir()
         raise
     if out.exists():
         backup = out.parent / f".{out.name}.old-{os.getpid()}"
@@ -66,3 +78,63 @@ def atomic_output_dir(out: str | os.PathLike):
         shutil.rmtree(backup, ignore_errors=True)
     else:
         tmp.rename(out)
+
+
+PROVENANCE_PACKAGES = ("qftjax", "jax", "jaxlib", "numpy", "scipy", "optax")
+
+
+def package_versions(names=PROVENANCE_PACKAGES) -> dict:
+    from importlib import metadata
+    out = {}
+    for n in names:
+        try:
+            out[n] = metadata.version(n)
+        except metadata.PackageNotFoundError:
+            out[n] = None
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def git_revision() -> dict:
+    """{"revision": HEAD or "unknown", "dirty": bool | None} of the checkout holding qftjax."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                             timeout=5)
+        if rev.returncode != 0:
+            return {"revision": "unknown", "dirty": None}
+        st = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                            capture_output=True, text=True, timeout=5)
+        return {"revision": rev.stdout.strip(), "dirty": bool(st.stdout.strip()) if st.returncode == 0 else None}
+    except (OSError, subprocess.SubprocessError):
+        return {"revision": "unknown", "dirty": None}
+
+
+def config_seeds(cfg) -> dict:
+    """Every seed of a study (``sims.study.StudyConfig``) or QFT problem (``ProblemConfig``)."""
+    problem = getattr(cfg, "problem", cfg)
+    seeds = {"template.seed": problem.template.seed, "verification.seed": problem.verification.seed}
+    if problem.tune is not None:
+        seeds["design.tune.seed"] = problem.tune.get("seed", 0)
+    for name, st in getattr(cfg, "scenarios", ()) or ():
+        seeds[f"scenarios.{name}.seed"] = st["seed"]
+    return seeds
+
+
+def provenance(cfg=None, **seeds) -> dict:
+    """What produced a result: config (name, source, SHA-256, [RECON] flag), seeds (the config's,
+    plus ``seeds`` given here, e.g. a command-line override), package versions, git revision and
+    platform. No clock time: two runs of the same config give the same provenance."""
+    import jax
+    out = {}
+    if cfg is not None:
+        problem = getattr(cfg, "problem", cfg)
+        out.update(config_name=problem.name, config_source=getattr(cfg, "source", ""),
+                   config_sha256=getattr(cfg, "sha256", ""),
+                   reconstructed_values=bool(getattr(cfg, "contains_recon", False)),
+                   seeds={**config_seeds(cfg), **{k: v for k, v in seeds.items() if v is not None}})
+    out.update(versions=package_versions(), git=git_revision(),
+               platform={"python": platform.python_version(), "system": platform.platform(),
+                         "machine": platform.machine(), "jax_backend": jax.default_backend(),
+                         "jax_x64": bool(jax.config.jax_enable_x64)})
+    return out

@@ -99,6 +99,8 @@ class Problem:
 
     prefilter: Structure | None = None
     required: np.ndarray | None = None  # per entry: margin a kept/accepted point must have (dB)
+    empty_bounds: list = field(default_factory=list)  # per loop: frequencies whose composite bound is
+                                                      # empty at every phase (a proof of infeasibility)
 
     def constraint_fn(self):
         """``fn(theta, data) -> margins (M,)``; the same callable for every round (jit cache)."""
@@ -148,7 +150,7 @@ def build_problem(structure: Structure, plant, specs, samples: dict, design_omeg
     """Precompute templates, bounds and dense responses for the plants in ``samples``
     (nominal first). With ``disc`` both the continuous and the sampled loop are constrained."""
     w_des = np.asarray(design_omegas, float)
-    loops, labels, req = [], [], []
+    loops, labels, req, empty = [], [], [], []
     r0 = 0.5 * REQUIRED_FRACTION_DB
     phases = phase_grid(phase_step_deg)
     for d in ([None] if disc is None else [None, disc]):
@@ -156,6 +158,7 @@ def build_problem(structure: Structure, plant, specs, samples: dict, design_omeg
         Pd = np.asarray(effective_plant(plant, samples, w_des, d))
         b = compute_bounds(Template(w_des, Pd.T, 0), specs, phases)
         arrs = tuple(jnp.asarray(a) for a in (b.lo_db, b.hi_db, b.band_lo_db, b.band_hi_db))
+        empty += [dict(e, loop=tag) for e in b.infeasible() if e["all_phases_empty"]]
         for s in b.spec_names:
             labels += [(tag, "bound", s, float(w)) for w in w_des]
             req += [r0] * len(w_des)
@@ -190,7 +193,7 @@ def build_problem(structure: Structure, plant, specs, samples: dict, design_omeg
                               jnp.asarray(20 * np.log10(np.abs(Pe))), tuple(masks), tuple(wdbs),
                               jnp.asarray(nom_num), jnp.asarray(nom_den), d,
                               (float(phases[0]), float(phases[-1]), int(phases.size)), tuple(kinds)))
-    return Problem(structure, loops, labels, prefilter, np.asarray(req, float))
+    return Problem(structure, loops, labels, prefilter, np.asarray(req, float), empty)
 
 
 def describe_violation(problem: Problem, margins, top: int = 5) -> list[dict]:

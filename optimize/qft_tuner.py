@@ -35,13 +35,13 @@ from optimize.loop import controller_tf
 from optimize.prefilter import prefilter_bands, prefilter_tf, refine_prefilter, step_data
 from optimize.seeding import classical_seeds
 from optimize.solver import SolverOptions, make_solver
-from optimize.structures import DEFAULT_PREFILTER, Structure, jitted
+from optimize.structures import DEFAULT_PREFILTER, Structure, jitted, search_box
 from optimize.worst_case import make_margin_fn, worst_case_search
 
 _OPTION_KEYS = {"n_starts", "seed", "margin_db", "max_rounds", "n_sobol", "n_dense", "discrete", "rate_hz",
                 "derivative_filter_hz", "delay_samples", "n_outer", "n_inner", "lbfgs_steps", "learning_rate",
                 "n_verify_random", "worst_case_random", "prefilter", "prefilter_plants", "tracking_margin_db",
-                "min_root_rad_s"}
+                "min_root_rad_s", "search_box_decades"}
 
 
 @dataclass(frozen=True)
@@ -59,6 +59,8 @@ class TuneOptions:
     tracking_margin_db: float = 0.5         # TU/TL tightened by this in the joint solve
     prefilter_plants: int = 64             # fresh plants for the prefilter band and step fit
     min_root_rad_s: float | None = None    # lower bound on every tuned root/natural frequency (None: none)
+    search_box_decades: float = 6.0        # search box half-width around the problem's scale (decades;
+                                           # optimize.structures.search_box)
     verification: VerificationConfig | None = None  # the config's [verification]: the tuner's own verify call
                                                     # uses its seed, grid and step horizon (None: defaults)
 
@@ -88,6 +90,11 @@ class TuneOptions:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and v > 0):
                 raise QFTInputError(f"{field}.min_root_rad_s", v, "a frequency > 0 rad/s")
             kw["min_root_rad_s"] = float(v)
+        if "search_box_decades" in d:
+            v = d["search_box_decades"]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0.5 <= v <= 30):
+                raise QFTInputError(f"{field}.search_box_decades", v, "a number of decades in [0.5, 30]")
+            kw["search_box_decades"] = float(v)
         if "tracking_margin_db" in d:
             v = d["tracking_margin_db"]
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 <= v < 6):
@@ -123,7 +130,7 @@ class TuneResult:
     prefilter_structure: Structure | None
     prefilter_theta: np.ndarray | None
     passed: bool
-    status: str                               # "verified" | "infeasible" | "not_verified"
+    status: str                               # "verified" | "infeasible" (proven) | "no_feasible_design_found" | "not_verified"
     best_per_start: list                      # 20·log10 k_hf per start of the last round (None: infeasible)
     rounds: list
     wall_time_s: float
@@ -142,7 +149,8 @@ class TuneResult:
                 "best_objective_per_start_db": self.best_per_start, "n_starts": len(self.best_per_start),
                 "rounds": self.rounds, "wall_time_s": self.wall_time_s,
                 "search_time_s": getattr(self, "search_time_s", None), "verify_time_s": getattr(self, "verify_time_s", None), "verification": self.verification,
-                "diagnosis": self.diagnosis,
+                "diagnosis": self.diagnosis, "infeasibility_proof": getattr(self, "proof", []),
+                "advice": getattr(self, "advice", None),
                 "note": "accepted only if the classical verifier passes (verification.passed); never the tuner's loss"}
 
 
@@ -241,12 +249,15 @@ def _setup(plant, specs, design_omegas, structure: Structure, options: TuneOptio
     if pf is not None:
         seeds = np.concatenate([seeds, prefilter_seeds(pf, specs, options.n_starts, options.seed)], -1)
     ref_theta = None if reference is None else reference_theta(structure, pf, *reference, specs, options.seed)
-    if ref_theta is not None and np.all(np.isfinite(ref_theta)):  # the reference replaces the last (jittered) start
-        seeds[-1] = np.clip(ref_theta, -12.0, 12.0)
-    bounds = structure.bounds(options.min_root_rad_s)
+    bounds = structure.bounds(options.min_root_rad_s, **search_box(structure, plant.nominal(), design_omegas,
+                                                                    options.search_box_decades))
     if pf is not None:
-        bF = pf.bounds(options.min_root_rad_s)
+        bF = pf.bounds(options.min_root_rad_s, **search_box(pf, plant.nominal(), design_omegas,
+                                                            options.search_box_decades))
         bounds = (np.concatenate([bounds[0], bF[0]]), np.concatenate([bounds[1], bF[1]]))
+    seeds = np.clip(seeds, bounds[0], bounds[1])
+    if ref_theta is not None and np.all(np.isfinite(ref_theta)):  # the reference replaces the last (jittered) start
+        seeds[-1] = np.clip(ref_theta, bounds[0], bounds[1])
     disc = options.discrete
     loops = [None] if disc is None else [None, disc]
     return _TuneSetup(plant, specs, design_omegas, structure, options, pf, cfn, solve, evaluate,
@@ -295,7 +306,10 @@ def _fit_prefilter(S: _TuneSetup, st: _TuneState, r: int, n_cap: int, C, rec: di
     vs = concat_samples(st.samples, S.plant.box.sample(o.prefilter_plants + n_cap - n_samples(st.samples),
                                                        "uniform", seed=o.seed + 5 + r))
     bands = prefilter_bands(S.plant, S.structure, thC, S.specs, vs, S.design_omegas, S.disc)
-    st.F_theta, bm, sm = refine_prefilter(S.pf, st.best[nC:], bands, step_data(S.plant, C, S.specs, vs, S.disc))
+    vc = o.verification or VerificationConfig(seed=o.seed)
+    # the step envelope is fitted exactly when the verifier will check it
+    steps = step_data(S.plant, C, S.specs, vs, S.disc) if vc.step_envelope else []
+    st.F_theta, bm, sm = refine_prefilter(S.pf, st.best[nC:], bands, steps)
     st.best = np.concatenate([thC, st.F_theta])
     rec.update({"prefilter_band_margin_db": bm, "prefilter_step_margin": sm})
 
@@ -324,7 +338,7 @@ def _verify_design(S: _TuneSetup, st: _TuneState, C, bad: dict, rec: dict) -> di
     vc = o.verification or VerificationConfig(seed=o.seed)
     st.ver = verify(S.plant, C, F, S.specs, template_samples=st.samples, design_omegas=S.design_omegas,
                     n_random=o.n_verify_random, seed=vc.seed, n_freq=vc.n_frequencies,
-                    step_time_s=vc.step_time_s, loop=S.disc).to_json()
+                    step_time_s=vc.step_time_s, loop=S.disc, step_envelope=vc.step_envelope).to_json()
     st.t_verify += time.perf_counter() - tv
     rec["verifier_passed"] = bool(st.ver["passed"])
     vb = _verifier_worst(st.ver)
@@ -347,6 +361,7 @@ def _round(S: _TuneSetup, st: _TuneState, r: int, bar, verify_result: bool) -> b
     problem, n_cap, rec, (tr0, tb, ts) = _search(S, st, r, bar)
     if not np.any(st.c >= 0):
         rec["blocking"] = describe_violation(problem, np.asarray(S.cfn(jnp.asarray(st.best), problem.data)) - problem.required)
+        rec["proof"] = problem.empty_bounds
         st.rounds.append(rec)
         return True
     thC = st.best[:S.nC]
@@ -376,7 +391,12 @@ def _result(S: _TuneSetup, st: _TuneState, t0: float) -> TuneResult:
     structure, pf, nC, best, F_theta, ver = S.structure, S.pf, S.nC, st.best, st.F_theta, st.ver
     rounds = st.rounds
     passed = bool(ver is not None and ver["passed"])
-    status = "verified" if passed else ("infeasible" if rounds and rounds[-1]["n_feasible_starts"] == 0 else "not_verified")
+    none_found = bool(rounds) and rounds[-1]["n_feasible_starts"] == 0
+    proof = rounds[-1].get("proof", []) if rounds else []
+    # "infeasible" only with a proof: a composite bound empty at every phase of some design
+    # frequency (no controller of any structure meets the specs on the template plants)
+    status = "verified" if passed else ("infeasible" if none_found and proof else
+                                        "no_feasible_design_found" if none_found else "not_verified")
     diag = rounds[-1].get("blocking", []) if rounds else []
     if ver is not None and not passed:
         diag = diag + _verifier_failures(ver)
@@ -387,6 +407,8 @@ def _result(S: _TuneSetup, st: _TuneState, t0: float) -> TuneResult:
                      structure, np.asarray(best[:nC]),
                      pf if F_theta is not None else None, F_theta, passed, status, per_start, rounds,
                      wall, ver, controller_tf(structure, st.init_theta[:nC]), diag)
+    res.proof = proof
+    res.advice = _advice(status, diag, proof)
     res.search_time_s = wall - st.t_verify
     res.verify_time_s = st.t_verify
     return res
@@ -413,6 +435,26 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
             break
     bar.close()
     return _result(S, st, t0)
+
+
+def _advice(status: str, diag: list, proof: list) -> str | None:
+    """What the status means and what to try (None when verified)."""
+    if status == "verified":
+        return None
+    if status == "infeasible":
+        e = proof[0]
+        return (f"proven infeasible: the composite bound is empty at every phase at {e['omega_rad_s']:g} rad/s "
+                f"({e['loop']} loop; specs {e['blocking_specs'] or 'jointly'}): no controller meets the specs "
+                "there on the template plants; relax those specs or reduce the uncertainty")
+    worst = min(diag, key=lambda d: d["margin_db"] if d.get("margin_db") is not None else 0.0, default=None)
+    where = ("" if worst is None else f" best margin reached {worst['margin_db']:.4g} dB ({worst['loop']} loop, "
+             f"{worst['spec']}, {worst['constraint']}"
+             + ("" if worst.get("frequency_rad_s") is None else f" at {worst['frequency_rad_s']:.4g} rad/s") + ")")
+    head = ("no feasible design found (not a proof of infeasibility: every bound is non-empty)"
+            if status == "no_feasible_design_found" else "the best design found failed the classical verifier")
+    return (head + ";" + where + "; try: more starts (n_starts), more rounds (max_rounds), a richer "
+            "structure (real_poles, lead_lag, complex_zeros), a wider search box (search_box_decades), "
+            "or relax the blocking spec")
 
 
 def prefilter_seeds(pf: Structure, specs, n: int, seed: int) -> np.ndarray:

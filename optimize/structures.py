@@ -104,12 +104,22 @@ class Structure:
             out += per[name] * c
         return np.asarray(out, bool)
 
-    def bounds(self, min_root_rad_s: float | None, clip: float = 12.0) -> tuple[np.ndarray, np.ndarray]:
-        """Box (lo, hi) on theta: every entry in [-clip, clip]; log-frequencies also >=
-        log(min_root_rad_s) when given (roots far below the design band only cancel each other)."""
+    def bounds(self, min_root_rad_s: float | None, clip: float = 12.0, log_gain_range=None,
+               log_frequency_range=None) -> tuple[np.ndarray, np.ndarray]:
+        """Box (lo, hi) on theta. Defaults: every entry in [-clip, clip]. ``log_gain_range`` and
+        ``log_frequency_range`` ((lo, hi), natural log of the gain and of rad/s) replace that box
+        for the log-gain and the log-frequency entries (see :func:`search_box`: scaled from the
+        problem); log-frequencies are also >= log(min_root_rad_s) when given (roots far below
+        the design band only cancel each other). Damping logits stay in [-clip, clip]."""
         lo, hi = np.full(self.n_params, -clip), np.full(self.n_params, clip)
+        fm = self.frequency_mask()
+        if log_frequency_range is not None:
+            lo[fm], hi[fm] = float(log_frequency_range[0]), float(log_frequency_range[1])
+        if log_gain_range is not None and self.has_gain:
+            lo[0], hi[0] = float(log_gain_range[0]), float(log_gain_range[1])
         if min_root_rad_s is not None:
-            lo[self.frequency_mask()] = max(-clip, float(np.log(min_root_rad_s)))
+            lo[fm] = np.maximum(lo[fm], float(np.log(min_root_rad_s)))
+            hi[fm] = np.maximum(hi[fm], lo[fm])
         return lo, hi
 
     @property
@@ -298,6 +308,25 @@ class Structure:
             kw.setdefault("n_real_poles", 1)
             kw["proper"] = True
         return cls(kind=kind, **kw)
+
+
+def search_box(structure: Structure, plant_nominal, design_omegas, decades: float = 6.0) -> dict:
+    """The tuner's search box scaled from the problem (natural-log ranges for
+    :meth:`Structure.bounds`): log-frequencies span the design band widened by ``decades`` either
+    side; the log-gain is centred on the gain that gives |C(jω)·P0(jω)| = 1 for the monic
+    structure with its roots at ω (the geometric mean over the design frequencies) and spans
+    ± ``decades`` around it. A plant 1e-3 times as large moves the gain box up 3 decades."""
+    w = np.asarray(design_omegas, float)
+    d = float(decades) * np.log(10.0)
+    f_rng = (float(np.log(w.min())) - d, float(np.log(w.max())) + d)
+    num, den = (np.asarray(a, float) for a in (plant_nominal.num, plant_nominal.den))
+    s = 1j * w
+    p0 = np.abs(np.polyval(num, s) / np.polyval(den, s))
+    # monic factors at their own frequency: |jω + ω| = √2 ω per zero, per pole; integrators 1/ω
+    r = structure.relative_degree
+    c_unit = (np.sqrt(2.0) * w) ** (-r) * np.sqrt(2.0) ** structure.n_integrators
+    g0 = float(np.mean(-np.log(np.maximum(p0 * c_unit, 1e-300))))
+    return {"log_gain_range": (g0 - d, g0 + d), "log_frequency_range": f_rng}
 
 
 _JITTED: dict = {}

@@ -22,7 +22,7 @@ breakpoints (tuning may move them past ±1). Defuzzification:
 - ``"centre_of_sums"``: sum over rules of each rule's clipped consequent (overlaps counted once
   per rule), centroid of that sum, exact.
 - ``"bisector"``: the point splitting the aggregated area in half, exact (the cumulative area is
-  piecewise quadratic).
+  piecewise quadratic); on a zero-area stretch the midpoint of the stretch.
 
 All functions are pure jnp, jit/vmap/grad friendly; they follow the dtype of their inputs.
 """
@@ -153,21 +153,34 @@ def centroid(bp, levels, lo=-1.0, hi=1.0):
     return _safe_div(moment, area, (lo + hi) / 2.0)
 
 
-def bisector(bp, levels, lo=-1.0, hi=1.0):
-    """Exact bisector (area-halving point) of the aggregated output set; (lo+hi)/2 if empty."""
-    x, mu = envelope(bp, levels, lo, hi)
+def _first_halving_point(x, mu, target, tol):
+    """Smallest y with cumulative area A(y) >= target - tol (exact within its linear piece)."""
     h = x[1:] - x[:-1]
     seg = h * (mu[:-1] + mu[1:]) / 2.0
     cum = jnp.concatenate([jnp.zeros(1, x.dtype), jnp.cumsum(seg)])
-    target = cum[-1] / 2.0
-    k = jnp.clip(jnp.searchsorted(cum, target, side="right") - 1, 0, h.shape[0] - 1)
-    rest = target - cum[k]
+    k = jnp.clip(jnp.searchsorted(cum, target - tol, side="left") - 1, 0, h.shape[0] - 1)
+    rest = jnp.maximum(target - cum[k], 0.0)
     m0, hk = mu[k], h[k]
     slope = _safe_div(mu[k + 1] - m0, hk, 0.0)
     disc = jnp.maximum(m0 * m0 + 2.0 * slope * rest, 0.0)
     root = jnp.where(disc > 0, jnp.sqrt(jnp.where(disc > 0, disc, 1.0)), 0.0)
     step = _safe_div(2.0 * rest, m0 + root, 0.0)                           # stable quadratic root
-    return jnp.where(cum[-1] > 0, x[k] + jnp.clip(step, 0.0, hk), (lo + hi) / 2.0)
+    return x[k] + jnp.clip(step, 0.0, hk), cum[-1]
+
+
+def bisector(bp, levels, lo=-1.0, hi=1.0):
+    """Exact bisector (area-halving point) of the aggregated output set; (lo+hi)/2 if empty.
+
+    Where the set is zero on a stretch around the halving point every point of the stretch
+    halves the area; the midpoint of the stretch is returned (the first halving point from the
+    left and the first from the right, averaged; areas equal within a few ulps of the total count
+    as equal), so a symmetric controller gives an odd-symmetric surface."""
+    x, mu = envelope(bp, levels, lo, hi)
+    total = jnp.sum((x[1:] - x[:-1]) * (mu[:-1] + mu[1:]) / 2.0)
+    tol = 64.0 * jnp.finfo(x.dtype).eps * total
+    left, _ = _first_halving_point(x, mu, total / 2.0, tol)
+    right, _ = _first_halving_point(-x[::-1], mu[::-1], total / 2.0, tol)
+    return jnp.where(total > 0, 0.5 * (left - right), (lo + hi) / 2.0)
 
 
 def clipped_label_vertices(bp, levels, label: int, lo=-1.0, hi=1.0):

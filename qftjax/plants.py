@@ -22,6 +22,10 @@ from qftjax.uncertainty import ParameterBox
 _BINOPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
            ast.Div: operator.truediv, ast.Pow: operator.pow}
 _UNOPS = {ast.USub: operator.neg, ast.UAdd: operator.pos}
+# pathological input is refused before or right after parsing, never evaluated
+MAX_EXPRESSION_CHARS = 1000
+MAX_EXPRESSION_NODES = 400
+MAX_EXPRESSION_DEPTH = 40
 
 
 @dataclass(frozen=True)
@@ -33,7 +37,8 @@ class Expression:
     names: frozenset[str]
 
     def __call__(self, params: dict):
-        return _eval(self.tree, params)
+        with np.errstate(all="ignore"):          # overflow gives inf, refused by the caller's checks
+            return _eval(self.tree, params)
 
 
 def parse_expression(text, allowed_names, field_name: str = "expression") -> Expression:
@@ -46,10 +51,17 @@ def parse_expression(text, allowed_names, field_name: str = "expression") -> Exp
         text = repr(float(text))
     if not isinstance(text, str) or not text.strip():
         raise QFTInputError(field_name, text, "a number or an arithmetic expression string")
+    if len(text) > MAX_EXPRESSION_CHARS:
+        raise QFTInputError(field_name, text, f"an expression of at most {MAX_EXPRESSION_CHARS} characters "
+                            f"(this one has {len(text)})")
     try:
         tree = ast.parse(text.strip(), mode="eval").body
     except SyntaxError as exc:
         raise QFTInputError(field_name, text, f"not a valid arithmetic expression ({exc.msg})") from None
+    except (ValueError, RecursionError, MemoryError):       # null bytes, nesting the parser refuses
+        raise QFTInputError(field_name, text, "not a valid arithmetic expression (nested too deeply "
+                            "or not text)") from None
+    _check_size(tree, text, field_name)
     names = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Name):
@@ -59,6 +71,12 @@ def parse_expression(text, allowed_names, field_name: str = "expression") -> Exp
         elif isinstance(node, ast.Constant):
             if not isinstance(node.value, (int, float)) or isinstance(node.value, bool):
                 raise QFTInputError(field_name, text, f"only numeric constants are allowed, not {node.value!r}")
+            try:
+                finite = np.isfinite(float(node.value))
+            except OverflowError:
+                finite = False
+            if not finite:
+                raise QFTInputError(field_name, text, "numeric constants must be finite")
         elif isinstance(node, ast.BinOp):
             if type(node.op) not in _BINOPS:
                 raise QFTInputError(field_name, text, "allowed operators: + - * / ** and unary -")
@@ -73,9 +91,21 @@ def parse_expression(text, allowed_names, field_name: str = "expression") -> Exp
     return Expression(text, tree, frozenset(names))
 
 
+def _check_size(tree, text, field_name: str) -> None:
+    """Refuse trees with too many nodes or too deep (iteratively: no recursion on user input)."""
+    stack, count = [(tree, 1)], 0
+    while stack:
+        node, depth = stack.pop()
+        count += 1
+        if count > MAX_EXPRESSION_NODES or depth > MAX_EXPRESSION_DEPTH:
+            raise QFTInputError(field_name, text, f"an expression of at most {MAX_EXPRESSION_NODES} terms "
+                                f"nested at most {MAX_EXPRESSION_DEPTH} deep")
+        stack.extend((c, depth + 1) for c in ast.iter_child_nodes(node))
+
+
 def _eval(node, params):
     if isinstance(node, ast.Constant):
-        return float(node.value)
+        return np.float64(node.value)
     if isinstance(node, ast.Name):
         return params[node.id]
     if isinstance(node, ast.BinOp):
@@ -109,6 +139,14 @@ class UncertainPlant:
         num_e = [parse_expression(c, names, f"{field_name}.num[{i}]") for i, c in enumerate(num)]
         den_e = [parse_expression(c, names, f"{field_name}.den[{i}]") for i, c in enumerate(den)]
         delay_e = parse_expression(delay, names, f"{field_name}.delay")
+        nominal = {k: np.float64(v) for k, v in box.nominal_dict().items()}
+        for key, exprs in (("num", num_e), ("den", den_e), ("delay", [delay_e])):
+            for i, e in enumerate(exprs):
+                v = e(nominal)
+                if not np.isfinite(v):
+                    f = f"{field_name}.{key}" + ("" if key == "delay" else f"[{i}]")
+                    raise QFTInputError(f, e.text, f"an expression finite at the nominal parameters "
+                                        f"({', '.join(f'{k}={x:g}' for k, x in nominal.items())}); it gives {v}")
 
         def fn(p):
             ref = p[box.names[0]]
@@ -131,7 +169,12 @@ class UncertainPlant:
     def _validate(self, field_name: str):
         if isinstance(self.radius, (int, float)) and not (np.isfinite(self.radius) and self.radius >= 0):
             raise QFTInputError(f"{field_name}.uncertainty_radius", self.radius, "a finite number >= 0")
-        nominal = self.tf({k: np.array([v]) for k, v in self.box.nominal_dict().items()})
+        try:
+            nominal = self.tf({k: np.array([v]) for k, v in self.box.nominal_dict().items()})
+        except QFTInputError as exc:      # the TransferFunction's own check: name the config keys
+            key = {"delay": "delay", "transfer function denominator": "den"}.get(exc.field)
+            raise QFTInputError(f"{field_name}.{key}" if key else field_name, exc.value,
+                                f"{exc.allowed} (at the nominal parameters)") from None
         nominal.require_proper(f"{field_name} (at the nominal parameters)")
         den = np.asarray(nominal.den)
         if np.all(den[..., 0] == 0):
@@ -141,13 +184,18 @@ class UncertainPlant:
             raise QFTInputError(f"{field_name}.delay", np.asarray(nominal.delay).tolist(), "delay must be >= 0 s")
         # corners of the box too: a coefficient expression may go non-finite there
         try:
-            corners = self.tf(self.box.sample(method="vertices"))
+            d = len(self.box.uncertain)
+            corners = self.tf(self.box.sample(method="vertices") if d <= 12 else
+                              self.box.sample(4096, method="sobol", seed=0))
             finite = np.all(np.isfinite(np.asarray(corners.num))) and np.all(np.isfinite(np.asarray(corners.den)))
+            finite = finite and np.all(np.isfinite(np.asarray(corners.delay))) and np.all(np.asarray(corners.delay) >= 0)
+            finite = finite and not np.any(np.all(np.asarray(corners.den) == 0, axis=-1))
         except QFTInputError:
             finite = False
         if not finite:
-            raise QFTInputError(field_name, self.description, "coefficients are not finite at some corner "
-                                "of the parameter box (division by zero?)")
+            raise QFTInputError(field_name, self.description, "coefficients are not finite (or the delay is "
+                                "negative, or the denominator zero) at some corner of the parameter box "
+                                "(division by zero? a range through a singular value?)")
 
     def tf(self, params: dict) -> TransferFunction:
         """Batched transfer function for a sample dict (arrays of shape (n,))."""

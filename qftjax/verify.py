@@ -240,9 +240,9 @@ def check_step(t, y, y_upper, y_lower, samples) -> dict:
 def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: TransferFunction | None,
            specs: list[Spec], *, template_samples: dict, design_omegas, n_random: int = 1000,
            seed: int = 0, n_freq: int = 400, step_time_s: float | None = None, n_step: int = 1201,
-           loop: SampledLoop | None = None) -> VerificationResult:
+           loop: SampledLoop | None = None, step_envelope: bool = True) -> VerificationResult:
     """Verify ``controller`` (and ``prefilter``) on the template plants plus ``n_random`` fresh
-    plants. ``loop`` (the flown :class:`~qftjax.loop.SampledLoop`) adds the sampled-loop check
+    plants. ``step_envelope=False`` (``[verification] step_envelope``) skips the TU/TL step check. ``loop`` (the flown :class:`~qftjax.loop.SampledLoop`) adds the sampled-loop check
     (:func:`verify_sampled`); its result is ``.discrete`` (JSON ``"discrete"``)."""
     if loop is not None and not isinstance(loop, SampledLoop):
         raise QFTInputError("loop", type(loop).__name__, "a qftjax.loop.SampledLoop (or None)")
@@ -263,7 +263,7 @@ def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: Trans
     stab = check_stability(L, w, samples)
     tracking = [s for s in specs if s.kind == "tracking"]
     step = None
-    if tracking and prefilter is not None:
+    if tracking and prefilter is not None and step_envelope:
         tr = tracking[0]
         if step_time_s is None:
             step_time_s = _settle_horizon(tr.lower)
@@ -284,14 +284,39 @@ def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: Trans
     passed = all(r["passed"] for r in spec_res) and stab["all_stable"] and (step is None or step["passed"])
     res = VerificationResult(bool(passed), spec_res, stab, step, n_samples(samples), int(w.size),
                              (float(w.min()), float(w.max())))
+    check_own_poles(res, controller, prefilter)
     if loop is not None:
         res.discrete = verify_sampled(plant, controller, prefilter, specs, samples, design_omegas, n_freq,
-                                      step_time_s, loop)
+                                      step_time_s, loop, step_envelope)
     return res
 
 
+def check_own_poles(res: VerificationResult, controller, prefilter) -> dict:
+    """The controller's and prefilter's own poles (the frequency-domain checks see only |F| and
+    the loop, not an unstable F): the prefilter must be stable (Re p < 0), the controller may have
+    poles on the imaginary axis (integrators) but none in Re p > 0. Fails ``res`` otherwise and
+    records the check in its JSON (``own_poles``)."""
+    tol = 1e-9
+    out = {"name": "own_poles", "passed": True}
+    for key, t, strict in (("controller", controller, False), ("prefilter", prefilter, True)):
+        if t is None:
+            continue
+        p = np.asarray(roots(trim(np.asarray(t.den, float), np), np)).reshape(-1)
+        bad = p[np.real(p) >= -tol] if strict else p[np.real(p) > tol * max(1.0, float(np.max(np.abs(p), initial=0.0)))]
+        out[f"{key}_poles"] = [[float(z.real), float(z.imag)] for z in p]
+        out[f"{key}_stable" if strict else f"{key}_no_rhp_poles"] = bool(bad.size == 0)
+        if bad.size:
+            out["passed"] = False
+            out.setdefault("note", []).append(
+                f"{key} has {bad.size} pole(s) at Re(s) {'>=' if strict else '>'} 0: "
+                f"{[complex(round(z.real, 6), round(z.imag, 6)) for z in bad]}")
+    res.extra["own_poles"] = out
+    res.passed = bool(res.passed and out["passed"])
+    return out
+
+
 def verify_sampled(plant, controller, prefilter, specs, samples, design_omegas, n_freq, step_time_s,
-                   loop: SampledLoop) -> VerificationResult:
+                   loop: SampledLoop, step_envelope: bool = True) -> VerificationResult:
     """Checks of the flown, sampled loop L_d = G_d·P_zoh·z^-d on the grid up to Nyquist, exactly
     as ``loop`` describes it: rate, derivative filter and its mode, computation delay and prewarp.
     The prefilter is flown through the same (prewarped) Tustin map as the controller, as the
@@ -311,7 +336,7 @@ def verify_sampled(plant, controller, prefilter, specs, samples, design_omegas, 
     stab = check_stability(L, w, samples)
     step = None
     tracking = [s for s in specs if s.kind == "tracking"]
-    if tracking and Fd is not None:
+    if tracking and Fd is not None and step_envelope:
         tr = tracking[0]
         horizon = step_time_s or _settle_horizon(tr.lower)
         n = int(round(horizon * rate)) + 1

@@ -22,13 +22,18 @@ from sims.controllers.arducopter import ArduCopterConfig
 from sims.controllers.fuzzy_position import FuzzyPositionConfig
 from sims.controllers.qft_attitude import AttitudeConfig
 from sims.environment.wind import WindConfig
+from sims.montecarlo.config import CertifyConfig
+from sims.navigation import NavigationConfig
 from sims.rollout import SimConfig
 from sims.scenarios import SCENARIOS, ScenarioSettings, load_param_file, scenario_settings
 from sims.sensors import SensorConfig
 from sims.vehicle.axis_model import AXIS_INERTIA, attitude_plant
 from sims.vehicle.params import VehicleConfig
 
-SIM_SECTIONS = ("vehicle", "wind", "sensors", "sim", "attitude", "fuzzy", "arducopter", "scenarios")
+SIM_SECTIONS = ("vehicle", "wind", "sensors", "sim", "attitude", "fuzzy", "arducopter", "scenarios",
+                "certify", "navigation")
+# sections read by a tool of their own (optimize.joint.config parses [tuning]); accepted here
+TOOL_SECTIONS = ("tuning",)
 STUDY_PRESETS = ("sims.configs", "qftjax.configs")   # quadrotor studies, then QFT textbook problems
 
 
@@ -55,6 +60,8 @@ class StudyConfig:
     sha256: str = ""
     text: str = ""
     contains_recon: bool = False
+    certify: CertifyConfig = CertifyConfig()
+    navigation: NavigationConfig = NavigationConfig()   # [navigation] (sims.navigation)
 
     @property
     def name(self) -> str:
@@ -80,12 +87,15 @@ def shipped_studies() -> list[str]:
 def load_study(path_or_name: str = "paper") -> StudyConfig:
     """Read, parse and validate a whole config file (or a shipped preset by name)."""
     text, source = read_config_text(path_or_name, STUDY_PRESETS)
-    return parse_study(parse_toml(text, source), text=text, source=source)
+    try:
+        return parse_study(parse_toml(text, source), text=text, source=source)
+    except QFTInputError as exc:
+        raise exc.in_file(source) from None
 
 
 def parse_study(raw: dict, text: str = "", source: str = "") -> StudyConfig:
     table(raw, "config")
-    check_keys(raw, tuple(_qft_names()) + SIM_SECTIONS, "")
+    check_keys(raw, tuple(_qft_names()) + SIM_SECTIONS + TOOL_SECTIONS, "")
     design = dict(table(raw.get("design", {}), "design"))
     axis = choice(design.pop("axis", "pitch"), "design.axis", sorted(AXIS_INERTIA))
     if "plant" in raw and "vehicle" in raw:
@@ -94,22 +104,25 @@ def parse_study(raw: dict, text: str = "", source: str = "") -> StudyConfig:
                             "tau_m), or drop [vehicle] for a problem that is not this quadrotor")
     vehicle = VehicleConfig.from_dict(raw.get("vehicle"))
     plant = None if "plant" in raw else attitude_plant(vehicle, axis)
-    qft = {k: v for k, v in raw.items() if k not in SIM_SECTIONS}
+    qft = {k: v for k, v in raw.items() if k not in SIM_SECTIONS + TOOL_SECTIONS}
     if "design" in raw:
         qft["design"] = design
     problem = parse_config(qft, plant=plant, text=text, source=source)
     loop = problem.loop if problem.loop is not None else SampledLoop()
     sec = _simulator_sections(raw, vehicle, loop)
+    check_study_limits(loop, sec)
     return StudyConfig(problem, loop, vehicle, sec["wind"], sec["sensors"], sec["sim"], sec["attitude"],
                        sec["fuzzy"], sec["arducopter"], sec["scenarios"], axis, source, problem.sha256,
-                       text, problem.contains_recon)
+                       text, problem.contains_recon,
+                       certify=CertifyConfig.from_dict(raw.get("certify")),
+                       navigation=sec["navigation"])
 
 
 def parse_sections(raw: dict, names=SIM_SECTIONS) -> dict:
     """Only some simulator sections of a document (e.g. ``("vehicle", "fuzzy")`` for the fuzzy
     surfaces); every top-level name is still checked, the named sections fully validated."""
     table(raw, "config")
-    check_keys(raw, tuple(_qft_names()) + SIM_SECTIONS, "")
+    check_keys(raw, tuple(_qft_names()) + SIM_SECTIONS + TOOL_SECTIONS, "")
     vehicle = VehicleConfig.from_dict(raw.get("vehicle"))
     loop = SampledLoop()
     if "loop" in raw:
@@ -118,6 +131,39 @@ def parse_sections(raw: dict, names=SIM_SECTIONS) -> dict:
     sec = _simulator_sections(raw, vehicle, loop, names)
     sec["vehicle"] = vehicle
     return {k: v for k, v in sec.items() if k in names}
+
+
+MAX_SUBSTEPS = 1000              # RK4 steps per attitude tick
+MAX_SIMULATIONS = 10_000_000     # plants x wind cases of one scenario
+MAX_STEPS_PER_SIM = 10 ** 9      # RK4 steps of one simulation (duration x rate x substeps)
+
+
+def check_study_limits(loop: SampledLoop, sec: dict) -> None:
+    """Cross-section checks of the simulator sections (rates against [loop], work bounds),
+    before anything is compiled."""
+    from qftjax.errors import require
+    nyq = 0.5 * loop.rate_hz
+    if "sensors" in sec:
+        f = sec["sensors"].lowpass_hz
+        require(f < nyq, "sensors.lowpass_hz", f, f"a cutoff below the attitude loop's Nyquist frequency "
+                f"{nyq:g} Hz ([loop] rate_hz = {loop.rate_hz:g})")
+    if "sim" in sec:
+        sim = sec["sim"]
+        require(sim.substeps <= MAX_SUBSTEPS, "sim.substeps", sim.substeps, f"an integer 1..{MAX_SUBSTEPS}")
+        require(0 <= sim.max_sat_fraction <= 1, "sim.max_sat_fraction", sim.max_sat_fraction, "a fraction 0..1")
+        per_s = loop.rate_hz * sim.substeps
+        durations = [("sim.duration_s", sim.duration_s)]
+        for name, st in sec.get("scenarios", ()):
+            if "duration_s" in dict(st.values):
+                durations.append((f"scenarios.{name}.duration_s", st["duration_s"]))
+        for field, dur in durations:
+            n = dur * per_s
+            require(n <= MAX_STEPS_PER_SIM, field, dur, f"at most {MAX_STEPS_PER_SIM:.0e} RK4 steps per "
+                    f"simulation (duration x [loop] rate_hz x sim.substeps = {n:.3g})")
+    for name, st in sec.get("scenarios", ()):
+        n = st["n_plants"] * st["n_wind"]
+        require(n <= MAX_SIMULATIONS, f"scenarios.{name}.n_plants", st["n_plants"],
+                f"n_plants x n_wind <= {MAX_SIMULATIONS:.0e} simulations per scenario (here {n:.3g})")
 
 
 def _qft_names():
@@ -137,6 +183,13 @@ def _simulator_sections(raw: dict, vehicle: VehicleConfig, loop: SampledLoop, na
             raise QFTInputError("sim.att_rate_hz", sim["att_rate_hz"], "this key moved: the attitude tick "
                                 "is the flown loop's rate, [loop] rate_hz")
         out["sim"] = SimConfig.from_dict({**sim, "att_rate_hz": loop.rate_hz})
+    if "navigation" in names:
+        nav = NavigationConfig.from_dict(table(raw.get("navigation", {}), "navigation"))
+        pos_rate = out["sim"].pos_rate_hz if "sim" in out else SimConfig.pos_rate_hz   # validated first
+        if nav.enabled and abs(nav.rate_hz - pos_rate) > 1e-9:
+            raise QFTInputError("navigation.rate_hz", nav.rate_hz,
+                                f"the position-loop rate sim.pos_rate_hz = {pos_rate:g} Hz")
+        out["navigation"] = nav
     if "attitude" in names:
         out["attitude"] = AttitudeConfig.from_dict(raw.get("attitude"))
     if "fuzzy" in names:

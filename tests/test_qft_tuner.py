@@ -98,10 +98,43 @@ def test_infeasible_structure_is_diagnosed(paper):
     opts = TuneOptions(n_starts=64, max_rounds=1, n_sobol=0, n_dense=40, prefilter=None,
                        solver=SolverOptions(n_outer=2, n_inner=15, lbfgs_steps=3))
     res = tune(plant, specs[:2], W, Structure(1, 0, 0), opts, progress=False)
-    assert res.status == "infeasible" and not res.passed and res.verification is None
+    # every bound is non-empty (a PID meets them): not a proof, so not "infeasible"
+    assert res.status == "no_feasible_design_found" and not res.passed and res.verification is None
+    assert res.proof == [] and "not a proof" in res.advice and "best margin reached" in res.advice
     assert res.diagnosis and all(d["margin_db"] < 0 for d in res.diagnosis)
     assert any(d["frequency_rad_s"] is not None for d in res.diagnosis)
     assert res.to_json()["passed"] is False
+
+
+def test_proven_infeasible_specs_are_reported_with_the_proof(paper):
+    """|T| <= 0.5 and |S| <= 0.1 cannot both hold (|S| + |T| >= |S + T| = 1): every composite
+    bound is empty at every phase, which the tuner reports as the proof of "infeasible"."""
+    from optimize.qft_tuner import TuneOptions, tune
+    from optimize.solver import SolverOptions
+    plant, _ = paper
+    specs = [Spec("stability", Weight(0.5)), Spec("output_disturbance", Weight(0.1))]
+    opts = TuneOptions(n_starts=8, max_rounds=1, n_sobol=0, n_dense=40, prefilter=None,
+                       solver=SolverOptions(n_outer=1, n_inner=5, lbfgs_steps=2))
+    res = tune(plant, specs, W, PAPER_CONTROLLER, opts, progress=False)
+    assert res.status == "infeasible" and not res.passed
+    assert res.proof and {e["omega_rad_s"] for e in res.proof} == set(map(float, W))
+    assert all(e["all_phases_empty"] for e in res.proof) and "proven infeasible" in res.advice
+    assert res.to_json()["infeasibility_proof"] == res.proof
+
+
+def test_search_box_follows_the_plant_gain(paper):
+    """The gain box moves with the plant: 1e-3 of the plant gain shifts it up by ln(1e3), and the
+    hard ±12 box no longer caps the gain (e^12 ≈ 1.6e5)."""
+    from optimize.structures import search_box
+    plant, _ = paper
+    P0 = plant.nominal()
+    b1 = search_box(PAPER_CONTROLLER, P0, W)
+    b2 = search_box(PAPER_CONTROLLER, TF(np.asarray(P0.num) * 1e-3, np.asarray(P0.den)), W)
+    np.testing.assert_allclose(np.subtract(b2["log_gain_range"], b1["log_gain_range"]), np.log(1e3), rtol=1e-12)
+    lo, hi = PAPER_CONTROLLER.bounds(0.5, **b2)
+    assert hi[0] > 12.0 and lo[1] == np.log(0.5) and hi[1] == b2["log_frequency_range"][1]
+    # the paper's hand gain 0.38 lies well inside the paper's box
+    assert b1["log_gain_range"][0] + 5 < np.log(0.38) < b1["log_gain_range"][1] - 5
 
 
 def test_numpy_effective_plant_matches_jax_zoh_response(paper):
@@ -148,3 +181,19 @@ def test_solver_compiles_once_across_calls(paper):
                 lg.removeHandler(h)
         lagr_compiles = [m for m in records if "Compiling" in m and "lagr" in m]
         assert len(lagr_compiles) == (1 if k == 0 else 0), lagr_compiles
+
+
+@pytest.mark.slow
+def test_plant_with_1e_3_gain_gets_a_1e3_times_larger_verified_controller(paper):
+    """No hard-coded box: 1e-3 of the paper plant's gain is tuned and verified, with the HF gain
+    1e3 times the unscaled problem's (the loop L = C·P is the same problem)."""
+    from optimize.qft_tuner import TuneOptions, tune
+    plant, specs = paper
+    box = ParameterBox.from_dict({"k": {"nominal": 34.5e-3, "range": [28.6e-3, 43.5e-3]},
+                                  "tau": {"nominal": 0.03, "range": [0.02, 0.04]}})
+    small = UncertainPlant.from_expressions(["k"], ["tau", "1", "0", "0"], box)
+    opts = TuneOptions(n_starts=32, max_rounds=2, prefilter=None, n_verify_random=200)
+    r1 = tune(plant, specs[:2], W, PAPER_CONTROLLER, opts, progress=False)
+    r2 = tune(small, specs[:2], W, PAPER_CONTROLLER, opts, progress=False)
+    assert r1.passed and r2.passed and r2.status == "verified"
+    assert 0.9e3 < r2.hf_gain / r1.hf_gain < 1.1e3

@@ -3,7 +3,7 @@
 Per controller (x → pitch, y → roll, z → thrust) writes ``fuzzy_<axis>.json`` (resolved
 membership functions in normalised and physical units, rule table, gains, defuzzification),
 ``fuzzy_<axis>_surface.csv`` (output on an N×N grid of (error, rate) spanning the input
-universes) and ``fuzzy_<axis>_surface.png``; plus ``config.json`` (source, hash, resolved config).
+universes; the y file has both u_y and the roll command flown, roll = −u_y) and ``fuzzy_<axis>_surface.png``; plus ``config.json`` (source, hash, resolved config).
 """
 from __future__ import annotations
 
@@ -29,6 +29,22 @@ _AXES = {
     "y": ("roll", "deg", 180.0 / math.pi, "roll = -u_y (body-y error, velocity error)"),
     "z": ("thrust", "N", 1.0, "thrust = u_z (world-z error, velocity error)"),
 }
+
+
+_INFERENCE = {
+    "centroid": "Mamdani: min AND, min implication, max aggregation, centroid",
+    "bisector": "Mamdani: min AND, min implication, max aggregation, bisector (midpoint of a "
+                "zero-area stretch)",
+    "centre_of_sums": "Mamdani: min AND, min implication, sum aggregation (centre of sums: each "
+                      "rule's clipped consequent counted separately, overlaps summed)",
+}
+
+
+def _csv_header(axis, unit):
+    """Surface CSV columns. y: the controller output u_y and the roll command flown, −u_y."""
+    if axis == "y":
+        return ["error_m", "rate_m_s", f"u_y_{unit}", f"roll_command_{unit}"]
+    return ["error_m", "rate_m_s", f"output_{unit}"]
 
 
 def add_arguments(parser):
@@ -81,7 +97,7 @@ def describe(axis, ctrl, range_e, range_r):
     rules = np.asarray(ctrl.rules)
     return {
         "axis": axis, "command": command, "relation": relation,
-        "inference": "Mamdani: min AND, min implication, max aggregation",
+        "inference": _INFERENCE.get(ctrl.defuzz, _INFERENCE["centroid"]),
         "defuzz": ctrl.defuzz, "error": err, "rate": rate, "output": out,
         "gains": {"err_gain_per_m": float(ctrl.err_gain), "rate_gain_s_per_m": float(ctrl.rate_gain),
                   "out_gain": g_out, "out_offset": off, "out_unit_internal": "rad" if unit == "deg" else "N"},
@@ -144,10 +160,13 @@ def run(args) -> int:
             out = out * scale
             with open(tmp / f"fuzzy_{axis}_surface.csv", "w", newline="") as fh:
                 w = csv.writer(fh)
-                w.writerow(["error_m", "rate_m_s", f"output_{unit}"])
+                w.writerow(_csv_header(axis, unit))
                 for i in range(len(e)):
                     for j in range(len(r)):
-                        w.writerow([f"{e[i]:.10g}", f"{r[j]:.10g}", f"{out[i, j]:.12g}"])
+                        row = [f"{e[i]:.10g}", f"{r[j]:.10g}", f"{out[i, j]:.12g}"]
+                        if axis == "y":
+                            row.append(f"{-out[i, j]:.12g}")      # roll = -u_y
+                        w.writerow(row)
             _plot(tmp / f"fuzzy_{axis}_surface.png", axis, e, r, out, unit,
                   f"fuzzy {axis} → {command} ({relation.split(' (')[0]}; {c.defuzz})")
     print(f"qftjax fuzzy-surface: wrote {args.out} (x, y, z controllers; config {source})")

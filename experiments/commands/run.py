@@ -10,7 +10,7 @@ from pathlib import Path
 
 from sims.study import load_study
 
-from experiments.output import atomic_output_dir, write_json
+from experiments.output import atomic_output_dir, provenance, write_json
 
 NAME = "run"
 HELP = "run the whole study on a config (default: the shipped paper config), resumable by stage"
@@ -78,7 +78,7 @@ def run(args) -> int:
     cfg = load_study(args.config)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    summary = {"config": cfg.source, "config_sha256": cfg.sha256, "stages": {}}
+    summary = {"config": cfg.source, "config_sha256": cfg.sha256, "stages": {}, "provenance": provenance(cfg)}
     ok = True
     for name, fn in stages():
         stage_dir = out / name
@@ -90,7 +90,8 @@ def run(args) -> int:
             print(f"[{name}] running ...")
             with atomic_output_dir(stage_dir) as tmp:
                 result = fn(cfg, tmp, args, summary["stages"])
-                write_json(tmp / "stage.json", {"stage": name, "config_sha256": cfg.sha256, "result": result})
+                write_json(tmp / "stage.json", {"stage": name, "config_sha256": cfg.sha256, "result": result,
+                                                "provenance": summary["provenance"]})
         summary["stages"][name] = result
         ok = ok and bool(result.get("passed", True))
         if name == "design" and not result.get("passed", True):

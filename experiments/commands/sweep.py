@@ -10,12 +10,19 @@ verifier. All variants share one compiled solver (same structure and shapes: the
 are arguments of the jitted functions), each solving its multi-start batch in one vmapped call.
 Writes ``sweep.csv``, ``sweep.json`` and one plot per figure (``<figure>.png``) against the
 varied keys.
+
+Interruption: each finished variant is checkpointed (``.<out>.sweep-checkpoint/``); after Ctrl-C
+or SIGTERM, ``--resume`` reuses the finished variants (same variant config, same options) and
+tunes the rest, giving the same final result as an uninterrupted run.
 """
 from __future__ import annotations
 
 import copy
 import csv
+import hashlib
 import itertools
+import json
+import shutil
 import time
 from pathlib import Path
 
@@ -23,7 +30,7 @@ import numpy as np
 
 from qftjax.errors import QFTInputError
 
-from experiments.output import atomic_output_dir, write_json
+from experiments.output import atomic_output_dir, provenance, write_json
 
 NAME = "sweep"
 HELP = "tune a family of QFT problems (--vary KEY=START:STOP:COUNT) and tabulate HF gain, crossover, margins, verdict"
@@ -37,6 +44,8 @@ def add_arguments(p):
                    help="config key and its values (repeatable; Cartesian product)")
     p.add_argument("--out", required=True, help="output directory (replaced only when the run succeeds)")
     p.add_argument("--n-starts", type=int, default=None, help="override design.tune.n_starts")
+    p.add_argument("--resume", action="store_true",
+                   help="reuse the variants finished by an interrupted run (its checkpoint next to --out)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
                    help="persistent JAX compilation cache (opt-in; also $QFTJAX_COMPILE_CACHE): a later process "
@@ -96,8 +105,14 @@ def run(args) -> int:
     from sims.study import STUDY_PRESETS, parse_study
 
     text, source = read_config_text(args.config, STUDY_PRESETS)
-    base = parse_toml(text, source)
+    try:
+        base = parse_toml(text, source)
+        study = parse_study(copy.deepcopy(base), text=text, source=source)   # the file as written
+    except QFTInputError as exc:
+        raise exc.in_file(source) from None
     varies = [parse_vary(v) for v in args.vary]
+    if args.n_starts is not None and args.n_starts < 1:
+        raise QFTInputError("--n-starts", args.n_starts, "an integer >= 1")
     base.setdefault("design", {}).setdefault("tune", dict(DEFAULT_TUNE))
     if args.n_starts is not None:
         base["design"]["tune"]["n_starts"] = int(args.n_starts)
@@ -106,11 +121,25 @@ def run(args) -> int:
         raw = copy.deepcopy(base)
         for (key, _), v in zip(varies, combo):
             set_key(raw, key, v)
-        variants.append((dict(zip([k for k, _ in varies], map(float, combo))),
-                         parse_study(raw, source=source).problem))  # validate all first (the whole file)
+        values = dict(zip([k for k, _ in varies], map(float, combo)))
+        try:
+            cfg = parse_study(raw, source=source).problem       # validate all first (the whole file)
+        except QFTInputError as exc:
+            label = ", ".join(f"{k}={v:g}" for k, v in values.items())
+            raise QFTInputError(f"{exc.field} (variant {label})", exc.value, exc.allowed).in_file(source) from None
+        key = hashlib.sha256(json.dumps(raw, sort_keys=True, default=str).encode()).hexdigest()
+        variants.append((values, cfg, key))
+    ckpt = Path(args.out).parent / f".{Path(args.out).name}.sweep-checkpoint"
+    if not args.resume and ckpt.exists():
+        shutil.rmtree(ckpt)
     rows, details = [], []
     t_all = time.perf_counter()
-    for values, cfg in variants:
+    for i, (values, cfg, key) in enumerate(variants):
+        done = _checkpointed(ckpt, i, key) if args.resume else None
+        if done is not None:
+            rows.append(done["row"])
+            details.append(done["detail"])
+            continue
         structure, opts = options_from_config(cfg)
         res = tune(cfg.plant, list(cfg.specs), cfg.frequencies_rad_s, structure, opts, progress=not args.no_progress)
         v = res.verification or {}
@@ -124,6 +153,10 @@ def run(args) -> int:
                "rounds": len(res.rounds), "wall_time_s": res.wall_time_s}
         rows.append(row)
         details.append({"variant": values, "result": res.to_json()})
+        ckpt.mkdir(parents=True, exist_ok=True)
+        write_json(ckpt / f"variant_{i:05d}.json", {"key": key, "row": row, "detail": details[-1]})
+        done = _checkpointed(ckpt, i, key)          # the same JSON round trip as a resumed variant
+        rows[-1], details[-1] = done["row"], done["detail"]
     with atomic_output_dir(Path(args.out)) as tmp:
         with open(tmp / "sweep.csv", "w", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=list(rows[0]))
@@ -131,11 +164,25 @@ def run(args) -> int:
             w.writerows(rows)
         write_json(tmp / "sweep.json", {"config": source, "vary": [{"key": k, "values": v.tolist()} for k, v in varies],
                                         "rows": rows, "variants": details, "wall_time_s": time.perf_counter() - t_all,
-                                        "note": "verdicts are the classical verifier's (qftjax.verify.verify)"})
+                                        "note": "verdicts are the classical verifier's (qftjax.verify.verify)",
+                                        "provenance": provenance(study)})
         _plots(tmp, rows, [k for k, _ in varies])
+    shutil.rmtree(ckpt, ignore_errors=True)
     n_ok = sum(r["passed"] for r in rows)
     print(f"sweep: {n_ok}/{len(rows)} variants verified; results in {args.out}")
     return 0
+
+
+def _checkpointed(ckpt: Path, i: int, key: str) -> dict | None:
+    """The finished variant ``i`` of an interrupted run, if its config (``key``) is the same."""
+    f = ckpt / f"variant_{i:05d}.json"
+    if not f.is_file():
+        return None
+    try:
+        data = json.loads(f.read_text())
+    except (OSError, ValueError):
+        return None
+    return {"row": data["row"], "detail": data["detail"]} if data.get("key") == key else None
 
 
 def _plots(out: Path, rows: list, keys: list):

@@ -10,7 +10,10 @@ from qftjax.errors import QFTInputError
 
 
 def join(path: str, key) -> str:
-    return f"{path}.{key}" if path else str(key)
+    k = str(key)
+    if not k or not k.isprintable() or any(c.isspace() or c in ".[]" for c in k):
+        k = repr(k)                      # a quoted TOML key: shown so the path stays one line
+    return f"{path}.{k}" if path else k
 
 
 def table(d, path: str) -> dict:
@@ -31,7 +34,8 @@ def check_keys(d, allowed, path: str, moved: dict | None = None) -> dict:
         if k not in allowed:
             close = difflib.get_close_matches(str(k), allowed, n=1, cutoff=0.6)
             hint = f"did you mean {close[0]!r}? " if close else ""
-            raise QFTInputError(join(path, k), d[k], f"unknown key; {hint}allowed: {allowed}")
+            shown = f"[{join(path, k)}] table" if isinstance(d[k], dict) else d[k]
+            raise QFTInputError(join(path, k), shown, f"unknown key; {hint}allowed: {allowed}")
     return d
 
 

@@ -52,6 +52,8 @@ class FuzzyAxisConfig:
     output_breakpoints: tuple = _EVEN
     rules: tuple = field(default_factory=recon_rules)
     defuzz: str = "centroid"
+    integral_gain: float = 0.0                 # output units per (m·s); 0 = no integral path
+    integral_limit: float = 5.0                # |integral term| clamp, output units
 
     @classmethod
     def from_dict(cls, d: dict, axis: str) -> "FuzzyAxisConfig":
@@ -60,7 +62,8 @@ class FuzzyAxisConfig:
         out_key = "output_range_hover" if axis == "z" else "output_range_deg"
         base = cls.default(axis)
         allowed = ("error_range_m", "rate_range_m_s", out_key, "error_breakpoints",
-                   "rate_breakpoints", "output_breakpoints", "rules", "defuzz")
+                   "rate_breakpoints", "output_breakpoints", "rules", "defuzz", "integral_gain",
+                   "integral_limit")
         from qftjax.config.schema import check_keys
         check_keys(d, allowed, prefix)
         kw = {}
@@ -86,13 +89,25 @@ class FuzzyAxisConfig:
         kw["defuzz"] = d.get("defuzz", base.defuzz)
         require(kw["defuzz"] in DEFUZZ_METHODS, f"{prefix}.defuzz", kw["defuzz"],
                 f"one of {DEFUZZ_METHODS}")
+        for k, strict in (("integral_gain", False), ("integral_limit", True)):
+            v = d.get(k, getattr(base, k))
+            require(_is_num(v) and math.isfinite(v) and (v > 0 if strict else v >= 0),
+                    f"{prefix}.{k}", v, f"a finite number {'>' if strict else '>='} 0 (output "
+                    f"units{' per m·s' if k == 'integral_gain' else ''})")
+            kw[k] = float(v)
         return cls(**kw)
 
     @classmethod
     def default(cls, axis: str) -> "FuzzyAxisConfig":
         if axis == "z":
-            return cls(error_range_m=2.0, rate_range_m_s=1.0, output_range=(0.7, 1.3))
+            return cls(error_range_m=2.0, rate_range_m_s=1.0, output_range=(0.7, 1.3),
+                       integral_limit=0.1)
         return cls()
+
+    @staticmethod
+    def output_scale(axis: str, mass_kg: float) -> float:
+        """Internal output unit per config output unit: rad/deg (x, y) or N per m·g (z)."""
+        return mass_kg * GRAVITY if axis == "z" else math.pi / 180.0
 
     def build(self, axis: str, mass_kg: float) -> FuzzyController:
         lo, hi = self.output_range
@@ -140,8 +155,15 @@ class FuzzyPositionConfig:
         """The controller; ``mass_kg`` overrides the nominal mass used for the thrust universe."""
         m = self.mass_kg if mass_kg is None else float(mass_kg)
         require(math.isfinite(m) and m > 0, "fuzzy.mass_kg", m, "a finite number > 0 (kg)")
+        axes = (self.x, self.y, self.z)
+        ki = lim = None
+        if any(a.integral_gain > 0 for a in axes):     # the optional position-loop integral path
+            sc = [FuzzyAxisConfig.output_scale(n, m) for n in "xyz"]
+            ki = jnp.asarray([a.integral_gain * s for a, s in zip(axes, sc)], jnp.float64)
+            lim = jnp.asarray([a.integral_limit * s for a, s in zip(axes, sc)], jnp.float64)
         return FuzzyPositionController(self.x.build("x", m), self.y.build("y", m),
-                                       self.z.build("z", m), jnp.asarray(self.yaw_p, jnp.float64))
+                                       self.z.build("z", m), jnp.asarray(self.yaw_p, jnp.float64),
+                                       ki, lim)
 
 
 def wrap_angle(a):
@@ -152,34 +174,55 @@ def wrap_angle(a):
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class FuzzyPositionState:
-    """State of :class:`FuzzyPositionController`: none (the Mamdani maps are static)."""
+    """State of :class:`FuzzyPositionController`: none (the Mamdani maps are static), or with
+    the integral path the integral terms (3,) in output units (rad, rad, N)."""
+
+    integ: jax.Array | None = None
 
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class FuzzyPositionController:
-    """PositionController: x → pitch (rad), y → roll (rad), z → thrust (N); stateless."""
+    """PositionController: x → pitch (rad), y → roll (rad), z → thrust (N); stateless unless
+    the optional integral path is on (``ki`` not None): then a parallel integral term
+    ``u_i = clip(u_i + ki·e·dt, ±i_limit)`` per axis (heading-frame x/y error, world z error;
+    clamp anti-windup; frozen in attitude-reference mode) is added to each fuzzy output before
+    the sign convention (pitch = u_x + u_ix, roll = −(u_y + u_iy), thrust = u_z + u_iz)."""
 
     x: FuzzyController
     y: FuzzyController
     z: FuzzyController
     yaw_p: jax.Array           # 1/s
+    ki: jax.Array | None = None        # (3,) rad/(m·s), rad/(m·s), N/(m·s)
+    i_limit: jax.Array | None = None   # (3,) rad, rad, N
 
     def init(self) -> FuzzyPositionState:
-        return FuzzyPositionState()
+        if self.ki is None:
+            return FuzzyPositionState()
+        return FuzzyPositionState(jnp.zeros(3))
 
-    def commands(self, obs: Observation, ref: Reference):
-        """(roll rad, pitch rad, thrust N) from the position loop alone."""
+    def errors(self, obs: Observation, ref: Reference):
+        """Heading-frame x/y and world z errors: ((ex, ey, ez), (vx, vy, vz))."""
         e = ref.pos - obs.pos
         v = ref.vel - obs.vel
         c, s = jnp.cos(obs.euler[2]), jnp.sin(obs.euler[2])
-        ex, ey = c * e[0] + s * e[1], -s * e[0] + c * e[1]
-        vx, vy = c * v[0] + s * v[1], -s * v[0] + c * v[1]
-        return -self.y(ey, vy), self.x(ex, vx), self.z(e[2], v[2])
+        return ((c * e[0] + s * e[1], -s * e[0] + c * e[1], e[2]),
+                (c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2]))
+
+    def commands(self, obs: Observation, ref: Reference):
+        """(roll rad, pitch rad, thrust N) from the fuzzy maps alone (no integral path)."""
+        (ex, ey, ez), (vx, vy, vz) = self.errors(obs, ref)
+        return -self.y(ey, vy), self.x(ex, vx), self.z(ez, vz)
 
     def step(self, state: FuzzyPositionState, obs: Observation, ref: Reference, dt: float):
         roll, pitch, thrust = self.commands(obs, ref)
         att = ref.use_attitude_ref
+        if self.ki is not None:
+            e = jnp.stack(self.errors(obs, ref)[0])
+            ui = jnp.clip(state.integ + self.ki * e * dt, -self.i_limit, self.i_limit)
+            ui = jnp.where(att, state.integ, ui).astype(state.integ.dtype)
+            roll, pitch, thrust = roll - ui[1], pitch + ui[0], thrust + ui[2]
+            state = FuzzyPositionState(ui)
         roll = jnp.where(att, ref.euler[0], roll)
         pitch = jnp.where(att, ref.euler[1], pitch)
         yaw_rate = self.yaw_p * wrap_angle(ref.yaw - obs.euler[2])

@@ -1,0 +1,126 @@
+"""``[tuning]``: the joint tuning run (typed, validated with the shared config checks).
+
+Every key is optional; defaults fit a ≤ ~15 min run on 2 CPU cores (see README of the report):
+training flights are short free-flight windows (``train_duration_s``) of the square mission in
+wind, hover in wind and the hanging mass in hover, all the same length and mode so one compiled
+gradient serves them; validation and test fly the full square mission and the gimbal hanging
+mass (forward only).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+from qftjax.config.schema import boolean, check_keys, choice, integer, number, table
+
+AGGREGATIONS = ("mean", "worst_k", "cvar")
+TRAIN_SCENARIOS = ("square", "hover", "disturbance_hover")
+WEIGHT_KEYS = ("position_aad", "attitude_aad", "peak", "recovery", "saturation", "tilt", "effort",
+               "failure")
+
+
+@dataclass(frozen=True)
+class Weights:
+    """Loss weights: position AAD per m, attitude AAD per deg, disturbance peak per deg, recovery
+    (mean attitude error from 1 s after the snatch) per deg, rotor saturation (mean softplus
+    excess over 95 % of ω_max, per fraction), tilt (softplus excess over ``tilt_limit_deg``, per
+    deg), effort (mean squared attitude setpoint, per deg²), failure (per failed fraction of the
+    flight, no gradient)."""
+
+    position_aad: float = 1.0
+    attitude_aad: float = 0.1
+    peak: float = 0.02
+    recovery: float = 0.05
+    saturation: float = 1.0
+    tilt: float = 0.1
+    effort: float = 0.0005
+    failure: float = 10.0
+
+
+@dataclass(frozen=True)
+class TuningConfig:
+    steps: int = 24
+    learning_rate: float = 0.08
+    schedule: str = "cosine"           # "cosine" | "constant" (with linear warm-up)
+    warmup_steps: int = 2
+    clip_norm: float = 1.0
+    train_plants: int = 4              # plants per scenario per step (fresh each step)
+    train_wind: int = 2                # wind cases per plant
+    train_duration_s: float = 10.0     # training window (s) of every training scenario
+    train_scenarios: tuple = TRAIN_SCENARIOS
+    fresh_batches: bool = True         # False: one fixed training set
+    validation_every: int = 4
+    validation_plants: int = 4
+    validation_wind: int = 2
+    test_plants: int = 8
+    test_wind: int = 2
+    seed_train: int = 1000
+    seed_validation: int = 2000
+    seed_test: int = 3000
+    aggregation: str = "cvar"
+    cvar_alpha: float = 0.5
+    worst_k: int = 4
+    weights: Weights = field(default_factory=Weights)
+    tilt_limit_deg: float = 30.0
+    position_integral: bool = False
+    checkpoint_every: int = 4
+    constraint_margin_db: float = 0.05  # QFT margins must exceed the tuner's required margin plus this
+    penalty_mu: float = 5.0             # augmented Lagrangian penalty parameter (per dB²)
+    qft_start: str = "auto"             # "auto": [design] if it verifies, else the QFT tuner; "config"; "tune"
+    n_sobol: int = 8                    # template plants of the QFT constraint (nominal + vertices + Sobol)
+
+    @property
+    def seeds(self) -> dict:
+        return {"train": self.seed_train, "validation": self.seed_validation, "test": self.seed_test}
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "TuningConfig":
+        d = {} if d is None else table(d, "tuning")
+        names = [f.name for f in fields(cls) if not f.name.startswith("seed_")] + ["seeds"]
+        check_keys(d, names, "tuning")
+        kw = {}
+        for k, v in d.items():
+            p = f"tuning.{k}"
+            if k in ("steps", "train_plants", "train_wind", "validation_plants", "validation_wind",
+                     "test_plants", "test_wind", "worst_k", "validation_every", "checkpoint_every"):
+                kw[k] = integer(v, p, lo=1)
+            elif k in ("warmup_steps", "n_sobol"):
+                kw[k] = integer(v, p, lo=0)
+            elif k in ("learning_rate", "clip_norm", "train_duration_s", "tilt_limit_deg", "penalty_mu"):
+                kw[k] = number(v, p, lo=0.0, lo_open=True)
+            elif k == "constraint_margin_db":
+                kw[k] = number(v, p, lo=0.0, hi=3.0, unit="dB")
+            elif k == "cvar_alpha":
+                kw[k] = number(v, p, lo=0.0, hi=1.0, hi_open=True)
+            elif k == "schedule":
+                kw[k] = choice(v, p, ("cosine", "constant"))
+            elif k == "aggregation":
+                kw[k] = choice(v, p, AGGREGATIONS)
+            elif k == "qft_start":
+                kw[k] = choice(v, p, ("auto", "config", "tune"))
+            elif k in ("position_integral", "fresh_batches"):
+                kw[k] = boolean(v, p)
+            elif k == "train_scenarios":
+                if not isinstance(v, (list, tuple)) or not v:
+                    from qftjax.errors import QFTInputError
+                    raise QFTInputError(p, v, f"a non-empty list from {list(TRAIN_SCENARIOS)}")
+                kw[k] = tuple(choice(s, p, TRAIN_SCENARIOS) for s in v)
+            elif k == "seeds":
+                s = check_keys(table(v, p), ("train", "validation", "test"), p)
+                for part, val in s.items():
+                    kw[f"seed_{part}"] = integer(val, f"{p}.{part}", lo=0)
+            elif k == "weights":
+                w = check_keys(table(v, p), WEIGHT_KEYS, p)
+                kw[k] = Weights(**{n: number(x, f"{p}.{n}", lo=0.0) for n, x in w.items()})
+        cfg = cls(**kw)
+        if len(set(cfg.seeds.values())) < 3:
+            from qftjax.errors import QFTInputError
+            raise QFTInputError("tuning.seeds", cfg.seeds, "three different seeds (train, validation, test)")
+        return cfg
+
+
+def tuning_config(study) -> TuningConfig:
+    """The typed ``[tuning]`` of a study (its raw TOML text is parsed again; the section is
+    optional)."""
+    from qftjax.config import parse_toml
+    raw = parse_toml(study.text, study.source) if study.text else {}
+    return TuningConfig.from_dict(raw.get("tuning"))

@@ -1,0 +1,275 @@
+"""The joint tuning loop: optax (clipped Adam with a warm-up + cosine schedule) on the flight
+losses plus the QFT augmented Lagrangian, validation with early stopping on held-out flights and
+the classical verifier, atomic checkpoints and bit-for-bit resume, test evaluation.
+
+Batches are a pure function of (training seed, step, case), so the RNG position is the step
+counter: a resumed run replays exactly what the uninterrupted run would have done.
+"""
+from __future__ import annotations
+
+import os
+import pickle
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from optimize.joint import flights as fl
+from optimize.joint import loss as ls
+from optimize.joint import params as pm
+from optimize.joint import qft as qf
+from optimize.joint.config import TuningConfig
+from optimize.structures import PAPER_CONTROLLER
+from sims.scenarios import build_stacks
+
+CHECKPOINT = "checkpoint.pkl"
+
+
+@dataclass
+class Problem:
+    """Everything a run fixes before its first step (rebuilt identically on resume)."""
+
+    study: object
+    tcfg: TuningConfig
+    template: pm.JointTemplate
+    theta0: dict
+    constraint: qf.QFTConstraint
+    samples: dict
+    start_note: str
+    start_verdict: dict
+    train_geos: list
+    eval_geos: list
+    arducopter: object
+    omega_max: float
+
+
+def _optimizer(t: TuningConfig):
+    if t.schedule == "cosine":
+        sched = optax.warmup_cosine_decay_schedule(0.0 if t.warmup_steps else t.learning_rate, t.learning_rate,
+                                                   max(t.warmup_steps, 1), max(t.steps, t.warmup_steps + 1),
+                                                   end_value=0.1 * t.learning_rate)
+    else:
+        sched = optax.join_schedules([optax.linear_schedule(0.0, t.learning_rate, max(t.warmup_steps, 1)),
+                                      optax.constant_schedule(t.learning_rate)], [max(t.warmup_steps, 1)])
+    return optax.chain(optax.clip_by_global_norm(t.clip_norm), optax.adam(sched))
+
+
+def position_with_integral(position, fuzzy_cfg, mass_kg):
+    """The fuzzy position controller with the integral path on (config gains, or the
+    [RECON] defaults where the config has none)."""
+    from sims.controllers.fuzzy_position import FuzzyAxisConfig
+    sc = [FuzzyAxisConfig.output_scale(a, mass_kg) for a in pm.AXES]
+    axes = [getattr(fuzzy_cfg, a) for a in pm.AXES]
+    ki = [(ax.integral_gain or pm.DEFAULT_INTEGRAL_GAIN[a]) * s for a, ax, s in zip(pm.AXES, axes, sc)]
+    lim = [ax.integral_limit * s for ax, s in zip(axes, sc)]
+    return replace(position, ki=jnp.asarray(ki, jnp.float64), i_limit=jnp.asarray(lim, jnp.float64))
+
+
+def build_problem(study, tcfg: TuningConfig, start=None, progress=False) -> Problem:
+    """Start design, template, θ0, QFT constraint and flight geometries. ``start`` =
+    (controller, prefilter, note, verdict) from a checkpoint (skips the start search)."""
+    samples = qf.template_samples(study.problem.plant, tcfg.n_sobol, 0)
+    if start is None:
+        start = qf.start_design(study, tcfg.qft_start, samples, progress)
+    C, F, note, verdict = start
+    s0 = study.with_design(C, F)
+    stacks, _ = build_stacks(s0)
+    q = stacks["qft_fuzzy"]
+    pos = q.position
+    if tcfg.position_integral and pos.ki is None:
+        pos = position_with_integral(pos, study.fuzzy, study.fuzzy.mass_kg)
+    theta0, pf = pm.initial_theta(pos, C, F, tcfg.position_integral,
+                                  None if pos.ki is None else np.asarray(pos.ki))
+    template = pm.JointTemplate(pos, q.attitude, PAPER_CONTROLLER, pf, study.fuzzy.mass_kg,
+                                tcfg.position_integral)
+    con = qf.QFTConstraint.build(study, PAPER_CONTROLLER, pf, samples, tcfg.constraint_margin_db,
+                                 tcfg.penalty_mu)
+    train = [fl.geometry(study, n, tcfg.train_duration_s) for n in tcfg.train_scenarios]
+    evals = [fl.geometry(study, n) for n in fl.EVAL_CASES]
+    om = float(study.vehicle.nominal_dict()["omega_max"])
+    return Problem(study, tcfg, template, theta0, con, samples, note, verdict, train, evals,
+                   stacks["arducopter"], om)
+
+
+# ----------------------------------------------------------------------------- compiled pieces
+_FN: dict = {}
+
+
+def _case_loss(P: Problem, stack, params, wind, ref_tab, dist, key, onset, is_dist, cfg, axis):
+    res = fl.fly(stack, params, wind, ref_tab, dist, key, cfg, P.study.sensors, fl.navigation_of(P.study))
+    om = jnp.broadcast_to(P.omega_max, (params.batch_size,))
+    terms = ls.sample_terms(res, cfg, onset, is_dist, axis, om, P.tcfg.tilt_limit_deg)
+    per = ls.sample_loss(terms, P.tcfg.weights)
+    agg = ls.aggregate(per, P.tcfg.aggregation, P.tcfg.cvar_alpha, P.tcfg.worst_k)
+    return agg, ({k: jnp.mean(v) for k, v in terms.items()}, res)
+
+
+def grad_fn(P: Problem, geo):
+    """Jitted (θ, flights...) -> ((aggregate loss, term means), dθ) for one SimConfig."""
+    key = ("grad", id(P), geo.cfg, geo.disturbed_axis)
+    if key not in _FN:
+        def f(theta, params, wind, ref_tab, dist, k, onset, is_dist):
+            def L(th):
+                agg, (terms, _) = _case_loss(P, P.template.stack(th), params, wind, ref_tab, dist, k,
+                                             onset, is_dist, geo.cfg, geo.disturbed_axis)
+                return agg, terms
+            return jax.value_and_grad(L, has_aux=True)(theta)
+        _FN[key] = jax.jit(f)
+    return _FN[key]
+
+
+def eval_fn(P: Problem, geo):
+    """Jitted forward (stack, flights...) -> (aggregate loss, RolloutResult) for one SimConfig."""
+    key = ("eval", id(P), geo.cfg, geo.disturbed_axis)
+    if key not in _FN:
+        def f(stack, params, wind, ref_tab, dist, k, onset, is_dist):
+            agg, (_, res) = _case_loss(P, stack, params, wind, ref_tab, dist, k, onset, is_dist,
+                                       geo.cfg, geo.disturbed_axis)
+            return agg, res
+        _FN[key] = jax.jit(f)
+    return _FN[key]
+
+
+def _case_args(fs: fl.FlightSet):
+    g = fs.geo
+    onset = jnp.asarray(1e9 if g.onset_s is None else g.onset_s, g.cfg.jdtype)
+    is_dist = jnp.asarray(1.0 if g.name.startswith("disturbance") else 0.0, g.cfg.jdtype)
+    return fs.params, fs.wind, g.ref_tab, g.dist, fs.key, onset, is_dist
+
+
+def train_batches(P: Problem, step: int) -> list:
+    t = P.tcfg
+    s = step if t.fresh_batches else 0
+    return [fl.draw(P.study, g, t.train_plants, t.train_wind, fl.sub_seed(t.seed_train, s, i))
+            for i, g in enumerate(P.train_geos)]
+
+
+def eval_sets(P: Problem, split: str) -> list:
+    t = P.tcfg
+    base = t.seed_validation if split == "validation" else t.seed_test
+    n_p = t.validation_plants if split == "validation" else t.test_plants
+    n_w = t.validation_wind if split == "validation" else t.test_wind
+    return [fl.draw(P.study, g, n_p, n_w, fl.sub_seed(base, i)) for i, g in enumerate(P.eval_geos)]
+
+
+def evaluate(P: Problem, stack, sets) -> tuple[float, dict]:
+    """(summed aggregate loss, exact metrics per case) of a stack on flight sets."""
+    total, out = 0.0, {}
+    for fs in sets:
+        agg, res = eval_fn(P, fs.geo)(stack, *_case_args(fs))
+        total += float(agg)
+        out[fs.geo.name] = dict(ls.flight_metrics(res, fs.geo), loss=float(agg), seed=fs.seed)
+    return total, out
+
+
+def train_step(P: Problem, theta, lam, step: int):
+    """Loss, term means, total gradient (flights + QFT penalty) and new multipliers at θ."""
+    grads, loss, terms = None, 0.0, {}
+    for fs in train_batches(P, step):
+        (agg, tm), g = grad_fn(P, fs.geo)(theta, *_case_args(fs))
+        loss += float(agg)
+        terms[fs.geo.name] = {k: float(v) for k, v in tm.items()}
+        grads = g if grads is None else jax.tree_util.tree_map(jnp.add, grads, g)
+    thq = P.template.qft_theta(theta)
+    pen, dpen, margins = qf.penalty_and_grad(P.constraint)(thq, jnp.asarray(lam))
+    nC = theta["qft"]["controller"].shape[0]
+    grads = {**grads, "qft": {"controller": grads["qft"]["controller"] + dpen[:nC],
+                              "prefilter": grads["qft"]["prefilter"] + dpen[nC:]}}
+    new_lam = np.maximum(0.0, np.asarray(lam) - P.constraint.mu * np.asarray(margins))
+    return loss, float(pen), float(np.min(np.asarray(margins))), terms, grads, new_lam
+
+
+# ----------------------------------------------------------------------------- checkpoints
+def save_checkpoint(path: Path, state: dict) -> None:
+    """Atomic: written to a temporary file, fsynced, then renamed over ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp-{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        pickle.dump(jax.tree_util.tree_map(np.asarray, state), fh, protocol=4)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path) -> dict | None:
+    if not path.is_file():
+        return None
+    with open(path, "rb") as fh:
+        return pickle.load(fh)
+
+
+def _np_tree(t):
+    return jax.tree_util.tree_map(lambda a: np.array(a), t)
+
+
+def _jnp_tree(t):
+    return jax.tree_util.tree_map(jnp.asarray, t)
+
+
+# ----------------------------------------------------------------------------- the loop
+def validate(P: Problem, theta, sets) -> dict:
+    """Validation loss on held-out flights and the verifier's verdict of θ's attitude design."""
+    v, metrics = evaluate(P, P.template.stack(theta), sets)
+    C, F = pm.design_values(theta, P.template)
+    ver = qf.summary(qf.verify_design(P.study, C, F, P.samples))
+    return {"loss": v, "verified": ver["passed"], "metrics": metrics}
+
+
+def run(P: Problem, ckpt_path: Path, resume: bool, progress: bool = True, stop_after: int | None = None,
+        extra: dict | None = None) -> dict:
+    """Optimise from θ0 (or the checkpoint); returns the state at the end (see keys)."""
+    from tqdm.auto import tqdm
+    t = P.tcfg
+    opt = _optimizer(t)
+    st = load_checkpoint(ckpt_path) if resume else None
+    if st is None:
+        theta = P.theta0
+        st = {"step": 0, "theta": _np_tree(theta), "opt_state": _np_tree(opt.init(theta)),
+              "lam": np.zeros(P.constraint.required.shape[0]), "history": [], "validation": [],
+              "best": None, "elapsed_s": 0.0, "seeds": t.seeds}
+    st.update(extra or {})
+    theta = _jnp_tree(st["theta"])
+    opt_state = _jnp_tree(st["opt_state"])
+    lam = np.asarray(st["lam"])
+    val_sets = eval_sets(P, "validation")
+    t_start = time.perf_counter() - float(st["elapsed_s"])
+    bar = tqdm(total=t.steps, initial=st["step"], desc="joint tuning", disable=not progress, leave=False)
+
+    def do_validation(step):
+        v = validate(P, theta, val_sets)
+        st["validation"].append({"step": step, "loss": v["loss"], "verified": v["verified"],
+                                 "metrics": v["metrics"]})
+        b = st["best"]
+        if v["verified"] and (b is None or v["loss"] < b["loss"]):
+            st["best"] = {"step": step, "loss": v["loss"], "theta": _np_tree(theta)}
+    while st["step"] < t.steps:
+        step = st["step"]
+        if step % t.validation_every == 0 and not any(h["step"] == step for h in st["validation"]):
+            do_validation(step)
+        loss, pen, gmin, terms, grads, lam = train_step(P, theta, lam, step)
+        updates, opt_state = opt.update(grads, opt_state, theta)
+        theta = optax.apply_updates(theta, updates)
+        gnorm = float(optax.global_norm(grads))
+        st["history"].append({"step": step, "loss": loss, "qft_penalty": pen, "min_qft_margin_db": gmin,
+                              "grad_norm": gnorm, "terms": terms})
+        st["step"] = step + 1
+        st.update(theta=_np_tree(theta), opt_state=_np_tree(opt_state), lam=np.asarray(lam),
+                  elapsed_s=time.perf_counter() - t_start)
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss:.4g}", qft_margin=f"{gmin:+.2f}dB",
+                        val=f"{st['validation'][-1]['loss']:.4g}" if st["validation"] else "-")
+        if st["step"] % t.checkpoint_every == 0 or st["step"] == t.steps:
+            save_checkpoint(ckpt_path, st)
+        if stop_after is not None and st["step"] >= stop_after:
+            bar.close()
+            return st
+    if not any(h["step"] == t.steps for h in st["validation"]):
+        do_validation(t.steps)
+        st["elapsed_s"] = time.perf_counter() - t_start
+        save_checkpoint(ckpt_path, st)
+    bar.close()
+    return st

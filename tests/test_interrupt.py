@@ -1,0 +1,108 @@
+"""Ctrl-C / SIGTERM: the command stops cleanly (exit 130 / 143, one last line on stderr), leaves
+no directory that looks complete, keeps its checkpoint, and a re-run resumes to the same result."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ENV = {**os.environ, "JAX_PLATFORMS": "cpu"}
+
+
+def _start(argv, cwd):
+    return subprocess.Popen([sys.executable, "-m", "experiments.cli", *argv], cwd=cwd, env=ENV,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for(cond, timeout_s: float) -> bool:
+    t0 = time.time()
+    while time.time() - t0 < timeout_s:
+        if cond():
+            return True
+        time.sleep(0.2)
+    return False
+
+
+def test_sigterm_handler_raises_keyboard_interrupt():
+    from experiments.cli import _Stop, interrupt_signals
+    with interrupt_signals():
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(1.0)
+        assert _Stop.signum == signal.SIGTERM
+    assert signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None) or callable(signal.getsignal(signal.SIGTERM))
+
+
+def test_atomic_output_dir_leaves_nothing_on_interrupt(tmp_path):
+    from experiments.output import atomic_output_dir, write_json
+    out = tmp_path / "new_parent" / "result"
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_output_dir(out) as tmp:
+            write_json(tmp / "partial.json", {"x": 1})
+            raise KeyboardInterrupt
+    assert not out.exists() and not (tmp_path / "new_parent").exists()
+    with atomic_output_dir(out) as tmp:
+        write_json(tmp / "done.json", {"x": 1})
+    assert json.loads((out / "done.json").read_text()) == {"x": 1}
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
+
+
+def test_sigterm_during_design_exits_143_without_output(tmp_path):
+    out = tmp_path / "design_out"
+    p = _start(["design", "--config", "paper", "--out", str(out)], tmp_path)
+    started = _wait_for(lambda: any(tmp_path.glob(".design_out.tmp-*")) or p.poll() is not None, 240)
+    assert started and p.poll() is None, "design ended before it could be interrupted"
+    time.sleep(1.0)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=240)
+    assert p.returncode == 143, err[-2000:]
+    last = [ln for ln in err.splitlines() if ln.strip()][-1]
+    assert last.startswith("qftjax design: stopped (SIGTERM)") and "Traceback" not in err
+    assert not out.exists() and not list(tmp_path.glob(".design_out.tmp-*"))
+
+
+TIMING_KEYS = {"wall_time_s", "time_s", "timing_s", "search_time_s", "verify_time_s"}   # clock readings
+
+
+def _strip_times(obj):
+    if isinstance(obj, dict):
+        return {k: _strip_times(v) for k, v in obj.items() if k not in TIMING_KEYS}
+    if isinstance(obj, list):
+        return [_strip_times(v) for v in obj]
+    return obj
+
+
+@pytest.mark.slow
+def test_sweep_killed_then_resumed_equals_uninterrupted(tmp_path):
+    argv = ["sweep", "--config", "textbook_integrator", "--vary", "plant.parameters.k.range.1=8:10:3",
+            "--n-starts", "2", "--no-progress"]
+    full = tmp_path / "full"
+    r = subprocess.run([sys.executable, "-m", "experiments.cli", *argv, "--out", str(full)], cwd=tmp_path,
+                       env=ENV, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = tmp_path / "resumed"
+    ckpt = tmp_path / ".resumed.sweep-checkpoint"
+    p = _start([*argv, "--out", str(out)], tmp_path)
+    assert _wait_for(lambda: ckpt.is_dir() and any(ckpt.glob("variant_*.json")), 600), "no variant finished"
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=600)
+    if p.returncode == 0:
+        pytest.skip("the sweep finished before the signal arrived")
+    assert p.returncode == 143, err[-2000:]
+    assert not out.exists() and ckpt.is_dir()
+    n_done = len(list(ckpt.glob("variant_*.json")))
+    assert 1 <= n_done < 3
+    r = subprocess.run([sys.executable, "-m", "experiments.cli", *argv, "--out", str(out), "--resume"],
+                       cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert not ckpt.exists()
+    a = _strip_times(json.loads((full / "sweep.json").read_text()))
+    b = _strip_times(json.loads((out / "sweep.json").read_text()))
+    a.pop("config", None), b.pop("config", None)
+    assert a == b

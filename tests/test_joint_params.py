@@ -1,0 +1,137 @@
+"""optimize.joint: θ ↔ controllers ↔ config values, [tuning] validation, batch aggregation,
+the optional position-loop integral path, the TOML patcher."""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from optimize.joint import loss as ls
+from optimize.joint import params as pm
+from optimize.joint import report as rp
+from optimize.joint.config import TuningConfig
+from optimize.joint.train import position_with_integral
+from optimize.structures import PAPER_CONTROLLER
+from qftjax.errors import QFTInputError
+from qftjax.config import parse_toml
+from sims.controllers.base import Observation, Reference
+from sims.controllers.fuzzy_position import FuzzyPositionConfig
+from sims.scenarios import build_stacks
+from sims.study import load_study, parse_study
+
+
+@pytest.fixture(scope="module")
+def setup():
+    study = load_study("paper")
+    q = build_stacks(study)[0]["qft_fuzzy"]
+    C, F = study.problem.controller, study.problem.prefilter
+    th, pf = pm.initial_theta(q.position, C, F, False)
+    T = pm.JointTemplate(q.position, q.attitude, PAPER_CONTROLLER, pf, study.fuzzy.mass_kg, False)
+    return study, q, th, T
+
+
+def test_theta_reproduces_the_config_stack(setup):
+    study, q, th, T = setup
+    s = T.stack(th)
+    for k in ("kp", "ki", "kd"):
+        assert abs(float(getattr(s.attitude, k)) - float(getattr(q.attitude, k))) < 1e-12
+    np.testing.assert_allclose(np.asarray(s.attitude.pf_num), np.asarray(q.attitude.pf_num), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(s.attitude.pf_den), np.asarray(q.attitude.pf_den), atol=1e-12)
+    for a in pm.AXES:
+        for leaf_s, leaf_q in zip(jax.tree_util.tree_leaves(getattr(s.position, a)),
+                                  jax.tree_util.tree_leaves(getattr(q.position, a))):
+            np.testing.assert_allclose(np.asarray(leaf_s), np.asarray(leaf_q), rtol=1e-12, atol=1e-12)
+
+
+def test_config_values_and_toml_round_trip(setup):
+    study, q, th, T = setup
+    rng = np.random.default_rng(0)
+    th2 = jax.tree_util.tree_map(lambda a: a + 0.2 * rng.standard_normal(np.shape(a)), th)
+    text = rp.tuned_toml(study, th2, T)
+    assert "[tuning]" not in text
+    s2 = parse_study(parse_toml(text, "t.toml"), text=text, source="t.toml")
+    want = T.position_controller(th2)
+    got = s2.fuzzy.build(study.fuzzy.mass_kg)
+    for a in pm.AXES:
+        for lw, lg in zip(jax.tree_util.tree_leaves(getattr(want, a)), jax.tree_util.tree_leaves(getattr(got, a))):
+            np.testing.assert_allclose(np.asarray(lg), np.asarray(lw), rtol=1e-9, atol=1e-12)
+    C, F = pm.design_values(th2, T)
+    np.testing.assert_allclose(np.asarray(s2.problem.controller.num, float), C.num, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(s2.problem.prefilter.den, float), F.den, rtol=1e-12)
+    # the flown controller of the tuned config is θ's
+    q2 = build_stacks(s2)[0]["qft_fuzzy"]
+    a2 = T.attitude_controller(th2)
+    for k in ("kp", "ki", "kd"):
+        assert math.isclose(float(getattr(q2.attitude, k)), float(getattr(a2, k)), rel_tol=1e-10)
+
+
+def test_tuning_config_validation():
+    assert TuningConfig.from_dict(None).seeds == {"train": 1000, "validation": 2000, "test": 3000}
+    t = TuningConfig.from_dict({"steps": 3, "seeds": {"train": 1, "validation": 2, "test": 3},
+                                "weights": {"tilt": 0.5}, "position_integral": True})
+    assert t.steps == 3 and t.seed_test == 3 and t.weights.tilt == 0.5 and t.position_integral
+    with pytest.raises(QFTInputError, match="did you mean 'steps'"):
+        TuningConfig.from_dict({"stepss": 3})
+    with pytest.raises(QFTInputError, match="tuning.seeds"):
+        TuningConfig.from_dict({"seeds": {"train": 1, "validation": 1, "test": 3}})
+    with pytest.raises(QFTInputError, match="tuning.aggregation"):
+        TuningConfig.from_dict({"aggregation": "max"})
+    with pytest.raises(QFTInputError, match="tuning.weights.tilts"):
+        TuningConfig.from_dict({"weights": {"tilts": 1.0}})
+
+
+def test_aggregation_against_numpy():
+    x = np.random.default_rng(1).standard_normal(13)
+    srt = np.sort(x)[::-1]
+    assert math.isclose(float(ls.aggregate(jnp.asarray(x), "mean")), x.mean(), rel_tol=1e-12)
+    assert math.isclose(float(ls.aggregate(jnp.asarray(x), "worst_k", k=4)), srt[:4].mean(), rel_tol=1e-12)
+    # CVaR_0.75 of 13 samples: mean of the ceil(0.25*13) = 4 largest
+    assert math.isclose(float(ls.aggregate(jnp.asarray(x), "cvar", alpha=0.75)), srt[:4].mean(), rel_tol=1e-12)
+    g = jax.grad(lambda v: ls.aggregate(v, "cvar", alpha=0.75))(jnp.asarray(x))
+    np.testing.assert_allclose(np.asarray(g), np.where(x >= srt[3], 0.25, 0.0))
+
+
+def _obs(pos):
+    z = jnp.zeros(3)
+    return Observation(pos=jnp.asarray(pos), vel=z, euler=z, rates=z, euler_filt=z)
+
+
+def _ref(use_att=False):
+    z = jnp.zeros(3)
+    return Reference(pos=z, vel=z, acc=z, yaw=jnp.zeros(()), euler=z, use_attitude_ref=jnp.asarray(use_att))
+
+
+def test_integral_path_ramps_and_clamps():
+    cfg = FuzzyPositionConfig.from_dict({"x": {"integral_gain": 2.0, "integral_limit": 3.0},
+                                         "z": {"integral_gain": 0.05}})
+    c = cfg.build(1.5)
+    base = FuzzyPositionConfig().build(1.5)
+    st = c.init()
+    obs, ref = _obs([-0.5, 0.0, 0.0]), _ref()       # error +0.5 m in x
+    dt = 0.01
+    pitch = []
+    for k in range(300):
+        sp, st = c.step(st, obs, ref, dt)
+        pitch.append(float(sp.pitch))
+    sp0, _ = base.step(base.init(), obs, ref, dt)
+    # independent reference: u_i = min(ki·e·t, limit), ki = 2 deg/(m·s), limit 3 deg
+    t = dt * np.arange(1, 301)
+    want = float(sp0.pitch) + np.radians(np.minimum(2.0 * 0.5 * t, 3.0))
+    np.testing.assert_allclose(pitch, want, atol=1e-9)
+    # frozen in attitude-reference mode; no integral path by default
+    st2 = c.step(st, obs, _ref(True), dt)[1]
+    np.testing.assert_array_equal(np.asarray(st2.integ), np.asarray(st.integ))
+    assert base.ki is None and base.init().integ is None
+
+
+def test_integral_template_theta(setup):
+    study, q, th, T = setup
+    pos = position_with_integral(q.position, study.fuzzy, study.fuzzy.mass_kg)
+    thi, pf = pm.initial_theta(pos, study.problem.controller, study.problem.prefilter, True, np.asarray(pos.ki))
+    Ti = pm.JointTemplate(pos, q.attitude, PAPER_CONTROLLER, pf, study.fuzzy.mass_kg, True)
+    np.testing.assert_allclose(np.asarray(Ti.position_controller(thi).ki), np.asarray(pos.ki), rtol=1e-12)
+    vals = pm.fuzzy_axis_values(thi, Ti, "x", study.fuzzy.x)
+    assert math.isclose(vals["integral_gain"], pm.DEFAULT_INTEGRAL_GAIN["x"], rel_tol=1e-12)
