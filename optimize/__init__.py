@@ -8,6 +8,8 @@ batched constrained solver (``make_solver``, ``SolverOptions``, ``SolverStats``)
 """
 from __future__ import annotations
 
+from qftjax.lazy import lazy_exports
+
 _TARGETS = {
     "tune": "optimize.qft_tuner", "tune_config": "optimize.qft_tuner",
     "TuneOptions": "optimize.qft_tuner", "TuneResult": "optimize.qft_tuner",
@@ -23,18 +25,9 @@ _TARGETS = {
 }
 
 
-def __getattr__(name):
-    # imported lazily so importing the package stays cheap and side-effect free
-    if name in _TARGETS:
-        import importlib
-        return getattr(importlib.import_module(_TARGETS[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
-
 
 __all__ = ["tune", "tune_config", "TuneOptions", "TuneResult", "Structure", "PAPER_CONTROLLER",
            "DEFAULT_PREFILTER", "make_solver", "SolverOptions", "SolverStats", "classical_seeds",
            "controller_tf", "prefilter_tf", "export_json", "export_c_header", "discrete_parts"]
+
+__getattr__, __dir__ = lazy_exports(__name__, _TARGETS, __all__)

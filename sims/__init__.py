@@ -9,6 +9,8 @@ named test flights.
 """
 from __future__ import annotations
 
+from qftjax.lazy import lazy_exports
+
 _TARGETS = {
     "ControllerStack": "sims.rollout", "SimConfig": "sims.rollout",
     "RolloutResult": "sims.rollout", "simulate": "sims.rollout",
@@ -24,20 +26,11 @@ _TARGETS = {
 }
 
 
-def __getattr__(name):
-    # imported lazily so importing the package stays cheap and side-effect free
-    if name in _TARGETS:
-        import importlib
-        return getattr(importlib.import_module(_TARGETS[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
-
 
 __all__ = ["ControllerStack", "SimConfig", "RolloutResult", "simulate", "simulate_chunked",
            "rollout", "cross", "reference_table", "check_inputs", "status_counts", "masked_mean",
            "STATUS_OK", "STATUS_ATTITUDE", "STATUS_POSITION", "STATUS_NONFINITE",
            "STATUS_SATURATED", "STATUS_NAMES", "Trajectory", "TrajectoryBuilder",
            "constant_reference", "square_waypoints", "SensorConfig"]
+
+__getattr__, __dir__ = lazy_exports(__name__, _TARGETS, __all__)

@@ -29,7 +29,7 @@ def test_import_is_lazy():
             "before = set(sys.modules)\n"
             "for p in pk: __import__(p)\n"
             "new = sorted(m for m in set(sys.modules) - before if m.split('.')[0] in "
-            "('sims', 'optimize', 'qftjax') and m not in pk + ('qftjax', 'qftjax.errors'))\n"
+            "('sims', 'optimize', 'qftjax') and m not in pk + ('qftjax', 'qftjax.errors', 'qftjax.lazy'))\n"
             "print(new, jax.config.jax_enable_x64)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[] False", out.stdout + out.stderr

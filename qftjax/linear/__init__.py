@@ -8,6 +8,8 @@ expm kernels), :mod:`qftjax.linear.closed_loop`.
 """
 from __future__ import annotations
 
+from qftjax.lazy import lazy_exports
+
 _TARGETS = {
     "TransferFunction": "qftjax.linear.tf", "tf": "qftjax.linear.tf", "zpk": "qftjax.linear.tf",
     "margins": "qftjax.linear.margins", "closed_loop_poles": "qftjax.linear.margins",
@@ -18,17 +20,8 @@ _TARGETS = {
 }
 
 
-def __getattr__(name):
-    # imported lazily so importing the package stays cheap and side-effect free
-    if name in _TARGETS:
-        import importlib
-        return getattr(importlib.import_module(_TARGETS[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
-
 
 __all__ = ["TransferFunction", "tf", "zpk", "margins", "closed_loop_poles", "stable_by_poles",
            "step_response", "discrete_step", "loop_step_response", "sampled_controller"]
+
+__getattr__, __dir__ = lazy_exports(__name__, _TARGETS, __all__)

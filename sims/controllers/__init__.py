@@ -8,6 +8,8 @@ attitude and position controllers, a simple PID cascade, and ArduPilot's ``AC_PI
 """
 from __future__ import annotations
 
+from qftjax.lazy import lazy_exports
+
 _TARGETS = {
     "Observation": "sims.controllers.base", "Reference": "sims.controllers.base",
     "AttitudeSetpoint": "sims.controllers.base", "PositionController": "sims.controllers.base",
@@ -31,17 +33,6 @@ _TARGETS = {
 }
 
 
-def __getattr__(name):
-    # imported lazily so importing the package stays cheap and side-effect free
-    if name in _TARGETS:
-        import importlib
-        return getattr(importlib.import_module(_TARGETS[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
-
 
 __all__ = ["Observation", "Reference", "AttitudeSetpoint", "PositionController",
            "AttitudeController", "QFTAttitudeController", "QFTAttitudeState",
@@ -49,3 +40,5 @@ __all__ = ["Observation", "Reference", "AttitudeSetpoint", "PositionController",
            "FuzzyAxisConfig", "ArduAttitudeController", "ArduAttitudeState",
            "ArduPositionController", "ArduPositionState", "PIDPosition", "PIDPositionState",
            "PIDAttitude", "PIDAttitudeState", "PIDGains", "PIDState", "pid_init", "pid_step"]
+
+__getattr__, __dir__ = lazy_exports(__name__, _TARGETS, __all__)

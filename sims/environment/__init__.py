@@ -6,6 +6,8 @@ e.g. ``hanging_mass``).
 """
 from __future__ import annotations
 
+from qftjax.lazy import lazy_exports
+
 _TARGETS = {
     "WindConfig": "sims.environment.wind", "WindCases": "sims.environment.wind",
     "make_wind_cases": "sims.environment.wind", "wind_at": "sims.environment.wind",
@@ -15,17 +17,8 @@ _TARGETS = {
 }
 
 
-def __getattr__(name):
-    # imported lazily so importing the package stays cheap and side-effect free
-    if name in _TARGETS:
-        import importlib
-        return getattr(importlib.import_module(_TARGETS[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
-
 
 __all__ = ["WindConfig", "WindCases", "make_wind_cases", "wind_at", "dryden_psd", "Disturbance",
            "hanging_mass"]
+
+__getattr__, __dir__ = lazy_exports(__name__, _TARGETS, __all__)

@@ -7,6 +7,8 @@ linearisation.
 """
 from __future__ import annotations
 
+from qftjax.lazy import lazy_exports
+
 _TARGETS = {
     "GRAVITY": "sims.vehicle.params", "RECON_VEHICLE": "sims.vehicle.params",
     "VehicleConfig": "sims.vehicle.params", "VehicleParams": "sims.vehicle.params",
@@ -21,19 +23,10 @@ _TARGETS = {
 }
 
 
-def __getattr__(name):
-    # imported lazily so importing the package stays cheap and side-effect free
-    if name in _TARGETS:
-        import importlib
-        return getattr(importlib.import_module(_TARGETS[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
-
 
 __all__ = ["GRAVITY", "RECON_VEHICLE", "VehicleConfig", "VehicleParams", "make_params",
            "validate_params", "Env", "PlantState", "derivative", "euler_from_quat", "hover_state",
            "integrate_tick", "quat_from_euler", "rk4_step", "state_to_vec", "vec_to_state", "mix",
            "mix_unclipped", "wrench"]
+
+__getattr__, __dir__ = lazy_exports(__name__, _TARGETS, __all__)
