@@ -67,6 +67,12 @@ def test_time_domain_independent_of_chunking(tmp_path):
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     assert np.all(np.isfinite(a["hanging_peak_deg"])) and np.all(a["hanging_peak_deg"] > 1.0)
+    # the worst-case plots re-simulate samples exactly as the run did
+    from sims.montecarlo.certify import hanging_mass_histories
+    st = _study(["hanging_mass"], 4)
+    h = hanging_mass_histories(st, 6, 555, [1, 4])
+    after = h["t"] >= h["onset_s"]
+    np.testing.assert_allclose(np.abs(h["error_deg"][:, after]).max(axis=1), a["hanging_peak_deg"][[1, 4]], rtol=1e-5)
 
 
 def test_cli_certificate(tmp_path):

@@ -75,7 +75,8 @@ def _design_from(path: str | None, study):
         raise QFTInputError("--design", str(p), "a JSON with a controller {num, den}")
     f = src.get("prefilter")
     tfc = lambda t: TransferFunction(np.asarray(t["num"], float), np.asarray(t["den"], float))  # noqa: E731
-    seeds = d.get("seeds", {})
+    seeds = dict(d.get("seeds") or {})
+    seeds.update((d.get("provenance") or {}).get("seeds") or {})   # design.json records them there
     return tfc(c), (tfc(f) if isinstance(f, dict) else None), seeds, str(p)
 
 
@@ -182,6 +183,8 @@ def _certify(study, cfg, used, out, args, t0, design_note) -> int:
     with atomic_output_dir(out / "report") as tmp:
         write_json(tmp / "certificate.json", result)
         _plots(cols, cfg, tmp)
+        if "hanging_peak_deg" in cols:
+            _worst_histories(study, n, cfg, cols, tmp)
         _write_csv(cols, tmp / "samples.csv")
     write_json(out / "certificate.json", result)
     verdict = "CERTIFIED" if cert["certified"] else "NOT certified"
@@ -264,3 +267,25 @@ def _plots(cols, cfg, out: Path):
     fig.suptitle(f"failing samples (red, {int(fail.sum())} of {fail.size}) in parameter space", fontsize=9)
     fig.tight_layout()
     fig.savefig(out / "failures_scatter.png", dpi=90)
+
+
+def _worst_histories(study, n, cfg, cols, out: Path, k: int = 3):
+    """The k samples with the largest hanging-mass peak, re-simulated: attitude error over time."""
+    from matplotlib.figure import Figure
+    from sims.montecarlo.certify import hanging_mass_histories
+    worst = np.argsort(-np.asarray(cols["hanging_peak_deg"], float))[:k]
+    h = hanging_mass_histories(study, n, cfg.seed, np.asarray(cols["sample"])[worst])
+    fig = Figure(figsize=(8, 4))
+    ax = fig.subplots()
+    for i, s in enumerate(h["samples"]):
+        ax.plot(h["t"], h["error_deg"][i], lw=1, label=f"sample {int(s)}")
+    ax.axhline(cfg.hanging_peak_deg, color="r", ls="--", lw=1, label="peak threshold")
+    ax.axhline(-cfg.hanging_peak_deg, color="r", ls="--", lw=1)
+    ax.axvline(h["onset_s"], color="0.5", ls=":", lw=1, label="string taut")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("disturbed-axis attitude error (deg)")
+    ax.set_title("hanging mass on the gimbal: the worst samples of the run ([RECON] configuration)", fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "worst_cases_hanging_mass.png", dpi=100)

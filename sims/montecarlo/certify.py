@@ -235,3 +235,31 @@ def failures_by_requirement(cols: dict, classes) -> dict:
             if name in cols:
                 out[name] = int(np.sum(~np.asarray(cols[name], bool)))
     return out
+
+
+def hanging_mass_histories(study, n: int, seed: int, samples) -> dict:
+    """Time histories (t, disturbed-axis attitude error in deg) of the gimbal hanging mass for the
+    given global sample indices, re-simulated exactly as in the run (same draws and keys)."""
+    from sims.scenarios import _cases, build_stacks
+    from sims.vehicle.params import make_params
+    p = study.problem
+    C = (tuple(np.asarray(p.controller.num, float).tolist()), tuple(np.asarray(p.controller.den, float).tolist()))
+    F = None if p.prefilter is None else (tuple(np.asarray(p.prefilter.num, float).tolist()),
+                                          tuple(np.asarray(p.prefilter.den, float).tolist()))
+    task = CertifyTask(study.text, study.source, C, F, n, seed)
+    veh, _, calm = _draws(task)
+    idx = np.asarray(samples, int)
+    s = study.scenario("disturbance")
+    _, mode, traj, dist, _, dur, ev = next(c for c in _cases("disturbance", s) if c[0] == "gimbal")
+    simcfg = replace(study.sim, duration_s=math.ceil(dur * study.sim.pos_rate_hz - 1e-9) / study.sim.pos_rate_hz,
+                     mode=mode, record_every=1, turbulence=False)
+    params = make_params({k: np.asarray(v)[idx] for k, v in veh.items()}, frame=study.vehicle.frame,
+                         dtype=study.sim.jdtype)
+    w = jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), idx.size, axis=0), calm)
+    stack = build_stacks(study)[0]["qft_fuzzy"]
+    r = _simulate(params, w, stack, traj, dist, simcfg, study.sensors, seed, idx, study.certify.chunk_size)
+    ax = 1 if s["rotor"] in (1, 3) else 0
+    t = np.asarray(r.series["t"], float)
+    t = t[0] if t.ndim == 2 else t
+    err = np.degrees(np.asarray(r.series["euler"])[..., ax] - np.asarray(r.series["sp"])[..., ax])
+    return dict(t=t, error_deg=err, samples=idx, onset_s=ev["onset"])
