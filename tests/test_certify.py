@@ -1,6 +1,7 @@
 """Monte Carlo certificate: fresh-seed refusal, identical results whatever the chunk size and
 executor, resume from written chunks, the CLI's certificate.json."""
 import json
+import os
 import subprocess
 import sys
 from dataclasses import replace
@@ -99,3 +100,25 @@ def test_cli_certificate(tmp_path):
                           str(tmp_path / "o2"), "--seed", "1", "--no-progress"], capture_output=True, text=True)
     assert bad.returncode == 2 and "certify.seed" in bad.stderr.strip().splitlines()[-1]
     assert not (tmp_path / "o2" / "certificate.json").exists()
+
+
+@pytest.mark.slow
+def test_chunk_sharded_across_devices_gives_same_results(tmp_path):
+    """Two forced host devices (XLA flag) shard each chunk; results equal the one-device run."""
+    code = ("import os, sys, numpy as np, qftjax; qftjax.enable_x64()\n"
+            "from dataclasses import replace\n"
+            "from sims.study import load_study\nfrom sims.montecarlo.certify import run_certificate\n"
+            "from sims.montecarlo.store import ChunkStore\nimport jax\n"
+            "st = load_study('paper'); st = replace(st, certify=replace(st.certify, requirements=('hanging_mass',), chunk_size=4))\n"
+            "c = run_certificate(st, 4, 555, ChunkStore(sys.argv[1], 'h'))\n"
+            "np.save(sys.argv[2], c['hanging_peak_deg']); print(jax.local_device_count())\n")
+    outs = []
+    for ndev in (1, 2):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={ndev}", JAX_PLATFORMS="cpu")
+        f = tmp_path / f"peak{ndev}.npy"
+        r = subprocess.run([sys.executable, "-c", code, str(tmp_path / f"s{ndev}"), str(f)], env=env,
+                           capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert r.stdout.strip().splitlines()[-1] == str(ndev)
+        outs.append(np.load(f))
+    np.testing.assert_array_equal(outs[0], outs[1])

@@ -189,7 +189,8 @@ def _simulate(params, wind, stack, traj, dist, simcfg, sensors, seed, idx, pad_t
     from sims.rollout import check_inputs, reference_table, rollout
     check_inputs(params, wind, simcfg, dist)
     n = idx.size
-    size = max(pad_to, n)
+    n_dev = jax.local_device_count()
+    size = -(-max(pad_to, n) // n_dev) * n_dev          # a multiple of the device count
     take = np.minimum(np.arange(size), n - 1)
     pad = lambda t: jax.tree_util.tree_map(lambda a: np.asarray(a)[take], t)  # noqa: E731
     tab = reference_table(traj, simcfg)
@@ -199,7 +200,12 @@ def _simulate(params, wind, stack, traj, dist, simcfg, sensors, seed, idx, pad_t
         fn = jax.jit(lambda p, w, c, r, d, k, ids: rollout(p, w, c, r, d, simcfg, k, sensors, None, ids))
         _JIT[key] = fn
     ids = np.asarray(idx)[take]
-    r = fn(pad(params), pad(wind), stack, tab, dist, jax.random.key(seed), ids)
+    p, w = pad(params), pad(wind)
+    if n_dev > 1:   # shard the chunk's samples across the local devices (SPMD over the batch axis)
+        mesh = jax.sharding.Mesh(np.array(jax.local_devices()), ("sample",))
+        shard = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("sample"))
+        p, w, ids = jax.tree_util.tree_map(lambda a: jax.device_put(a, shard), (p, w, ids))
+    r = fn(p, w, stack, tab, dist, jax.random.key(seed), ids)
     return jax.tree_util.tree_map(lambda a: np.asarray(a)[:n], r)
 
 
