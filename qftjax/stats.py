@@ -12,7 +12,7 @@ import math
 from qftjax.errors import require
 
 
-def _check_prob(name: str, v: float, open_interval: bool = True) -> None:
+def _check_prob(name: str, v: float) -> None:
     ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
     require(ok and 0.0 < v < 1.0, name, v, "a probability strictly between 0 and 1")
 

@@ -94,7 +94,9 @@ def test_cli_certificate(tmp_path):
     for k in ("n_samples", "n_failures", "epsilon", "beta", "violation_upper_bound", "certified",
               "failures_per_requirement", "seeds", "design_hash", "wall_time_s"):
         assert k in c
-    assert c["n_samples"] == 30 and (c["n_failures"] == 0) == c["certified"] or c["n_failures"] > 0
+    assert c["n_samples"] == 30
+    assert c["certified"] == (c["violation_upper_bound"] <= c["epsilon"])
+    assert c["n_failures"] >= max(c["failures_per_requirement"].values())
     assert (out / "report" / "histograms.png").is_file() and (out / "report" / "failures_scatter.png").is_file()
     bad = subprocess.run([sys.executable, "-m", "qftjax", "certify", "--config", str(cfg), "--out",
                           str(tmp_path / "o2"), "--seed", "1", "--no-progress"], capture_output=True, text=True)

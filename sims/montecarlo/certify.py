@@ -106,7 +106,7 @@ def _study(text, source, controller, prefilter):
 
 
 def _frequency(study, veh: dict) -> dict:
-    from qftjax.plant_verdicts import plant_verdicts
+    from qftjax.plant_verdicts import TOL_DB, plant_verdicts
     p, cfg = study.problem, study.certify
     samples = {k: veh[k] for k in p.plant.box.names}
     loop = study.loop if cfg.check_sampled_loop else None
@@ -118,7 +118,7 @@ def _frequency(study, veh: dict) -> dict:
         ok = d["stable"] & (d["phase_margin_deg"] >= cfg.min_phase_margin_deg)
         for name, m in d["margins_db"].items():
             out[f"freq_{part}_{name}_margin_db"] = m
-            ok &= m >= cfg.freq_margin_db - R_TOL
+            ok &= m >= cfg.freq_margin_db - TOL_DB
         out[f"freq_{part}_phase_margin_deg"] = d["phase_margin_deg"]
         out[f"freq_{part}_stable"] = d["stable"]
         out[f"freq_{part}_ok"] = ok
@@ -126,8 +126,6 @@ def _frequency(study, veh: dict) -> dict:
         out["freq_sampled_ok"] = np.ones(len(next(iter(samples.values()))), bool)
     return out
 
-
-R_TOL = 1e-9
 
 
 def _time_domain(study, cls_name, veh, wind, calm, idx, seed) -> dict:
