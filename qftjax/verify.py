@@ -136,6 +136,8 @@ def dense_grid(design_omegas, n: int = 400, decades_beyond: float = 2.0, w_max: 
 
 def verification_samples(plant: UncertainPlant, template_samples: dict, n_random: int, seed: int) -> dict:
     """Template plants first, then ``n_random`` fresh uniform draws (seed offset from templates)."""
+    if n_random == 0:
+        return {k: np.asarray(v) for k, v in template_samples.items()}
     fresh = plant.box.sample(n_random, "uniform", seed=seed + 7919)
     return concat_samples(template_samples, fresh)
 

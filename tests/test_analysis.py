@@ -219,3 +219,34 @@ def test_verify_honours_every_loop_field(small_problem):
     assert p[1] > p[0] + 0.05 and abs(p[2] - p[0]) > 1e-3 and 0 < abs(p[3] - p[0]) < 0.05
     with pytest.raises(QFTInputError, match="loop"):
         verify(plant, G, F, specs, loop={"rate_hz": 400}, **kw)
+
+
+def test_nyquist_count_ignores_the_numerical_spread_of_a_triple_pole_at_z_1():
+    """The sampled paper loop (integrator x ZOH double integrator: a triple open-loop pole at
+    z = 1, computed up to ~1e-4 off the circle) on a plant where the spread once crossed the
+    contour radius: the Nyquist count must agree with the closed-loop poles (stable)."""
+    import qftjax
+    from qftjax.linear.margins import as_np
+    from qftjax.linear.realisation import sampled_loop_parts
+    from qftjax.verify import _rational_loop, _series, plant_coeffs_np
+    from sims.study import load_study
+    qftjax.enable_x64()
+    cfg = load_study("paper").problem
+    samples = {"iyy": np.array([0.029939768621603358, 0.029, 0.023, 0.035]),
+               "tau_m": np.array([0.03425738739779177, 0.03, 0.02, 0.04])}   # the first: a false "unstable" before
+    P = plant_coeffs_np(cfg.plant, samples)
+    Gd, Pd, dly = sampled_loop_parts(as_np(cfg.controller), P, cfg.loop)
+    L = _rational_loop(Gd, _series(Pd, dly))
+    assert np.all(stable_by_poles(L))
+    assert np.all(nyquist_unstable_count(L, 10 * cfg.loop.nyquist_rad_s) == 0)
+
+
+def test_verify_with_no_random_plants_checks_the_template_plants_only():
+    import qftjax
+    from sims.study import load_study
+    qftjax.enable_x64()
+    cfg = load_study("paper").problem
+    samples = cfg.template_samples()
+    r = verify(cfg.plant, cfg.controller, cfg.prefilter, list(cfg.specs), template_samples=samples,
+               design_omegas=cfg.frequencies_rad_s, n_random=0, n_freq=60).to_json()
+    assert r["n_plants_checked"] == len(next(iter(samples.values())))

@@ -75,7 +75,12 @@ def nyquist_unstable_count(L: TransferFunction, w_max: float, n: int = 6000) -> 
     den_roots = roots(L.den, np)
     if L.dt is None:
         scale = max(w_max, 1.0)
-        sigma = 1e-7 * scale
+        # just right of every imaginary-axis pole, including the numerical spread of repeated
+        # ones (an integrator times a double-integrator plant: a triple root whose computed
+        # copies sit up to ~eps^(1/3) off the axis); Z is the same for any sigma with no
+        # closed-loop pole in 0 < Re s < sigma
+        near = np.where((den_roots.real > 0) & (den_roots.real < 1e-3 * scale), den_roots.real, 0.0)
+        sigma = max(1e-7 * scale, 2.0 * float(np.max(near, initial=0.0)))
         # extend the range until |L| is small, so the closing arc adds no winding
         for _ in range(6):
             tail = np.abs(_eval(L, np.broadcast_to(np.array([sigma + 1j * w_max]), L.batch_shape + (1,))))
@@ -93,7 +98,12 @@ def nyquist_unstable_count(L: TransferFunction, w_max: float, n: int = 6000) -> 
         N_cw = -total / (2 * np.pi)
         Z = N_cw + P_ol
     else:
-        r = 1.0 + 1e-4  # wider than the spread of numerically repeated roots at z = 1
+        # just outside the unit circle and the numerical spread of repeated roots on it (the
+        # sampled integrator x double integrator: a triple root at z = 1 computed up to ~1e-4
+        # off); Z is the same for any r with no closed-loop pole in 1 < |z| < r
+        mag = np.abs(den_roots)
+        near = np.where((mag > 1.0) & (mag < 1.0 + 1e-2), mag - 1.0, 0.0)
+        r = 1.0 + max(1e-4, 2.0 * float(np.max(near, initial=0.0)))
         th = np.concatenate([[0.0], np.logspace(np.log10((r - 1.0) * 1e-3), np.log10(np.pi), n)])
         z = r * np.exp(1j * th)
         P_out = np.sum(np.abs(den_roots) > r, axis=-1)
