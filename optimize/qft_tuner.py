@@ -150,7 +150,7 @@ class TuneResult:
                 "rounds": self.rounds, "wall_time_s": self.wall_time_s,
                 "search_time_s": getattr(self, "search_time_s", None), "verify_time_s": getattr(self, "verify_time_s", None), "verification": self.verification,
                 "diagnosis": self.diagnosis, "infeasibility_proof": getattr(self, "proof", []),
-                "advice": getattr(self, "advice", None),
+                "advice": getattr(self, "advice", None), "resumed_from": getattr(self, "resumed_from", None),
                 "note": "accepted only if the classical verifier passes (verification.passed); never the tuner's loss"}
 
 
@@ -264,17 +264,12 @@ def _setup(plant, specs, design_omegas, structure: Structure, options: TuneOptio
                       seeds, ref_theta, bounds, loops)
 
 
-def _search(S: _TuneSetup, st: _TuneState, r: int, bar):
+def _search(S: _TuneSetup, st: _TuneState, r: int, bar, built=None):
     """Round r's template problem and batched solve; sets ``st.theta/f/c/best``. Returns
-    (problem, padded template size, round record, (t_start, t_solve_start, t_solve_end))."""
-    o = S.options
+    (problem, padded template size, round record, (t_start, t_solve_start, t_solve_end)).
+    ``built``: the round's (problem, padded size) when already built (:func:`_round_problem`)."""
     tr0 = time.perf_counter()
-    # template plants padded to a bucket (16, 32, 64, ...): one compiled solver serves every
-    # round (and every problem of a sweep) with the same bucket; a round that adds plants past
-    # the bucket compiles once more
-    n_cap = _bucket(n_samples(st.samples))
-    problem = build_problem(S.structure, S.plant, S.specs, _pad(st.samples, n_cap), S.design_omegas, S.disc,
-                            o.n_dense, prefilter=S.pf, tracking_margin_db=o.tracking_margin_db)
+    problem, n_cap = _round_problem(S, st) if built is None else built
 
     def cb(n, f, c):
         bar.update(n)
@@ -282,21 +277,43 @@ def _search(S: _TuneSetup, st: _TuneState, r: int, bar):
         bar.set_postfix(round=r + 1, feasible=int(ok.sum()),
                         best_khf=f"{10 ** (np.min(f[ok]) / 20):.4g}" if ok.any() else "-")
     if st.init_theta is None:
-        f0, c0 = S.evaluate(S.seeds, problem.data, problem.required)
-        st.init_theta = S.seeds[int(np.argmax(c0))] if not np.any(c0 >= 0) else S.seeds[int(np.argmin(np.where(c0 >= 0, f0, np.inf)))]
+        _set_initial(S, st, *S.evaluate(S.seeds, problem.data, problem.required))
     tb = time.perf_counter()
     theta, f, c, stats = S.solve(st.theta0, problem.data, cb, bounds=S.bounds, required=problem.required)
     ts = time.perf_counter()
+    rec = _search_record(S, st, r, theta, f, c, stats)
+    return problem, n_cap, rec, (tr0, tb, ts)
+
+
+def _round_problem(S: _TuneSetup, st: _TuneState):
+    """The round's template problem (templates, bounds, dense responses) and padded template size."""
+    o = S.options
+    # template plants padded to a bucket (16, 32, 64, ...): one compiled solver serves every
+    # round (and every problem of a sweep) with the same bucket; a round that adds plants past
+    # the bucket compiles once more
+    n_cap = _bucket(n_samples(st.samples))
+    problem = build_problem(S.structure, S.plant, S.specs, _pad(st.samples, n_cap), S.design_omegas, S.disc,
+                            o.n_dense, prefilter=S.pf, tracking_margin_db=o.tracking_margin_db)
+    return problem, n_cap
+
+
+def _set_initial(S: _TuneSetup, st: _TuneState, f0, c0):
+    """The initial controller (reported beside the result): the best feasible seed, else the least violating."""
+    st.init_theta = S.seeds[int(np.argmax(c0))] if not np.any(c0 >= 0) else S.seeds[int(np.argmin(np.where(c0 >= 0, f0, np.inf)))]
+
+
+def _search_record(S: _TuneSetup, st: _TuneState, r: int, theta, f, c, stats) -> dict:
+    """Takes one solve's result (every start's point, objective, min margin): sets
+    ``st.theta/f/c/best``, returns the round record."""
     st.theta, st.f, st.c = theta, f, c
     feas = c >= 0
     i = int(np.argmin(np.where(feas, f, np.inf))) if feas.any() else int(np.argmax(c))
     st.best = theta[i]
-    rec = {"round": r + 1, "n_template_plants": n_samples(st.samples), "n_feasible_starts": int(feas.sum()),
-           "best_hf_gain": float(10 ** (f[i] / 20)), "best_min_margin_db": float(c[i]),
-           "solver": stats.to_dict(),
-           "reference_start": None if S.ref_theta is None else {"feasible": bool(feas[-1]),
-                                                                "hf_gain": float(10 ** (f[-1] / 20))}}
-    return problem, n_cap, rec, (tr0, tb, ts)
+    return {"round": r + 1, "n_template_plants": n_samples(st.samples), "n_feasible_starts": int(feas.sum()),
+            "best_hf_gain": float(10 ** (f[i] / 20)), "best_min_margin_db": float(c[i]),
+            "solver": stats.to_dict(),
+            "reference_start": None if S.ref_theta is None else {"feasible": bool(feas[-1]),
+                                                                 "hf_gain": float(10 ** (f[-1] / 20))}}
 
 
 def _fit_prefilter(S: _TuneSetup, st: _TuneState, r: int, n_cap: int, C, rec: dict):
@@ -356,9 +373,17 @@ def _augment(S: _TuneSetup, st: _TuneState, bad: dict):
 
 def _round(S: _TuneSetup, st: _TuneState, r: int, bar, verify_result: bool) -> bool:
     """One round (search, prefilter, worst case, verification, augmentation); True = stop."""
+    problem, n_cap, rec, times = _search(S, st, r, bar)
+    return _finish_round(S, st, r, problem, n_cap, rec, times, verify_result)
+
+
+def _finish_round(S: _TuneSetup, st: _TuneState, r: int, problem, n_cap: int, rec: dict, times,
+                  verify_result: bool) -> bool:
+    """The stages of round r after its search (prefilter, worst case, verification,
+    augmentation); True = stop."""
     o = S.options
     last = r == o.max_rounds - 1
-    problem, n_cap, rec, (tr0, tb, ts) = _search(S, st, r, bar)
+    tr0, tb, ts = times
     if not np.any(st.c >= 0):
         rec["blocking"] = describe_violation(problem, np.asarray(S.cfn(jnp.asarray(st.best), problem.data)) - problem.required)
         rec["proof"] = problem.empty_bounds
@@ -416,25 +441,77 @@ def _result(S: _TuneSetup, st: _TuneState, t0: float) -> TuneResult:
 
 def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions = TuneOptions(),
          progress: bool = True, initial_samples: dict | None = None, verify_result: bool = True,
-         reference=None) -> TuneResult:
+         reference=None, checkpoint=None, checkpoint_key: str = "") -> TuneResult:
     """Tune ``structure`` for ``plant`` against ``specs`` at ``design_omegas`` (rad/s).
     ``reference = (controller, prefilter)`` (a given design, e.g. the config's hand design or the
     vehicle's current tuning in a retuning script) becomes one extra start when it fits the
     structure. Stages: :func:`_setup`, then per round :func:`_search` (solve), :func:`_fit_prefilter`,
-    :func:`_worst_case`, :func:`_verify_design`, :func:`_augment`; :func:`_result`."""
+    :func:`_worst_case`, :func:`_verify_design`, :func:`_augment`; :func:`_result`.
+    ``checkpoint`` (a file path): the state after every completed round is saved there, and a
+    run finding a checkpoint with the same ``checkpoint_key`` continues after its last round, to
+    the same result as an uninterrupted run (every round is deterministic given its state)."""
     t0 = time.perf_counter()
     if structure.kind != "controller":
         raise QFTInputError("structure.kind", structure.kind, "tune a controller structure")
     samples = initial_samples if initial_samples is not None else template_samples(plant, options.n_sobol, options.seed)
     S = _setup(plant, specs, design_omegas, structure, options, reference)
     st = _TuneState(samples, S.seeds)
+    first, searched = 0, None
+    if checkpoint is not None:
+        saved = _load_round_checkpoint(checkpoint, checkpoint_key)
+        if saved is not None:
+            first, st, searched = saved
+    resumed = None if checkpoint is None or (first == 0 and searched is None) else \
+        {"round": first + 1, "after_search": searched is not None}
     total = options.max_rounds * (options.solver.n_outer * options.solver.n_inner + options.solver.lbfgs_steps)
     bar = tqdm(total=total, desc=f"tuning {options.n_starts} starts", unit="it", disable=not progress, leave=False)
-    for r in range(options.max_rounds):
-        if _round(S, st, r, bar, verify_result):
+    for r in range(first, options.max_rounds):
+        if searched is not None and r == first:      # resumed after this round's search
+            now = time.perf_counter()
+            problem, n_cap = _round_problem(S, st)
+            rec, times = searched, (now, now, now)
+        else:
+            problem, n_cap, rec, times = _search(S, st, r, bar)
+            if checkpoint is not None:
+                _save_round_checkpoint(checkpoint, checkpoint_key, r, st, searched=rec)
+        if _finish_round(S, st, r, problem, n_cap, rec, times, verify_result):
             break
+        if checkpoint is not None:
+            _save_round_checkpoint(checkpoint, checkpoint_key, r + 1, st)
     bar.close()
-    return _result(S, st, t0)
+    res = _result(S, st, t0)
+    res.resumed_from = resumed
+    return res
+
+
+def _save_round_checkpoint(path, key: str, next_round: int, st: _TuneState, searched: dict | None = None) -> None:
+    """The state after a completed round, or (``searched``: that round's search record) after the
+    search of round ``next_round``, the costly stage; the compiled margin function is rebuilt."""
+    import os
+    import pickle
+    from pathlib import Path
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v for k, v in vars(st).items() if k != "margin_fn"}
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_bytes(pickle.dumps({"key": key, "next_round": next_round, "state": state, "searched": searched}))
+    os.replace(tmp, path)
+
+
+def _load_round_checkpoint(path, key: str):
+    """(round, state, that round's search record or None) of a checkpoint with the same key, else None."""
+    import pickle
+    from pathlib import Path
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        d = pickle.loads(path.read_bytes())
+    except (pickle.UnpicklingError, EOFError, AttributeError, ValueError):
+        return None
+    if d.get("key") != key:
+        return None
+    return d["next_round"], _TuneState(**d["state"]), d.get("searched")
 
 
 def _advice(status: str, diag: list, proof: list) -> str | None:
@@ -538,16 +615,18 @@ def options_from_config(cfg, tune_table: dict | None = None) -> tuple[Structure,
     return structure, replace(opts, discrete=cfg.loop if want else None, verification=cfg.verification)
 
 
-def tune_config(cfg, progress: bool = True) -> TuneResult:
-    """Tune the problem of a loaded config (``qftjax.config.ProblemConfig``)."""
+def tune_config(cfg, progress: bool = True, checkpoint=None) -> TuneResult:
+    """Tune the problem of a loaded config (``qftjax.config.ProblemConfig``); ``checkpoint``: a
+    file for the per-round state (resumed when it belongs to the same config)."""
     if cfg.tune is None:
         raise QFTInputError("design.tune", None, "the config has no [design.tune] table")
     structure, opts = options_from_config(cfg)
     return tune(cfg.plant, list(cfg.specs), cfg.frequencies_rad_s, structure, opts, progress=progress,
-                reference=(cfg.controller, cfg.prefilter))
+                reference=(cfg.controller, cfg.prefilter), checkpoint=checkpoint,
+                checkpoint_key=f"{cfg.sha256}|{structure!r}|{opts!r}")
 
 
-def tune_from_config(cfg, progress: bool = True) -> TuneResult:
+def tune_from_config(cfg, progress: bool = True, checkpoint=None) -> TuneResult:
     """Entry point of ``qftjax design``: the tuner builds its own templates and bounds per round
     (plus worst-case plants, and the effective sampled-loop templates)."""
-    return tune_config(cfg, progress=progress)
+    return tune_config(cfg, progress=progress, checkpoint=checkpoint)

@@ -70,16 +70,42 @@ def set_keys(text: str, section: str, values: dict, note: str = "") -> str:
 
 
 def tuned_toml(study, theta, template) -> str:
-    """The tuned config text (validated by the caller with ``sims.study.parse_study``)."""
-    text = drop_section(study.text, "tuning")
+    """The tuned config text (validated by the caller with ``sims.study.parse_study``): the input
+    text with its comments, the tuned values set in place; when the input's layout defeats the
+    in-place edit (tables written inline), the parsed config with the values set, rewritten."""
     C, F = pm.design_values(theta, template)
-    text = set_keys(text, "design", {"controller": {"num": C.num.tolist(), "den": C.den.tolist()},
-                                     "prefilter": {"num": F.num.tolist(), "den": F.den.tolist()}},
-                    "joint tuning (qftjax tune)")
-    for a in pm.AXES:
-        vals = pm.fuzzy_axis_values(theta, template, a, getattr(study.fuzzy, a))
+    design = {"controller": {"num": C.num.tolist(), "den": C.den.tolist()},
+              "prefilter": {"num": F.num.tolist(), "den": F.den.tolist()}}
+    fuzzy = {a: pm.fuzzy_axis_values(theta, template, a, getattr(study.fuzzy, a)) for a in pm.AXES}
+    text = drop_section(study.text, "tuning")
+    for sub in ("design.controller", "design.prefilter"):   # written as [design] keys below
+        text = drop_section(text, sub)
+    text = set_keys(text, "design", design, "joint tuning (qftjax tune)")
+    for a, vals in fuzzy.items():
         text = set_keys(text, f"fuzzy.{a}", vals, "joint tuning (qftjax tune)")
-    return text
+    import tomllib
+    try:
+        tomllib.loads(text)
+        return text
+    except tomllib.TOMLDecodeError:
+        pass
+    from qftjax.config.toml_write import dumps, provenance_header
+    raw = tomllib.loads(study.text)
+    raw.pop("tuning", None)
+    raw.setdefault("design", {}).update(design)
+    for a, vals in fuzzy.items():
+        raw.setdefault("fuzzy", {}).setdefault(a, {}).update(_plain(vals))
+    return dumps(raw, f"tuned by joint tuning (qftjax tune) from {study.source}\n" + provenance_header(study.text))
+
+
+def _plain(v):
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return [_plain(x) for x in v]
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    return v
 
 
 # ----------------------------------------------------------------------------- plots

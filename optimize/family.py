@@ -1,0 +1,409 @@
+"""Family tuning: the multi-start search of many design problems of the same shapes in one
+vectorised solver (vmap over family × starts).
+
+``tune_family(members)`` tunes every member exactly as :func:`optimize.qft_tuner.tune` does,
+round by round, but each round's search stage (the expensive gradient multi-start solve of
+:mod:`optimize.solver`) runs for every member at once: the problem data (templates, bounds,
+dense responses), search boxes, required margins and starts of all members are stacked on a
+leading *family* axis and every solver step is one jitted call of the same kernels vmapped over
+(members, starts). XLA may round a vmapped batch differently from the one-member solver (seen
+on CPU for some batch sizes and problems), and the multi-start non-convex search can turn that
+round-off into another local optimum of similar HF gain: see the benchmark
+``experiments/benchmarks/sweep_family.py``. The cheap per-member stages (prefilter fit, worst-case search, classical
+verification, template augmentation) then run member by member with the tuner's own functions.
+
+Equivalence with one-by-one tuning: every member runs exactly the iterations it would run
+alone — the solver's early stops (outer loop, L-BFGS polish) are decided per member, and a
+member that has stopped is frozen (its updates are computed with the others' but discarded) —
+so the designs agree with :func:`~optimize.qft_tuner.tune` up to floating-point round-off of the
+batched kernels, and the verdicts are the same classical verifier's. Once at most half of a
+batch is still in the outer loop, the running members move to a smaller batch (a power of two,
+at least 1/8 of the first), so stopped members stop costing compute.
+
+Members whose round-1 problems do not share the solver's shapes (another structure, number of
+starts, design frequencies, template size bucket, sampled loop ...) are grouped by shape; a
+member alone in its group is tuned one by one (:func:`~optimize.qft_tuner.tune`'s own solver),
+and its result says so (``FamilyMember.mode``). In later rounds the members still running are
+batched again (a round whose template grows past the size bucket regroups by shape); the
+family axis is padded to a power of two (repeating a member, its results dropped) so a
+handful of compilations serve every round (and, on CPU, the batched kernels have then given
+bitwise the one-member solver's numbers in every case tried; other batch sizes may round
+differently, which in a multi-start non-convex search can change the design found).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from qftjax.errors import QFTInputError
+from optimize.constraints import _constraint_fn
+from optimize.solver import SolverOptions, SolverStats, _best_feasible, _compile, _f64, _keep
+
+__all__ = ["BATCHINGS", "FamilyMember", "make_family_solver", "plan_modes", "tune_family"]
+
+
+# ---------------------------------------------------------------------------- the family solver
+
+@dataclass(frozen=True)
+class _FamilyKernels:
+    """The per-problem solver kernels (:func:`optimize.solver._compile`) vmapped over a leading
+    family axis: every argument carries it (data, box and required margins included)."""
+
+    opts: SolverOptions
+    constraints: object
+    vg: object              # (theta (V,B,n), lam (V,B,M), rho (V,B), data (V,...)) -> ((L, (f, c)), grad)
+    adam_init: object
+    lbfgs_init: object
+    adam_step: object
+    lbfgs_step: object
+    keep: object
+    select: object          # (active (V,), new, old) -> new where active else old (any pytree)
+
+
+def _take(tree, ids):
+    """Rows ``ids`` of every leaf (the family axis)."""
+    ix = jnp.asarray(ids)
+    return jax.tree_util.tree_map(lambda x: x[ix], tree)
+
+
+def _scatter(full, ids, part):
+    """``full`` with rows ``ids`` replaced by ``part`` (the first row of a repeated member)."""
+    ids = np.asarray(ids)
+    first = np.unique(ids, return_index=True)[1]
+    ix, rows = jnp.asarray(ids[first]), jnp.asarray(first)
+    return jax.tree_util.tree_map(lambda f, x: f.at[ix].set(x[rows]), full, part)
+
+
+def _select(active, new, old):
+    return jax.tree_util.tree_map(
+        lambda a, b: jnp.where(jnp.reshape(active, active.shape + (1,) * (a.ndim - 1)), a, b), new, old)
+
+
+BATCHINGS = ("auto", "vmap")
+
+
+def _batching(batching: str | None) -> str:
+    """How a family solve runs over its members: "vmap" (the kernels vmapped over the family;
+    "auto", the default, is "vmap")."""
+    b = batching or "auto"
+    if b not in BATCHINGS:
+        raise QFTInputError("batching", b, f"one of {list(BATCHINGS)}")
+    return "vmap"
+
+
+def _over_members(fn, batching: str):
+    return jax.vmap(fn)
+
+
+def make_family_solver(objective, constraints, opts: SolverOptions, batching: str | None = None):
+    """``solve(theta0 (V, B, n), data (stacked, leading V), lo (V, n), hi (V, n), required (V, M),
+    progress=None) -> (theta (V,B,n), f (V,B), min_margin (V,B), [SolverStats] * V)`` and
+    ``evaluate(theta (V,B,n), data, required (V,M)) -> (f, min_margin)``: member v's result is
+    :func:`optimize.solver.make_solver`'s ``solve(theta0[v], data[v], bounds=(lo[v], hi[v]),
+    required=required[v])`` (the same kernels, iterations and early stops)."""
+    K = _compile(objective, constraints, opts)
+    over = lambda fn: jax.jit(_over_members(fn, _batching(batching)))   # noqa: E731
+    FK = _FamilyKernels(opts, constraints, over(K.vg), jax.vmap(jax.vmap(K.adam.init)),
+                        jax.vmap(jax.vmap(K.lbfgs.init)), over(K.adam_step), over(K.lbfgs_step), over(_keep),
+                        jax.jit(_select))
+
+    def solve(theta0, data, lo, hi, required, progress=None):
+        return _solve_family(FK, theta0, data, lo, hi, required, progress)
+
+    def evaluate(theta, data, required):
+        return _evaluate_family(FK, theta, data, required)
+    return solve, evaluate
+
+
+def _member0(data):
+    return jax.tree_util.tree_map(lambda x: x[0], data)
+
+
+def _n_constraints(FK: _FamilyKernels, theta, data) -> int:
+    return jax.eval_shape(FK.constraints, theta[0, 0], _member0(data)).shape[0]
+
+
+def _evaluate_family(FK: _FamilyKernels, theta, data, required):
+    theta = _f64(theta)
+    V, B = theta.shape[:2]
+    M = _n_constraints(FK, theta, data)
+    _, (f, c) = FK.vg(theta, _f64(np.zeros((V, B, M))), _f64(np.ones((V, B))), data)[0]
+    return np.asarray(f), np.asarray(jnp.min(c - _f64(required)[:, None, :], -1))
+
+
+def _adam_loop(FK, P, theta, best, lam, rho, n: int):
+    st = FK.adam_init(theta)
+    for _ in range(n):
+        (_, (f, c)), g = FK.vg(theta, lam, rho, P["data"])
+        theta, st, best = FK.adam_step(theta, g, st, f, c, best, P["lo"], P["hi"], P["req"])
+    return theta, best
+
+
+def _multiplier_update(FK, P, theta, lam, rho, prev):
+    opts = FK.opts
+    (_, (f, c)), _ = FK.vg(theta, lam, rho, P["data"])
+    cm = c - opts.margin_db
+    lam = jnp.maximum(0.0, lam - rho[..., None] * cm)
+    worst = jnp.min(cm, -1)
+    rho = jnp.where(worst < jnp.minimum(0.0, 0.5 * prev), jnp.minimum(rho * 4.0, opts.rho_max), rho)
+    return lam, rho, worst
+
+
+def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=None):
+    """:func:`optimize.solver._solve` with a family axis; early stops per member (a stopped
+    member's state is frozen)."""
+    opts = FK.opts
+    theta = _f64(theta0)
+    V, B, n = theta.shape
+    lo, hi = _f64(lo), _f64(hi)
+    theta = jnp.clip(theta, lo[:, None], hi[:, None])
+    M = _n_constraints(FK, theta, data)
+    P = {"data": data, "lo": lo, "hi": hi, "req": _f64(required)}
+    lam = _f64(np.zeros((V, B, M)))
+    rho = _f64(np.full((V, B), opts.rho0))
+    best = (theta, _f64(np.full((V, B), np.inf)), _f64(np.full((V, B), -np.inf)))
+    n_adam = np.zeros(V, int)
+    if opts.n_feasibility:      # phase 1 (every member runs it in full)
+        rf = _f64(np.full((V, B), opts.rho_max))
+        theta, best = _adam_loop(FK, P, theta, best, lam, rf, opts.n_feasibility)
+        theta = jnp.where((best[2] >= 0)[..., None], best[0], theta)
+        n_adam += opts.n_feasibility
+    # augmented-Lagrangian outer loop, stationary stop per member; once at most half of the
+    # batch is still running, the running members move to a smaller batch (a power of two, at
+    # least V / 8: a few compiled sizes), the others keep their final state
+    prev = _f64(np.full((V, B), -np.inf))
+    hist = [[] for _ in range(V)]
+    active = np.ones(V, bool)
+    state = (theta, best, lam, rho, prev)       # of every member (rows of the batch ``ids`` are current)
+    ids = np.arange(V)                          # batch row -> member (padding rows repeat one)
+    Pc, cur = P, state
+    min_batch = max(1, V // 8)
+    for k in range(opts.n_outer):
+        if not active.any():
+            break
+        run = np.flatnonzero(active)
+        if len(ids) > 1 and _pow2(len(run)) <= len(ids) // 2 and _pow2(len(run)) >= min_batch:
+            state = _scatter(state, ids, cur)
+            ids = np.concatenate([run, np.repeat(run[:1], _pow2(len(run)) - len(run))])
+            Pc = {key: _take(v, ids) for key, v in P.items()}
+            cur = _take(state, ids)
+        theta, best, lam, rho, prev = cur
+        th2, best2 = _adam_loop(FK, Pc, theta, best, lam, rho, opts.n_inner)
+        lam2, rho2, prev2 = _multiplier_update(FK, Pc, th2, lam, rho, prev)
+        cur = FK.select(jnp.asarray(active[ids]), (th2, best2, lam2, rho2, prev2), cur)
+        bf, bc = np.asarray(cur[1][1]), np.asarray(cur[1][2])
+        seen = set()
+        for row, v in enumerate(ids):
+            if not active[v] or v in seen:
+                continue
+            seen.add(v)
+            h = hist[v]
+            h.append(_best_feasible(bf[row], bc[row]))
+            n_adam[v] += opts.n_inner
+            if k + 1 >= opts.min_outer and np.isfinite(h[-1]) and len(h) >= 2 and abs(h[-1] - h[-2]) < opts.stop_tol_db:
+                active[v] = False
+        if progress is not None:
+            progress(opts.n_inner, bf, bc)
+    theta, best, lam, rho, prev = _scatter(state, ids, cur)
+    # L-BFGS polish from each start's best point, stationary stop per member
+    theta = best[0]
+    st = FK.lbfgs_init(theta)
+    active = np.ones(V, bool)
+    n_lb = np.zeros(V, int)
+    last = [None] * V
+    for i in range(opts.lbfgs_steps):
+        if not active.any():
+            break
+        (_, (f, c)), g = FK.vg(theta, lam, rho, data)
+        th2, st2, best2 = FK.lbfgs_step(theta, g, st, f, c, best, lo, hi, P["req"])
+        theta, st, best = FK.select(jnp.asarray(active), (th2, st2, best2), (theta, st, best))
+        n_lb[active] += 1
+        if i % 5 == 4:
+            bf, bc = np.asarray(best[1]), np.asarray(best[2])
+            for v in np.flatnonzero(active):
+                top = np.sort(np.where(bc[v] >= 0, bf[v], np.inf))[:opts.n_polish]
+                fin = np.isfinite(top)
+                if (last[v] is not None and fin.any() and np.array_equal(fin, np.isfinite(last[v]))
+                        and np.max(np.abs(top[fin] - last[v][fin])) < 1e-3):
+                    active[v] = False
+                else:
+                    last[v] = top
+    (_, (f, c)), _ = FK.vg(theta, lam, rho, data)
+    best = FK.keep(best, theta, f, c, P["req"])
+    best_th, best_f, best_c = (np.asarray(x) for x in best)
+    if progress is not None:
+        progress(opts.lbfgs_steps, best_f, best_c)
+    stats = [SolverStats(len(h), int(na), int(nl), tuple(None if not np.isfinite(x) else x for x in h))
+             for h, na, nl in zip(hist, n_adam, n_lb)]
+    return best_th, best_f, best_c, stats
+
+
+_FAMILY_SOLVERS: dict = {}
+
+
+def family_solver(structure, pf, opts: SolverOptions, batching: str | None = None):
+    """The (cached) family solver of a structure (+ prefilter): objective 20·log10 k_hf and the
+    tuner's constraint function, as :func:`optimize.qft_tuner._setup` builds them."""
+    key = (structure, pf, opts, _batching(batching))
+    if key not in _FAMILY_SOLVERS:
+        nC = structure.n_params
+        objective = lambda th: 20.0 * jnp.log10(structure.hf_gain(th[:nC]))  # noqa: E731
+        _FAMILY_SOLVERS[key] = make_family_solver(objective, _constraint_fn(structure, pf), opts, key[-1])
+    return _FAMILY_SOLVERS[key]
+
+
+# ---------------------------------------------------------------------------- family tuning
+
+@dataclass
+class FamilyMember:
+    """One design problem of a family (the arguments of :func:`optimize.qft_tuner.tune`)."""
+
+    plant: object
+    specs: list
+    design_omegas: object
+    structure: object
+    options: object                      # optimize.qft_tuner.TuneOptions
+    reference: tuple | None = None
+    initial_samples: dict | None = None
+    mode: str = field(default="", init=False)   # set by tune_family: "vectorised" | "sequential"
+
+
+def _signature(S, problem) -> tuple:
+    """What must agree for two round problems to share one family solve."""
+    leaves, tree = jax.tree_util.tree_flatten(problem.data)
+    return (S.structure, S.pf, S.options.solver, np.shape(S.seeds), np.shape(problem.required), tree,
+            tuple((np.shape(x), jnp.result_type(x)) for x in leaves))
+
+
+def _pow2(n: int) -> int:
+    return 1 << max(0, int(n - 1).bit_length())
+
+
+def _stack(trees):
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+
+
+def plan_modes(members, min_group: int = 2) -> list:
+    """The mode :func:`tune_family` gives each member: "vectorised" when its round-1 problem
+    shares its shapes with at least ``min_group - 1`` other members, else "sequential" (a resumed
+    sweep plans with every member of the chunk, finished ones included, so a member keeps its
+    mode)."""
+    from optimize import qft_tuner as qt
+    sigs = []
+    for m in members:
+        o = m.options
+        samples = m.initial_samples if m.initial_samples is not None else qt.template_samples(m.plant, o.n_sobol, o.seed)
+        S = qt._setup(m.plant, m.specs, m.design_omegas, m.structure, o, m.reference)
+        sigs.append(_signature(S, qt._round_problem(S, qt._TuneState(samples, S.seeds))[0]))
+    return ["vectorised" if sum(t == s for t in sigs) >= min_group else "sequential" for s in sigs]
+
+
+def tune_family(members, progress: bool = True, verify_result: bool = True, on_done=None,
+                min_group: int = 2, modes: list | None = None, batching: str | None = None) -> list:
+    """Tune every member (list of :class:`FamilyMember`); returns their
+    :class:`~optimize.qft_tuner.TuneResult` in order. ``on_done(i, result)`` is called as soon as
+    member i has finished its last round (for checkpoints). Members whose round-1 problem shares
+    its shapes with fewer than ``min_group - 1`` others are tuned one by one, unless ``modes``
+    (per member, see :func:`plan_modes`) says otherwise. ``batching``: how a family solve runs
+    over its members (:func:`_batching`: "vmap", "map" or "auto")."""
+    from optimize import qft_tuner as qt
+
+    t0 = time.perf_counter()
+    members = list(members)
+    for m in members:
+        if m.structure.kind != "controller":
+            raise QFTInputError("structure.kind", m.structure.kind, "tune a controller structure")
+    Ss, sts = [], []
+    for m in members:
+        o = m.options
+        samples = m.initial_samples if m.initial_samples is not None else qt.template_samples(m.plant, o.n_sobol, o.seed)
+        S = qt._setup(m.plant, m.specs, m.design_omegas, m.structure, o, m.reference)
+        Ss.append(S)
+        sts.append(qt._TuneState(samples, S.seeds))
+    total = sum(S.options.max_rounds * (S.options.solver.n_outer * S.options.solver.n_inner
+                                        + S.options.solver.lbfgs_steps) for S in Ss)
+    bar = tqdm(total=total, desc=f"tuning a family of {len(members)}", unit="it", disable=not progress, leave=False)
+    results = [None] * len(members)
+    running = list(range(len(members)))
+    r = 0
+    while running:
+        tr0 = time.perf_counter()
+        problems = {i: qt._round_problem(Ss[i], sts[i]) for i in running}
+        groups: dict = {}
+        for i in running:
+            groups.setdefault(_signature(Ss[i], problems[i][0]), []).append(i)
+        if r == 0:
+            for g in groups.values():
+                for i in g:
+                    members[i].mode = (modes[i] if modes is not None else
+                                       "vectorised" if len(g) >= min_group else "sequential")
+        recs, times = {}, {}
+        for g in groups.values():
+            seq = [i for i in g if members[i].mode == "sequential"]
+            vec = [i for i in g if members[i].mode != "sequential"]
+            for i in seq:           # exactly tune()'s search
+                _, _, rec, tm = qt._search(Ss[i], sts[i], r, bar, built=problems[i])
+                recs[i], times[i] = rec, (tr0, tm[1], tm[2])
+            if vec:
+                tb, ts = _family_search(Ss, sts, problems, vec, r, bar, recs, batching)
+                for i in vec:
+                    times[i] = (tr0, tb, ts)
+        nxt = []
+        for i in running:
+            problem, n_cap = problems[i]
+            shift = time.perf_counter() - times[i][2]     # this member's stages time from now on
+            stop = qt._finish_round(Ss[i], sts[i], r, problem, n_cap, recs[i],
+                                    tuple(t + shift for t in times[i]), verify_result)
+            if stop or r + 1 >= Ss[i].options.max_rounds:
+                results[i] = qt._result(Ss[i], sts[i], t0)
+                results[i].family_mode = members[i].mode
+                if on_done is not None:
+                    on_done(i, results[i])
+            else:
+                nxt.append(i)
+        running = nxt
+        r += 1
+    bar.close()
+    return results
+
+
+def _padded(n: int, r: int, batching: str) -> int:
+    """Family axis of a solve of ``n`` members in round ``r``: the next power of two, so a
+    handful of compiled sizes serve every round (and vmapped batches of some sizes, e.g. 3, round
+    the gradients differently from the one-member solver)."""
+    return _pow2(n)
+
+
+def _family_search(Ss, sts, problems, idx, r: int, bar, recs, batching=None):
+    """One family solve of round r for members ``idx`` (same signature); fills ``recs``."""
+    from optimize import qft_tuner as qt
+
+    S0 = Ss[idx[0]]
+    solve, evaluate = family_solver(S0.structure, S0.pf, S0.options.solver, batching)
+    V = _padded(len(idx), r, _batching(batching))
+    pad = idx + [idx[0]] * (V - len(idx))
+    data = _stack([problems[i][0].data for i in pad])
+    req = np.stack([np.asarray(problems[i][0].required, float) for i in pad])
+    lo = np.stack([np.asarray(Ss[i].bounds[0], float) for i in pad])
+    hi = np.stack([np.asarray(Ss[i].bounds[1], float) for i in pad])
+    need_init = [i for i in idx if sts[i].init_theta is None]
+    if need_init:
+        f0, c0 = evaluate(np.stack([Ss[i].seeds for i in pad]), data, req)
+        for v, i in enumerate(idx):
+            if sts[i].init_theta is None:
+                qt._set_initial(Ss[i], sts[i], f0[v], c0[v])
+
+    def cb(n, f, c):
+        bar.update(n * len(idx))
+        bar.set_postfix(round=r + 1, members=len(idx))
+    tb = time.perf_counter()
+    theta, f, c, stats = solve(np.stack([sts[i].theta0 for i in pad]), data, lo, hi, req, cb)
+    ts = time.perf_counter()
+    for v, i in enumerate(idx):
+        recs[i] = qt._search_record(Ss[i], sts[i], r, theta[v], f[v], c[v], stats[v])
+    return tb, ts
