@@ -57,8 +57,12 @@ def discrete_parts(cfg: ProblemConfig, G: TransferFunction, F: TransferFunction 
             "controller": tf_json(as_tf(Gd)), "prefilter": tf_json(as_tf(Fd))}
 
 
-def run_design(cfg: ProblemConfig, out: Path, svg: bool = False, progress: bool = True) -> dict:
-    """Run the whole frequency-domain design into directory ``out`` (must exist, empty)."""
+def run_design(cfg: ProblemConfig, out: Path, svg: bool = False, progress: bool = True, verify_design: bool = True,
+               checkpoint: Path | None = None) -> dict:
+    """Run the whole frequency-domain design into directory ``out`` (must exist, empty).
+    ``verify_design=False`` stops before the classical verification (``qftjax run`` verifies in a
+    stage of its own, :func:`verify_into`); ``passed`` is then None. ``checkpoint``: the tuner's
+    per-round state file (an interrupted design resumes from it)."""
     t0 = time.perf_counter()
     steps = tqdm(total=5, desc="design", disable=not progress, unit="step")
     samples = cfg.template_samples()
@@ -77,7 +81,7 @@ def run_design(cfg: ProblemConfig, out: Path, svg: bool = False, progress: bool 
             from optimize.qft_tuner import tune_from_config
         except ImportError as exc:
             raise QFTInputError("design.tune", cfg.tune, f"the tuner is not available ({exc})") from None
-        result = tune_from_config(cfg, progress=progress)
+        result = tune_from_config(cfg, progress=progress, checkpoint=checkpoint)
         tune_info = result.to_json()
         G, F = result.controller, result.prefilter
     steps.update()
@@ -85,11 +89,7 @@ def run_design(cfg: ProblemConfig, out: Path, svg: bool = False, progress: bool 
     G_initial = cfg.controller
     if G_initial is None and cfg.tune is not None:
         G_initial = result.initial_controller
-    ver = verify(cfg.plant, G, F, specs, template_samples=samples, design_omegas=cfg.frequencies_rad_s,
-                 n_random=cfg.verification.n_random, seed=cfg.verification.seed,
-                 n_freq=cfg.verification.n_frequencies, step_time_s=cfg.verification.step_time_s,
-                 loop=cfg.loop, step_envelope=cfg.verification.step_envelope)
-    vj = ver.to_json()
+    vj = verify_into(cfg, G, F, out, samples, write=False) if verify_design else None
     steps.update()
     steps.set_postfix_str("plots")
     prov = provenance(cfg)
@@ -97,7 +97,7 @@ def run_design(cfg: ProblemConfig, out: Path, svg: bool = False, progress: bool 
     steps.update()
     steps.close()
     design = {
-        "name": cfg.name, "passed": vj["passed"],
+        "name": cfg.name, "passed": None if vj is None else vj["passed"],
         "controller": tf_json(G), "prefilter": tf_json(F),
         "controller_hf_gain": float(tf_json(G)["num"][0] / tf_json(G)["den"][0]),
         "controller_relative_degree": int(np.subtract(*G.degrees()[::-1])),
@@ -112,16 +112,42 @@ def run_design(cfg: ProblemConfig, out: Path, svg: bool = False, progress: bool 
     }
     if tune_info is not None:
         design["hf_gain"] = design["controller_hf_gain"]
-    if cfg.loop is not None and vj["passed"]:
-        from optimize.export import export_c_header, export_json
-
-        write_json(out / "controller_sos.json", export_json(G, F, cfg.loop, meta=prov))
-        (out / "qft_controller.h").write_text(export_c_header(G, F, cfg.loop))
-        design["exports"] = ["controller_sos.json", "qft_controller.h"]
+    if vj is not None:
+        design["exports"] = write_exports(cfg, G, F, out, vj, prov)
+        write_json(out / "verification.json", {**vj, "provenance": prov})
     write_json(out / "design.json", design)
-    write_json(out / "verification.json", {**vj, "provenance": prov})
     write_json(out / "bounds.json", {**bounds.to_json(), "provenance": prov})
     return design
+
+
+def verify_into(cfg: ProblemConfig, G: TransferFunction, F: TransferFunction | None, out: Path,
+                samples: dict | None = None, write: bool = True) -> dict:
+    """The classical verification of controller ``G`` and prefilter ``F`` on ``cfg`` (dense grid
+    over the template and fresh plants, stability, margins, step envelope, the sampled loop);
+    with ``write``: ``verification.json`` and, when it passes, the SOS JSON and C header in ``out``."""
+    samples = cfg.template_samples() if samples is None else samples
+    ver = verify(cfg.plant, G, F, list(cfg.specs), template_samples=samples, design_omegas=cfg.frequencies_rad_s,
+                 n_random=cfg.verification.n_random, seed=cfg.verification.seed,
+                 n_freq=cfg.verification.n_frequencies, step_time_s=cfg.verification.step_time_s,
+                 loop=cfg.loop, step_envelope=cfg.verification.step_envelope)
+    vj = ver.to_json()
+    if write:
+        prov = provenance(cfg)
+        vj["exports"] = write_exports(cfg, G, F, out, vj, prov)
+        write_json(out / "verification.json", {**vj, "provenance": prov})
+    return vj
+
+
+def write_exports(cfg: ProblemConfig, G, F, out: Path, vj: dict, prov: dict) -> list[str]:
+    """The flown controller as second-order sections (JSON) and a C header, for a verified design
+    with a sampled loop; [] otherwise."""
+    if cfg.loop is None or not vj["passed"]:
+        return []
+    from optimize.export import export_c_header, export_json
+
+    write_json(out / "controller_sos.json", export_json(G, F, cfg.loop, meta=prov))
+    (out / "qft_controller.h").write_text(export_c_header(G, F, cfg.loop))
+    return ["controller_sos.json", "qft_controller.h"]
 
 
 def write_plots(cfg, template, bounds, G, F, G_initial, samples, out: Path, svg: bool, recon: bool) -> list[str]:

@@ -106,3 +106,66 @@ def test_sweep_killed_then_resumed_equals_uninterrupted(tmp_path):
     b = _strip_times(json.loads((out / "sweep.json").read_text()))
     a.pop("config", None), b.pop("config", None)
     assert a == b
+
+
+def test_design_killed_after_the_search_resumes_to_the_same_design(tmp_path):
+    """The tuner checkpoints after each round's search (and after each round); SIGTERM after the
+    search, then ``design --resume``, gives the uninterrupted design exactly."""
+    from test_cli_design import SMALL
+    cfg = tmp_path / "tune.toml"
+    cfg.write_text(SMALL + "\n[design.tune]\nintegrators = 1\nreal_zeros = 2\nn_starts = 8\nmax_rounds = 2\n")
+    argv = ["design", "--config", str(cfg), "--no-progress"]
+    full = tmp_path / "full"
+    r = subprocess.run([sys.executable, "-m", "experiments.cli", *argv, "--out", str(full)], cwd=tmp_path,
+                       env=ENV, capture_output=True, text=True, timeout=900)
+    assert r.returncode in (0, 1), r.stderr[-2000:]
+    assert not (tmp_path / ".full.design-checkpoint").exists()           # removed once the design is written
+    out = tmp_path / "resumed"
+    ckpt = tmp_path / ".resumed.design-checkpoint" / "tuner.pkl"
+    p = _start([*argv, "--out", str(out)], tmp_path)
+    assert _wait_for(lambda: ckpt.is_file() or p.poll() is not None, 600)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=600)
+    if p.returncode in (0, 1):
+        pytest.skip("the design finished before the signal arrived")
+    assert p.returncode == 143, err[-2000:]
+    assert not out.exists() and ckpt.is_file()
+    r2 = subprocess.run([sys.executable, "-m", "experiments.cli", *argv, "--out", str(out), "--resume"],
+                        cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=900)
+    assert r2.returncode == r.returncode, r2.stderr[-2000:]
+    assert "resuming the tuning" in r2.stdout
+    a = json.loads((full / "design.json").read_text())
+    b = json.loads((out / "design.json").read_text())
+    assert a["controller"] == b["controller"] and a["prefilter"] == b["prefilter"]
+    assert _strip_times(a["tuning"]["rounds"]) == _strip_times(b["tuning"]["rounds"])
+    assert a["passed"] == b["passed"]
+    assert a["tuning"]["resumed_from"] is None and b["tuning"]["resumed_from"]["round"] == 1
+
+
+def test_run_killed_in_the_design_stage_resumes_to_the_uninterrupted_result(tmp_path):
+    """``qftjax run`` on a SISO problem with tuning (design, verify, report): SIGTERM once the
+    design stage's tuner has checkpointed, then a plain re-run: the stages' results equal an
+    uninterrupted run's."""
+    from test_cli_design import SMALL
+    cfg = tmp_path / "tune.toml"
+    cfg.write_text(SMALL + "\n[design.tune]\nintegrators = 1\nreal_zeros = 2\nn_starts = 8\nmax_rounds = 2\n")
+    argv = ["run", "--config", str(cfg), "--no-progress"]
+    full = tmp_path / "full"
+    r = subprocess.run([sys.executable, "-m", "experiments.cli", *argv, "--out", str(full)], cwd=tmp_path,
+                       env=ENV, capture_output=True, text=True, timeout=900)
+    assert r.returncode in (0, 1), r.stderr[-2000:]
+    out = tmp_path / "resumed"
+    p = _start([*argv, "--out", str(out)], tmp_path)
+    assert _wait_for(lambda: any(out.glob(".work/design-*/tuner.pkl")) or p.poll() is not None, 600)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=600)
+    if p.returncode in (0, 1):
+        pytest.skip("the run finished before the signal arrived")
+    assert p.returncode == 143, err[-2000:]
+    assert not (out / "design").exists() and json.loads((out / "summary.json").read_text())["interrupted_in"] == "design"
+    r2 = subprocess.run([sys.executable, "-m", "experiments.cli", *argv, "--out", str(out)], cwd=tmp_path,
+                        env=ENV, capture_output=True, text=True, timeout=900)
+    assert r2.returncode == r.returncode, r2.stderr[-2000:]
+    a = json.loads((full / "summary.json").read_text())["stages"]
+    b = json.loads((out / "summary.json").read_text())["stages"]
+    assert _strip_times(a) == _strip_times(b)

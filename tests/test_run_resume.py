@@ -1,4 +1,5 @@
-"""qftjax run: stages are written atomically and a re-run resumes after an interruption."""
+"""qftjax run: stages are written atomically, a re-run resumes after an interruption, a failing
+stage keeps what finished and says why; the real stages on a SISO problem (no flight stages)."""
 import json
 
 import experiments.commands.run as run_cmd
@@ -7,35 +8,95 @@ from experiments.cli import main
 from test_cli_design import SMALL
 
 
-def test_interrupted_run_resumes_without_redoing_completed_stages(tmp_path, monkeypatch):
-    cfg = tmp_path / "small.toml"
-    cfg.write_text(SMALL)
-    calls = []
-    interrupt = {"on": True}
-
-    def first(cfg, tmp, args, results):
+def _fake_stages(calls, interrupt, fail=None):
+    def first(run, tmp):
         calls.append("first")
         (tmp / "a.txt").write_text("done")
-        return {"passed": True, "value": 1}
+        return {"value": 1}
 
-    def second(cfg, tmp, args, results):
+    def second(run, tmp):
         calls.append("second")
-        assert results["first"]["value"] == 1
+        assert run.results["first"]["value"] == 1
         (tmp / "partial.txt").write_text("half")
         if interrupt["on"]:
             raise KeyboardInterrupt
-        return {"passed": True}
+        if fail:
+            raise RuntimeError(fail)
+        return {"value": 2}
 
-    monkeypatch.setattr(run_cmd, "stages", lambda: [("first", first), ("second", second)])
+    def report(run, tmp):
+        calls.append("report")
+        (tmp / "report.json").write_text(json.dumps({"seen": sorted(run.results)}))
+        return {}
+    return lambda: [("first", first, False), ("second", second, False), ("report", report, False)]
+
+
+def test_interrupted_run_resumes_without_redoing_completed_stages(tmp_path, monkeypatch):
+    cfg = tmp_path / "small.toml"
+    cfg.write_text(SMALL)
+    calls, interrupt = [], {"on": True}
+    monkeypatch.setattr(run_cmd, "stages", _fake_stages(calls, interrupt))
     out = tmp_path / "run"
     assert main(["run", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 130
     assert (out / "first" / "a.txt").exists() and not (out / "second").exists()
     interrupt["on"] = False
     assert main(["run", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 0
-    assert calls == ["first", "second", "second"]
+    assert calls == ["first", "second", "second", "report"]
     summary = json.loads((out / "summary.json").read_text())
-    assert set(summary["stages"]) == {"first", "second"}
+    assert set(summary["stages"]) == {"first", "second", "report"}
+    assert summary["stage_status"]["first"]["reused"] is True
     # a changed config invalidates the completed stages
     cfg.write_text(SMALL.replace("n_random = 20", "n_random = 21"))
     assert main(["run", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 0
-    assert calls == ["first", "second", "second", "first", "second"]
+    assert calls == ["first", "second", "second", "report", "first", "second", "report"]
+
+
+def test_failing_stage_keeps_finished_work_and_says_why(tmp_path, monkeypatch, capsys):
+    cfg = tmp_path / "small.toml"
+    cfg.write_text(SMALL)
+    calls = []
+    monkeypatch.setattr(run_cmd, "stages", _fake_stages(calls, {"on": False}, fail="solver diverged"))
+    out = tmp_path / "run"
+    assert main(["run", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 1
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["failed_stage"] == "second"
+    assert summary["stage_status"]["second"]["status"] == "failed"
+    assert "RuntimeError: solver diverged" in summary["stage_status"]["second"]["error"]
+    assert (out / "first" / "a.txt").exists() and not (out / "second").exists()
+    assert json.loads((out / "report" / "report.json").read_text()) == {"seen": ["first"]}
+    assert "[2/3 second] FAILED: RuntimeError: solver diverged" in capsys.readouterr().out
+
+
+def test_real_stages_on_a_siso_problem_skip_the_flight_stages(tmp_path):
+    cfg = tmp_path / "small.toml"
+    cfg.write_text(SMALL)
+    out = tmp_path / "run"
+    rc = main(["run", "--config", str(cfg), "--out", str(out), "--no-progress"])
+    summary = json.loads((out / "summary.json").read_text())
+    st = summary["stage_status"]
+    assert {n for n, s in st.items() if s["status"] == "completed"} == {"design", "verify", "report"}
+    assert all(st[n]["status"] == "skipped" and "SISO" in st[n]["note"] for n in run_cmd.STAGES
+               if n not in ("design", "verify", "report"))
+    rep = json.loads((out / "report" / "report.json").read_text())
+    v = json.loads((out / "verify" / "verification.json").read_text())
+    assert rep["design"]["passed"] is v["passed"] and rc == (0 if v["passed"] else 1)
+    assert rep["paper_comparison"]["position_aad_m"]["qft"] is None and rep["certificate"] is None
+    assert (out / "report" / "report.html").stat().st_size > 10_000      # design figures embedded
+    assert (out / "config.toml").read_text() == SMALL
+
+
+def test_bad_run_options_exit_2_before_any_work(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", "--seed", "-3", "--out", str(out), "--no-progress"]) == 2
+    assert "--seed" in capsys.readouterr().err and not out.exists()
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["run", "--out", str(f), "--no-progress"]) == 2
+    # a certificate seed equal to a tuning seed is refused at load, before the design stage
+    cfg = tmp_path / "clash.toml"
+    from qftjax.config import shipped_config_text
+    from sims.study import STUDY_PRESETS
+    cfg.write_text(shipped_config_text("paper", STUDY_PRESETS) + "\n[certify]\nseed = 3000\n")
+    assert main(["run", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "certify.seed" in err and "tuning.seeds.test" in err and not out.exists()

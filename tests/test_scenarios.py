@@ -91,6 +91,7 @@ def _check_summary(out, scenario, stacks):
     return s
 
 
+@pytest.mark.slow          # the scenarios run end to end in tests/test_run_quick.py
 def test_cli_step_both_stacks(small_config, tmp_path):
     out = tmp_path / "step"
     assert main(["simulate", "--config", str(small_config), "--scenario", "step",
@@ -108,6 +109,7 @@ def test_cli_step_both_stacks(small_config, tmp_path):
     assert s["run"]["config_sha256"]
 
 
+@pytest.mark.slow          # the scenarios run end to end in tests/test_run_quick.py
 def test_cli_disturbance_gimbal(small_config, tmp_path):
     out = tmp_path / "dist"
     assert main(["simulate", "--config", str(small_config), "--scenario", "disturbance",
@@ -121,6 +123,7 @@ def test_cli_disturbance_gimbal(small_config, tmp_path):
     assert 0.3 < m["recovery_time_s"]["max"] < 2.0
 
 
+@pytest.mark.slow          # the scenarios run end to end in tests/test_run_quick.py
 def test_cli_square_and_hover(small_config, tmp_path):
     out = tmp_path / "sq"
     assert main(["simulate", "--config", str(small_config), "--scenario", "square",

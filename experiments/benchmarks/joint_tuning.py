@@ -60,7 +60,6 @@ def _worker(n_samples: int, duration_s: float) -> dict:
 def _compare(duration_s: float, n_plants: int, n_wind: int, budget_s: float) -> dict:
     import cma
     import jax
-    import jax.numpy as jnp
     import numpy as np
     import optax
     from optimize.joint import params as pm

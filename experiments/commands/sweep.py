@@ -6,14 +6,29 @@ key of the config (``vehicle.iyy.range.1``, ``plant.parameters.k.range.1``, ``sp
 list indices are integers) to ``COUNT`` values from START to STOP (linear; integers stay integers
 when the key holds an integer). Every variant is tuned with the config's ``[design.tune]`` table
 (or the paper structure K(s+z1)(s+z2)/s when it has none) and verified by the classical
-verifier. All variants share one compiled solver (same structure and shapes: the problem data
-are arguments of the jitted functions), each solving its multi-start batch in one vmapped call.
-Writes ``sweep.csv``, ``sweep.json`` and one plot per figure (``<figure>.png``) against the
-varied keys.
+verifier.
 
-Interruption: each finished variant is checkpointed (``.<out>.sweep-checkpoint/``); after Ctrl-C
-or SIGTERM, ``--resume`` reuses the finished variants (same variant config, same options) and
-tunes the rest, giving the same final result as an uninterrupted run.
+Modes (``--mode``): ``vectorised`` (default) tunes the variants of a chunk together
+(:func:`optimize.family.tune_family`): each round's multi-start search of every variant that
+shares the solver's shapes (structure, starts, template bucket, grids) is one family solve,
+each solver step one jitted call of the kernels vmapped over variants × starts; the cheap
+stages (prefilter fit, worst-case search, verification) run per variant. A variant alone with its shapes (e.g. a varied structure) is
+tuned one by one, and its row says so (``mode``). ``sequential`` tunes one variant after
+another (all sharing one compiled solver). Both run the same iterations per variant; the
+designs agree bitwise on small families (tests) but the batched kernels may round differently,
+which the multi-start search can turn into another local optimum (the 8-member paper
+benchmark: verdicts equal, HF gains within 4.3 %).
+
+Chunks (``--chunk-size``, default 32) are fixed slices of the family; ``--executor ray``
+(``--address``) runs each chunk as a Ray task (:mod:`sims.montecarlo.executors`), the same
+computation as the local run. Writes ``sweep.csv``, ``sweep.json`` and one plot per figure
+(``<figure>.png``) against the varied keys, and with two varied keys a heat map per figure
+(``<figure>_heatmap.png``).
+
+Interruption: each finished variant is checkpointed (``.<out>.sweep-checkpoint/``; locally as
+soon as it finishes, with Ray when its chunk returns); after Ctrl-C or SIGTERM, ``--resume``
+reuses the finished variants (same variant config, same options) and tunes the rest, giving
+the same final result as an uninterrupted run.
 """
 from __future__ import annotations
 
@@ -36,6 +51,8 @@ NAME = "sweep"
 HELP = "tune a family of QFT problems (--vary KEY=START:STOP:COUNT) and tabulate HF gain, crossover, margins, verdict"
 FIGURES = ("hf_gain", "crossover_min_rad_s", "crossover_max_rad_s", "min_phase_margin_deg", "min_gain_margin_db")
 DEFAULT_TUNE = {"integrators": 1, "real_zeros": 2}
+MODES = ("vectorised", "sequential")
+DEFAULT_CHUNK = 32      # fixed (not per executor): a chunk's members solve together, the same everywhere
 
 
 def add_arguments(p):
@@ -47,6 +64,16 @@ def add_arguments(p):
     p.add_argument("--resume", action="store_true",
                    help="reuse the variants finished by an interrupted run (its checkpoint next to --out)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--mode", choices=MODES, default="vectorised",
+                   help="vectorised (default): one family solve of the search stage for the variants of a chunk "
+                        "that share the solver's shapes (the others one by one); sequential: one variant after "
+                        "another")
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="where the chunks run: this process (default) or one Ray task per chunk")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray)")
+    p.add_argument("--chunk-size", type=int, default=None,
+                   help=f"variants per chunk (one family solve; one Ray task; the unit of --resume for Ray runs; "
+                        f"default {DEFAULT_CHUNK})")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
                    help="persistent JAX compilation cache (opt-in; also $QFTJAX_COMPILE_CACHE): a later process "
                         "with the same problem shapes skips most compilation")
@@ -101,7 +128,6 @@ def run(args) -> int:
     from optimize.compile_cache import enable
     enable(args.compile_cache)
     from qftjax.config import parse_toml, read_config_text
-    from optimize.qft_tuner import options_from_config, tune
     from sims.study import STUDY_PRESETS, parse_study
 
     text, source = read_config_text(args.config, STUDY_PRESETS)
@@ -113,6 +139,14 @@ def run(args) -> int:
     varies = [parse_vary(v) for v in args.vary]
     if args.n_starts is not None and args.n_starts < 1:
         raise QFTInputError("--n-starts", args.n_starts, "an integer >= 1")
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise QFTInputError("--chunk-size", args.chunk_size, "an integer >= 1")
+    if args.address and args.executor != "ray":
+        raise QFTInputError("--address", args.address, "only with --executor ray")
+    if args.executor == "ray":
+        import importlib.util
+        if importlib.util.find_spec("ray") is None:
+            raise QFTInputError("--executor", "ray", "the distributed extra: pip install -e '.[distributed]'")
     base.setdefault("design", {}).setdefault("tune", dict(DEFAULT_TUNE))
     if args.n_starts is not None:
         base["design"]["tune"]["n_starts"] = int(args.n_starts)
@@ -123,54 +157,125 @@ def run(args) -> int:
             set_key(raw, key, v)
         values = dict(zip([k for k, _ in varies], map(float, combo)))
         try:
-            cfg = parse_study(raw, source=source).problem       # validate all first (the whole file)
+            parse_study(raw, source=source)       # validate all first (the whole file)
         except QFTInputError as exc:
             label = ", ".join(f"{k}={v:g}" for k, v in values.items())
             raise QFTInputError(f"{exc.field} (variant {label})", exc.value, exc.allowed).in_file(source) from None
         key = hashlib.sha256(json.dumps(raw, sort_keys=True, default=str).encode()).hexdigest()
-        variants.append((values, cfg, key))
+        variants.append((values, raw, key))
+    n = len(variants)
+    chunk = args.chunk_size or DEFAULT_CHUNK
     ckpt = Path(args.out).parent / f".{Path(args.out).name}.sweep-checkpoint"
     if not args.resume and ckpt.exists():
         shutil.rmtree(ckpt)
-    rows, details = [], []
     t_all = time.perf_counter()
-    for i, (values, cfg, key) in enumerate(variants):
-        done = _checkpointed(ckpt, i, key) if args.resume else None
-        if done is not None:
-            rows.append(done["row"])
-            details.append(done["detail"])
-            continue
-        structure, opts = options_from_config(cfg)
-        res = tune(cfg.plant, list(cfg.specs), cfg.frequencies_rad_s, structure, opts, progress=not args.no_progress)
-        v = res.verification or {}
-        st = v.get("stability", {})
-        disc = v.get("discrete")
-        xo = st.get("crossover_rad_s", [None, None])
-        row = {**values, "status": res.status, "passed": res.passed, "hf_gain": res.hf_gain,
-               "crossover_min_rad_s": xo[0], "crossover_max_rad_s": xo[1],
-               "min_phase_margin_deg": st.get("min_phase_margin_deg"), "min_gain_margin_db": st.get("min_gain_margin_db"),
-               "passed_sampled_loop": None if disc is None else disc.get("passed"),
-               "rounds": len(res.rounds), "wall_time_s": res.wall_time_s}
-        rows.append(row)
-        details.append({"variant": values, "result": res.to_json()})
+    done = {i: d for i, (_, _, key) in enumerate(variants)
+            if args.resume and (d := _checkpointed(ckpt, i, key)) is not None}
+    todo = tuple((i, values, raw) for i, (values, raw, _) in enumerate(variants) if i not in done)
+    # fixed chunks [a, b) of the family (the same for every executor and on resume)
+    ranges = [(a, min(a + chunk, n)) for a in range(0, n, chunk) if any(a <= i < a + chunk for i, _, _ in todo)]
+
+    def finish(i: int, row: dict, detail: dict):
         ckpt.mkdir(parents=True, exist_ok=True)
-        write_json(ckpt / f"variant_{i:05d}.json", {"key": key, "row": row, "detail": details[-1]})
-        done = _checkpointed(ckpt, i, key)          # the same JSON round trip as a resumed variant
-        rows[-1], details[-1] = done["row"], done["detail"]
+        write_json(ckpt / f"variant_{i:05d}.json", {"key": variants[i][2], "row": row, "detail": detail})
+        done[i] = _checkpointed(ckpt, i, variants[i][2])   # the same JSON round trip as a resumed variant
+
+    if todo:
+        import qftjax
+        from sims.montecarlo.executors import run_tasks
+        local = args.executor != "ray"
+        task = SweepTask(source, tuple((i, values, raw, i not in done) for i, (values, raw, _) in enumerate(variants)),
+                         args.mode, progress=local and not args.no_progress, on_done=finish if local else None)
+        for _, _, out in run_tasks(task, ranges, args.executor or "local", args.address, setup=qftjax.enable_x64):
+            for i, row, detail in out["variants"]:
+                if i not in done:
+                    finish(i, row, detail)
+    rows = [done[i]["row"] for i in range(n)]
+    details = [done[i]["detail"] for i in range(n)]
+    modes = {m: sum(r.get("mode") == m for r in rows) for m in ("vectorised", "sequential")}
+    mode_note = {"requested": args.mode, "executor": args.executor or "local", "chunk_size": chunk,
+                 "n_vectorised": modes["vectorised"], "n_sequential": modes["sequential"],
+                 "note": ("vectorised: the search stage of every variant of a chunk sharing the solver's shapes "
+                          "runs in one family solve (optimize.family); variants alone with their shapes are tuned "
+                          "one by one. A variant's wall_time_s counts from the start of its chunk.")}
     with atomic_output_dir(Path(args.out)) as tmp:
         with open(tmp / "sweep.csv", "w", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=list(rows[0]))
             w.writeheader()
             w.writerows(rows)
         write_json(tmp / "sweep.json", {"config": source, "vary": [{"key": k, "values": v.tolist()} for k, v in varies],
+                                        "mode": mode_note,
                                         "rows": rows, "variants": details, "wall_time_s": time.perf_counter() - t_all,
                                         "note": "verdicts are the classical verifier's (qftjax.verify.verify)",
                                         "provenance": provenance(study)})
-        _plots(tmp, rows, [k for k, _ in varies])
+        _plots(tmp, rows, [k for k, _ in varies], [vals for _, vals in varies])
     shutil.rmtree(ckpt, ignore_errors=True)
     n_ok = sum(r["passed"] for r in rows)
-    print(f"sweep: {n_ok}/{len(rows)} variants verified; results in {args.out}")
+    how = (f"{modes['vectorised']} vectorised, {modes['sequential']} one by one"
+           + (" (alone with their problem shapes in their chunk)" if args.mode == "vectorised"
+              and modes["sequential"] else ""))
+    print(f"sweep: {n_ok}/{len(rows)} variants verified ({how}); results in {args.out}")
     return 0
+
+
+def _row(values: dict, res, mode: str) -> dict:
+    v = res.verification or {}
+    st = v.get("stability", {})
+    disc = v.get("discrete")
+    xo = st.get("crossover_rad_s", [None, None])
+    return {**values, "status": res.status, "passed": res.passed, "hf_gain": res.hf_gain,
+            "crossover_min_rad_s": xo[0], "crossover_max_rad_s": xo[1],
+            "min_phase_margin_deg": st.get("min_phase_margin_deg"), "min_gain_margin_db": st.get("min_gain_margin_db"),
+            "passed_sampled_loop": None if disc is None else disc.get("passed"),
+            "rounds": len(res.rounds), "mode": mode, "wall_time_s": res.wall_time_s}
+
+
+class SweepTask:
+    """One chunk of the family: ``task(a, b)`` tunes the pending variants with index in [a, b)
+    (``variants``: (index, values, raw config, pending) per variant) and returns
+    ``{"variants": [(index, row, detail), ...]}``. Picklable (a Ray task); ``on_done(i, row,
+    detail)`` (local runs only) checkpoints each variant as soon as it is finished. The chunk's
+    finished variants (resume) only take part in choosing the modes, so a variant's mode does
+    not depend on where a run was interrupted."""
+
+    def __init__(self, source: str, variants: tuple, mode: str, progress: bool = False, on_done=None):
+        self.source, self.variants, self.mode, self.progress, self.on_done = source, variants, mode, progress, on_done
+
+    def __getstate__(self):
+        return {**self.__dict__, "on_done": None}
+
+    def __call__(self, a: int, b: int) -> dict:
+        from optimize.family import FamilyMember, plan_modes, tune_family
+        from optimize.qft_tuner import options_from_config, tune
+        from sims.study import parse_study
+
+        chunk = [v for v in self.variants if a <= v[0] < b]
+        pending = [k for k, v in enumerate(chunk) if v[3]]
+        out = []
+
+        def done(k, res, mode):
+            i, values = chunk[pending[k]][:2]
+            item = (i, _row(values, res, mode), {"variant": values, "result": res.to_json()})
+            out.append(item)
+            if self.on_done is not None:
+                self.on_done(*item)
+        cfgs = [parse_study(copy.deepcopy(v[2]), source=self.source).problem for v in chunk]
+        if self.mode == "sequential":
+            for k, j in enumerate(pending):
+                cfg = cfgs[j]
+                structure, opts = options_from_config(cfg)
+                done(k, tune(cfg.plant, list(cfg.specs), cfg.frequencies_rad_s, structure, opts,
+                             progress=self.progress), "sequential")
+        else:
+            members = []
+            for cfg in cfgs:
+                structure, opts = options_from_config(cfg)
+                members.append(FamilyMember(cfg.plant, list(cfg.specs), cfg.frequencies_rad_s, structure, opts))
+            modes = plan_modes(members) if len(pending) < len(chunk) else None
+            todo = [members[j] for j in pending]
+            tune_family(todo, progress=self.progress, modes=None if modes is None else [modes[j] for j in pending],
+                        on_done=lambda k, res: done(k, res, todo[k].mode))
+        return {"variants": sorted(out, key=lambda t: t[0])}
 
 
 def _checkpointed(ckpt: Path, i: int, key: str) -> dict | None:
@@ -185,14 +290,17 @@ def _checkpointed(ckpt: Path, i: int, key: str) -> dict | None:
     return {"row": data["row"], "detail": data["detail"]} if data.get("key") == key else None
 
 
-def _plots(out: Path, rows: list, keys: list):
+def _plots(out: Path, rows: list, keys: list, values: list | None = None):
+    """One plot per figure against the varied key (against the variant index for several keys),
+    and with exactly two varied keys a heat map per figure (``<figure>_heatmap.png``: first key
+    on x, second on y; unverified variants crossed)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     x = np.array([r[keys[0]] for r in rows]) if len(keys) == 1 else np.arange(len(rows))
+    ok = np.array([bool(r["passed"]) for r in rows])
     for fig_name in FIGURES:
         y = np.array([np.nan if r[fig_name] is None else r[fig_name] for r in rows], float)
-        ok = np.array([r["passed"] for r in rows])
         fig, ax = plt.subplots(figsize=(5, 3.2))
         ax.plot(x, y, "-", color="0.6")
         ax.plot(x[ok], y[ok], "o", label="verified")
@@ -203,3 +311,35 @@ def _plots(out: Path, rows: list, keys: list):
         fig.tight_layout()
         fig.savefig(out / f"{fig_name}.png", dpi=100)
         plt.close(fig)
+    if len(keys) != 2:
+        return
+    xs, ys = (np.asarray(v, float) for v in (values or [sorted({r[k] for r in rows}) for k in keys]))
+    for fig_name in FIGURES:
+        Z = np.full((len(ys), len(xs)), np.nan)
+        bad = np.zeros_like(Z, bool)
+        for r, good in zip(rows, ok):   # rows: Cartesian product, first key outer
+            i, j = int(np.argmin(np.abs(ys - r[keys[1]]))), int(np.argmin(np.abs(xs - r[keys[0]])))
+            Z[i, j] = np.nan if r[fig_name] is None else r[fig_name]
+            bad[i, j] = not good
+        fig, ax = plt.subplots(figsize=(5.2, 3.8))
+        ex = _edges(xs), _edges(ys)
+        m = ax.pcolormesh(ex[0], ex[1], np.ma.masked_invalid(Z), shading="flat", cmap="viridis")
+        fig.colorbar(m, ax=ax, label=fig_name)
+        if bad.any():
+            jj, ii = np.meshgrid(np.arange(len(xs)), np.arange(len(ys)))
+            ax.plot(xs[jj[bad]], ys[ii[bad]], "x", color="C3", ms=9, mew=2, label="not verified")
+            ax.legend(fontsize=7, loc="upper right")
+        ax.set_xlabel(keys[0])
+        ax.set_ylabel(keys[1])
+        fig.tight_layout()
+        fig.savefig(out / f"{fig_name}_heatmap.png", dpi=100)
+        plt.close(fig)
+
+
+def _edges(v: np.ndarray) -> np.ndarray:
+    """Cell edges around the (sorted) centres ``v``."""
+    if len(v) == 1:
+        d = abs(v[0]) * 0.05 or 0.5
+        return np.array([v[0] - d, v[0] + d])
+    mid = 0.5 * (v[1:] + v[:-1])
+    return np.concatenate([[2 * v[0] - mid[0]], mid, [2 * v[-1] - mid[-1]]])

@@ -1,0 +1,54 @@
+"""Benchmark verify_speed: the python-control reference realises the flown controller as qftjax
+does, and (slow) the quick run through ``qftjax bench``: JSON fields, agreement, a positive ratio
+(the 50x speed target is the benchmark's to report, not asserted here)."""
+import json
+
+import numpy as np
+import pytest
+
+
+def test_reference_controller_realisation_matches_qftjax():
+    import control as ct
+
+    from experiments.benchmarks.verify_speed import (
+        PythonControlVerifier,
+        _filtered_controller,
+        problem,
+    )
+    from qftjax.linear.realisation import sampled_controller, with_derivative_filter
+    from qftjax.verify import freqresp_np
+    cfg, _, _, _ = problem(200)
+    w = np.logspace(-2, 3, 40)
+    c = _filtered_controller(ct, cfg.controller.num, cfg.controller.den, cfg.loop)
+    ref = freqresp_np(with_derivative_filter(cfg.controller, cfg.loop.derivative_filter_hz, cfg.loop.filter_mode), w)
+    np.testing.assert_allclose(c(1j * w), ref, rtol=1e-9)
+    r = PythonControlVerifier(cfg, 50)
+    Gd, Fd = sampled_controller(cfg.controller, cfg.loop, cfg.prefilter)
+    z = np.exp(1j * w * cfg.loop.dt)
+    np.testing.assert_allclose(r.Cd(z), freqresp_np(Gd, w), rtol=1e-8)
+    np.testing.assert_allclose(r.Fd(z), freqresp_np(Fd, w), rtol=1e-8)
+
+
+@pytest.mark.slow
+def test_bench_quick(tmp_path):
+    from experiments.benchmarks.verify_speed import MARGIN_TOL_DB
+    from experiments.cli import main
+    assert main(["bench", "--only", "verify_speed", "--quick", "--out", str(tmp_path)]) == 0
+    r = json.loads((tmp_path / "verify_speed.json").read_text())
+    assert r["benchmark"] == "verify_speed" and r["quick"] is True
+    s = r["size"]
+    assert s["n_plants"] == 500 and s["n_frequencies_requested"] == 300
+    assert r["python_control"]["extrapolated_from_n_plants"] == 20
+    q, pc = r["qftjax"], r["python_control"]
+    assert q["warm_s"] > 0 and q["cold_s"] > 0 and pc["per_plant_s"] > 0 and pc["extrapolated_total_s"] > 0
+    assert 0.5 < pc["per_plant_ratio_full_to_half_subset"] < 2.0
+    a = r["accuracy"]
+    assert a["tolerances"]["margin_db"] == MARGIN_TOL_DB
+    for key in ("continuous", "sampled"):
+        assert a[key]["max_abs_margin_diff_db"] <= MARGIN_TOL_DB
+        assert a[key]["stability_verdicts_agree"] and a[key]["pass_verdicts_agree"]
+        assert a[key]["agree"]
+    assert a["verify_on_subset_max_abs_diff_db"] <= MARGIN_TOL_DB and a["agree"] and r["speedup_counts"]
+    assert r["speedup_warm"] > 0 and np.isfinite(r["speedup_warm"])
+    assert r["target_speedup"] == 50.0 and isinstance(r["met"], bool)
+    assert "cpu_count" in r["machine"]

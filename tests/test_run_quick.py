@@ -1,0 +1,117 @@
+"""The main job end to end: ``qftjax run --quick`` on the shipped paper config runs every stage
+(design, verify, tune, the four scenarios, certify, report), writes report.json with the fields
+tools read and a report.html that a headless browser renders with every image and no network
+request; a re-run resumes (every stage kept). The kill-and-resume test is slow."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from experiments.commands.run import STAGES
+from tests import _browser
+
+ENV = {**os.environ, "JAX_PLATFORMS": "cpu"}
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(out: Path, *extra, timeout=3000):
+    return subprocess.run([sys.executable, "-m", "experiments.cli", "run", "--quick", "--out", str(out),
+                           "--no-progress", *extra], cwd=ROOT, env=ENV, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("quick") / "run"
+    t0 = time.time()
+    r = _run(out)
+    return out, r, time.time() - t0
+
+
+def _strip_times(o):
+    if isinstance(o, dict):
+        return {k: _strip_times(v) for k, v in o.items() if "wall_time" not in k and k not in ("stages", "provenance")}
+    if isinstance(o, list):
+        return [_strip_times(v) for v in o]
+    return o
+
+
+def test_quick_run_completes_every_stage(quick_run):
+    out, r, _ = quick_run
+    summary = json.loads((out / "summary.json").read_text())
+    assert r.returncode == (0 if summary["passed"] else 1), r.stdout[-3000:] + r.stderr[-3000:]
+    assert summary["failed_stage"] is None, summary["stage_status"]
+    assert [n for n in STAGES if summary["stage_status"][n]["status"] == "completed"] == list(STAGES)
+    assert "expected about" in r.stdout.splitlines()[0]
+    for name in STAGES:
+        assert (out / name / "stage.json").is_file()
+    assert summary["quick"] is True and summary["overrides"]
+
+
+def test_report_json_fields_for_tools(quick_run):
+    out, _, _ = quick_run
+    rep = json.loads((out / "report" / "report.json").read_text())
+    pc = rep["paper_comparison"]
+    for key in ("attitude_aad_deg", "position_aad_m"):
+        assert set(pc[key]) >= {"qft", "arducopter", "paper_qft", "paper_arducopter"}
+        assert pc[key]["qft"] > 0 and pc[key]["arducopter"] > 0
+    assert (pc["attitude_aad_deg"]["paper_qft"], pc["attitude_aad_deg"]["paper_arducopter"]) == (0.51, 1.28)
+    assert (pc["position_aad_m"]["paper_qft"], pc["position_aad_m"]["paper_arducopter"]) == (0.66, 1.05)
+    q, a = pc["position_aad_m"]["qft"], pc["position_aad_m"]["arducopter"]
+    assert rep["position_reduction_percent"] == pytest.approx(100 * (1 - q / a))
+    assert rep["disturbance"]["peak_deg"] > 0 and rep["disturbance"]["recovery_s"] is not None
+    assert isinstance(rep["design"]["passed"], bool)
+    c = rep["certificate"]
+    assert isinstance(c["certified"], bool) and c["n_samples"] == 48 and 0 < c["violation_upper_bound"] <= 1
+    assert not c["certified"]                  # 48 samples cannot certify eps = 0.01, beta = 1e-6
+    assert rep["config"]["reconstructed"] is True and rep["config"]["quick"] is True
+    # the numbers are the stages' numbers
+    sq = json.loads((out / "simulate_square" / "summary.json").read_text())
+    case = next(iter(sq["cases"].values()))
+    assert q == pytest.approx(sum(case["qft_fuzzy"]["pos_aad_m"]) / 3)
+    cert = json.loads((out / "certify" / "certificate.json").read_text())
+    assert c["violation_upper_bound"] == pytest.approx(cert["violation_upper_bound"])
+
+
+def test_report_html_as_a_person_sees_it(quick_run):
+    out, _, _ = quick_run
+    page = _browser.load(out / "report" / "report.html")
+    n_ok, n = map(int, page["body"]["data-images"].split("/"))
+    assert n >= 10 and n_ok == n
+    assert page["body"]["data-requests"] == "0" and page["requests"] == []
+    assert "0.51" in page["dom"] and "1.28" in page["dom"] and "NOT certified" in page["dom"]
+
+
+def test_rerun_resumes_every_stage(quick_run):
+    out, _, first = quick_run
+    before = json.loads((out / "report" / "report.json").read_text())
+    t0 = time.time()
+    r = _run(out, timeout=900)
+    assert r.stdout.count("already complete") == len(STAGES), r.stdout[-2000:]
+    assert time.time() - t0 < first
+    assert json.loads((out / "report" / "report.json").read_text()) == before
+
+
+@pytest.mark.slow
+def test_run_killed_in_tune_then_rerun_equals_uninterrupted(quick_run, tmp_path):
+    ref_out, _, _ = quick_run
+    out = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "experiments.cli", "run", "--quick", "--out", str(out), "--no-progress"],
+                         cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 2400
+    while time.time() < deadline and not list(out.glob(".work/tune-*/checkpoint.pkl")):
+        time.sleep(2)
+        assert p.poll() is None
+    p.send_signal(signal.SIGTERM)
+    assert p.wait(timeout=600) == 143
+    assert not (out / "tune").exists() and (out / "verify" / "stage.json").exists()
+    r = _run(out)
+    assert "resuming from" in r.stdout
+    a = json.loads((out / "report" / "report.json").read_text())
+    b = json.loads((ref_out / "report" / "report.json").read_text())
+    assert _strip_times(a) == _strip_times(b)
