@@ -169,3 +169,40 @@ def test_run_killed_in_the_design_stage_resumes_to_the_uninterrupted_result(tmp_
     a = json.loads((full / "summary.json").read_text())["stages"]
     b = json.loads((out / "summary.json").read_text())["stages"]
     assert _strip_times(a) == _strip_times(b)
+
+
+def test_certify_killed_after_a_chunk_resumes_to_the_uninterrupted_certificate(tmp_path):
+    """``qftjax certify`` (frequency-domain requirements, small chunks): SIGTERM once a chunk is
+    stored, then a re-run into the same directory finishes from the stored chunks and gives the
+    uninterrupted certificate."""
+    from qftjax.config import shipped_config_text
+    from sims.study import STUDY_PRESETS
+    cfg = tmp_path / "cert.toml"
+    cfg.write_text(shipped_config_text("paper", STUDY_PRESETS)
+                   + '\n[certify]\nrequirements = ["frequency"]\nn_samples = 600\nchunk_size = 20\n')
+    design = tmp_path / "design.json"
+    design.write_text(json.dumps({"controller": {"num": [0.3272880926849052, 1.6304755965085451, 1.3176428936924969],
+                                                 "den": [1.0, 0.0]}}))
+    argv = ["certify", "--config", str(cfg), "--design", str(design), "--no-worst-case", "--no-progress"]
+    full = tmp_path / "full"
+    r = subprocess.run([sys.executable, "-m", "experiments.cli", *argv, "--out", str(full)], cwd=tmp_path,
+                       env=ENV, capture_output=True, text=True, timeout=900)
+    assert r.returncode in (0, 1), r.stderr[-2000:]
+    out = tmp_path / "resumed"
+    p = _start([*argv, "--out", str(out)], tmp_path)
+    assert _wait_for(lambda: any((out / ".samples").glob("chunk_*.parquet")) or p.poll() is not None, 600)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=600)
+    if p.returncode in (0, 1):
+        pytest.skip("the certificate finished before the signal arrived")
+    assert p.returncode == 143, err[-2000:]
+    n_kept = len(list((out / ".samples").glob("chunk_*.parquet")))
+    assert 1 <= n_kept < 30 and not (out / "certificate.json").exists()
+    r2 = subprocess.run([sys.executable, "-m", "experiments.cli", *argv, "--out", str(out)], cwd=tmp_path,
+                        env=ENV, capture_output=True, text=True, timeout=900)
+    assert r2.returncode == r.returncode, r2.stderr[-2000:]
+    a = json.loads((full / "certificate.json").read_text())
+    b = json.loads((out / "certificate.json").read_text())
+    keep = ("certified", "n_samples", "n_failures", "violation_upper_bound", "failures_per_requirement", "design_hash")
+    assert {k: a[k] for k in keep} == {k: b[k] for k in keep}
+    assert a["metrics_summary"] == b["metrics_summary"]

@@ -135,3 +135,30 @@ def test_integral_template_theta(setup):
     np.testing.assert_allclose(np.asarray(Ti.position_controller(thi).ki), np.asarray(pos.ki), rtol=1e-12)
     vals = pm.fuzzy_axis_values(thi, Ti, "x", study.fuzzy.x)
     assert math.isclose(vals["integral_gain"], pm.DEFAULT_INTEGRAL_GAIN["x"], rel_tol=1e-12)
+
+
+def test_tuning_qft_option_is_validated():
+    from optimize.joint.config import TuningConfig
+    from qftjax.errors import QFTInputError
+    assert TuningConfig.from_dict({}).qft == "tune"
+    assert TuningConfig.from_dict({"qft": "fixed"}).qft == "fixed"
+    import pytest
+    with pytest.raises(QFTInputError, match="tuning.qft"):
+        TuningConfig.from_dict({"qft": "frozen"})
+
+
+def test_zero_gradients_leave_adam_parameters_unchanged():
+    """qft = "fixed" zeroes the QFT gradients; the optimiser (clip + Adam) then leaves them exactly."""
+    import jax.numpy as jnp
+    import optax
+    from optimize.joint.config import TuningConfig
+    from optimize.joint.train import _optimizer
+    opt = _optimizer(TuningConfig.from_dict({"steps": 5}))
+    theta = {"fuzzy": jnp.array([0.3, -0.2]), "qft": jnp.array([1.0, 2.0, 3.0])}
+    state = opt.init(theta)
+    for k in range(5):
+        g = {"fuzzy": jnp.array([1.0, -2.0]) * (k + 1), "qft": jnp.zeros(3)}
+        up, state = opt.update(g, state, theta)
+        theta = optax.apply_updates(theta, up)
+    assert jnp.array_equal(theta["qft"], jnp.array([1.0, 2.0, 3.0]))
+    assert not jnp.allclose(theta["fuzzy"], jnp.array([0.3, -0.2]))

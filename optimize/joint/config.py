@@ -67,6 +67,8 @@ class TuningConfig:
     penalty_mu: float = 5.0             # augmented Lagrangian penalty parameter (per dB²)
     qft_start: str = "auto"             # "auto": [design] if it verifies, else the QFT tuner; "config"; "tune"
     n_sobol: int = 8                    # template plants of the QFT constraint (nominal + vertices + Sobol)
+    qft: str = "tune"                   # "tune": QFT controller/prefilter tuned under the bounds; "fixed": the
+                                        # start design (verified) kept, only the fuzzy controllers tuned
 
     @property
     def seeds(self) -> dict:
@@ -97,6 +99,8 @@ class TuningConfig:
                 kw[k] = choice(v, p, AGGREGATIONS)
             elif k == "qft_start":
                 kw[k] = choice(v, p, ("auto", "config", "tune"))
+            elif k == "qft":
+                kw[k] = choice(v, p, ("tune", "fixed"))
             elif k in ("position_integral", "fresh_batches"):
                 kw[k] = boolean(v, p)
             elif k == "train_scenarios":

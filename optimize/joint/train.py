@@ -177,8 +177,11 @@ def train_step(P: Problem, theta, lam, step: int):
     thq = P.template.qft_theta(theta)
     pen, dpen, margins = qf.penalty_and_grad(P.constraint)(thq, jnp.asarray(lam))
     nC = theta["qft"]["controller"].shape[0]
-    grads = {**grads, "qft": {"controller": grads["qft"]["controller"] + dpen[:nC],
-                              "prefilter": grads["qft"]["prefilter"] + dpen[nC:]}}
+    if P.tcfg.qft == "fixed":        # the verified start design stays: zero QFT gradients, zero Adam steps
+        grads = {**grads, "qft": jax.tree_util.tree_map(jnp.zeros_like, grads["qft"])}
+    else:
+        grads = {**grads, "qft": {"controller": grads["qft"]["controller"] + dpen[:nC],
+                                  "prefilter": grads["qft"]["prefilter"] + dpen[nC:]}}
     new_lam = np.maximum(0.0, np.asarray(lam) - P.constraint.mu * np.asarray(margins))
     return loss, float(pen), float(np.min(np.asarray(margins))), terms, grads, new_lam
 
