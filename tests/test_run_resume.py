@@ -100,3 +100,26 @@ def test_bad_run_options_exit_2_before_any_work(tmp_path, capsys):
     assert main(["run", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "certify.seed" in err and "tuning.seeds.test" in err and not out.exists()
+
+
+def test_rerun_reuses_stages_whose_results_are_not_plain_json(tmp_path, monkeypatch):
+    """A stage returning numpy scalars or inf: the next stage's key must be the same when the
+    result is read back from disk, so a re-run reuses every stage."""
+    import numpy as np
+    cfg = tmp_path / "small.toml"
+    cfg.write_text(SMALL)
+    calls = []
+
+    def first(run, tmp):
+        calls.append("first")
+        return {"x": np.float64(1.5), "y": float("inf"), "z": (1, 2)}
+
+    def second(run, tmp):
+        calls.append("second")
+        return {"seen": run.results["first"]}
+    monkeypatch.setattr(run_cmd, "stages", lambda: [("first", first, False), ("second", second, False)])
+    out = tmp_path / "run"
+    assert main(["run", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 0
+    assert main(["run", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 0
+    assert calls == ["first", "second"]
+    assert json.loads((out / "summary.json").read_text())["stages"]["second"]["seen"] == {"x": 1.5, "y": None, "z": [1, 2]}

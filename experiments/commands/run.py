@@ -319,6 +319,9 @@ def run(args) -> int:
                                              "wall_time_s": time.time() - t0}
             print(f"{head} FAILED: {type(exc).__name__}: {exc}")
             continue
+        # the result as stored (JSON types: numpy scalars as numbers, inf/NaN as null), so the next
+        # stage's key is the same in this run and in a re-run that reads it back
+        result = json.loads((stage_dir / "stage.json").read_text())["result"]
         summary["stages"][name] = result
         R.results[name] = result
         summary["stage_status"][name] = {"status": "completed", "wall_time_s": wall}
