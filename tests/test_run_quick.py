@@ -92,7 +92,7 @@ def test_rerun_resumes_every_stage(quick_run):
     before = json.loads((out / "report" / "report.json").read_text())
     t0 = time.time()
     r = _run(out, timeout=900)
-    assert r.stdout.count("already complete") == len(STAGES), r.stdout[-2000:]
+    assert r.stdout.count("] already complete") == len(STAGES), r.stdout[-2000:]
     assert time.time() - t0 < first
     assert json.loads((out / "report" / "report.json").read_text()) == before
 
