@@ -43,9 +43,14 @@ def _finite(obj):
     return obj
 
 
+def json_ready(data):
+    """``data`` as plain JSON types: numpy arrays/scalars become lists/numbers, inf/NaN null."""
+    return _finite(json.loads(json.dumps(data, default=_default, allow_nan=True)))
+
+
 def write_json(path: str | os.PathLike, data) -> None:
     """Write ``data`` as indented JSON (numpy arrays become lists, inf/NaN become null)."""
-    text = json.dumps(_finite(json.loads(json.dumps(data, default=_default, allow_nan=True))), indent=2)
+    text = json.dumps(json_ready(data), indent=2)
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     tmp.write_text(text + "\n")

@@ -2,9 +2,9 @@
 paper's published flight figures, which are labelled as such)."""
 from __future__ import annotations
 
-import math
-
 import numpy as np
+
+from experiments.output import json_ready
 
 # The paper's flight results [PAPER]: square mission outdoors in 15 +- 5 km/h wind, five flights
 # per controller; hanging-mass test on the gimbal. Its per-axis tables (3 and 4) did not survive
@@ -140,7 +140,7 @@ def build_report(run) -> dict:
         "provenance": getattr(run, "provenance", None),
     }
     report["headline"] = _headline(report)
-    return _clean(report)
+    return json_ready(report)
 
 
 def _step_block(step: dict | None) -> dict:
@@ -165,15 +165,3 @@ def _headline(r: dict) -> str:
         parts.append(("CERTIFIED" if c["certified"] else "not certified")
                      + f" (N = {c['n_samples']}, upper bound {f(c['violation_upper_bound'], 3)})")
     return "; ".join(parts)
-
-
-def _clean(o):
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_clean(v) for v in o]
-    if isinstance(o, np.generic):
-        return _clean(o.item())
-    return o
