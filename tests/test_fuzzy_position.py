@@ -159,3 +159,42 @@ def test_closed_loop_step_with_yaw_converges_in_the_simulator():
     # half of the horizontal step is covered within 3 s
     half = t[np.argmax(np.linalg.norm(pos[:, :2], axis=1) > 0.5 * np.linalg.norm(target[:2]))]
     assert 0.5 < half < 3.5
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.9, -2.4])
+def test_acceleration_feedforward_leans_for_the_reference_acceleration(yaw):
+    """With zero errors, ff = 1 commands the attitude and thrust whose thrust vector (scipy
+    rotation, ZYX) gives exactly the reference acceleration; ff = 0.5 half of the horizontal lean's
+    tangent; without ff the commands do not depend on the reference acceleration."""
+    from dataclasses import replace
+    from scipy.spatial.transform import Rotation
+    m = 1.5
+    base = default_controller(m)
+    acc = np.array([1.7, -2.3, 0.4])
+    obs = _obs(yaw=yaw)
+    ref = Reference(pos=Z3, vel=Z3, acc=jnp.asarray(acc), yaw=jnp.asarray(yaw), euler=Z3,
+                    use_attitude_ref=jnp.asarray(False))
+    sp0 = _step(base, obs, _ref(yaw=yaw))
+    assert float(_step(base, obs, ref).pitch) == float(sp0.pitch)
+    ctrl = replace(base, ff=jnp.ones(3), ff_mass_kg=jnp.asarray(m))
+    sp = _step(ctrl, obs, ref)
+    roll, pitch = float(sp.roll) - float(sp0.roll), float(sp.pitch) - float(sp0.pitch)
+    b3 = Rotation.from_euler("ZYX", [yaw, pitch, roll]).apply([0.0, 0.0, 1.0])
+    a_h = GRAVITY * b3[:2] / b3[2]          # horizontal acceleration at vertical balance
+    np.testing.assert_allclose(a_h, acc[:2], rtol=1e-9, atol=1e-12)
+    assert float(sp.thrust) - float(sp0.thrust) == pytest.approx(m * acc[2], rel=1e-12)
+    half = _step(replace(ctrl, ff=jnp.full(3, 0.5)), obs, ref)
+    b3h = Rotation.from_euler("ZYX", [yaw, float(half.pitch) - float(sp0.pitch),
+                                      float(half.roll) - float(sp0.roll)]).apply([0.0, 0.0, 1.0])
+    np.testing.assert_allclose(GRAVITY * b3h[:2] / b3h[2], 0.5 * acc[:2], rtol=1e-9, atol=1e-12)
+
+
+def test_acceleration_feedforward_config():
+    c = FuzzyPositionConfig.from_dict({"x": {"acceleration_feedforward": 1.0},
+                                       "y": {"acceleration_feedforward": 0.5}}).build(1.2)
+    np.testing.assert_allclose(np.asarray(c.ff), [1.0, 0.5, 0.0])
+    assert float(c.ff_mass_kg) == pytest.approx(1.2)
+    assert FuzzyPositionConfig.from_dict({}).build().ff is None
+    for v in (-0.1, 2.5, "1", float("nan"), True):
+        with pytest.raises(QFTInputError, match="fuzzy.z.acceleration_feedforward"):
+            FuzzyPositionConfig.from_dict({"z": {"acceleration_feedforward": v}})

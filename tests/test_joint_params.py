@@ -162,3 +162,36 @@ def test_zero_gradients_leave_adam_parameters_unchanged():
         theta = optax.apply_updates(theta, up)
     assert jnp.array_equal(theta["qft"], jnp.array([1.0, 2.0, 3.0]))
     assert not jnp.allclose(theta["fuzzy"], jnp.array([0.3, -0.2]))
+
+
+def test_qft_modes_zero_exactly_the_kept_parts():
+    """tune: flight + penalty gradients; prefilter: controller zeroed; fixed: both zeroed."""
+    import jax.numpy as jnp
+    from optimize.joint.config import TuningConfig
+    from optimize.joint.train import qft_gradients
+    flight = {"controller": jnp.array([1.0, 2.0, 3.0]), "prefilter": jnp.array([4.0, 5.0])}
+    dpen = jnp.array([0.5, 0.5, 0.5, -1.0, -1.0])
+    g = qft_gradients(flight, dpen, 3, "tune")
+    assert jnp.array_equal(g["controller"], jnp.array([1.5, 2.5, 3.5]))
+    assert jnp.array_equal(g["prefilter"], jnp.array([3.0, 4.0]))
+    g = qft_gradients(flight, dpen, 3, "prefilter")
+    assert not jnp.any(g["controller"]) and jnp.array_equal(g["prefilter"], jnp.array([3.0, 4.0]))
+    g = qft_gradients(flight, dpen, 3, "fixed")
+    assert not jnp.any(g["controller"]) and not jnp.any(g["prefilter"])
+    assert TuningConfig.from_dict({"qft": "prefilter"}).qft == "prefilter"
+    assert TuningConfig.from_dict({"acceleration_feedforward": True}).acceleration_feedforward
+
+
+def test_feedforward_template_theta(setup):
+    """ff = 2·sigmoid(u) round-trips, reaches the flown controller and the exported config."""
+    from dataclasses import replace as dc_replace
+    import jax.numpy as jnp
+    study, q, th, T = setup
+    pos = dc_replace(q.position, ff=jnp.asarray([1.0, 0.7, 1.3]), ff_mass_kg=jnp.asarray(study.fuzzy.mass_kg))
+    thf, pf = pm.initial_theta(pos, study.problem.controller, study.problem.prefilter, False,
+                               feedforward_gains=np.asarray(pos.ff))
+    Tf = pm.JointTemplate(pos, q.attitude, PAPER_CONTROLLER, pf, study.fuzzy.mass_kg, False, True)
+    np.testing.assert_allclose(np.asarray(Tf.position_controller(thf).ff), [1.0, 0.7, 1.3], rtol=1e-9)
+    assert math.isclose(pm.fuzzy_axis_values(thf, Tf, "y", study.fuzzy.y)["acceleration_feedforward"], 0.7,
+                        rel_tol=1e-9)
+    assert float(pm.ff_of(0.0)) == pm.DEFAULT_FEEDFORWARD

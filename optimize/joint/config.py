@@ -14,6 +14,7 @@ from qftjax.config.schema import boolean, check_keys, choice, integer, number, t
 
 AGGREGATIONS = ("mean", "worst_k", "cvar")
 TRAIN_SCENARIOS = ("square", "hover", "disturbance_hover")
+QFT_MODES = ("tune", "fixed", "prefilter")
 WEIGHT_KEYS = ("position_aad", "attitude_aad", "peak", "recovery", "saturation", "tilt", "effort",
                "failure")
 
@@ -62,13 +63,16 @@ class TuningConfig:
     weights: Weights = field(default_factory=Weights)
     tilt_limit_deg: float = 30.0
     position_integral: bool = False
+    acceleration_feedforward: bool = False   # [RECON] tune a reference-acceleration feedforward too
     checkpoint_every: int = 4
     constraint_margin_db: float = 0.05  # QFT margins must exceed the tuner's required margin plus this
     penalty_mu: float = 5.0             # augmented Lagrangian penalty parameter (per dB²)
     qft_start: str = "auto"             # "auto": [design] if it verifies, else the QFT tuner; "config"; "tune"
     n_sobol: int = 8                    # template plants of the QFT constraint (nominal + vertices + Sobol)
     qft: str = "tune"                   # "tune": QFT controller/prefilter tuned under the bounds; "fixed": the
-                                        # start design (verified) kept, only the fuzzy controllers tuned
+                                        # start design (verified) kept, only the fuzzy controllers tuned;
+                                        # "prefilter": the start controller kept (its loop bounds hold),
+                                        # the prefilter tuned under the tracking bounds
 
     @property
     def seeds(self) -> dict:
@@ -100,8 +104,8 @@ class TuningConfig:
             elif k == "qft_start":
                 kw[k] = choice(v, p, ("auto", "config", "tune"))
             elif k == "qft":
-                kw[k] = choice(v, p, ("tune", "fixed"))
-            elif k in ("position_integral", "fresh_batches"):
+                kw[k] = choice(v, p, QFT_MODES)
+            elif k in ("position_integral", "acceleration_feedforward", "fresh_batches"):
                 kw[k] = boolean(v, p)
             elif k == "train_scenarios":
                 if not isinstance(v, (list, tuple)) or not v:

@@ -77,7 +77,9 @@ def aggregate(losses, how: str, alpha: float = 0.5, k: int = 4):
 # ----------------------------------------------------------------------------- exact metrics
 def flight_metrics(res, geo) -> dict:
     """Exact per-case metrics (numpy, means over samples with status ok), as the scenarios
-    report them: position_aad_m, attitude_aad_deg, and for disturbance cases
+    report them: position_aad_m, attitude_aad_deg, with navigation position_aad_est_m (|estimate −
+    reference|, what a flight log measures) and navigation_error_m (|estimate − truth|: the floor
+    of position_aad_m for a stack that tracks its estimate perfectly), and for disturbance cases
     hanging_mass_peak_deg and attenuation_time_s (first time after the peak the disturbed-axis
     error is below max(10 % of the peak, 1°))."""
     r = jax.tree_util.tree_map(np.asarray, res)
@@ -91,6 +93,10 @@ def flight_metrics(res, geo) -> dict:
            "attitude_aad_deg": mean(np.mean(np.abs(att_err), (1, 2)))}
     if geo.cfg.mode == "free":
         out["position_aad_m"] = mean(pos.mean(1))
+        if "est_pos" in ser:     # what a flight log shows: the estimate's distance from the reference,
+            est = np.linalg.norm(ser["est_pos"] - ser["ref_pos"], axis=-1)     # and the estimate's error
+            out["position_aad_est_m"] = mean(est.mean(1))
+            out["navigation_error_m"] = mean(np.linalg.norm(ser["est_pos"] - ser["pos"], axis=-1).mean(1))
     if geo.onset_s is not None and geo.name.startswith("disturbance"):
         mag = np.abs(att_err[..., geo.disturbed_axis])
         sel = t >= geo.onset_s

@@ -12,6 +12,9 @@
   (DC gain 1, log roots).
 * ``integral.log_ki`` (3,) (only with ``[tuning] position_integral = true``): log of the x/y/z
   integral gains (rad/(m·s), rad/(m·s), N/(m·s)); the clamps ``i_limit`` are fixed.
+* ``feedforward.u`` (3,) (only with ``[tuning] acceleration_feedforward = true``): the x/y/z
+  reference-acceleration feedforward gains ff = 2·sigmoid(u) ∈ (0, 2) (1 = exact lean/thrust for
+  the reference acceleration, u = 0) [RECON structure, not the paper's].
 """
 from __future__ import annotations
 
@@ -34,6 +37,20 @@ FUZZY_KEYS = ("err_bp", "rate_bp", "out_bp", "log_err_gain", "log_rate_gain", "l
 # integral gains when the option is switched on from a config without them (output units per m·s:
 # deg/(m·s) for x/y, fraction of m·g per (m·s) for z) [RECON]
 DEFAULT_INTEGRAL_GAIN = {"x": 1.0, "y": 1.0, "z": 0.02}
+# feedforward gain when the option is switched on from a config without one [RECON]
+DEFAULT_FEEDFORWARD = 1.0
+FF_MAX = 2.0       # ff = FF_MAX·sigmoid(u): the config's allowed range (0, 2]
+
+
+def ff_of(u):
+    """Feedforward gains of their free parameters (see module doc)."""
+    return FF_MAX * jax.nn.sigmoid(u)
+
+
+def ff_free(ff):
+    """Inverse of :func:`ff_of` (gains clipped into the open interval)."""
+    r = np.clip(np.asarray(ff, float) / FF_MAX, 1e-6, 1 - 1e-6)
+    return np.log(r / (1.0 - r))
 
 
 @dataclass(frozen=True)
@@ -47,6 +64,7 @@ class JointTemplate:
     prefilter_structure: Structure
     mass_kg: float
     integral: bool
+    feedforward: bool = False
 
     def stack(self, theta) -> ControllerStack:
         """The flown qft_fuzzy stack of θ (differentiable in θ)."""
@@ -59,6 +77,8 @@ class JointTemplate:
         pos = replace(self.position, **axes)
         if self.integral:
             pos = replace(pos, ki=jnp.exp(theta["integral"]["log_ki"]))
+        if self.feedforward:
+            pos = replace(pos, ff=ff_of(theta["feedforward"]["u"]))
         return pos
 
     def attitude_controller(self, theta) -> QFTAttitudeController:
@@ -95,7 +115,8 @@ def prefilter_structure_for(tf) -> Structure:
 
 
 def initial_theta(position: FuzzyPositionController, controller: TransferFunction,
-                  prefilter: TransferFunction, integral: bool, integral_gains=None):
+                  prefilter: TransferFunction, integral: bool, integral_gains=None,
+                  feedforward_gains=None):
     """θ of given controllers (the starting point) and the prefilter structure used."""
     pf = prefilter_structure_for(prefilter)
     th = {"fuzzy": {a: {k: v for k, v in to_free(getattr(position, a)).items() if k in FUZZY_KEYS}
@@ -106,6 +127,8 @@ def initial_theta(position: FuzzyPositionController, controller: TransferFunctio
                                                                 np.asarray(prefilter.den, float)))}}
     if integral:
         th["integral"] = {"log_ki": jnp.log(jnp.asarray(integral_gains, jnp.float64))}
+    if feedforward_gains is not None:
+        th["feedforward"] = {"u": jnp.asarray(ff_free(feedforward_gains), jnp.float64)}
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), th), pf
 
 
@@ -128,6 +151,8 @@ def fuzzy_axis_values(theta, template: JointTemplate, axis: str, base: FuzzyAxis
         lim = float(np.asarray(template.position.i_limit)[i])
         vals["integral_gain"] = ki / scale
         vals["integral_limit"] = lim / scale
+    if template.feedforward:
+        vals["acceleration_feedforward"] = float(np.asarray(ff_of(theta["feedforward"]["u"]))[AXES.index(axis)])
     return vals
 
 

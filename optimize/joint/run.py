@@ -58,8 +58,21 @@ def json_text(data) -> str:
 def _headline(metrics: dict) -> dict:
     sq, gm = metrics.get("square", {}), metrics.get("disturbance_gimbal", {})
     return {"position_aad_m": sq.get("position_aad_m"), "attitude_aad_deg": sq.get("attitude_aad_deg"),
+            "position_aad_est_m": sq.get("position_aad_est_m"),
+            "navigation_error_m": sq.get("navigation_error_m"),
             "hanging_mass_peak_deg": gm.get("hanging_mass_peak_deg"),
             "attenuation_time_s": gm.get("attenuation_time_s"), "cases": metrics}
+
+
+def structure_label(tcfg) -> str:
+    """What was tuned, in words (the additions to the paper's structure are [RECON])."""
+    extra = [n for n, on in (("position-loop integral", tcfg.position_integral),
+                             ("reference-acceleration feedforward", tcfg.acceleration_feedforward)) if on]
+    base = "paper structure" + (f" + {' + '.join(extra)} [RECON]" if extra else " (PD-like fuzzy, no integral)")
+    qft = {"tune": "QFT controller and prefilter tuned under the bounds",
+           "fixed": "QFT design kept (the verified start)",
+           "prefilter": "QFT controller kept, prefilter tuned under the tracking bounds"}[tcfg.qft]
+    return f"{base}; {qft}"
 
 
 def requirements(test: dict, passed: bool) -> dict:
@@ -147,8 +160,9 @@ def _finish(P, st, out: Path, t0: float, plots: bool) -> dict:
         "config": {"source": study.source, "sha256": study.sha256, "name": study.name},
         "tuning": {k: (v if not hasattr(v, "__dataclass_fields__") else vars(v)) for k, v in vars(tcfg).items()},
         "structure": {"position_integral": tcfg.position_integral,
-                      "label": "paper structure + position-loop integral [RECON]" if tcfg.position_integral
-                               else "paper structure (PD-like fuzzy, no integral)"},
+                      "acceleration_feedforward": tcfg.acceleration_feedforward,
+                      "qft": tcfg.qft,
+                      "label": structure_label(tcfg)},
         "seeds": tcfg.seeds,
         "start": {"note": P.start_note, "verdict": P.start_verdict, "parameters": pm.describe(P.theta0, P.template)},
         "final": {"step": None if best is None else best["step"],

@@ -82,10 +82,14 @@ def build_problem(study, tcfg: TuningConfig, start=None, progress=False) -> Prob
     pos = q.position
     if tcfg.position_integral and pos.ki is None:
         pos = position_with_integral(pos, study.fuzzy, study.fuzzy.mass_kg)
+    if tcfg.acceleration_feedforward and pos.ff is None:
+        pos = replace(pos, ff=jnp.full(3, pm.DEFAULT_FEEDFORWARD, jnp.float64),
+                      ff_mass_kg=jnp.asarray(study.fuzzy.mass_kg, jnp.float64))
     theta0, pf = pm.initial_theta(pos, C, F, tcfg.position_integral,
-                                  None if pos.ki is None else np.asarray(pos.ki))
+                                  None if pos.ki is None else np.asarray(pos.ki),
+                                  np.asarray(pos.ff) if tcfg.acceleration_feedforward else None)
     template = pm.JointTemplate(pos, q.attitude, PAPER_CONTROLLER, pf, study.fuzzy.mass_kg,
-                                tcfg.position_integral)
+                                tcfg.position_integral, tcfg.acceleration_feedforward)
     con = qf.QFTConstraint.build(study, PAPER_CONTROLLER, pf, samples, tcfg.constraint_margin_db,
                                  tcfg.penalty_mu)
     train = [fl.geometry(study, n, tcfg.train_duration_s) for n in tcfg.train_scenarios]
@@ -166,6 +170,19 @@ def evaluate(P: Problem, stack, sets) -> tuple[float, dict]:
     return total, out
 
 
+def qft_gradients(flight: dict, dpen, n_controller: int, mode: str) -> dict:
+    """QFT part of the total gradient: flight gradient plus the constraint penalty's, with the
+    parts ``mode`` keeps fixed zeroed (zero gradient: clipped Adam then leaves them exactly):
+    "tune" none, "prefilter" the controller, "fixed" controller and prefilter."""
+    dC = flight["controller"] + dpen[:n_controller]
+    dF = flight["prefilter"] + dpen[n_controller:]
+    if mode in ("fixed", "prefilter"):
+        dC = jnp.zeros_like(dC)
+    if mode == "fixed":
+        dF = jnp.zeros_like(dF)
+    return {"controller": dC, "prefilter": dF}
+
+
 def train_step(P: Problem, theta, lam, step: int):
     """Loss, term means, total gradient (flights + QFT penalty) and new multipliers at θ."""
     grads, loss, terms = None, 0.0, {}
@@ -177,11 +194,7 @@ def train_step(P: Problem, theta, lam, step: int):
     thq = P.template.qft_theta(theta)
     pen, dpen, margins = qf.penalty_and_grad(P.constraint)(thq, jnp.asarray(lam))
     nC = theta["qft"]["controller"].shape[0]
-    if P.tcfg.qft == "fixed":        # the verified start design stays: zero QFT gradients, zero Adam steps
-        grads = {**grads, "qft": jax.tree_util.tree_map(jnp.zeros_like, grads["qft"])}
-    else:
-        grads = {**grads, "qft": {"controller": grads["qft"]["controller"] + dpen[:nC],
-                                  "prefilter": grads["qft"]["prefilter"] + dpen[nC:]}}
+    grads = {**grads, "qft": qft_gradients(grads["qft"], dpen, nC, P.tcfg.qft)}
     new_lam = np.maximum(0.0, np.asarray(lam) - P.constraint.mu * np.asarray(margins))
     return loss, float(pen), float(np.min(np.asarray(margins))), terms, grads, new_lam
 

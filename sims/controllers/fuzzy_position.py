@@ -54,6 +54,8 @@ class FuzzyAxisConfig:
     defuzz: str = "centroid"
     integral_gain: float = 0.0                 # output units per (m·s); 0 = no integral path
     integral_limit: float = 5.0                # |integral term| clamp, output units
+    acceleration_feedforward: float = 0.0      # gain on the reference acceleration (1 = exact lean
+                                               # / thrust for it); 0 = none [PAPER structure]
 
     @classmethod
     def from_dict(cls, d: dict, axis: str) -> "FuzzyAxisConfig":
@@ -63,7 +65,7 @@ class FuzzyAxisConfig:
         base = cls.default(axis)
         allowed = ("error_range_m", "rate_range_m_s", out_key, "error_breakpoints",
                    "rate_breakpoints", "output_breakpoints", "rules", "defuzz", "integral_gain",
-                   "integral_limit")
+                   "integral_limit", "acceleration_feedforward")
         from qftjax.config.schema import check_keys
         check_keys(d, allowed, prefix)
         kw = {}
@@ -95,6 +97,10 @@ class FuzzyAxisConfig:
                     f"{prefix}.{k}", v, f"a finite number {'>' if strict else '>='} 0 (output "
                     f"units{' per m·s' if k == 'integral_gain' else ''})")
             kw[k] = float(v)
+        v = d.get("acceleration_feedforward", base.acceleration_feedforward)
+        require(_is_num(v) and math.isfinite(v) and 0.0 <= v <= 2.0,
+                f"{prefix}.acceleration_feedforward", v, "a number in [0, 2] (1 = full feedforward)")
+        kw["acceleration_feedforward"] = float(v)
         return cls(**kw)
 
     @classmethod
@@ -161,9 +167,12 @@ class FuzzyPositionConfig:
             sc = [FuzzyAxisConfig.output_scale(n, m) for n in "xyz"]
             ki = jnp.asarray([a.integral_gain * s for a, s in zip(axes, sc)], jnp.float64)
             lim = jnp.asarray([a.integral_limit * s for a, s in zip(axes, sc)], jnp.float64)
+        ff = None
+        if any(a.acceleration_feedforward > 0 for a in axes):   # the optional reference-acceleration path
+            ff = jnp.asarray([a.acceleration_feedforward for a in axes], jnp.float64)
         return FuzzyPositionController(self.x.build("x", m), self.y.build("y", m),
                                        self.z.build("z", m), jnp.asarray(self.yaw_p, jnp.float64),
-                                       ki, lim)
+                                       ki, lim, ff, None if ff is None else jnp.asarray(m, jnp.float64))
 
 
 def wrap_angle(a):
@@ -187,7 +196,12 @@ class FuzzyPositionController:
     the optional integral path is on (``ki`` not None): then a parallel integral term
     ``u_i = clip(u_i + ki·e·dt, ±i_limit)`` per axis (heading-frame x/y error, world z error;
     clamp anti-windup; frozen in attitude-reference mode) is added to each fuzzy output before
-    the sign convention (pitch = u_x + u_ix, roll = −(u_y + u_iy), thrust = u_z + u_iz)."""
+    the sign convention (pitch = u_x + u_ix, roll = −(u_y + u_iy), thrust = u_z + u_iz).
+
+    Optional reference-acceleration feedforward (``ff`` (3,) not None) [RECON, not the paper's]:
+    the heading-frame reference acceleration scaled by ``ff`` is turned into the lean that
+    produces it (pitch += atan(ff_x·a_fwd/g), roll += atan(−ff_y·a_left·cos θ_ff/g)) and into
+    thrust (+= ff_z·m·a_z, m = ``ff_mass_kg``), as AC_PosControl adds its reference acceleration."""
 
     x: FuzzyController
     y: FuzzyController
@@ -195,6 +209,8 @@ class FuzzyPositionController:
     yaw_p: jax.Array           # 1/s
     ki: jax.Array | None = None        # (3,) rad/(m·s), rad/(m·s), N/(m·s)
     i_limit: jax.Array | None = None   # (3,) rad, rad, N
+    ff: jax.Array | None = None        # (3,) reference-acceleration feedforward gains (1 = full)
+    ff_mass_kg: jax.Array | None = None  # () mass for the thrust feedforward, kg
 
     def init(self) -> FuzzyPositionState:
         if self.ki is None:
@@ -214,6 +230,16 @@ class FuzzyPositionController:
         (ex, ey, ez), (vx, vy, vz) = self.errors(obs, ref)
         return -self.y(ey, vy), self.x(ex, vx), self.z(ez, vz)
 
+    def feedforward(self, obs: Observation, ref: Reference):
+        """(roll rad, pitch rad, thrust N) of the reference acceleration (see class doc)."""
+        a = ref.acc
+        c, s = jnp.cos(obs.euler[2]), jnp.sin(obs.euler[2])
+        a_fwd = self.ff[0] * (c * a[0] + s * a[1])
+        a_left = self.ff[1] * (-s * a[0] + c * a[1])
+        pitch = jnp.arctan(a_fwd / GRAVITY)
+        roll = jnp.arctan(-a_left * jnp.cos(pitch) / GRAVITY)
+        return roll, pitch, self.ff[2] * self.ff_mass_kg * a[2]
+
     def step(self, state: FuzzyPositionState, obs: Observation, ref: Reference, dt: float):
         roll, pitch, thrust = self.commands(obs, ref)
         att = ref.use_attitude_ref
@@ -223,6 +249,9 @@ class FuzzyPositionController:
             ui = jnp.where(att, state.integ, ui).astype(state.integ.dtype)
             roll, pitch, thrust = roll - ui[1], pitch + ui[0], thrust + ui[2]
             state = FuzzyPositionState(ui)
+        if self.ff is not None:
+            roll_ff, pitch_ff, thrust_ff = self.feedforward(obs, ref)
+            roll, pitch, thrust = roll + roll_ff, pitch + pitch_ff, thrust + thrust_ff
         roll = jnp.where(att, ref.euler[0], roll)
         pitch = jnp.where(att, ref.euler[1], pitch)
         yaw_rate = self.yaw_p * wrap_angle(ref.yaw - obs.euler[2])
