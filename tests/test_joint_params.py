@@ -195,3 +195,16 @@ def test_feedforward_template_theta(setup):
     assert math.isclose(pm.fuzzy_axis_values(thf, Tf, "y", study.fuzzy.y)["acceleration_feedforward"], 0.7,
                         rel_tol=1e-9)
     assert float(pm.ff_of(0.0)) == pm.DEFAULT_FEEDFORWARD
+
+
+def test_requirements_compare_truth_and_estimate_against_arducopter():
+    from optimize.joint.run import requirements
+    m = lambda p, a, e: {"position_aad_m": p, "attitude_aad_deg": a, "position_aad_est_m": e,  # noqa: E731
+                         "navigation_error_m": 0.68, "hanging_mass_peak_deg": 17.0, "attenuation_time_s": 1.2}
+    r = requirements({"untuned": m(2.0, 0.4, 1.9), "tuned": m(0.75, 0.5, 0.12), "arducopter": m(0.7, 0.6, 0.13)}, True)
+    assert r["position_30pct_below_untuned"] and math.isclose(r["position_aad_reduction_vs_untuned"], 0.625)
+    assert r["position_below_arducopter"] is False and r["position_estimate_below_arducopter"] is True
+    assert r["attitude_below_arducopter"] is True and r["navigation_error_m"] == 0.68
+    r = requirements({"untuned": m(2.0, 0.4, None), "tuned": m(1.5, 0.5, None), "arducopter": m(0.7, 0.6, None)}, False)
+    assert r["position_30pct_below_untuned"] is False and r["position_estimate_below_arducopter"] is None
+    assert r["verifier_passed"] is False

@@ -84,6 +84,10 @@ def requirements(test: dict, passed: bool) -> dict:
     return {"position_aad_reduction_vs_untuned": red,
             "position_30pct_below_untuned": None if red is None else bool(red >= REQUIRED_REDUCTION),
             "position_below_arducopter": lt(t["position_aad_m"], a["position_aad_m"]),
+            # what a flight log can show (estimate vs reference); position_aad_m cannot fall far below
+            # the navigation error (|estimate − truth|) of a stack that tracks its estimate
+            "position_estimate_below_arducopter": lt(t.get("position_aad_est_m"), a.get("position_aad_est_m")),
+            "navigation_error_m": t.get("navigation_error_m"),
             "attitude_below_arducopter": lt(t["attitude_aad_deg"], a["attitude_aad_deg"]),
             "hanging_mass_peak_le_20deg": None if t["hanging_mass_peak_deg"] is None else bool(t["hanging_mass_peak_deg"] <= 20.0),
             "attenuation_about_1s": None if t["attenuation_time_s"] is None else bool(t["attenuation_time_s"] <= 1.5),
