@@ -7,7 +7,9 @@ from 1.2 to 2.4 kg. The mass itself does not enter the attitude plant
 P(s) = 1/(I·s²·(τ_m·s + 1)) (``sims.vehicle.axis_model``), so each member scales the pitch
 (and roll, tied) inertia with the mass, I ∝ m at fixed geometry: ``vehicle.iyy``/``vehicle.ixx``
 nominal and range are the config's times m / 1.5 kg (the config's nominal mass). 64 members in
-full mode, 3 with 4 starts and one worst-case round in quick mode.
+full mode, 3 in quick mode, each with 4 starts and one worst-case round unless ``--n-starts`` /
+``--max-rounds`` say otherwise (the config's 64 starts × 4 rounds would take hours one by one on
+2 cores).
 
 Each method runs in a fresh Python process (so "cold" includes every compilation: solver,
 worst-case search, verifier), then again in the same process ("warm"). Reported: wall times,
@@ -132,8 +134,8 @@ def compare(seq: dict, vec: dict) -> dict:
 def run(quick: bool = False, n_members: int | None = None, n_starts: int | None = None,
         max_rounds: int | None = None, chunk: int | None = None) -> dict:
     if quick:
-        n_members, n_starts, max_rounds = n_members or 3, n_starts or 4, max_rounds or 1
-    n_members = n_members or 64
+        n_members = n_members or 3
+    n_members, n_starts, max_rounds = n_members or 64, n_starts or 4, max_rounds or 1
     seq = _sub("sequential", n_members, n_starts, max_rounds, None)
     vec = _sub("vectorised", n_members, n_starts, max_rounds, chunk)
     res = {"name": NAME, "quick": quick, "family": {
