@@ -7,9 +7,11 @@ from 1.2 to 2.4 kg. The mass itself does not enter the attitude plant
 P(s) = 1/(I·s²·(τ_m·s + 1)) (``sims.vehicle.axis_model``), so each member scales the pitch
 (and roll, tied) inertia with the mass, I ∝ m at fixed geometry: ``vehicle.iyy``/``vehicle.ixx``
 nominal and range are the config's times m / 1.5 kg (the config's nominal mass). 64 members in
-full mode, 3 in quick mode, each with 4 starts and one worst-case round unless ``--n-starts`` /
-``--max-rounds`` say otherwise (the config's 64 starts × 4 rounds would take hours one by one on
-2 cores).
+full mode with 16 starts and 2 worst-case rounds (about 25 min per method and phase on 2 cores;
+the config's 64 starts × 4 rounds would take hours one by one), 3 in quick mode with 4 starts and
+one round, unless ``--n-starts`` / ``--max-rounds`` say otherwise. With 4 starts and one round no
+member of the 64-member family found a feasible design with either method (measured), so a
+comparison at that setting compares failures.
 
 Each method runs in a fresh Python process (so "cold" includes every compilation: solver,
 worst-case search, verifier), then again in the same process ("warm"). Reported: wall times,
@@ -135,7 +137,7 @@ def run(quick: bool = False, n_members: int | None = None, n_starts: int | None 
         max_rounds: int | None = None, chunk: int | None = None) -> dict:
     if quick:
         n_members = n_members or 3
-    n_members, n_starts, max_rounds = n_members or 64, n_starts or 4, max_rounds or 1
+    n_members, n_starts, max_rounds = n_members or 64, n_starts or (4 if quick else 16), max_rounds or (1 if quick else 2)
     seq = _sub("sequential", n_members, n_starts, max_rounds, None)
     vec = _sub("vectorised", n_members, n_starts, max_rounds, chunk)
     res = {"name": NAME, "quick": quick, "family": {
