@@ -47,7 +47,18 @@ class Weight:
                 v = float(spec["abs"])
             elif keys == {"num", "den"}:
                 try:
-                    t = TransferFunction(np.asarray(spec["num"], float), np.asarray(spec["den"], float))
+                    num, den = np.asarray(spec["num"], float), np.asarray(spec["den"], float)
+                except (TypeError, ValueError):
+                    raise QFTInputError(field, spec, "num and den must be lists of numbers") from None
+                if num.ndim != 1 or den.ndim != 1 or num.size == 0 or den.size == 0:
+                    raise QFTInputError(field, spec, "num and den must be non-empty flat lists of numbers")
+                if not (np.all(np.isfinite(num)) and np.all(np.isfinite(den))):
+                    raise QFTInputError(field, spec, "num and den must be finite numbers")
+                if not np.any(num != 0) or not np.any(den != 0):
+                    raise QFTInputError(field, spec, "a weight's num and den must not be all zero "
+                                        "(a zero weight allows nothing)")
+                try:
+                    t = TransferFunction(num, den)
                 except (TypeError, ValueError) as exc:
                     if isinstance(exc, QFTInputError):
                         raise QFTInputError(field, spec, exc.allowed) from None

@@ -420,3 +420,12 @@ def test_random_toml_text_raises_only_input_errors(text):
         parse_study(raw)
     except QFTInputError:
         pass
+
+
+@pytest.mark.parametrize("tf", [{"num": [[0]], "den": [1, 2]}, {"num": [], "den": [1]}, {"num": [0], "den": [1, 1]},
+                                {"num": [1], "den": [0, 0]}, {"num": [1], "den": [1, float("nan")]}])
+def test_degenerate_weight_transfer_functions_are_input_errors(tf):
+    """Found by the random-edit test: nested, empty, all-zero or non-finite num/den."""
+    from qftjax.specs import Weight
+    with pytest.raises(QFTInputError, match=r"specs\[2\]\.lower"):
+        Weight.parse(tf, "specs[2].lower")
