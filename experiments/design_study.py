@@ -129,7 +129,8 @@ def verify_into(cfg: ProblemConfig, G: TransferFunction, F: TransferFunction | N
     ver = verify(cfg.plant, G, F, list(cfg.specs), template_samples=samples, design_omegas=cfg.frequencies_rad_s,
                  n_random=cfg.verification.n_random, seed=cfg.verification.seed,
                  n_freq=cfg.verification.n_frequencies, step_time_s=cfg.verification.step_time_s,
-                 loop=cfg.loop, step_envelope=cfg.verification.step_envelope)
+                 loop=cfg.loop, step_envelope=cfg.verification.step_envelope,
+                 nyquist_cross_check=cfg.verification.nyquist_cross_check)
     vj = ver.to_json()
     if write:
         prov = provenance(cfg)

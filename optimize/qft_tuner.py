@@ -355,7 +355,8 @@ def _verify_design(S: _TuneSetup, st: _TuneState, C, bad: dict, rec: dict) -> di
     vc = o.verification or VerificationConfig(seed=o.seed)
     st.ver = verify(S.plant, C, F, S.specs, template_samples=st.samples, design_omegas=S.design_omegas,
                     n_random=o.n_verify_random, seed=vc.seed, n_freq=vc.n_frequencies,
-                    step_time_s=vc.step_time_s, loop=S.disc, step_envelope=vc.step_envelope).to_json()
+                    step_time_s=vc.step_time_s, loop=S.disc, step_envelope=vc.step_envelope,
+                    nyquist_cross_check=vc.nyquist_cross_check).to_json()
     st.t_verify += time.perf_counter() - tv
     rec["verifier_passed"] = bool(st.ver["passed"])
     vb = _verifier_worst(st.ver)

@@ -10,82 +10,73 @@ from __future__ import annotations
 import numpy as np
 
 from qftjax import require_x64
-from qftjax.linear import closed_loop
-from qftjax.linear.margins import as_np, margins, nyquist_unstable_count, stable_by_poles
+from qftjax.linear.margins import as_np, member_blocks
 from qftjax.linear.realisation import sampled_controller, sampled_loop_parts
 from qftjax.loop import SampledLoop
-from qftjax.verify import _rational_loop, _series, _weight_db, dense_grid, freqresp_np, plant_coeffs_np
+from qftjax.verify import (_concat_spec_margins, _rational_loop, _series, _SpecGrid, dense_grid, freqresp_np,
+                           loop_per_plant, plant_coeffs_np)
 
 TOL_DB = 1e-9
 
 
 def spec_margins_db(specs, w, L, P, G, F) -> dict:
     """Worst margin (dB) of each spec over ``w`` for each plant: {name: (n_plants,)}."""
+    grid = _SpecGrid(specs, w, G, F)
+    n = L.shape[0]
+    parts = [grid.margins(L[sl], P[sl]) for sl in member_blocks(n, w.size)] or [grid.margins(L, P)]
+    return _margins_by_name(grid, _concat_spec_margins(parts), n)
+
+
+def _margins_by_name(grid, per_spec, n) -> dict:
     out = {}
-    for spec in specs:
-        m = spec.applies(w)
-        if not np.any(m):
-            out[spec.name] = np.full(L.shape[0], np.inf)
-            continue
-        ww = w[m]
-        if spec.kind == "tracking":
-            if F is None:
-                out[spec.name] = np.full(L.shape[0], -np.inf)
-                continue
-            ft = 20 * np.log10(closed_loop.magnitude("tracking", L[:, m], F=F[None, m], xp=np))
-            up = 20 * np.log10(np.abs(freqresp_np(spec.upper, ww)))[None]
-            lo = 20 * np.log10(np.abs(freqresp_np(spec.lower, ww)))[None]
-            margin = np.minimum(up - ft, ft - lo)
+    for (spec, sel, _), r in zip(grid.rows, per_spec):
+        if sel is None:
+            out[spec.name] = np.full(n, np.inf)
+        elif isinstance(sel, str):               # tracking without a prefilter
+            out[spec.name] = np.full(n, -np.inf)
         else:
-            val = closed_loop.magnitude(spec.kind, L[:, m], P[:, m], G[None, m], xp=np)
-            margin = _weight_db(spec, ww)[None] - 20 * np.log10(val)
-        out[spec.name] = np.where(np.isfinite(margin), margin, -np.inf).min(axis=1)
+            out[spec.name] = r[0]
     return out
 
 
-def _stability(L, w) -> dict:
-    L = as_np(L)
-    n_unst = nyquist_unstable_count(L, float(w.max()) * 10)
-    ok = n_unst == 0
-    if not (L.dt is None and np.any(np.asarray(L.delay) != 0)):
-        ok = ok & stable_by_poles(L)
-    mg = margins(L, w)
-    return dict(stable=np.asarray(ok, bool), phase_margin_deg=np.asarray(mg["phase_margin_deg"], float),
-                gain_margin_db=np.asarray(mg["gain_increase_margin_db"], float),
-                disk_margin_alpha=np.asarray(mg["disk_margin_alpha"], float))
-
-
 def plant_verdicts(plant, controller, prefilter, specs, samples: dict, design_omegas,
-                   n_freq: int = 400, loop: SampledLoop | None = None) -> dict:
+                   n_freq: int = 400, loop: SampledLoop | None = None, *,
+                   nyquist_cross_check: bool = False) -> dict:
     """{"continuous": {...}, "sampled": {...} (when ``loop``)} with, per plant of ``samples``:
     ``margins_db`` {spec name: worst margin}, ``stable``, ``phase_margin_deg``, ``gain_margin_db``,
-    ``disk_margin_alpha`` and ``passed`` (every spec met and stable)."""
+    ``disk_margin_alpha`` and ``passed`` (every spec met and stable); ``stability_method`` as
+    :func:`qftjax.verify.stability_method` (``nyquist_cross_check`` as in ``verify``)."""
     require_x64("plant_verdicts")
     specs = list(specs)
     P = plant_coeffs_np(plant, samples)
     G = as_np(controller)
     F = None if prefilter is None else as_np(prefilter)
     w = dense_grid(design_omegas, n_freq)
-    Pw = freqresp_np(P, w)
     Gw = freqresp_np(G, w)
     Fw = None if F is None else freqresp_np(F, w)
-    out = {"continuous": _loop_verdicts(specs, w, Gw[None] * Pw, Pw, Gw, Fw, _series(G, P))}
+    out = {"continuous": _loop_verdicts(specs, w, P, Gw, Fw, _series(G, P), nyquist_cross_check)}
     if loop is not None:
         Gd, Pd, dly = sampled_loop_parts(G, P, loop)
         wd = dense_grid(design_omegas, n_freq, w_max=0.999 * loop.nyquist_rad_s)
-        Pdw = freqresp_np(_series(Pd, dly), wd)
         Gdw = freqresp_np(Gd, wd)
         Fd = None if F is None else sampled_controller(G, loop, F)[1]
         Fdw = None if Fd is None else freqresp_np(Fd, wd)
-        out["sampled"] = _loop_verdicts(specs, wd, Gdw[None] * Pdw, Pdw, Gdw, Fdw,
-                                        _rational_loop(Gd, _series(Pd, dly)))
+        Pl = _series(Pd, dly)
+        out["sampled"] = _loop_verdicts(specs, wd, Pl, Gdw, Fdw, _rational_loop(Gd, Pl), nyquist_cross_check)
     return out
 
 
-def _loop_verdicts(specs, w, Lw, Pw, Gw, Fw, L) -> dict:
-    m = spec_margins_db(specs, w, Lw, Pw, Gw, Fw)
-    st = _stability(L, w)
+def _loop_verdicts(specs, w, P, Gw, Fw, L, nyquist_cross_check) -> dict:
+    pp = loop_per_plant(specs, w, P, Gw, Fw, L, nyquist_cross_check=nyquist_cross_check)
+    n = pp["stability"]["stable"].size
+    m = _margins_by_name(pp["grid"], pp["specs"], n)
+    mg = pp["margins"]
+    st = pp["stability"]
     passed = st["stable"].copy()
     for v in m.values():
         passed &= v >= -TOL_DB
-    return dict(margins_db=m, passed=passed, **st)
+    return {"margins_db": m, "passed": passed, "stable": st["stable"],
+            "phase_margin_deg": np.asarray(mg["phase_margin_deg"], float),
+            "gain_margin_db": np.asarray(mg["gain_increase_margin_db"], float),
+            "disk_margin_alpha": np.asarray(mg["disk_margin_alpha"], float),
+            "stability_method": st["method"]}

@@ -2,9 +2,12 @@
 
 The verifier recomputes everything from the plant set, the controller G and the prefilter F: it
 never looks at a tuner's loss. Checks: every spec on a dense log grid for every plant; closed-loop
-stability (characteristic-polynomial roots and a Nyquist count, which also covers delays); gain,
-phase and disk margins; step responses of F·L/(1+L) against the TU/TL step envelope; and the same
-on the sampled loop (Tustin controller, ZOH plant, computation delay) when asked.
+stability (characteristic-polynomial roots for rational loops, a Nyquist count for a continuous
+loop with a delay, and optionally both: :func:`stability_method`); gain, phase and disk margins;
+step responses of F·L/(1+L) against the TU/TL step envelope; and the same on the sampled loop
+(Tustin controller, ZOH plant, computation delay) when asked. The plants x frequencies work runs
+in blocks of plants (:func:`loop_per_plant`), in real arithmetic on squared magnitudes where it
+can.
 
 The loop checked is described by a :class:`qftjax.loop.SampledLoop` (the flown loop, every
 field honoured). Everything after the plant coefficients is NumPy/SciPy, through the shared
@@ -20,10 +23,10 @@ import numpy as np
 
 from qftjax import require_x64
 from qftjax.errors import QFTInputError
-from qftjax.linear import closed_loop
-from qftjax.linear.kernels import polyadd, polymul, polyval, roots, trim
+from qftjax.linear.kernels import polyadd, polymul, powers_of, roots, trim
 from qftjax.linear.tf import TransferFunction
-from qftjax.linear.margins import NpTF, as_np, margins, nyquist_unstable_count, stable_by_poles
+from qftjax.linear.margins import (MarginAccumulator, NpTF, as_np, eval_on_grid, grid_points, margins,
+                                   member_blocks, nyquist_unstable_count, stable_by_poles, take_members)
 from qftjax.linear.realisation import sampled_controller, sampled_loop_parts
 from qftjax.loop import SampledLoop
 from qftjax.plants import UncertainPlant
@@ -65,15 +68,8 @@ def plant_coeffs_np(plant: UncertainPlant, samples: dict) -> NpTF:
 def freqresp_np(sys, w, dt: float | None = None) -> np.ndarray:
     """Frequency response (batch + (F,)) of a (batched) TF at ``w`` rad/s, NumPy."""
     t = as_np(sys)
-    w = np.asarray(w, float)
     dt = t.dt if dt is None else dt
-    x = 1j * w if dt is None else np.exp(1j * w * dt)
-    val = polyval(t.num[..., None, :], x, np) / polyval(t.den[..., None, :], x, np)
-    d = np.asarray(t.delay, float)
-    if np.any(d != 0):
-        d = d[..., None]
-        val = val * (np.exp(-x * d) if dt is None else np.exp(-np.log(x) * d / dt))
-    return val
+    return eval_on_grid(NpTF(t.num, t.den, t.delay, dt), grid_points(w, dt))
 
 
 def _weight_db(spec: Spec, w) -> np.ndarray:
@@ -142,39 +138,131 @@ def verification_samples(plant: UncertainPlant, template_samples: dict, n_random
     return concat_samples(template_samples, fresh)
 
 
-def check_specs(specs, w, L, P, G, F, samples) -> list[dict]:
-    """Margins (dB, positive = met) of every spec on grid ``w`` for responses (n_plants, n_w)."""
+def _db(re, im) -> np.ndarray:
+    """20·log10|re + j·im| from the squared magnitude (real arithmetic); entries whose square
+    under- or overflows are recomputed from |.| itself."""
+    x2 = re * re
+    x2 += im * im
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = 10.0 * np.log10(x2)
+        if not (np.min(x2, initial=np.inf) > 1e-300 and np.max(x2, initial=0.0) < 1e300):
+            bad = ~((x2 > 1e-300) & (x2 < 1e300))
+            out[bad] = 20.0 * np.log10(np.hypot(np.broadcast_to(re, x2.shape)[bad], np.broadcast_to(im, x2.shape)[bad]))
+    return out
+
+
+def _cdb(z) -> np.ndarray:
+    z = np.asarray(z)
+    return _db(z.real, z.imag)
+
+
+class _SpecGrid:
+    """The plant-independent part of every spec's check on a grid ``w``: the frequencies it
+    applies to (a slice where contiguous) and its bound in dB there; :meth:`margins` then gives
+    each plant's worst margin (and where) from a block of loop responses."""
+
+    def __init__(self, specs, w, Gw, Fw):
+        self.rows = []
+        for spec in specs:
+            m = spec.applies(w)
+            if not np.any(m):
+                self.rows.append((spec, None, None))
+                continue
+            idx = np.flatnonzero(m)
+            sel = slice(int(idx[0]), int(idx[-1]) + 1) if idx[-1] - idx[0] + 1 == idx.size else idx
+            ww = w[m]
+            if spec.kind == "tracking":
+                if Fw is None:
+                    self.rows.append((spec, "no_prefilter", None))
+                    continue
+                bound = (_cdb(freqresp_np(spec.upper, ww)), _cdb(freqresp_np(spec.lower, ww)), _cdb(Fw[sel]))
+            elif spec.kind == "control_effort":
+                bound = (_weight_db(spec, ww), _cdb(Gw[sel]))
+            else:
+                bound = (_weight_db(spec, ww),)
+            self.rows.append((spec, sel, bound))
+        self.need_l = any(s.kind in ("stability", "tracking") for s, sel, _ in self.rows if sel is not None)
+        self.need_p = any(s.kind == "input_disturbance" for s, sel, _ in self.rows if sel is not None)
+
+    def margins(self, Lw, Pw) -> list:
+        """Per spec: None (no frequency), "no_prefilter", or (worst margin (n,), its index into
+        the spec's frequencies (n,)) for the plants of the block ``Lw``, ``Pw`` (n, F)."""
+        re, im = Lw.real, Lw.imag
+        one_l = _db(1.0 + re, im)                       # 20 log10 |1 + L|
+        l_db = _db(re, im) if self.need_l else None
+        p_db = _cdb(Pw) if self.need_p else None
+        out = []
+        for spec, sel, bound in self.rows:
+            if sel is None or isinstance(sel, str):
+                out.append(sel)
+                continue
+            d1 = one_l[:, sel]
+            if spec.kind == "tracking":
+                up, lo, f_db = bound
+                ft = l_db[:, sel] - d1
+                ft += f_db[None]                           # 20 log10 |F L / (1 + L)|
+                margin = np.minimum(up[None] - ft, ft - lo[None])
+            elif spec.kind == "stability":
+                margin = bound[0][None] - (l_db[:, sel] - d1)
+            elif spec.kind == "output_disturbance":
+                margin = bound[0][None] + d1
+            elif spec.kind == "input_disturbance":
+                margin = bound[0][None] - (p_db[:, sel] - d1)
+            elif spec.kind == "control_effort":
+                margin = bound[0][None] - (bound[1][None] - d1)
+            else:
+                raise ValueError(f"unknown spec kind {spec.kind!r}")
+            margin[~np.isfinite(margin)] = -np.inf
+            j = np.argmin(margin, axis=1)
+            out.append((margin[np.arange(margin.shape[0]), j], j))
+        return out
+
+
+def _spec_summary(grid: _SpecGrid, w, per_plant: list, samples) -> list[dict]:
+    """The verifier's report of every spec from the per-plant worst margins ``per_plant``
+    (:meth:`_SpecGrid.margins` over all plants): the worst plant and frequency, and how many
+    plants violate it."""
     out = []
     names = list(samples)
-    for spec in specs:
-        m = spec.applies(w)
-        if not np.any(m):
+    for (spec, sel, _), r in zip(grid.rows, per_plant):
+        if sel is None:
             out.append({"name": spec.name, "type": spec.kind, "passed": True, "worst_margin_db": None,
                         "worst_frequency_rad_s": None, "worst_plant": None, "n_violating_plants": 0,
                         "note": "no checked frequency inside the spec's range"})
             continue
-        ww = w[m]
-        if spec.kind == "tracking":
-            if F is None:
-                out.append({"name": spec.name, "type": spec.kind, "passed": False, "worst_margin_db": None,
-                            "worst_frequency_rad_s": None, "worst_plant": None, "n_violating_plants": None,
-                            "note": "no prefilter given: tracking cannot be met without F"})
-                continue
-            FT = closed_loop.magnitude("tracking", L[:, m], F=F[None, m], xp=np)
-            up = np.abs(freqresp_np(spec.upper, ww))
-            lo = np.abs(freqresp_np(spec.lower, ww))
-            margin = np.minimum(20 * np.log10(up)[None] - 20 * np.log10(FT), 20 * np.log10(FT) - 20 * np.log10(lo)[None])
-        else:
-            val = closed_loop.magnitude(spec.kind, L[:, m], P[:, m], G[None, m], xp=np)
-            margin = _weight_db(spec, ww)[None] - 20 * np.log10(val)
-        margin = np.where(np.isfinite(margin), margin, -np.inf)
-        i, j = np.unravel_index(np.argmin(margin), margin.shape)
-        worst = float(margin[i, j])
+        if isinstance(sel, str):
+            out.append({"name": spec.name, "type": spec.kind, "passed": False, "worst_margin_db": None,
+                        "worst_frequency_rad_s": None, "worst_plant": None, "n_violating_plants": None,
+                        "note": "no prefilter given: tracking cannot be met without F"})
+            continue
+        v, j = r
+        i = int(np.argmin(v))
+        worst = float(v[i])
+        ww = w[sel]
         out.append({"name": spec.name, "type": spec.kind, "passed": bool(worst >= -1e-9),
-                    "worst_margin_db": worst, "worst_frequency_rad_s": float(ww[j]),
-                    "worst_plant": {"index": int(i), "parameters": {n: float(samples[n][i]) for n in names}},
-                    "n_violating_plants": int(np.sum(np.any(margin < -1e-9, axis=1)))})
+                    "worst_margin_db": worst, "worst_frequency_rad_s": float(ww[j[i]]),
+                    "worst_plant": {"index": i, "parameters": {n: float(samples[n][i]) for n in names}},
+                    "n_violating_plants": int(np.sum(v < -1e-9))})
     return out
+
+
+def _concat_spec_margins(parts: list) -> list:
+    """Join the per-block results of :meth:`_SpecGrid.margins` (a list per block) over plants."""
+    out = []
+    for rows in zip(*parts):
+        if rows[0] is None or isinstance(rows[0], str):
+            out.append(rows[0])
+        else:
+            out.append((np.concatenate([r[0] for r in rows]), np.concatenate([r[1] for r in rows])))
+    return out
+
+
+def check_specs(specs, w, L, P, G, F, samples) -> list[dict]:
+    """Margins (dB, positive = met) of every spec on grid ``w`` for responses (n_plants, n_w)."""
+    grid = _SpecGrid(specs, w, G, F)
+    n = L.shape[0]
+    parts = [grid.margins(L[sl], P[sl]) for sl in member_blocks(n, w.size)] or [grid.margins(L, P)]
+    return _spec_summary(grid, w, _concat_spec_margins(parts), samples)
 
 
 def _rational_loop(G, P) -> NpTF:
@@ -193,20 +281,49 @@ def _rational_loop(G, P) -> NpTF:
     return L
 
 
-def check_stability(L, w: np.ndarray, samples) -> dict:
+STABILITY_METHODS = {
+    "poles": "closed-loop poles (roots of den + num): exact for a rational loop, python-control's test",
+    "nyquist+poles": "closed-loop poles and, as a cross-check, the Nyquist winding count: both must say stable",
+    "nyquist": "Nyquist winding count (a continuous-time delay: the loop is not rational)",
+}
+
+
+def stability_method(L, nyquist_cross_check: bool = False) -> str:
+    """How the stability of loop ``L`` is decided (:data:`STABILITY_METHODS`): a continuous loop
+    with a delay by the Nyquist count; a rational loop (the sampled loop's integer delays are
+    poles at z = 0) by its closed-loop poles, plus the Nyquist count with ``nyquist_cross_check``."""
     L = as_np(L)
-    has_delay = L.dt is None and np.any(np.asarray(L.delay) != 0)
-    n_unstable = nyquist_unstable_count(L, float(w.max()) * 10)
-    ok_nyq = n_unstable == 0
-    res = {"method": "nyquist" + ("" if has_delay else "+poles"),
-           "nyquist_inconclusive": int(np.sum(np.isnan(n_unstable)))}
-    if not has_delay:
-        ok_poles = stable_by_poles(L)
-        res["n_pole_nyquist_disagreements"] = int(np.sum(ok_poles != ok_nyq))
-        ok = ok_poles & ok_nyq
+    if L.dt is None and np.any(np.asarray(L.delay) != 0):
+        return "nyquist"
+    return "nyquist+poles" if nyquist_cross_check else "poles"
+
+
+def stability_per_plant(L, w: np.ndarray, *, nyquist_cross_check: bool = False) -> dict:
+    """Closed-loop stability of every member of the batched loop ``L`` (grid ``w`` sets the
+    Nyquist contour's range): {"method", "stable" (bool array), "poles_stable" (None for the
+    Nyquist-only method), "nyquist_unstable_count" (None when the count is not run)}."""
+    L = as_np(L)
+    method = stability_method(L, nyquist_cross_check)
+    poles = None if method == "nyquist" else np.asarray(stable_by_poles(L), bool)
+    nyq = nyquist_unstable_count(L, float(np.max(w)) * 10) if "nyquist" in method else None
+    if poles is None:
+        stable = nyq == 0
+    elif nyq is None:
+        stable = poles
     else:
-        ok = ok_nyq
-    mg = margins(L, w)
+        stable = poles & (nyq == 0)
+    return {"method": method, "stable": np.asarray(stable, bool), "poles_stable": poles,
+            "nyquist_unstable_count": nyq}
+
+
+def _stability_summary(st: dict, mg: dict, samples, nyquist_cross_check: bool) -> dict:
+    """The verifier's stability report from :func:`stability_per_plant` and :func:`margins`."""
+    ok = st["stable"]
+    res = {"method": st["method"], "nyquist_cross_check": bool(nyquist_cross_check)}
+    if st["nyquist_unstable_count"] is not None:
+        res["nyquist_inconclusive"] = int(np.sum(np.isnan(st["nyquist_unstable_count"])))
+    if st["poles_stable"] is not None and st["nyquist_unstable_count"] is not None:
+        res["n_pole_nyquist_disagreements"] = int(np.sum(st["poles_stable"] != (st["nyquist_unstable_count"] == 0)))
     res.update({
         "all_stable": bool(np.all(ok)),
         "n_unstable": int(np.sum(~ok)),
@@ -227,6 +344,42 @@ def check_stability(L, w: np.ndarray, samples) -> dict:
     return res
 
 
+def check_stability(L, w: np.ndarray, samples, *, nyquist_cross_check: bool = False) -> dict:
+    """Closed-loop stability (:func:`stability_method`; ``method`` and ``nyquist_cross_check``
+    recorded) and the gain, phase and disk margins of the batched loop ``L`` on grid ``w``."""
+    L = as_np(L)
+    return _stability_summary(stability_per_plant(L, w, nyquist_cross_check=nyquist_cross_check),
+                              margins(L, w), samples, nyquist_cross_check)
+
+
+def loop_per_plant(specs, w: np.ndarray, P, Gw: np.ndarray, Fw, L, *, nyquist_cross_check: bool = False) -> dict:
+    """Every frequency-domain check of one loop, per plant: ``P`` the (batched) plant as seen by
+    the loop (its delays included; evaluated on ``w``), ``Gw``/``Fw`` the controller's and
+    prefilter's responses on ``w``, ``L`` the loop G·P as a batched TF (stability, margins).
+    The plants x frequencies work runs in blocks of plants (each block's L(jω) = G·P computed
+    once, used by every spec and the margins). Returns {"grid": _SpecGrid, "specs": per spec
+    (worst margin, index) arrays, "stability": :func:`stability_per_plant`, "margins":
+    :func:`margins` arrays}."""
+    P = as_np(P)
+    L = as_np(L)
+    n = int(np.prod(P.batch_shape)) if P.batch_shape else 1
+    grid = _SpecGrid(specs, w, Gw, Fw)
+    x = grid_points(w, P.dt)
+    V = powers_of(x, max(np.shape(P.num)[-1], np.shape(P.den)[-1]))
+    parts = []
+    mg = MarginAccumulator(L, w)
+    if mg.n != n:
+        raise QFTInputError("loop", f"{mg.n} loops for {n} plants", "one loop per plant")
+    for sl in member_blocks(n, w.size):
+        Pw = eval_on_grid(take_members(P, sl), x, V)
+        Lw = Pw * Gw[None]
+        parts.append(grid.margins(Lw, Pw))
+        mg.add(sl, Lw)
+    return {"grid": grid, "specs": _concat_spec_margins(parts),
+            "stability": stability_per_plant(L, w, nyquist_cross_check=nyquist_cross_check),
+            "margins": {k: np.atleast_1d(v) for k, v in mg.result().items()}}
+
+
 def check_step(t, y, y_upper, y_lower, samples) -> dict:
     """Step envelope: y_lower - tol <= y(t) <= y_upper + tol for every plant and time."""
     margin = np.minimum(y_upper[None] - y, y - y_lower[None])
@@ -242,10 +395,18 @@ def check_step(t, y, y_upper, y_lower, samples) -> dict:
 def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: TransferFunction | None,
            specs: list[Spec], *, template_samples: dict, design_omegas, n_random: int = 1000,
            seed: int = 0, n_freq: int = 400, step_time_s: float | None = None, n_step: int = 1201,
-           loop: SampledLoop | None = None, step_envelope: bool = True) -> VerificationResult:
+           loop: SampledLoop | None = None, step_envelope: bool = True,
+           nyquist_cross_check: bool = False) -> VerificationResult:
     """Verify ``controller`` (and ``prefilter``) on the template plants plus ``n_random`` fresh
-    plants. ``step_envelope=False`` (``[verification] step_envelope``) skips the TU/TL step check. ``loop`` (the flown :class:`~qftjax.loop.SampledLoop`) adds the sampled-loop check
-    (:func:`verify_sampled`); its result is ``.discrete`` (JSON ``"discrete"``)."""
+    plants. ``step_envelope=False`` (``[verification] step_envelope``) skips the TU/TL step check.
+    ``loop`` (the flown :class:`~qftjax.loop.SampledLoop`) adds the sampled-loop check
+    (:func:`verify_sampled`); its result is ``.discrete`` (JSON ``"discrete"``).
+
+    Stability (:func:`stability_method`, recorded as ``stability.method``): a rational loop (no
+    plant delay; the sampled loop always) by its closed-loop poles, exact there; with
+    ``nyquist_cross_check=True`` (``[verification] nyquist_cross_check``) also by the Nyquist
+    winding count, both having to agree on stable; a continuous loop with a plant delay always
+    by the Nyquist count."""
     if loop is not None and not isinstance(loop, SampledLoop):
         raise QFTInputError("loop", type(loop).__name__, "a qftjax.loop.SampledLoop (or None)")
     require_x64("verify")
@@ -256,13 +417,12 @@ def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: Trans
     controller = as_np(controller)
     prefilter = None if prefilter is None else as_np(prefilter)
     w = dense_grid(design_omegas, n_freq)
-    Pw = freqresp_np(P, w)
     Gw = freqresp_np(controller, w)
     Fw = None if prefilter is None else freqresp_np(prefilter, w)
-    Lw = Gw[None] * Pw
-    spec_res = check_specs(specs, w, Lw, Pw, Gw, Fw, samples)
     L = _series(controller, P)
-    stab = check_stability(L, w, samples)
+    pp = loop_per_plant(specs, w, P, Gw, Fw, L, nyquist_cross_check=nyquist_cross_check)
+    spec_res = _spec_summary(pp["grid"], w, pp["specs"], samples)
+    stab = _stability_summary(pp["stability"], pp["margins"], samples, nyquist_cross_check)
     tracking = [s for s in specs if s.kind == "tracking"]
     step = None
     if tracking and prefilter is not None and step_envelope:
@@ -289,7 +449,7 @@ def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: Trans
     check_own_poles(res, controller, prefilter)
     if loop is not None:
         res.discrete = verify_sampled(plant, controller, prefilter, specs, samples, design_omegas, n_freq,
-                                      step_time_s, loop, step_envelope)
+                                      step_time_s, loop, step_envelope, nyquist_cross_check=nyquist_cross_check)
     return res
 
 
@@ -318,7 +478,8 @@ def check_own_poles(res: VerificationResult, controller, prefilter) -> dict:
 
 
 def verify_sampled(plant, controller, prefilter, specs, samples, design_omegas, n_freq, step_time_s,
-                   loop: SampledLoop, step_envelope: bool = True) -> VerificationResult:
+                   loop: SampledLoop, step_envelope: bool = True, *,
+                   nyquist_cross_check: bool = False) -> VerificationResult:
     """Checks of the flown, sampled loop L_d = G_d·P_zoh·z^-d on the grid up to Nyquist, exactly
     as ``loop`` describes it: rate, derivative filter and its mode, computation delay and prewarp.
     The prefilter is flown through the same (prewarped) Tustin map as the controller, as the
@@ -328,14 +489,13 @@ def verify_sampled(plant, controller, prefilter, specs, samples, design_omegas, 
     Gd, Pd, dly = sampled_loop_parts(controller, plant_coeffs_np(plant, samples), loop)
     nyq = np.pi * rate
     w = dense_grid(design_omegas, n_freq, w_max=0.999 * nyq)
-    Pw = freqresp_np(_series(Pd, dly), w)
     Gw = freqresp_np(Gd, w)
     Fd = None if prefilter is None else sampled_controller(controller, loop, prefilter)[1]
     Fw = None if Fd is None else freqresp_np(Fd, w)
-    Lw = Gw[None] * Pw
-    spec_res = check_specs(specs, w, Lw, Pw, Gw, Fw, samples)
-    L = _rational_loop(Gd, _series(Pd, dly))
-    stab = check_stability(L, w, samples)
+    Pl = _series(Pd, dly)
+    pp = loop_per_plant(specs, w, Pl, Gw, Fw, _rational_loop(Gd, Pl), nyquist_cross_check=nyquist_cross_check)
+    spec_res = _spec_summary(pp["grid"], w, pp["specs"], samples)
+    stab = _stability_summary(pp["stability"], pp["margins"], samples, nyquist_cross_check)
     step = None
     tracking = [s for s in specs if s.kind == "tracking"]
     if tracking and Fd is not None and step_envelope:

@@ -139,11 +139,15 @@ def small_problem():
 def test_verify_reference_hand_design(small_problem):
     plant, specs, samples = small_problem
     G, F = tf([0.38, 0.76, 0.38], [1.0, 0.0]), tf([3.0], [1.0, 3.0])
+    # with the Nyquist cross-check (off by default: rational loops are decided by their poles),
+    # so the pole and Nyquist verdicts can be compared
     r = verify(plant, G, F, specs, template_samples=samples, design_omegas=[0.1, 100.0], n_random=30, seed=0,
-               n_freq=400, loop=SampledLoop(400.0, 20.0))
+               n_freq=400, loop=SampledLoop(400.0, 20.0), nyquist_cross_check=True)
     j = r.to_json()
     assert j["n_plants_checked"] == 17 + 30 and j["n_frequencies_checked"] >= 400
     assert j["stability"]["all_stable"] and j["stability"]["n_pole_nyquist_disagreements"] == 0
+    assert j["stability"]["method"] == j["discrete"]["stability"]["method"] == "nyquist+poles"
+    assert j["discrete"]["stability"]["n_pole_nyquist_disagreements"] == 0
     s = {x["name"]: x for x in j["specs"]}
     # the hand design meets the continuous stability spec (max|T| ~ 1.197 < 1.2) ...
     assert s["stability"]["passed"] and 0 < s["stability"]["worst_margin_db"] < 0.1

@@ -1,6 +1,7 @@
 """Benchmark verify_speed: the python-control reference realises the flown controller as qftjax
-does, and (slow) the quick run through ``qftjax bench``: JSON fields, agreement, a positive ratio
-(the 50x speed target is the benchmark's to report, not asserted here)."""
+does, and (slow) the quick run through ``qftjax bench``: JSON fields, agreement, a positive ratio,
+both qftjax configurations (poles only, the default; with the Nyquist cross-check) timed and
+checked (the 50x speed target is the benchmark's to report, not asserted here)."""
 import json
 
 import numpy as np
@@ -52,3 +53,17 @@ def test_bench_quick(tmp_path):
     assert r["speedup_warm"] > 0 and np.isfinite(r["speedup_warm"])
     assert r["target_speedup"] == 50.0 and isinstance(r["met"], bool)
     assert "cpu_count" in r["machine"]
+    # both configurations timed, each with its own equal-accuracy check and recorded method
+    c = r["configurations"]
+    assert set(c) == {"default_poles", "nyquist_cross_check"}
+    assert c["default_poles"]["nyquist_cross_check"] is False and c["nyquist_cross_check"]["nyquist_cross_check"] is True
+    assert c["default_poles"]["stability_method"] == ["poles", "poles"]
+    assert c["nyquist_cross_check"]["stability_method"] == ["nyquist+poles", "nyquist+poles"]
+    for k in c.values():
+        assert k["warm_s"] > 0 and k["cold_s"] > 0 and k["speedup_warm"] > 0 and k["speedup_cold"] > 0
+        assert k["accuracy"]["agree"] and k["speedup_counts"] and isinstance(k["met"], bool)
+        for key in ("continuous", "sampled"):
+            assert k["accuracy"][key]["stability_verdicts_agree"] and k["accuracy"][key]["pass_verdicts_agree"]
+    assert c["default_poles"]["accuracy"] == a and r["speedup_warm"] == c["default_poles"]["speedup_warm"]
+    assert r["configurations_agree_on_the_full_plant_set"]["all"]
+    assert q["warm_s_nyquist_cross_check"] == c["nyquist_cross_check"]["warm_s"]

@@ -11,6 +11,15 @@ stability verdicts and gain/phase margins are compared with qftjax's
 (:func:`qftjax.plant_verdicts.plant_verdicts`, the same checks as ``verify`` per plant, and
 ``verify`` itself run on the subset): the speed ratio counts only when they agree.
 
+Two qftjax configurations are timed and checked (``configurations`` in the JSON): the default
+(``[verification] nyquist_cross_check = false``: the loops here are rational, so stability is
+decided by the closed-loop poles, as python-control does) and ``nyquist_cross_check = true``
+(poles and, as a cross-check, a 6000-point Nyquist winding count per plant and loop). Each has
+its warm time (best of a few calls in this process), its cold time (the first ``verify`` call in
+a fresh Python process, the jitted plant evaluation compiled there), its speed-up over the
+python-control loop and its own accuracy check; the top-level ``speedup_warm``/``met``/
+``accuracy`` are the default configuration's.
+
 The step envelope (a time-domain check, ``[verification] step_envelope``) is left out of the
 timed comparison on both sides (``step_envelope=False``); qftjax's time with it is reported.
 """
@@ -18,8 +27,11 @@ from __future__ import annotations
 
 import os
 import platform
+import subprocess
+import sys
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 
@@ -57,11 +69,36 @@ def problem(n_plants: int):
     return cfg, ts, n_plants - n_t, int(cfg.verification.seed)
 
 
-def run_ours(cfg, ts, n_random, seed, n_freq, step_envelope=False):
+# qftjax configurations timed: name -> [verification] nyquist_cross_check
+CONFIGURATIONS = {"default_poles": False, "nyquist_cross_check": True}
+
+
+def run_ours(cfg, ts, n_random, seed, n_freq, step_envelope=False, nyquist_cross_check=False):
     from qftjax.verify import verify
     return verify(cfg.plant, cfg.controller, cfg.prefilter, list(cfg.specs), template_samples=ts,
                   design_omegas=cfg.frequencies_rad_s, n_random=n_random, seed=seed, n_freq=n_freq,
-                  loop=cfg.loop, step_envelope=step_envelope)
+                  loop=cfg.loop, step_envelope=step_envelope, nyquist_cross_check=nyquist_cross_check)
+
+
+def cold_time(n_plants: int, n_freq: int, nyquist_cross_check: bool, timeout_s: float = 900.0) -> dict:
+    """The first ``verify`` call in a fresh Python process (the config loaded first, untimed):
+    {"cold_s", "how"}; on a failure of the subprocess, {"cold_s": None, "error"}."""
+    code = ("import time, qftjax; qftjax.enable_x64(); "
+            "from experiments.benchmarks.verify_speed import problem, run_ours; "
+            f"cfg, ts, nr, seed = problem({int(n_plants)}); t0 = time.perf_counter(); "
+            f"run_ours(cfg, ts, nr, seed, {int(n_freq)}, nyquist_cross_check={bool(nyquist_cross_check)}); "
+            "print(repr(time.perf_counter() - t0))")
+    root = Path(__file__).resolve().parents[2]
+    try:
+        p = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=False,
+                           timeout=timeout_s, env={**os.environ, "PYTHONPATH": os.pathsep.join(
+                               [str(root)] + [x for x in os.environ.get("PYTHONPATH", "").split(os.pathsep) if x])})
+        if p.returncode != 0:
+            return {"cold_s": None, "error": p.stderr[-2000:]}
+        return {"cold_s": float(p.stdout.strip().splitlines()[-1]),
+                "how": "first verify call in a fresh python process (config loaded first, untimed)"}
+    except (subprocess.SubprocessError, OSError, ValueError, IndexError) as e:
+        return {"cold_s": None, "error": repr(e)}
 
 
 # ------------------------------------------------------------------ python-control reference
@@ -212,8 +249,9 @@ class PythonControlVerifier:
 
 # ----------------------------------------------------------------------------- comparison
 def qftjax_stability_parts(cfg, samples, n_freq) -> dict:
-    """qftjax's two stability tests per plant, separately (``plant_verdicts``' ``stable`` is
-    both): {loop: {"poles": bool array, "nyquist_count": float array}}."""
+    """qftjax's two stability tests per plant, separately (``plant_verdicts``' ``stable`` is the
+    poles by default, both with the cross-check): {loop: {"poles": bool array, "nyquist_count":
+    float array}}."""
     from qftjax.linear.margins import as_np, nyquist_unstable_count, stable_by_poles
     from qftjax.linear.realisation import sampled_loop_parts
     from qftjax.verify import _rational_loop, _series, dense_grid, plant_coeffs_np
@@ -288,7 +326,8 @@ def compare(ref, ours_pv, subset_verify=None, ref_verify=None, parts=None, sampl
         m = max(v for k, v in worst.items() if not k.endswith("_deg"))
         out["verify_on_subset_max_abs_diff_db"] = m
         all_ok &= m <= MARGIN_TOL_DB
-    out["stability_note"] = ("qftjax's per-plant stability verdict is closed-loop poles AND a Nyquist count; the "
+    out["stability_note"] = ("qftjax's per-plant stability verdict is the closed-loop poles (default: the loops "
+                             "here are rational) or the poles AND a Nyquist count (nyquist_cross_check); the "
                              "python-control reference uses the closed-loop poles only. pole_verdicts_agree "
                              "compares the pole tests alone; disagreeing_plants lists any plant where the verdicts "
                              "differ, with qftjax's separate pole verdict and Nyquist count")
@@ -317,6 +356,26 @@ def _machine() -> dict:
     return info
 
 
+def _load() -> list | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def _time_ours(cfg, ts, n_random, seed, n_freq, flag: bool, n_warm: int) -> tuple:
+    """(first in-process call s, warm call times s, the last result) of one configuration."""
+    t0 = time.perf_counter()
+    res = run_ours(cfg, ts, n_random, seed, n_freq, nyquist_cross_check=flag)
+    first = time.perf_counter() - t0
+    warm = []
+    for _ in range(n_warm):
+        t0 = time.perf_counter()
+        res = run_ours(cfg, ts, n_random, seed, n_freq, nyquist_cross_check=flag)
+        warm.append(time.perf_counter() - t0)
+    return first, warm, res
+
+
 def run(quick: bool = False) -> dict:
     import qftjax
     qftjax.enable_x64()
@@ -329,16 +388,15 @@ def run(quick: bool = False) -> dict:
     n_freq = sz["n_freq"]
     machine_before = _machine()
 
-    # ---- ours: cold (first call in this process: includes the jitted plant evaluation's compile)
-    t0 = time.perf_counter()
-    res = run_ours(cfg, ts, n_random, seed, n_freq)
-    t_cold = time.perf_counter() - t0
-    warm = []
-    for _ in range(2 if quick else 1):
-        t0 = time.perf_counter()
-        res = run_ours(cfg, ts, n_random, seed, n_freq)
-        warm.append(time.perf_counter() - t0)
-    t_warm = min(warm)
+    # ---- ours, each configuration: the first call in this process, then warm calls (the
+    # default configuration first: its first call is this process's first verify call)
+    timing = {}
+    for name, flag in CONFIGURATIONS.items():
+        la0 = _load()
+        first, warm, res = _time_ours(cfg, ts, n_random, seed, n_freq, flag, 2 if quick else 3)
+        timing[name] = {"first_call_in_process_s": first, "warm_runs_s": warm, "warm_s": min(warm),
+                        "result": res, "loadavg_before_after": [la0, _load()]}
+    res = timing["default_poles"]["result"]
     samples = verification_samples(cfg.plant, ts, n_random, seed)
     N = n_samples(samples)
 
@@ -348,6 +406,7 @@ def run(quick: bool = False) -> dict:
     n_ref = n_samples(sub)
     half = {k: v[::2] for k, v in sub.items()}
     n_half = n_samples(half)
+    la0 = _load()
     t0 = time.perf_counter()
     ref_v.run(half)
     t_half = time.perf_counter() - t0
@@ -355,29 +414,66 @@ def run(quick: bool = False) -> dict:
     t0 = time.perf_counter()
     ref = ref_v.run(sub)
     t_ref = time.perf_counter() - t0
+    la_pc = [la0, _load()]
     breakdown = {k: v / n_ref for k, v in _PC_TIMES.items()}
     per_plant = t_ref / n_ref
     per_plant_half = t_half / n_half
     t_pc_total = per_plant * N
 
-    # ---- accuracy on the subset
-    pv = plant_verdicts(cfg.plant, cfg.controller, cfg.prefilter, list(cfg.specs), sub,
-                        cfg.frequencies_rad_s, n_freq, cfg.loop)
-    # verify itself on the subset (n_random = 0 is refused by the sampler: one fresh plant is
+    # ---- accuracy on the subset, per configuration: plant_verdicts (the same checks per plant)
+    # and verify itself on the subset (n_random = 0 is refused by the sampler: one fresh plant is
     # added, and checked by the reference too, untimed)
-    sub_ver = run_ours(cfg, sub, 1, seed, n_freq)
-    extra = {k: v[-1:] for k, v in verification_samples(cfg.plant, sub, 1, seed).items()}
     parts = qftjax_stability_parts(cfg, sub, n_freq)
-    acc = compare(ref, pv, sub_ver, ref + ref_v.run(extra), parts, sub)
+    extra = {k: v[-1:] for k, v in verification_samples(cfg.plant, sub, 1, seed).items()}
+    ref_verify = ref + ref_v.run(extra)
+    configs = {}
+    for name, flag in CONFIGURATIONS.items():
+        pv = plant_verdicts(cfg.plant, cfg.controller, cfg.prefilter, list(cfg.specs), sub,
+                            cfg.frequencies_rad_s, n_freq, cfg.loop, nyquist_cross_check=flag)
+        sub_ver = run_ours(cfg, sub, 1, seed, n_freq, nyquist_cross_check=flag)
+        acc = compare(ref, pv, sub_ver, ref_verify, parts, sub)
+        tm = timing[name]
+        cold = cold_time(N, n_freq, flag)
+        r = tm["result"]
+        configs[name] = {
+            "nyquist_cross_check": flag,
+            "stability_method": [r.stability["method"], r.discrete.stability["method"]],
+            "warm_s": tm["warm_s"], "warm_runs_s": tm["warm_runs_s"],
+            "cold_s": cold["cold_s"], "cold": cold,
+            "first_call_in_process_s": tm["first_call_in_process_s"],
+            "loadavg_1_5_15_before_after": tm["loadavg_before_after"],
+            "speedup_warm": t_pc_total / tm["warm_s"],
+            "speedup_cold": None if cold["cold_s"] is None else t_pc_total / cold["cold_s"],
+            "accuracy": acc, "speedup_counts": bool(acc["agree"]),
+            "met": bool(acc["agree"] and t_pc_total / tm["warm_s"] >= TARGET_SPEEDUP),
+            "passed": bool(r.to_json()["passed"]),
+            "n_unstable": [r.stability["n_unstable"], r.discrete.stability["n_unstable"]],
+            "n_pole_nyquist_disagreements": [r.stability.get("n_pole_nyquist_disagreements"),
+                                             r.discrete.stability.get("n_pole_nyquist_disagreements")],
+        }
+    # the two configurations' reports of the full plant set agree (verdicts, worst margins)
+    a, b = (timing[n]["result"].to_json() for n in CONFIGURATIONS)
+    same = {"passed": a["passed"] == b["passed"]}
+    for key, x, y in (("continuous", a, b), ("sampled", a["discrete"], b["discrete"])):
+        same[f"{key}_n_unstable"] = x["stability"]["n_unstable"] == y["stability"]["n_unstable"]
+        same[f"{key}_worst_margins_db"] = ([q["worst_margin_db"] for q in x["specs"]]
+                                           == [q["worst_margin_db"] for q in y["specs"]])
+    same["all"] = all(same.values())
 
     # ---- ours with the step envelope (not in the comparison)
     t0 = time.perf_counter()
     res_step = run_ours(cfg, ts, n_random, seed, n_freq, step_envelope=True)
     t_step = time.perf_counter() - t0
 
-    ratio = t_pc_total / t_warm
-    met = bool(acc["agree"] and ratio >= TARGET_SPEEDUP)
+    d = configs["default_poles"]
+    c = configs["nyquist_cross_check"]
+    t_warm, t_cold, acc = d["warm_s"], d["cold_s"], d["accuracy"]
+    ratio = d["speedup_warm"]
+    met = d["met"]
     js = res.to_json()
+
+    def fmt(x, f=".2f"):
+        return "n/a" if x is None else format(x, f)
     return {
         "size": {"n_plants": N, "n_template_plants": N - n_random, "n_random_plants": n_random,
                  "n_frequencies_requested": n_freq,
@@ -387,10 +483,17 @@ def run(quick: bool = False) -> dict:
                  "checks": ["every spec's worst margin on the dense grid", "closed-loop stability (poles)",
                             "gain and phase margins", ("the same on the sampled loop (Tustin controller "
                                                        "with the derivative filter, ZOH plant, computation delay)")],
-                 "qftjax_extra_checks": "Nyquist count (with the poles), disk margins, own controller/prefilter poles",
+                 "qftjax_extra_checks": ("disk margins, own controller/prefilter poles; with nyquist_cross_check "
+                                         "also a 6000-point Nyquist count per plant and loop"),
                  "step_envelope_in_timed_comparison": False},
-        "qftjax": {"warm_s": t_warm, "warm_runs_s": warm, "cold_s": t_cold,
-                   "cold_note": "first verify call in this process (jitted plant-coefficient evaluation compiled)",
+        "configurations": configs,
+        "configurations_agree_on_the_full_plant_set": same,
+        "qftjax": {"configuration": "default_poles", "warm_s": t_warm, "warm_runs_s": d["warm_runs_s"],
+                   "cold_s": t_cold if t_cold is not None else d["first_call_in_process_s"],
+                   "cold_note": ("first verify call in a fresh python process (jitted plant-coefficient evaluation "
+                                 "compiled there)" if t_cold is not None else
+                                 "cold subprocess failed: first verify call in this process"),
+                   "warm_s_nyquist_cross_check": c["warm_s"], "cold_s_nyquist_cross_check": c["cold_s"],
                    "with_step_envelope_s": t_step,
                    "passed": bool(js["passed"]), "passed_with_step_envelope": bool(res_step.to_json()["passed"]),
                    "continuous_worst_margins_db": {s["name"]: s["worst_margin_db"] for s in res.specs},
@@ -404,6 +507,7 @@ def run(quick: bool = False) -> dict:
                            "extrapolated_total_s": t_pc_total,
                            "extrapolated_from_n_plants": n_ref, "half_subset_n_plants": n_half,
                            "per_plant_breakdown_s": breakdown,
+                           "loadavg_1_5_15_before_after": la_pc,
                            "stability_margins_note": ("sampled loop: python-control's default method='best' "
                                                       "falls back to its 'frd' method (its 'poly' method reports "
                                                       "spurious crossings on this loop): see per_plant_breakdown_s"),
@@ -413,16 +517,19 @@ def run(quick: bool = False) -> dict:
                                     "n_plants; plant-independent parts (controller realisation, Tustin images, "
                                     "weights) built once, outside the timing")},
         "accuracy": acc,
-        "speedup_warm": ratio, "speedup_cold": t_pc_total / t_cold,
-        "target_speedup": TARGET_SPEEDUP, "met": met,
+        "speedup_warm": ratio, "speedup_cold": d["speedup_cold"],
+        "speedup_warm_nyquist_cross_check": c["speedup_warm"],
+        "speedup_cold_nyquist_cross_check": c["speedup_cold"],
+        "target_speedup": TARGET_SPEEDUP, "met": met, "met_nyquist_cross_check": c["met"],
         "speedup_counts": bool(acc["agree"]),
         "machine": {**machine_before, "loadavg_after": _machine().get("loadavg_1_5_15")},
         "summary": (f"{N} plants x {res.n_frequencies_checked}/{res.discrete.n_frequencies_checked} freqs: qftjax "
-                    f"warm {t_warm:.2f} s (cold {t_cold:.2f} s) vs python-control {t_pc_total:.1f} s "
-                    f"(extrapolated from {n_ref} plants): {ratio:.1f}x (target {TARGET_SPEEDUP:g}x, "
-                    f"{'met' if met else 'not met'}); max margin diff "
-                    f"{max(acc['continuous']['max_abs_margin_diff_db'], acc['sampled']['max_abs_margin_diff_db']):.2e} dB, "
-                    f"verdicts {'agree' if acc['agree'] else 'DISAGREE'}"),
+                    f"warm {t_warm:.2f} s (cold {fmt(t_cold)} s), with the Nyquist cross-check warm "
+                    f"{c['warm_s']:.2f} s (cold {fmt(c['cold_s'])} s) vs python-control {t_pc_total:.1f} s "
+                    f"(extrapolated from {n_ref} plants): {ratio:.1f}x / {c['speedup_warm']:.1f}x (target "
+                    f"{TARGET_SPEEDUP:g}x, {'met' if met else 'not met'} / {'met' if c['met'] else 'not met'}); max "
+                    f"margin diff {max(acc['continuous']['max_abs_margin_diff_db'], acc['sampled']['max_abs_margin_diff_db']):.2e} dB, "
+                    f"verdicts {'agree' if acc['agree'] and c['accuracy']['agree'] else 'DISAGREE'}"),
     }
 
 

@@ -133,7 +133,8 @@ def _previous_on_new(problem, prev_design: dict) -> dict:
                  design_omegas=problem.frequencies_rad_s, n_random=problem.verification.n_random,
                  seed=problem.verification.seed, n_freq=problem.verification.n_frequencies,
                  step_time_s=problem.verification.step_time_s, loop=problem.loop,
-                 step_envelope=problem.verification.step_envelope)
+                 step_envelope=problem.verification.step_envelope,
+                 nyquist_cross_check=problem.verification.nyquist_cross_check)
     return ver.to_json()
 
 

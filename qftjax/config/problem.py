@@ -50,6 +50,9 @@ class VerificationConfig:
     n_frequencies: int = 400
     step_time_s: float | None = None
     step_envelope: bool = True      # check the closed-loop steps against the TU/TL step envelope
+    # rational loops: the closed-loop poles decide stability; true adds the Nyquist winding count
+    # as a cross-check (both must say stable). A continuous loop with a delay always uses Nyquist.
+    nyquist_cross_check: bool = False
 
 
 @dataclass(frozen=True)
@@ -233,7 +236,8 @@ def _check_spec_models(s: Spec, sd: dict, field: str) -> None:
 
 
 def _parse_verification(v) -> VerificationConfig:
-    check_keys(v, ("n_random", "seed", "n_frequencies", "step_time_s", "step_envelope"), "verification",
+    check_keys(v, ("n_random", "seed", "n_frequencies", "step_time_s", "step_envelope", "nyquist_cross_check"),
+               "verification",
                moved={"discrete": "the flown loop is described once, in [loop] (rate_hz, "
                                   "derivative_filter_hz, computation_delay_samples, prewarp_rad_s)"})
     kw = {}
@@ -247,6 +251,8 @@ def _parse_verification(v) -> VerificationConfig:
         kw["step_time_s"] = number(v["step_time_s"], "verification.step_time_s", lo=0, lo_open=True, unit="s")
     if "step_envelope" in v:
         kw["step_envelope"] = boolean(v["step_envelope"], "verification.step_envelope")
+    if "nyquist_cross_check" in v:
+        kw["nyquist_cross_check"] = boolean(v["nyquist_cross_check"], "verification.nyquist_cross_check")
     return VerificationConfig(**kw)
 
 
