@@ -26,9 +26,9 @@ from sims.study import load_study, parse_study
 #  - the certificate on 48 samples in two chunks: it cannot certify eps = 0.01, beta = 1e-6;
 #  - the square mission's Monte Carlo and the certificate's worst-case search are off: each
 #    would compile once more;
-#  - the QFT tuner with 16 starts and 2 worst-case rounds, the verifier on 200 random plants.
+#  - the QFT tuner with 12 starts and 2 worst-case rounds, the verifier on 200 random plants.
 QUICK = {
-    "design.tune.n_starts": 16, "design.tune.max_rounds": 2, "verification.n_random": 200,
+    "design.tune.n_starts": 12, "design.tune.max_rounds": 2, "verification.n_random": 200,
     "scenarios.step.n_plants": 2, "scenarios.step.amplitudes_deg": [15.0],
     "scenarios.disturbance.n_plants": 2, "scenarios.disturbance.n_wind": 1, "scenarios.disturbance.wind": True,
     "scenarios.square.n_plants": 1, "scenarios.square.n_wind": 2, "scenarios.square.mc_flights": 0,
@@ -42,11 +42,13 @@ QUICK = {
 }
 # --quick: XLA:CPU compiler options (smoke test only; a full run keeps XLA's defaults). The
 # legacy elemental emitters (instead of the fusion emitters) compile the simulator's rollouts
-# about a third faster (a gimbal rollout ~7 s instead of ~11 s of CPU) for code of the same speed
-# at these sizes; the simulated metrics agree with the default build to float32 rounding.
-# (xla_backend_optimization_level = 0 would compile 2-3x faster but the QFT tuner of the design
-# stage then finds no feasible design: not used.) A flag already set in $XLA_FLAGS is kept.
-QUICK_XLA_FLAGS = {"xla_cpu_use_fusion_emitters": "false"}
+# about a third faster (a gimbal rollout ~7 s instead of ~11 s of CPU), and without LLVM's
+# expensive passes the tuning gradient ~15 % faster, for code of about the same speed at these
+# sizes; the simulated metrics agree with the default build to float32 rounding and the design
+# stage still verifies. (xla_backend_optimization_level = 0 would compile 2-3x faster, but the QFT
+# tuner of the design stage then finds no feasible design: not used.) A flag already set in
+# $XLA_FLAGS is kept.
+QUICK_XLA_FLAGS = {"xla_cpu_use_fusion_emitters": "false", "xla_llvm_disable_expensive_passes": "true"}
 # tables --quick may create (their defaults apply when absent); other keys only shrink existing ones
 CREATABLE = ("tuning", "certify", "scenarios")
 

@@ -12,9 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
-import threading
 import time
 import traceback
 from pathlib import Path
@@ -30,14 +28,14 @@ HELP = ("run the whole study on a config (default: the shipped paper config): de
 SCENARIO_STAGES = ("step", "disturbance", "square", "hover")
 STAGES = ("design", "verify", "tune", *(f"simulate_{n}" for n in SCENARIO_STAGES), "certify", "report")
 # Rough wall time per stage (s) on a 2-core CPU, measured with `qftjax run` on the shipped paper
-# config (full) and with --quick, 2026-12; only used to announce the expected duration up front
-# when OUT holds no earlier run (then that run's own stage times are used).
+# config (full) and with --quick (cold, otherwise idle machine), 2026-12; only used to announce the
+# expected duration up front when OUT holds no earlier run (then that run's own stage times are used).
 ROUGH_STAGE_S = {False: {"design": 150, "verify": 40, "tune": 600, "simulate_step": 60,
                          "simulate_disturbance": 60, "simulate_square": 120, "simulate_hover": 45,
                          "certify": 300, "report": 20},
-                 True: {"design": 70, "verify": 30, "tune": 240, "simulate_step": 40,
-                        "simulate_disturbance": 45, "simulate_square": 60, "simulate_hover": 35,
-                        "certify": 90, "report": 15}}
+                 True: {"design": 25, "verify": 1, "tune": 125, "simulate_step": 19,
+                        "simulate_disturbance": 25, "simulate_square": 5, "simulate_hover": 3,
+                        "certify": 25, "report": 1}}
 
 
 def add_arguments(p):
@@ -118,9 +116,15 @@ def _verify_summary(vj: dict) -> dict:
 def stage_tune(run: Run, tmp: Path) -> dict:
     """Joint tuning from the verified design; the tuned config is flown only if the verifier
     passes it (a tuned result it rejects is not a result)."""
+    from dataclasses import replace
+
     from optimize.joint import tune_study
-    G, _ = run.design_tfs("design")
-    start, tcfg = _tune_inputs(run)
+    from optimize.joint.config import tuning_config
+    G, F = run.design_tfs("design")
+    start = run.study.with_design(G, F) if G is not None else run.study
+    tcfg = tuning_config(run.study)
+    if run.results.get("verify", {}).get("passed") and tcfg.qft_start == "auto":
+        tcfg = replace(tcfg, qft_start="config")     # start from the verified design stage's design
     work = run.work("tune")
     resume = (work / "checkpoint.pkl").is_file()
     if resume:
@@ -137,19 +141,6 @@ def stage_tune(run: Run, tmp: Path) -> dict:
             "controller": C, "prefilter": Fp, "test": {k: _headline(v) for k, v in res["test"].items()
                                                        if isinstance(v, dict)},
             "requirements": res["requirements"], "seeds": res["seeds"], "wall_time_s": res["wall_time_s"]}
-
-
-def _tune_inputs(run: Run):
-    """(study the tuning starts from, its TuningConfig) of the tune stage."""
-    from dataclasses import replace
-
-    from optimize.joint.config import tuning_config
-    G, F = run.design_tfs("design")
-    start = run.study.with_design(G, F) if G is not None else run.study
-    tcfg = tuning_config(run.study)
-    if run.results.get("verify", {}).get("passed") and tcfg.qft_start == "auto":
-        tcfg = replace(tcfg, qft_start="config")     # start from the verified design stage's design
-    return start, tcfg
 
 
 def _headline(h: dict) -> dict:
@@ -239,98 +230,6 @@ def stages():
             + [("certify", stage_certify, True), ("report", stage_report, False)])
 
 
-# ------------------------------------------------------------------------------ --quick prewarm
-class Prewarm:
-    """--quick only. A cold smoke run is compile-bound, and XLA compiles on one core: this
-    compiles programs of later stages on the other core, in a background thread, by flying them
-    once with their exact shapes (the results are discarded; the stages then find the compiled
-    programs in JAX's caches and compute every number of the run themselves). While the tune stage
-    runs: the tuning's test flights of the untuned and the ArduCopter stacks (found by the tune stage
-    in the persistent compilation cache, which --quick turns on: the tuning compiles its own
-    functions), then the ArduCopter stack's scenario rollouts (they depend on neither the design nor
-    the tuning); while the simulate stages run: the certificate's programs on the flown design (one
-    chunk). A failure here is recorded in summary.json and otherwise ignored (the stage itself then
-    compiles, and reports any error)."""
-
-    def __init__(self, enabled: bool):
-        self.enabled = enabled
-        self.stop = threading.Event()
-        self.thread = None
-        self.started: list[str] = []
-        self.errors: list[str] = []
-
-    def start(self, name: str, fn, *args) -> None:
-        if not self.enabled or name in self.started:
-            return
-        self.join()
-        self.started.append(name)
-
-        def body():
-            try:
-                fn(self.stop, *args)
-            except Exception as exc:     # noqa: BLE001  the stage that needs the program reports errors
-                self.errors.append(f"{name}: {type(exc).__name__}: {exc}")
-        self.thread = threading.Thread(target=body, name=f"qftjax-prewarm-{name}", daemon=True)
-        self.thread.start()
-
-    def join(self, timeout: float | None = None) -> None:
-        if self.thread is not None:
-            self.thread.join(timeout)
-            if not self.thread.is_alive():
-                self.thread = None
-
-    def cancel(self) -> None:
-        """Stop after the program being compiled (an interrupted run exits once it is done)."""
-        self.stop.set()
-        self.join(timeout=300)
-
-
-def _prewarm_tune_stage(stop, run: Run) -> None:
-    """The tuning's test flights of the stacks that do not depend on the tuning (untuned, ArduCopter),
-    flown by a Problem of the same inputs as the tune stage's; then the ArduCopter scenarios."""
-    from optimize.joint import train as tr
-    from sims.scenarios import build_stacks
-    G, F = run.design_tfs("design")
-    if G is not None:                 # (without a design the tuning would first search for one)
-        study, tcfg = _tune_inputs(run)
-        P = tr.build_problem(study, tcfg, (G, F, "prewarm", {}))
-        sets = tr.eval_sets(P, "test")
-        for stack in (build_stacks(P.study)[0]["qft_fuzzy"], P.arducopter):
-            if stop.is_set():
-                return
-            tr.evaluate(P, stack, sets)
-    _prewarm_arducopter(stop, run.study)
-
-
-def _prewarm_arducopter(stop, study) -> None:
-    from dataclasses import replace
-
-    from sims.scenarios import run_scenario
-    scen = []
-    for n, s in study.scenarios:
-        extra = {"mc_flights": 0} if n == "square" else {}
-        scen.append((n, s.with_overrides(stacks=["arducopter"], **extra)))
-    study = replace(study, scenarios=tuple(scen))
-    for name in SCENARIO_STAGES:
-        if stop.is_set():
-            return
-        run_scenario(name, study)
-
-
-def _prewarm_certificate(stop, study) -> None:
-    import numpy as np
-
-    from sims.montecarlo.certify import CertifyTask
-    p, cfg = study.problem, study.certify
-    def tf(t):
-        return tuple(np.asarray(t.num, float).tolist()), tuple(np.asarray(t.den, float).tolist())
-    n = cfg.sample_count
-    task = CertifyTask(study.text, study.source, tf(p.controller),
-                       None if p.prefilter is None else tf(p.prefilter), n, cfg.seed)
-    if not stop.is_set():
-        task(0, min(cfg.chunk_size, n))
-
-
 # ------------------------------------------------------------------------------------- the driver
 def _key(sha: str, name: str, before: dict) -> str:
     blob = json.dumps({"config": sha, "stage": name, "before": before}, sort_keys=True, default=str)
@@ -358,24 +257,20 @@ def _expected(out: Path, quick: bool, todo: list[str]) -> tuple[float, str]:
 
 
 def run(args) -> int:
-    from optimize.compile_cache import ENV as COMPILE_CACHE_ENV
     from optimize.compile_cache import enable
     from experiments.run_config import is_flight_study, load_run_config, quick_compiler_flags
     xla_flags = quick_compiler_flags() if args.quick else []   # before the first JAX computation
+    enable(args.compile_cache)
     study, raw, overrides = load_run_config(args.config, args.quick, args.seed)   # every check first
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise QFTInputError("--out", str(out), "a directory (this path is a file)")
-    # --quick: the persistent compilation cache defaults to OUT/.work/xla-cache (the tune stage finds
-    # there what the prewarm thread compiled; a later --quick run into OUT starts warm)
-    cache = enable(args.compile_cache or (None if not args.quick or os.environ.get(COMPILE_CACHE_ENV)
-                                          else str(out / ".work" / "xla-cache")))
     if is_flight_study(raw):
         _check_certificate_seed(study)
     R = Run(study, raw, overrides, out, args)
     summary = R.summary = {"config": study.source, "config_sha256": study.sha256, "quick": bool(args.quick),
                "seed": args.seed, "overrides": overrides, "stages": {}, "stage_status": {},
-               "provenance": provenance(study), "xla_flags_added": xla_flags, "compile_cache": cache}
+               "provenance": provenance(study), "xla_flags_added": xla_flags}
     R.summary_status, R.provenance = summary["stage_status"], summary["provenance"]
     plan = stages()
     todo = [n for n, _, flight in plan if R.flight or not flight]
@@ -384,30 +279,6 @@ def run(args) -> int:
     secs, basis = _expected(out, bool(args.quick), todo)
     print(f"qftjax run: {study.name} ({'quick' if args.quick else 'full'}), {len(todo)} stages, expected about "
           f"{secs / 60:.0f} min ({basis}; stages already complete are skipped)")
-    failed = None
-    warm = Prewarm(bool(args.quick) and R.flight)
-    try:
-        failed = _run_stages(R, plan, study, summary, warm)
-    except KeyboardInterrupt:
-        warm.cancel()
-        raise
-    warm.join()
-    if warm.enabled:
-        summary["prewarm"] = {"started": warm.started, "errors": warm.errors}
-    R.results = summary["stages"]
-    ok = failed is None and all(_passed(n, r) for n, r in summary["stages"].items())
-    summary["failed_stage"] = failed
-    summary["passed"] = ok
-    write_json(out / "summary.json", summary)
-    rep = out / "report" / "report.html"
-    print(f"run complete: {'all stages passed' if ok else ('stage ' + failed + ' FAILED') if failed else 'a check FAILED'}"
-          f"; summary {out / 'summary.json'}" + (f", report {rep}" if rep.is_file() else ""))
-    return 0 if ok else 1
-
-
-def _run_stages(R: Run, plan, study, summary: dict, warm: Prewarm) -> str | None:
-    """Run (or keep) every stage in order; returns the name of the stage that failed, or None."""
-    args, out = R.args, R.out
     failed = None
     for i, (name, fn, flight) in enumerate(plan, 1):
         head = f"[{i}/{len(plan)} {name}]"
@@ -430,12 +301,6 @@ def _run_stages(R: Run, plan, study, summary: dict, warm: Prewarm) -> str | None
                                              "reused": True}
             continue
         print(f"{head} running ...", flush=True)
-        if warm.enabled and name == "tune":
-            warm.start("tune", _prewarm_tune_stage, R)
-        elif warm.enabled and name.startswith("simulate_"):
-            warm.start("certificate", _prewarm_certificate, R.flown_study())
-        elif name == "certify":
-            warm.join()                 # its programs: compiled once, not twice at the same time
         R.key = key
         t0 = time.time()
         try:
@@ -462,7 +327,15 @@ def _run_stages(R: Run, plan, study, summary: dict, warm: Prewarm) -> str | None
         R.results[name] = result
         summary["stage_status"][name] = {"status": "completed", "wall_time_s": wall}
         print(f"{head} done in {wall:.0f} s{_verdict(name, result)}")
-    return failed
+    R.results = summary["stages"]
+    ok = failed is None and all(_passed(n, r) for n, r in summary["stages"].items())
+    summary["failed_stage"] = failed
+    summary["passed"] = ok
+    write_json(out / "summary.json", summary)
+    rep = out / "report" / "report.html"
+    print(f"run complete: {'all stages passed' if ok else ('stage ' + failed + ' FAILED') if failed else 'a check FAILED'}"
+          f"; summary {out / 'summary.json'}" + (f", report {rep}" if rep.is_file() else ""))
+    return 0 if ok else 1
 
 
 def _check_certificate_seed(study) -> None:
