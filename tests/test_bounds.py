@@ -335,3 +335,160 @@ def test_tracking_two_point_edges_are_the_pair_roots():
                 assert B.band_lo_db[0, 0, p] == -BIG_DB
             n_checked += 1
     assert n_checked > 50
+
+
+# ------------------------------------------------------------------- fast paths against references
+from qftjax.bounds import (  # noqa: E402
+    _extremes,
+    _extremes_rows,
+    _hull_candidates,
+    _normalise,
+    _point_coeffs,
+    _quadratic_allowed,
+    reduce_template,
+    tracking_bounds,
+    tracking_bounds_dense,
+)
+
+
+def _finite_diff_db(a, b):
+    """Max |a − b| where either is finite, and whether both have the same finite pattern."""
+    a, b = np.asarray(a), np.asarray(b)
+    fin = (np.abs(a) < BIG_DB) | (np.abs(b) < BIG_DB)
+    return float(np.max(np.abs(np.where(fin, a - b, 0.0)), initial=0.0)), np.array_equal(np.abs(a) < BIG_DB,
+                                                                                           np.abs(b) < BIG_DB)
+
+
+def _reference_point_spec(kind, rho, theta, pim, W, phases_rad):
+    """The per-point spec bound computed straight from :func:`_point_coeffs` and
+    :func:`_quadratic_allowed` (the previous, unfused implementation)."""
+    cos_psi = np.cos(phases_rad[None, :, None] + theta[:, None, :])
+    a, b, c = _point_coeffs(kind, W[:, None, None], jnp.asarray(cos_psi), pim[:, None, :])
+    lo, hi, blo, bhi, empty = (np.asarray(x) for x in _quadratic_allowed(a, b, c))
+    inv_r = (1.0 / rho)[:, None, :]
+    LO = np.max(np.where(empty, np.inf, lo * inv_r), -1)
+    HI = np.min(np.where(empty, 0.0, hi * inv_r), -1)
+    has = bhi > 0
+    BLO = np.min(np.where(has, blo * inv_r, np.inf), -1)
+    BHI = np.max(np.where(has, bhi * inv_r, 0.0), -1)
+
+    def db(x):
+        ok = (x > 0) & np.isfinite(x)
+        with np.errstate(divide="ignore"):
+            return np.where(ok, 20 * np.log10(np.where(ok, x, 1.0)), np.where(x <= 0, -BIG_DB, BIG_DB))
+    nb = ~(BLO < BHI)
+    return db(LO), db(HI), np.where(nb, -BIG_DB, db(BLO)), np.where(nb, -BIG_DB, db(BHI))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_fused_point_specs_match_unfused_reference(seed):
+    """All per-point specs in one fused kernel (with repeated points dropped) give the bounds of
+    the unfused closed form to 1e-9 dB, with the same finite/infinite pattern."""
+    T = random_template(seed, n=40)
+    pts = np.concatenate([T.points, T.points[:, 5:12]], axis=1)  # repeated points
+    T = template_from_points(OMEGAS, pts)
+    specs = random_specs(seed)[:4] + [Spec("stability", Weight(0.8)), Spec("control_effort", Weight(1e-3))]
+    phases = phase_grid(3.0)
+    B = compute_bounds(T, specs, phases, max_points=None)
+    rel = T.relative
+    for s, spec in enumerate(specs):
+        ref = _reference_point_spec(spec.kind, np.abs(rel), np.angle(rel), np.abs(T.points), spec.weight_at(OMEGAS),
+                                    np.radians(phases))
+        ref = _normalise(*(r[None] for r in ref))
+        for a, b in zip((B.lo_db[s], B.hi_db[s], B.band_lo_db[s], B.band_hi_db[s]), ref):
+            d, same = _finite_diff_db(a, b[0])
+            assert same and d <= 1e-9, (spec.kind, d)
+
+
+def test_extremes_rows_match_lexsort_version():
+    rng = np.random.default_rng(0)
+    for trial in range(200):
+        K, n, nb = rng.integers(1, 4), rng.integers(1, 50), rng.integers(1, 30)
+        key, val = rng.normal(size=(K, n)), rng.normal(size=(K, n))
+        if trial % 3 == 0:
+            val = np.round(val)  # ties
+        if trial % 5 == 0:
+            key = np.round(2 * key)
+        if trial % 7 == 0:
+            key[:] = 1.0  # zero span
+        expected = np.stack([_extremes(key[k], val[k], nb) for k in range(K)])
+        assert np.array_equal(_extremes_rows(key, val, nb), expected)
+
+
+def test_hull_candidates_keep_the_farthest_point_from_everywhere():
+    """Dropped points are never the (strictly) farthest from any query point, on random, clustered,
+    duplicated, collinear and tiny point sets."""
+    rng = np.random.default_rng(1)
+    sets = [rng.normal(size=40) + 1j * rng.normal(size=40),
+            np.exp(rng.uniform(-0.5, 0.5, 300) + 1j * rng.uniform(-0.4, 0.4, 300)),
+            np.repeat(rng.normal(size=6) + 1j * rng.normal(size=6), 3),
+            np.linspace(0, 1, 9) * (1 + 2j) + 0.3,
+            np.array([1.0, 2.0 + 1j]), np.array([1.0, 1j, -1.0]),
+            1.0 / (np.exp(rng.uniform(-0.3, 0.3, 128) + 1j * rng.uniform(-0.5, 0.5, 128)))]
+    for w in sets:
+        kept = _hull_candidates(w)
+        assert kept.size <= w.size and np.all(np.diff(kept) > 0)
+        q = 5 * (rng.normal(size=2000) + 1j * rng.normal(size=2000)) + w.mean()
+        d_all = np.abs(w[None, :] - q[:, None]).max(1)
+        d_kept = np.abs(w[kept][None, :] - q[:, None]).max(1)
+        assert np.array_equal(d_all, d_kept)
+    assert _hull_candidates(sets[1]).size < 60  # it does reduce a filled template
+
+
+def _tracking_case(seed):
+    rng = np.random.default_rng(seed)
+    kind = seed % 3
+    n = [6, 40, 400][kind]
+    K = 3
+    base = np.exp(rng.normal(0, 1.0, (K, 1)) + 1j * rng.uniform(-np.pi, 0, (K, 1)))
+    spread = rng.uniform(0.05, 0.8, 2)
+    rel = np.exp(rng.uniform(-spread[0], spread[0], (K, n)) + 1j * rng.uniform(-spread[1], spread[1], (K, n)))
+    rel[:, 0] = 1.0
+    if kind == 1:
+        rel[:, 20:30] = rel[:, 0:10]  # repeated points
+    delta = rng.uniform(0.01, 30.0, K)
+    delta[rng.integers(K)] = -0.5 if seed % 4 == 0 else delta[0]  # an infeasible frequency now and then
+    return base * rel, delta
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_reduced_tracking_pairs_match_all_pairs(seed):
+    """The exact pair reduction (distinct points × hull candidates) gives the bounds of the
+    unreduced all-pairs computation on random templates, to 1e-9 dB with the same pattern."""
+    pts, delta = _tracking_case(seed)
+    rel = pts / pts[:, :1]
+    keep = reduce_template(rel, 128)
+    rm = np.take_along_axis(20 * np.log10(np.abs(rel)), keep, 1)
+    th = np.take_along_axis(np.angle(rel), keep, 1)
+    ph = np.radians(phase_grid(2.0))
+    ap = np.array([True, True, seed % 2 == 0])
+    fast = tracking_bounds(rm, th, delta, ap, ph)
+    dense = tracking_bounds_dense(jnp.asarray(rm), jnp.asarray(th), jnp.asarray(delta), jnp.asarray(ap), jnp.asarray(ph))
+    for a, b in zip(fast, dense):
+        d, same = _finite_diff_db(a, b)
+        assert same and d <= 1e-9, (seed, d)
+
+
+@settings(max_examples=25, deadline=None)
+@given(narrow_gap_case())
+def test_reduced_tracking_matches_all_pairs_on_narrow_gaps(case):
+    """Same comparison on the few-point templates with 0.01-0.5 dB wide forbidden bands. Where the
+    two differ by more than 1e-9 dB the edge must be ill-conditioned: the spread spec is met or
+    violated there only at rounding level (relative violation <= 1e-12 between the two edges),
+    as when the allowed spread equals r_i/r_j and the edge sits at x -> 0."""
+    rel, phi, width = case
+    delta = _delta_for_width(rel, phi, width)
+    if delta is None:
+        return
+    phases = phase_grid(1.0)
+    ph = np.radians(phases)
+    args = (20 * np.log10(np.abs(rel))[None], np.angle(rel)[None], np.array([delta]), np.array([True]), ph)
+    fast = [np.asarray(a) for a in tracking_bounds(*args)]
+    dense = [np.asarray(a) for a in tracking_bounds_dense(*(jnp.asarray(a) for a in args))]
+    d2 = 10 ** (delta / 10)
+    for a, b in zip(fast, dense):
+        assert _finite_diff_db(a, b)[1], "finite pattern differs"
+        for p in np.flatnonzero(np.abs(a[0] - b[0]) > 1e-9):
+            mags = np.linspace(min(a[0, p], b[0, p]), max(a[0, p], b[0, p]), 41)
+            L0 = 10 ** (mags / 20) * np.exp(1j * ph[p])
+            assert np.max(np.abs(_spread_violation(rel, L0, d2))) <= 1e-12, (phases[p], a[0, p], b[0, p])

@@ -49,6 +49,8 @@ def _np_quadratic(a, b, c):
 
 
 def _np_point_spec(kind, rho, theta, pim, W, phases):
+    """Per-point spec of :func:`qftjax.bounds._point_kernel` in NumPy (same closed form, same
+    reductions; the template points passed in are already de-duplicated)."""
     out = np.zeros((4, rho.shape[0], phases.size))
     for k in range(rho.shape[0]):
         xc = np.cos(phases)[:, None] * np.cos(theta[k])[None] - np.sin(phases)[:, None] * np.sin(theta[k])[None]
@@ -80,43 +82,46 @@ def _np_point_spec(kind, rho, theta, pim, W, phases):
     return out
 
 
-def _np_tracking(rm, th, delta, phases, chunk=16):
-    """Exact pair algorithm of :func:`qftjax.bounds.tracking_bounds` in NumPy (per frequency,
-    phases in chunks, pairs vectorised; same lower-component growth and band hull)."""
-    from qftjax.bounds import EDGE_REL
-    K, P = rm.shape[0], phases.size
+def _np_tracking(r, th, delta, phases, chunk=16):
+    """Exact pair algorithm of :func:`qftjax.bounds.tracking_bounds` in NumPy: the same reduced
+    pair set (distinct points × hull candidates of the inverted template, built by the same
+    host code :func:`qftjax.bounds._tracking_pairs`), the same root formulas, lower-component
+    growth and band hull; per frequency, phases in chunks, pairs vectorised."""
+    from qftjax.bounds import EDGE_REL, _tracking_pairs
+    K, P = r.shape[0], phases.size
+    d2 = 10 ** (delta / 10)
+    feasible = d2 > 1
+    d2 = np.where(feasible, d2, 2.0)
+    ai, bi, aj, bj, E = _tracking_pairs(r, th, d2)
     out = np.zeros((4, K, P))
     for k in range(K):
-        r = 10 ** (rm[k] / 20)
-        d2 = 10 ** (delta[k] / 10)
-        if not d2 > 1:
+        if not feasible[k]:
             out[:, k] = BIG_DB, -BIG_DB, -BIG_DB, -BIG_DB
             continue
-        ri, rj = r[:, None], r[None, :]
-        na, cc = ri ** 2 * rj ** 2 * (d2 - 1), ri ** 2 - d2 * rj ** 2
-        u, v = 2 * ri ** 2 * rj, 2 * d2 * ri * rj ** 2
-        c = np.cos(phases)[:, None] * np.cos(th[k])[None] - np.sin(phases)[:, None] * np.sin(th[k])[None]
         for p0 in range(0, P, chunk):
-            cp = c[p0:p0 + chunk]
-            b = u * cp[:, None, :] - v * cp[:, :, None]
-            disc = b * b + 4 * na * cc
+            cp, sp = np.cos(phases[p0:p0 + chunk])[:, None], np.sin(phases[p0:p0 + chunk])[:, None]
+            gi, gj = cp * ai[k] - sp * bi[k], cp * aj[k] - sp * bj[k]
+            b = gj[:, None, :] - gi[:, :, None]
+            disc = b * b + E[k]
             sq = np.sqrt(np.maximum(disc, 0))
-            s = b + np.where(b >= 0, sq, -sq)
-            s[s == 0] = 1.0
-            big, other = s / (2 * na), -2 * cc / s
-            r1, r2 = np.minimum(big, other), np.maximum(big, other)
-            has = (disc > 0) & (r2 > 0)
-            r1, r2 = r1.reshape(len(cp), -1), r2.reshape(len(cp), -1)
-            has = has.reshape(len(cp), -1)
+            pos = b >= 0
+            t = b + np.where(pos, sq, -sq)
+            t[t == 0] = 1.0
+            o = -E[k] / t
+            s1, s2 = np.where(pos, o, t), np.where(pos, t, o)
+            has = (disc > 0) & (s2 > 0)
+            r1 = np.where(has, s1, np.inf).reshape(len(cp), -1)
+            r2 = np.where(has, s2, 0.0).reshape(len(cp), -1)
             lo = np.zeros(len(cp))
             while True:
-                new = np.max(np.where(has & (r1 <= lo[:, None]), r2, lo[:, None]), 1)
+                new = np.max(np.where(r1 <= lo[:, None], r2, lo[:, None]), 1)
                 if np.all(new <= lo):
                     break
                 lo = new
-            rest = has & (r1 > lo[:, None])
-            st = np.where(rest, r1, np.inf).min(1)
-            en = np.where(rest, r2, 0).max(1)
+            rest = r1 > lo[:, None]
+            st = np.where(rest, r1, np.inf).min(1) / (d2[k] - 1)
+            en = np.where(rest, r2, 0).max(1) / (d2[k] - 1)
+            lo = lo / (d2[k] - 1)
             band = en > 0
             with np.errstate(divide="ignore"):
                 out[0, k, p0:p0 + chunk] = np.where(lo > 0, 20 * np.log10(np.where(lo > 0, lo, 1) * (1 + EDGE_REL)), -BIG_DB)
@@ -127,20 +132,22 @@ def _np_tracking(rm, th, delta, phases, chunk=16):
 
 
 def numpy_bounds(template, specs, phases_deg, max_tracking_points=128, max_points=512):
-    """NumPy implementation of :func:`qftjax.bounds.compute_bounds` (before normalisation)."""
+    """NumPy implementation of :func:`qftjax.bounds.compute_bounds` (before normalisation), same
+    algorithm: outline reduction, repeated points dropped (exact), reduced tracking pair set."""
+    from qftjax.bounds import _unique_padded
     rel = template.relative
     rho, theta, pim = np.abs(rel), np.angle(rel), np.abs(template.points)
-    pk = reduce_template(rel, max_points)
+    pk = _unique_padded(reduce_template(rel, max_points))
     prho, ptheta, ppim = (np.take_along_axis(a, pk, 1) for a in (rho, theta, pim))
     ph = np.radians(phases_deg)
     res = []
     for s in specs:
         if s.kind == "tracking":
             keep = reduce_template(rel, max_tracking_points)
-            rm = np.take_along_axis(20 * np.log10(rho), keep, 1)
+            r = np.take_along_axis(rho, keep, 1)
             th = np.take_along_axis(theta, keep, 1)
             delta = 20 * np.log10(s.weight_at(template.omegas))
-            res.append(_np_tracking(rm, th, delta, ph))
+            res.append(_np_tracking(r, th, delta, ph))
         else:
             res.append(_np_point_spec(s.kind, prho, ptheta, ppim, s.weight_at(template.omegas), ph))
     return np.stack(res, 1)  # (4, S, K, P)
@@ -235,6 +242,36 @@ def textbook_loop_estimate(template, specs, phases_deg, n_points=300, n_phases=3
     return per_spec
 
 
+def _unreduced_tracking_difference(template, specs, phases, ours):
+    """Max |difference| (dB, where finite) of the reduced tracking bounds from the unreduced
+    all-pairs computation on the same outline points, and whether the finite/infinite pattern
+    is the same."""
+    import jax.numpy as jnp
+
+    from qftjax.bounds import _normalise, tracking_bounds_dense
+    rel = template.relative
+    out = {}
+    for s, spec in enumerate(specs):
+        if spec.kind != "tracking":
+            continue
+        keep = reduce_template(rel, 128)
+        rm = np.take_along_axis(20 * np.log10(np.abs(rel)), keep, 1)
+        th = np.take_along_axis(np.angle(rel), keep, 1)
+        delta = 20 * np.log10(spec.weight_at(template.omegas))
+        t0 = time.perf_counter()
+        dense = [np.asarray(o)[None] for o in tracking_bounds_dense(jnp.asarray(rm), jnp.asarray(th), jnp.asarray(delta),
+                                                                    jnp.asarray(spec.applies(template.omegas)),
+                                                                    jnp.asarray(np.radians(phases)))]
+        t_dense = time.perf_counter() - t0
+        dense = np.concatenate(_normalise(*dense))
+        mine = np.stack([ours.lo_db[s], ours.hi_db[s], ours.band_lo_db[s], ours.band_hi_db[s]])
+        fin = (np.abs(dense) < BIG_DB) | (np.abs(mine) < BIG_DB)
+        out[spec.name] = {"max_abs_difference_db": float(np.max(np.abs(np.where(fin, mine - dense, 0.0)))),
+                          "same_finite_pattern": bool(np.array_equal(np.abs(dense) < BIG_DB, np.abs(mine) < BIG_DB)),
+                          "unreduced_first_call_s": t_dense}
+    return out
+
+
 def _time(fn, repeat):
     best = np.inf
     for _ in range(repeat):
@@ -251,7 +288,7 @@ def run(quick: bool = False) -> dict:
     t0 = time.perf_counter()
     ours = compute_bounds(template, specs, phases)
     first_call = time.perf_counter() - t0
-    t_ours = _time(lambda: compute_bounds(template, specs, phases), 3)
+    t_ours = _time(lambda: compute_bounds(template, specs, phases), 5)
     t0 = time.perf_counter()
     ref = numpy_bounds(template, specs, phases)
     t_np = time.perf_counter() - t0
@@ -266,6 +303,7 @@ def run(quick: bool = False) -> dict:
     track = [s for s in specs if s.kind == "tracking"]
     compute_bounds(template, track, phases)
     t_track = _time(lambda: compute_bounds(template, track, phases), 3)
+    unreduced = _unreduced_tracking_difference(template, specs, phases, ours)
     loops = textbook_loop_estimate(template, specs, phases)
     loop_point = sum(v["extrapolated_all_points_s"] for k, v in loops.items() if k != "tracking")
     loop_track = loops["tracking"]["extrapolated_128_outline_points_s"]
@@ -276,7 +314,14 @@ def run(quick: bool = False) -> dict:
                  "spec_types": len(specs), "phases": int(phases.size),
                  "tracking_points_used": int(ours.meta["n_points_used"]["tracking"]),
                  "per_point_spec_points_used": int(ours.meta["n_points_used"]["per_point_specs"])},
-        "tracking_algorithm": "exact ordered-pair quadratics (no magnitude scan), O(R^2) per phase",
+        "tracking_algorithm": ("exact ordered-pair quadratics (no magnitude scan); pairs restricted exactly to "
+                               "distinct outline points x hull candidates of the inverted template (the only "
+                               "possible min-|T| points), O(R*H) per phase instead of O(R^2)"),
+        "note": ("The NumPy reference implements the same algorithm as qftjax: outline reduction, repeated points "
+                 "dropped (exact), and the reduced tracking pair set built by the same host code "
+                 "(qftjax.bounds._tracking_pairs). tracking_vs_unreduced compares the reduced tracking bound "
+                 "with the unreduced R^2-pair computation (qftjax.bounds.tracking_bounds_dense)."),
+        "tracking_vs_unreduced": unreduced,
         "qftjax_s": t_ours, "qftjax_tracking_only_s": t_track,
         "qftjax_first_call_including_compile_s": first_call, "numpy_reference_s": t_np,
         "speedup_vs_numpy": ratio, "max_abs_difference_db": max_diff, "agreement_tolerance_db": tol,
