@@ -124,10 +124,19 @@ def _constraint_fn(structure, prefilter=None):
 def bound_margins_db(arrays, phases_deg: np.ndarray, L0):
     """Signed distance (dB, > 0 inside) of L0 (K,) from each spec's bound (S, K): the exact
     (unsmoothed) form of ``qftjax.bounds.loop_margins_db``, with a static phase grid so it jits."""
+    m = _db(L0)
+    LO, HI, BLO, BHI = bounds_at_phase(arrays, phases_deg, L0)
+    band = jnp.maximum(BLO - m, m - BHI)
+    return jnp.minimum(jnp.minimum(m - LO, HI - m), band)
+
+
+def bounds_at_phase(arrays, phases_deg: tuple, L0):
+    """Each spec's bound (S, K) at the phase of L0 (K,), linear in phase between grid points:
+    (lower edge LO, upper edge HI, forbidden band BLO..BHI), dB. The magnitude of L0 does not
+    enter (a gain change moves L0 along its bound's magnitude axis)."""
     lo, hi, blo, bhi = arrays
     p0, p1, n = phases_deg
     step = (p1 - p0) / (n - 1)
-    m = _db(L0)
     phi = jnp.degrees(jnp.angle(L0))
     if p1 - p0 >= 360.0 - 1e-9:
         phi = p0 + jnp.mod(phi - p0, 360.0)
@@ -135,9 +144,7 @@ def bound_margins_db(arrays, phases_deg: np.ndarray, L0):
     i = jnp.floor(x).astype(int)
     t = x - i
     k = jnp.arange(L0.shape[0])
-    LO, HI, BLO, BHI = (a[:, k, i] * (1 - t) + a[:, k, i + 1] * t for a in (lo, hi, blo, bhi))
-    band = jnp.maximum(BLO - m, m - BHI)
-    return jnp.minimum(jnp.minimum(m - LO, HI - m), band)
+    return tuple(a[:, k, i] * (1 - t) + a[:, k, i + 1] * t for a in (lo, hi, blo, bhi))
 
 
 def _db(x):

@@ -392,18 +392,28 @@ def _family_search(Ss, sts, problems, idx, r: int, bar, recs, batching=None):
     lo = np.stack([np.asarray(Ss[i].bounds[0], float) for i in pad])
     hi = np.stack([np.asarray(Ss[i].bounds[1], float) for i in pad])
     need_init = [i for i in idx if sts[i].init_theta is None]
+    screened: dict = {}
     if need_init:
         f0, c0 = evaluate(np.stack([Ss[i].seeds for i in pad]), data, req)
         for v, i in enumerate(idx):
             if sts[i].init_theta is None:
                 qt._set_initial(Ss[i], sts[i], f0[v], c0[v])
+                if Ss[i].options.n_screen and Ss[i].options.n_starts >= 2:   # as the one-by-one tuner
+                    sts[i].theta0, screened[i] = qt._screened_starts(Ss[i], problems[i][0])
 
     def cb(n, f, c):
         bar.update(n * len(idx))
         bar.set_postfix(round=r + 1, members=len(idx))
     tb = time.perf_counter()
     theta, f, c, stats = solve(np.stack([sts[i].theta0 for i in pad]), data, lo, hi, req, cb)
-    ts = time.perf_counter()
     for v, i in enumerate(idx):
-        recs[i] = qt._search_record(Ss[i], sts[i], r, theta[v], f[v], c[v], stats[v])
+        th, fv, cv, polished = theta[v], f[v], c[v], None
+        if Ss[i].options.n_polish:     # SLSQP polish of the member's best points, as the one-by-one tuner
+            th, fv, cv, polished = qt._polish(Ss[i], problems[i][0], th, fv, cv)
+        recs[i] = qt._search_record(Ss[i], sts[i], r, th, fv, cv, stats[v])
+        if i in screened:
+            recs[i]["screening"] = screened[i]
+        if polished is not None:
+            recs[i]["polish"] = polished
+    ts = time.perf_counter()
     return tb, ts

@@ -6,7 +6,10 @@
    worst plants found so far), for the continuous and, if asked, the sampled 400 Hz loop;
 2. min 20·log10(k_hf) s.t. bound margins at every design frequency, dense-grid spec margins for
    every template plant and nominal closed-loop stability (:mod:`optimize.solver`), from
-   ``n_starts`` classical seeds in one vmapped batch;
+   ``n_starts`` starts in one vmapped batch: in round 1 the best of ``n_screen`` Sobol controller
+   shapes, each at its least bound-meeting gain (:mod:`optimize.screening`), plus classical seeds
+   and the reference; then the ``n_polish`` best points are polished by SLSQP on the exact
+   margins (:mod:`optimize.polish`);
 3. the prefilter fit (:mod:`optimize.prefilter`);
 4. the worst-case plant search over the box (:mod:`optimize.worst_case`) and the classical
    verifier ``qftjax.verify.verify``; violating plants are added to the template and the
@@ -41,12 +44,12 @@ from optimize.worst_case import make_margin_fn, worst_case_search
 _OPTION_KEYS = {"n_starts", "seed", "margin_db", "max_rounds", "n_sobol", "n_dense", "discrete", "rate_hz",
                 "derivative_filter_hz", "delay_samples", "n_outer", "n_inner", "lbfgs_steps", "learning_rate",
                 "n_verify_random", "worst_case_random", "prefilter", "prefilter_plants", "tracking_margin_db",
-                "min_root_rad_s", "search_box_decades"}
+                "min_root_rad_s", "search_box_decades", "n_screen", "screen_pad", "n_polish"}
 
 
 @dataclass(frozen=True)
 class TuneOptions:
-    n_starts: int = 64
+    n_starts: int = 16
     seed: int = 0
     max_rounds: int = 4
     n_sobol: int = 8                        # template: nominal + vertices + n_sobol Sobol points
@@ -63,10 +66,15 @@ class TuneOptions:
                                            # optimize.structures.search_box)
     verification: VerificationConfig | None = None  # the config's [verification]: the tuner's own verify call
                                                     # uses its seed, grid and step horizon (None: defaults)
+    n_screen: int = 8192                   # Sobol candidates screened against round 1's constraints
+                                           # (0: off; optimize.screening), the best become starts
+    screen_pad: float = 1.0                # screening box: the classical seeds' span ± this (log units)
+    n_polish: int = 4                      # best points of each solve polished by SLSQP (0: off;
+                                           # optimize.polish)
 
     def __post_init__(self):
         if not (isinstance(self.n_starts, int) and self.n_starts >= 1):
-            raise QFTInputError("design.tune.n_starts", self.n_starts, "an integer >= 1 (64 or more recommended)")
+            raise QFTInputError("design.tune.n_starts", self.n_starts, "an integer >= 1 (16 or more recommended)")
         if not (isinstance(self.max_rounds, int) and 1 <= self.max_rounds <= 20):
             raise QFTInputError("design.tune.max_rounds", self.max_rounds, "an integer 1..20")
 
@@ -80,7 +88,7 @@ class TuneOptions:
             raise QFTInputError(f"{field}.{k}", d[k], f"allowed keys: {sorted(_OPTION_KEYS | set(_KEYS))}")
         kw, sk = {}, {}
         for k in ("n_starts", "seed", "max_rounds", "n_sobol", "n_dense", "n_verify_random", "worst_case_random",
-                  "prefilter_plants"):
+                  "prefilter_plants", "n_screen", "n_polish"):
             if k in d:
                 if isinstance(d[k], bool) or not isinstance(d[k], int) or d[k] < 0:
                     raise QFTInputError(f"{field}.{k}", d[k], "a non-negative integer")
@@ -95,6 +103,11 @@ class TuneOptions:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0.5 <= v <= 30):
                 raise QFTInputError(f"{field}.search_box_decades", v, "a number of decades in [0.5, 30]")
             kw["search_box_decades"] = float(v)
+        if "screen_pad" in d:
+            v = d["screen_pad"]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v <= 10):
+                raise QFTInputError(f"{field}.screen_pad", v, "a width in (0, 10] (natural-log units)")
+            kw["screen_pad"] = float(v)
         if "tracking_margin_db" in d:
             v = d["tracking_margin_db"]
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 <= v < 6):
@@ -276,13 +289,79 @@ def _search(S: _TuneSetup, st: _TuneState, r: int, bar, built=None):
         ok = c >= 0
         bar.set_postfix(round=r + 1, feasible=int(ok.sum()),
                         best_khf=f"{10 ** (np.min(f[ok]) / 20):.4g}" if ok.any() else "-")
+    screened = None
     if st.init_theta is None:
         _set_initial(S, st, *S.evaluate(S.seeds, problem.data, problem.required))
+        if S.options.n_screen and S.options.n_starts >= 2:
+            st.theta0, screened = _screened_starts(S, problem)
     tb = time.perf_counter()
     theta, f, c, stats = S.solve(st.theta0, problem.data, cb, bounds=S.bounds, required=problem.required)
+    polished = None
+    if S.options.n_polish:
+        theta, f, c, polished = _polish(S, problem, theta, f, c)
     ts = time.perf_counter()
     rec = _search_record(S, st, r, theta, f, c, stats)
+    if screened is not None:
+        rec["screening"] = screened
+    if polished is not None:
+        rec["polish"] = polished
     return problem, n_cap, rec, (tr0, tb, ts)
+
+
+def _polish(S: _TuneSetup, problem, theta, f, c):
+    """SLSQP polish (optimize.polish) of the ``n_polish`` best points of a solve (feasible by
+    objective, then the least violating); returns the updated (theta, f, c) and a record."""
+    from optimize.polish import polish
+    t0 = time.perf_counter()
+    nC = S.nC
+    order = np.lexsort((np.where(c >= 0, f, np.inf), -np.where(c >= 0, 0.0, c)))[: S.options.n_polish]
+    objective = lambda th: 20.0 * jnp.log10(S.structure.hf_gain(th[:nC]))  # noqa: E731
+    th, fp, cp, recs = polish(objective, S.cfn, (S.structure, S.pf), theta[order], problem.data,
+                              problem.required, S.bounds, margin_db=S.options.solver.margin_db)
+    theta, f, c = np.array(theta), np.array(f), np.array(c)
+    theta[order], f[order], c[order] = th, fp, cp
+    return theta, f, c, {"n": int(order.size), "time_s": time.perf_counter() - t0, "points": recs}
+
+
+SPAN_SEEDS = 64     # classical seeds whose span (± screen_pad) is the screening box, whatever n_starts
+
+
+def _seed_span(S: _TuneSetup) -> np.ndarray:
+    """``SPAN_SEEDS`` classical seeds (controller, then prefilter entries): the prior box of the screen."""
+    seeds = classical_seeds(S.structure, S.plant.nominal(), S.design_omegas, SPAN_SEEDS, S.options.seed)
+    if S.pf is not None:
+        seeds = np.concatenate([seeds, prefilter_seeds(S.pf, S.specs, SPAN_SEEDS, S.options.seed)], -1)
+    return seeds
+
+
+def _screened_starts(S: _TuneSetup, problem):
+    """Round 1's starts: the best points of a Sobol screen of the controller (optimize.screening),
+    each with its best prefilter start, then the leading classical seeds and the reference
+    (a quarter of the starts, at least one each). Returns (starts, screening record)."""
+    from optimize import screening as scr
+    o, nC = S.options, S.nC
+    t0 = time.perf_counter()
+    n_classical = max(2, o.n_starts // 4)
+    keep = max(o.n_starts - n_classical, 1)
+    objective = lambda th: 20.0 * jnp.log10(S.structure.hf_gain(th))  # noqa: E731
+    span = _seed_span(S)
+    box = scr.screening_box(span[:, :nC], (S.bounds[0][:nC], S.bounds[1][:nC]), o.screen_pad)
+    res = scr.screen(S.structure, objective, _constraint_fn(S.structure, None), (S.structure, "controller"),
+                     problem.data, problem.required, box, o.n_screen, o.seed + 101, keep, o.solver.margin_db)
+    th = res.pop("theta")
+    f, c = res.pop("f"), res.pop("c")
+    if S.pf is not None:
+        box_f = scr.screening_box(span[:, nC:], (S.bounds[0][nC:], S.bounds[1][nC:]), o.screen_pad)
+        th = scr.pair_prefilters(S.structure, S.pf, th, S.seeds[:, nC:], problem.data, box_f, 2048, o.seed + 103)
+    starts = np.concatenate([th, S.seeds[:n_classical - 1], S.seeds[-1:]])[: o.n_starts]
+    if starts.shape[0] < o.n_starts:
+        starts = np.concatenate([starts, S.seeds[n_classical - 1:-1]])[: o.n_starts]
+    starts = np.clip(starts, S.bounds[0], S.bounds[1])
+    res.update({"n_kept": int(th.shape[0]), "n_kept_feasible": int(np.sum(c >= 0)),
+                "box": [[float(a), float(b)] for a, b in zip(*box)],
+                "best_kept_hf_gain": float(10 ** (f[0] / 20)) if np.isfinite(f[0]) else None,
+                "time_s": time.perf_counter() - t0})
+    return starts, res
 
 
 def _round_problem(S: _TuneSetup, st: _TuneState):

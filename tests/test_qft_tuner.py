@@ -86,7 +86,7 @@ def test_paper_problem_verified_below_hand_design(paper):
     res = tune(plant, specs, W, PAPER_CONTROLLER, opts, progress=False)
     assert res.passed and res.verification["passed"] and res.verification["discrete"]["passed"]
     assert res.hf_gain < 0.38
-    assert len(res.best_per_start) >= 64
+    assert len(res.best_per_start) == opts.n_starts
 
 
 def test_infeasible_structure_is_diagnosed(paper):

@@ -20,7 +20,7 @@ def test_paper_with_input_disturbance_is_tuned_and_verified():
     res = tune(cfg.plant, specs, cfg.frequencies_rad_s, structure, opts, progress=False,
                reference=(cfg.controller, cfg.prefilter))
     assert res.status == "verified" and res.passed, res.diagnosis
-    assert len(res.best_per_start) >= 64
+    assert len(res.best_per_start) == opts.n_starts
     assert res.hf_gain < 0.38
     # independent check on plants the tuner never saw (other seed, more plants)
     again = verify(cfg.plant, res.controller, res.prefilter, specs, template_samples=cfg.template_samples(),

@@ -1,25 +1,28 @@
-"""Benchmark: the optax QFT tuner vs scipy.optimize.differential_evolution on the same
-reparameterised objective (20·log10 k_hf) and constraints (first-round template, bounds at the
-design frequencies, dense-grid specs, nominal stability), measured in the same process.
+"""Benchmark: the QFT tuner vs scipy's differential evolution and CMA-ES (``cma``, the ``bench``
+extra), each delivering a *verified* design, on the paper problem and the textbook configs.
 
-Each problem runs in a fresh Python process (so "cold" really includes every compilation):
+Every method runs in its own fresh Python process (so "cold" includes every compilation it
+needs), then once more in that process ("warm"):
 
-1. tuner, cold: the whole ``tune`` (rounds, prefilter, worst-case search, verifier) in the
-   fresh process; then warm: the same call again (compiled functions reused);
-2. DE, cold: build its vectorised objective (one jitted, vmapped forward pass of the same
-   objective and constraint function) and run it, compile included; then warm: the same DE run
-   with the compiled objective reused.
+* **tuner**: the whole ``optimize.qft_tuner.tune`` (Sobol screening, batched augmented-Lagrangian
+  solve, prefilter fit, worst-case plant rounds, the classical verifier);
+* **DE** (``scipy.optimize.differential_evolution``, scipy's defaults: popsize 15, maxiter 1000,
+  tol 0.01, latin-hypercube init, run to its own convergence; ``vectorized=True``) and **CMA-ES**
+  (``cma.fmin2`` from the best classical seed, sigma0 = 0.1 of the box in normalised
+  coordinates, IPOP with 2 restarts) on the tuner's round-1 problem (template, bounds at the
+  design frequencies, dense-grid specs, nominal stability), with the penalty f + 1000·max(0, -c),
+  c the worst margin minus its requirement (the tuner's own feasibility test; a feasible point
+  always beats an infeasible one), in the span of 64 classical seeds ± 2 (log units; the tuner's
+  screening box is that span ± 1). Then the **feasibility-restoring polish**: the tuner's own
+  rounds from that single point (``n_starts = 1``, no screening: the AL solve, the SLSQP polish,
+  the prefilter fit, worst-case plants and the verifier), so their result is verified exactly
+  like the tuner's.
 
-DE: scipy defaults (``popsize=15``, ``maxiter=1000``, ``tol=0.01``, ``mutation=(0.5, 1)``,
-``recombination=0.7``, ``init="latinhypercube"``) run to its own convergence, ``vectorized=True``
-(hence ``updating="deferred"``), ``polish=False`` (the polish is a gradient method on the
-non-smooth penalty, one point per call). Constraint handling: the penalty
-f + 1000·max(0, -min margin) (a feasible point always beats an infeasible one). Box: the
-tuner's box on theta (clip ±12, log-frequencies as the tuner), narrowed to the span of the
-tuner's classical seeds ± 2 (the same prior information the tuner starts from). The gain
-compared is each method's best *feasible* k_hf on this same round-1 constraint set; the tuner's
-verified result (after worst-case rounds) and the classical verifier's verdict on DE's design
-are reported beside it. Load averages are recorded with every timing.
+The gains compared are verified HF gains k_hf. A method's time is what it takes to deliver its
+verified design: search + polish (+ verification); its search time alone is reported beside it.
+Targets (issue 10): tuner k_hf <= 1.02 x the best verified k_hf of DE and of CMA-ES; tuner warm
+time <= DE's warm time; tuner cold-process time <= 2 x DE's cold-process time. Load averages are
+recorded with every timing (the machine is shared).
 """
 from __future__ import annotations
 
@@ -33,48 +36,53 @@ import numpy as np
 
 NAME = "tuner_vs_de"
 PROBLEMS = ("paper", "textbook_integrator", "textbook_lightly_damped", "textbook_wide_gain")
+METHODS = ("tuner", "differential_evolution", "cma_es")
+GAIN_TOLERANCE = 1.02
 
 
 def _load():
     return [round(x, 2) for x in os.getloadavg()]
 
 
-def _one(name: str, quick: bool) -> dict:
-    import jax
-    import jax.numpy as jnp
-    from scipy.optimize import differential_evolution
-
-    from qftjax.verify import _bucket, verify
+def _setup(name: str):
+    import qftjax
+    qftjax.enable_x64()
     from sims.study import load_study
-    from optimize.constraints import _constraint_fn, build_problem
-    from optimize.loop import controller_tf
-    from optimize.prefilter import prefilter_tf
-    from optimize.qft_tuner import _pad, options_from_config, prefilter_seeds, template_samples, tune
-    from optimize.seeding import classical_seeds
-
+    from optimize.qft_tuner import options_from_config
     cfg = load_study(name).problem
     tune_table = cfg.tune or {"integrators": 1, "real_zeros": 2, "prefilter": {"real_zeros": 2, "real_poles": 2}}
     structure, opts = options_from_config(cfg, tune_table)
-    specs = list(cfg.specs)
-    ref = (cfg.controller, cfg.prefilter)
-    out = {"problem": name, "structure": structure.to_dict(), "n_starts": opts.n_starts}
+    return cfg, structure, opts, list(cfg.specs)
 
-    # ---------------------------------------------------------------- tuner, cold then warm
-    tuner = {}
+
+def _tuner(name: str, quick: bool) -> dict:
+    from optimize.qft_tuner import tune
+    cfg, structure, opts, specs = _setup(name)
+    out = {"structure": structure.to_dict(), "n_starts": opts.n_starts, "n_screen": opts.n_screen}
     for phase in ("cold", "warm"):
-        l0 = _load()
-        t0 = time.perf_counter()
-        res = tune(cfg.plant, specs, cfg.frequencies_rad_s, structure, opts, progress=False, reference=ref)
-        tuner[phase] = {"wall_time_s": time.perf_counter() - t0, "load_before": l0, "load_after": _load(),
-                        "search_time_s": res.search_time_s, "verify_time_s": res.verify_time_s}
+        l0, t0 = _load(), time.perf_counter()
+        res = tune(cfg.plant, specs, cfg.frequencies_rad_s, structure, opts, progress=False,
+                   reference=(cfg.controller, cfg.prefilter))
+        out[phase] = {"wall_time_s": time.perf_counter() - t0, "load_before": l0, "load_after": _load(),
+                      "search_time_s": res.search_time_s, "verify_time_s": res.verify_time_s}
     r1 = res.rounds[0]
-    tuner.update({"hf_gain_round1": r1["best_hf_gain"] if r1["n_feasible_starts"] else None,
-                  "n_feasible_starts_round1": r1["n_feasible_starts"], "hf_gain": res.hf_gain,
-                  "verified": bool(res.passed), "status": res.status, "rounds": len(res.rounds),
-                  "solver_round1": r1.get("solver")})
-    out["tuner"] = tuner
+    out.update({"hf_gain": res.hf_gain if res.passed else None, "hf_gain_even_if_unverified": res.hf_gain,
+                "verified": bool(res.passed), "status": res.status, "rounds": len(res.rounds),
+                "screening": r1.get("screening"), "n_feasible_starts_round1": r1["n_feasible_starts"],
+                "hf_gain_round1": r1["best_hf_gain"] if r1["n_feasible_starts"] else None,
+                "controller": res.structure.describe(res.theta)})
+    return out
 
-    # ---------------------------------------------------------------- DE on the round-1 problem
+
+def _round1(cfg, structure, opts, specs):
+    """The tuner's round-1 problem, its jitted (objective, min margin) and the search box."""
+    import jax
+    import jax.numpy as jnp
+
+    from qftjax.verify import _bucket
+    from optimize.constraints import _constraint_fn, build_problem
+    from optimize.qft_tuner import SPAN_SEEDS, _pad, prefilter_seeds, template_samples
+    from optimize.seeding import classical_seeds
     pf = opts.prefilter if any(s.kind == "tracking" for s in specs) else None
     samples = template_samples(cfg.plant, opts.n_sobol, opts.seed)
     problem = build_problem(structure, cfg.plant, specs, _pad(samples, _bucket(len(next(iter(samples.values()))))),
@@ -82,86 +90,150 @@ def _one(name: str, quick: bool) -> dict:
                             tracking_margin_db=opts.tracking_margin_db)
     nC = structure.n_params
     cfn = _constraint_fn(structure, pf)
-    seeds = classical_seeds(structure, cfg.plant.nominal(), cfg.frequencies_rad_s, opts.n_starts, opts.seed)
+    seeds = classical_seeds(structure, cfg.plant.nominal(), cfg.frequencies_rad_s, SPAN_SEEDS, opts.seed)
     lo, hi = structure.bounds(None)
     if pf is not None:
-        seeds = np.concatenate([seeds, prefilter_seeds(pf, specs, opts.n_starts, opts.seed)], -1)
+        seeds = np.concatenate([seeds, prefilter_seeds(pf, specs, SPAN_SEEDS, opts.seed)], -1)
         l2, h2 = pf.bounds(None)
         lo, hi = np.concatenate([lo, l2]), np.concatenate([hi, h2])
     box = [(max(a, float(s.min()) - 2.0), min(b, float(s.max()) + 2.0)) for a, b, s in zip(lo, hi, seeds.T)]
     box = [(a, b) if b > a else (a - 1.0, a + 1.0) for a, b in box]
-    margin = opts.solver.margin_db
-    maxiter = 60 if quick else 1000
-    de = {"settings": {"popsize": 15, "maxiter": maxiter, "tol": 0.01, "polish": False, "vectorized": True,
-                       "updating": "deferred", "seed": 0, "penalty": "f + 1000*max(0, -(min margin - margin_db))",
-                       "margin_db": margin, "box": box}}
-    fwd = None
-    for phase in ("cold", "warm"):
-        l0 = _load()
-        t0 = time.perf_counter()
-        if fwd is None:
-            def one(th):
-                c = cfn(th, problem.data)
-                return 20.0 * jnp.log10(structure.hf_gain(th[:nC])), jnp.min(c)
-            fwd = jax.jit(jax.vmap(one))
-        evals = [0]
+    req = jnp.asarray(problem.required)
 
-        def batch(x):  # x: (n, S)
-            evals[0] += x.shape[1]
-            f, c = (np.asarray(a) for a in fwd(jnp.asarray(np.ascontiguousarray(x.T), dtype=jnp.float64)))
-            f = np.where(np.isfinite(f), f, 1e6)
-            c = np.where(np.isfinite(c), c, -1e3)
-            return f + 1e3 * np.maximum(0.0, margin - c)
-        r = differential_evolution(batch, box, vectorized=True, updating="deferred", seed=0, maxiter=maxiter,
-                                   popsize=15, tol=0.01, polish=False)
-        de[phase] = {"wall_time_s": time.perf_counter() - t0, "load_before": l0, "load_after": _load(),
-                     "n_evaluations": evals[0], "n_generations": int(r.nit), "converged": bool(r.success),
-                     "message": str(r.message)}
-    f_de, c_de = (float(np.asarray(a)[0]) for a in fwd(jnp.asarray(r.x[None], dtype=jnp.float64)))
-    feas = bool(c_de >= 0)
-    de.update({"hf_gain": float(10 ** (f_de / 20)) if feas else None, "feasible": feas, "min_margin_db": c_de,
-               "best_hf_gain_even_if_infeasible": float(10 ** (f_de / 20))})
-    if feas:  # the classical verifier's verdict on DE's design (no worst-case rounds for DE)
-        C = controller_tf(structure, r.x[:nC])
-        F = None if pf is None else prefilter_tf(pf, r.x[nC:])
-        v = verify(cfg.plant, C, F, specs, template_samples=samples, design_omegas=cfg.frequencies_rad_s,
-                   n_random=opts.n_verify_random, seed=opts.seed,
-                   loop=opts.discrete).to_json()
-        de["verified"] = bool(v["passed"])
-    else:
-        de["verified"] = False
-    out["differential_evolution"] = de
-    g_t, g_d = tuner["hf_gain_round1"], de["hf_gain"]
-    out["ratios"] = {
-        "hf_gain_tuner_round1_over_de": (g_t / g_d) if (g_t and g_d) else None,
-        "time_cold_tuner_over_de": tuner["cold"]["wall_time_s"] / de["cold"]["wall_time_s"],
-        "time_warm_tuner_over_de": tuner["warm"]["wall_time_s"] / de["warm"]["wall_time_s"]}
-    out["targets"] = {
-        "gain_equal_or_lower": None if g_t is None else bool(g_d is None or g_t <= g_d * (1 + 1e-3)),
-        "time_under_tenth_cold": out["ratios"]["time_cold_tuner_over_de"] < 0.1,
-        "time_under_tenth_warm": out["ratios"]["time_warm_tuner_over_de"] < 0.1}
+    def one(th):
+        return 20.0 * jnp.log10(structure.hf_gain(th[:nC])), jnp.min(cfn(th, problem.data) - req)
+    return problem, pf, nC, jax.jit(jax.vmap(one)), box, seeds
+
+
+def _penalised(fwd, counter: list, pad: int):
+    """Batch penalty f + 1000·max(0, -c) for rows of x, c = the worst margin minus its requirement
+    (the tuner's feasibility test); calls padded to a multiple of ``pad`` rows (few shapes)."""
+    import jax.numpy as jnp
+
+    def batch(x):
+        x = np.asarray(x, np.float64)
+        n = x.shape[0]
+        counter[0] += n
+        m = -(-n // pad) * pad
+        xp = np.concatenate([x, np.repeat(x[-1:], m - n, 0)]) if m > n else x
+        f, c = (np.asarray(a)[:n] for a in fwd(jnp.asarray(xp)))
+        f = np.where(np.isfinite(f), f, 1e6)
+        c = np.where(np.isfinite(c), c, -1e3)
+        return f + 1e3 * np.maximum(0.0, -c), f, c
+    return batch
+
+
+def _de_search(batch, box, quick: bool, seeds):
+    from scipy.optimize import differential_evolution
+    r = differential_evolution(lambda x: batch(x.T)[0], box, vectorized=True, updating="deferred", seed=0,
+                               maxiter=60 if quick else 1000, popsize=15, tol=0.01, polish=False)
+    return r.x, {"n_generations": int(r.nit), "converged": bool(r.success), "message": str(r.message)}
+
+
+def _cma_search(batch, box, quick: bool, seeds):
+    """CMA-ES from the best classical seed (by penalty; the tuner's own prior information),
+    sigma0 = 0.1 of the box per coordinate, IPOP restarts."""
+    import cma
+    lo, hi = (np.array(a, float) for a in zip(*box))
+    x0 = np.clip((seeds[int(np.argmin(batch(seeds)[0]))] - lo) / (hi - lo), 0.0, 1.0)
+
+    def fn(u):  # normalised coordinates u in [0, 1]^n
+        return batch(lo + np.clip(np.asarray(u), 0, 1) * (hi - lo))[0].tolist()
+    opts = {"bounds": [0, 1], "seed": 1, "verbose": -9, "maxfevals": 2000 if quick else 30000}
+    x, es = cma.fmin2(None, x0, 0.1, opts, parallel_objective=fn,
+                      restarts=0 if quick else 2, incpopsize=2)
+    xb = es.result.xbest if es.result.xbest is not None else x
+    return lo + np.clip(xb, 0, 1) * (hi - lo), {"n_iterations": int(es.result.iterations),
+                                               "stop": {k: str(v) for k, v in es.stop().items()}}
+
+
+def _baseline(name: str, method: str, quick: bool) -> dict:
+    """DE or CMA-ES search, then the feasibility-restoring polish and verification, cold then warm."""
+    from dataclasses import replace
+
+    from optimize.loop import controller_tf
+    from optimize.prefilter import prefilter_tf
+    from optimize.qft_tuner import tune
+    cfg, structure, opts, specs = _setup(name)
+    evals = [0]
+    out = {"settings": {"penalty": "f + 1000*max(0, -min(margin - required))"},
+           "polish": "optimize.qft_tuner.tune from the point alone: n_starts = 1, n_screen = 0"}
+    built = None
+    search = _de_search if method == "differential_evolution" else _cma_search
+    for phase in ("cold", "warm"):
+        l0, t0 = _load(), time.perf_counter()
+        if built is None:
+            built = _round1(cfg, structure, opts, specs)
+        problem, pf, nC, fwd, box, seeds = built
+        batch = _penalised(fwd, evals, 128 if method == "differential_evolution" else 16)
+        evals[0] = 0
+        x, info = search(batch, box, quick, seeds)
+        t_search = time.perf_counter() - t0
+        _, f_x, c_x = batch(x[None])
+        C = controller_tf(structure, x[:nC])
+        F = None if pf is None else prefilter_tf(pf, x[nC:])
+        res = tune(cfg.plant, specs, cfg.frequencies_rad_s, structure, replace(opts, n_starts=1, n_screen=0),
+                   progress=False, reference=(C, F))
+        out[phase] = {"wall_time_s": time.perf_counter() - t0, "search_time_s": t_search,
+                      "polish_time_s": time.perf_counter() - t0 - t_search, "load_before": l0,
+                      "load_after": _load(), "n_evaluations": evals[0], **info}
+    out["settings"]["box"] = box
+    out.update({"search_hf_gain": float(10 ** (f_x[0] / 20)), "search_min_margin_db": float(c_x[0]),
+                "search_feasible": bool(c_x[0] >= 0),
+                "hf_gain": res.hf_gain if res.passed else None, "hf_gain_even_if_unverified": res.hf_gain,
+                "verified": bool(res.passed), "status": res.status,
+                "controller": res.structure.describe(res.theta)})
     return out
+
+
+def _one(name: str, method: str, quick: bool) -> dict:
+    return _tuner(name, quick) if method == "tuner" else _baseline(name, method, quick)
+
+
+def _compare(row: dict) -> None:
+    t, d, c = (row.get(m, {}) for m in METHODS)
+    best = [x["hf_gain"] for x in (d, c) if x.get("hf_gain")]
+    g = t.get("hf_gain")
+    row["ratios"] = {
+        "hf_gain_tuner_over_best_baseline": (g / min(best)) if (g and best) else None,
+        "hf_gain_tuner_over_de": (g / d["hf_gain"]) if (g and d.get("hf_gain")) else None,
+        "hf_gain_tuner_over_cma_es": (g / c["hf_gain"]) if (g and c.get("hf_gain")) else None,
+        "time_warm_tuner_over_de": (t["warm"]["wall_time_s"] / d["warm"]["wall_time_s"]) if "warm" in t and "warm" in d else None,
+        "time_cold_tuner_over_de": (t["cold"]["wall_time_s"] / d["cold"]["wall_time_s"]) if "cold" in t and "cold" in d else None}
+    r = row["ratios"]
+    row["targets"] = {
+        "gain_within_2_percent_of_best_baseline": None if g is None else bool(not best or g <= GAIN_TOLERANCE * min(best)),
+        "warm_time_at_most_de": None if r["time_warm_tuner_over_de"] is None else bool(r["time_warm_tuner_over_de"] <= 1.0),
+        "cold_time_at_most_twice_de": None if r["time_cold_tuner_over_de"] is None else bool(r["time_cold_tuner_over_de"] <= 2.0)}
 
 
 def run(quick: bool = False) -> dict:
     names = PROBLEMS[:2] if quick else PROBLEMS
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     rows = []
-    for n in names:  # one fresh process per problem: cold timings include every compilation
-        cmd = [sys.executable, "-m", "experiments.benchmarks.tuner_vs_de", "--one", n] + (["--quick"] if quick else [])
-        p = subprocess.run(cmd, capture_output=True, text=True, cwd=os.path.dirname(os.path.dirname(os.path.dirname(
-            os.path.abspath(__file__)))))
-        if p.returncode != 0:
-            rows.append({"problem": n, "error": p.stderr[-2000:]})
-            continue
-        rows.append(json.loads(p.stdout.strip().splitlines()[-1]))
+    for n in names:
+        row = {"problem": n}
+        for m in METHODS:   # one fresh process per problem and method: cold timings include every compilation
+            cmd = [sys.executable, "-m", "experiments.benchmarks.tuner_vs_de", "--one", n, m] + (["--quick"] if quick else [])
+            p = subprocess.run(cmd, capture_output=True, text=True, cwd=root)
+            if p.returncode != 0:
+                row[m] = {"error": p.stderr[-2000:]}
+                continue
+            row[m] = json.loads(p.stdout.strip().splitlines()[-1])
+        _compare(row)
+        rows.append(row)
+    met = [r["targets"] for r in rows]
     return {"name": NAME, "quick": quick, "problems": rows, "cpu_count": os.cpu_count(),
-            "note": ("tuner time: the whole tune (rounds, prefilter, worst-case search, verifier); DE time: its "
-                     "search on the round-1 constraint set (objective build and compile included when cold). "
-                     "Timings on a shared machine: see the load averages.")}
+            "all_targets_met": all(v is True for t in met for v in t.values()),
+            "note": ("times: each method in its own fresh process (cold) and again in it (warm); a baseline's "
+                     "time is its search plus the feasibility-restoring polish and verification (what delivers "
+                     "a verified design), its search alone is reported as search_time_s. Shared machine: see "
+                     "the load averages.")}
 
 
 if __name__ == "__main__":
     if "--one" in sys.argv:
-        print(json.dumps(_one(sys.argv[sys.argv.index("--one") + 1], "--quick" in sys.argv), default=float))
+        i = sys.argv.index("--one")
+        print(json.dumps(_one(sys.argv[i + 1], sys.argv[i + 2], "--quick" in sys.argv), default=float))
     else:
         print(json.dumps(run(quick="--quick" in sys.argv), indent=1, default=float))
