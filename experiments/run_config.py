@@ -26,9 +26,9 @@ from sims.study import load_study, parse_study
 #  - the certificate on 48 samples in two chunks: it cannot certify eps = 0.01, beta = 1e-6;
 #  - the square mission's Monte Carlo and the certificate's worst-case search are off: each
 #    would compile once more;
-#  - the QFT tuner with 12 starts and 2 worst-case rounds, the verifier on 200 random plants.
+#  - the QFT tuner with 16 starts (as the full run) and 2 worst-case rounds, the verifier on 200 random plants.
 QUICK = {
-    "design.tune.n_starts": 12, "design.tune.max_rounds": 2, "verification.n_random": 200,
+    "design.tune.n_starts": 16, "design.tune.max_rounds": 2, "verification.n_random": 200,
     "scenarios.step.n_plants": 2, "scenarios.step.amplitudes_deg": [15.0],
     "scenarios.disturbance.n_plants": 2, "scenarios.disturbance.n_wind": 1, "scenarios.disturbance.wind": True,
     "scenarios.square.n_plants": 1, "scenarios.square.n_wind": 2, "scenarios.square.mc_flights": 0,

@@ -102,7 +102,8 @@ def _over_members(fn, batching: str):
 
 def make_family_solver(objective, constraints, opts: SolverOptions, batching: str | None = None):
     """``solve(theta0 (V, B, n), data (stacked, leading V), lo (V, n), hi (V, n), required (V, M),
-    progress=None) -> (theta (V,B,n), f (V,B), min_margin (V,B), [SolverStats] * V)`` and
+    progress=None, feasibility=None, short=None) -> (theta (V,B,n), f (V,B), min_margin (V,B),
+    [SolverStats] * V)`` (the flags per member, as ``make_solver``'s) and
     ``evaluate(theta (V,B,n), data, required (V,M)) -> (f, min_margin)``: member v's result is
     :func:`optimize.solver.make_solver`'s ``solve(theta0[v], data[v], bounds=(lo[v], hi[v]),
     required=required[v])`` (the same kernels, iterations and early stops)."""
@@ -112,8 +113,8 @@ def make_family_solver(objective, constraints, opts: SolverOptions, batching: st
                         jax.vmap(jax.vmap(K.lbfgs.init)), over(K.adam_step), over(K.lbfgs_step), over(_keep),
                         jax.jit(_select))
 
-    def solve(theta0, data, lo, hi, required, progress=None):
-        return _solve_family(FK, theta0, data, lo, hi, required, progress)
+    def solve(theta0, data, lo, hi, required, progress=None, feasibility=None, short=None):
+        return _solve_family(FK, theta0, data, lo, hi, required, progress, feasibility, short)
 
     def evaluate(theta, data, required):
         return _evaluate_family(FK, theta, data, required)
@@ -154,9 +155,10 @@ def _multiplier_update(FK, P, theta, lam, rho, prev):
     return lam, rho, worst
 
 
-def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=None):
+def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=None, feasibility=None, short=None):
     """:func:`optimize.solver._solve` with a family axis; early stops per member (a stopped
-    member's state is frozen)."""
+    member's state is frozen). ``feasibility`` / ``short`` (V,) bool: the solver's flags per member
+    (default True / False)."""
     opts = FK.opts
     theta = _f64(theta0)
     V, B, n = theta.shape
@@ -168,11 +170,14 @@ def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=N
     rho = _f64(np.full((V, B), opts.rho0))
     best = (theta, _f64(np.full((V, B), np.inf)), _f64(np.full((V, B), -np.inf)))
     n_adam = np.zeros(V, int)
-    if opts.n_feasibility:      # phase 1 (every member runs it in full)
+    feas = np.ones(V, bool) if feasibility is None else np.asarray(feasibility, bool)
+    short = np.zeros(V, bool) if short is None else np.asarray(short, bool)
+    if opts.n_feasibility and feas.any():      # phase 1 (the members that run it run it in full)
         rf = _f64(np.full((V, B), opts.rho_max))
-        theta, best = _adam_loop(FK, P, theta, best, lam, rf, opts.n_feasibility)
-        theta = jnp.where((best[2] >= 0)[..., None], best[0], theta)
-        n_adam += opts.n_feasibility
+        th1, best1 = _adam_loop(FK, P, theta, best, lam, rf, opts.n_feasibility)
+        th1 = jnp.where((best1[2] >= 0)[..., None], best1[0], th1)
+        theta, best = FK.select(jnp.asarray(feas), (th1, best1), (theta, best))
+        n_adam[feas] += opts.n_feasibility
     # augmented-Lagrangian outer loop, stationary stop per member; once at most half of the
     # batch is still running, the running members move to a smaller batch (a power of two, at
     # least V / 8: a few compiled sizes), the others keep their final state
@@ -205,7 +210,8 @@ def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=N
             h = hist[v]
             h.append(_best_feasible(bf[row], bc[row]))
             n_adam[v] += opts.n_inner
-            if k + 1 >= opts.min_outer and np.isfinite(h[-1]) and len(h) >= 2 and abs(h[-1] - h[-2]) < opts.stop_tol_db:
+            if k + 1 >= opts.min_outer and (short[v] or (np.isfinite(h[-1]) and len(h) >= 2
+                                                         and abs(h[-1] - h[-2]) < opts.stop_tol_db)):
                 active[v] = False
         if progress is not None:
             progress(opts.n_inner, bf, bc)
@@ -213,7 +219,7 @@ def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=N
     # L-BFGS polish from each start's best point, stationary stop per member
     theta = best[0]
     st = FK.lbfgs_init(theta)
-    active = np.ones(V, bool)
+    active = ~short               # a short solve has no L-BFGS phase
     n_lb = np.zeros(V, int)
     last = [None] * V
     for i in range(opts.lbfgs_steps):
@@ -405,12 +411,20 @@ def _family_search(Ss, sts, problems, idx, r: int, bar, recs, batching=None):
         bar.update(n * len(idx))
         bar.set_postfix(round=r + 1, members=len(idx))
     tb = time.perf_counter()
-    theta, f, c, stats = solve(np.stack([sts[i].theta0 for i in pad]), data, lo, hi, req, cb)
+    th0 = np.stack([sts[i].theta0 for i in pad])
+    # the one-by-one tuner's flags (optimize.qft_tuner._search): feasible starts skip phase 1 and,
+    # with the SLSQP polish to follow, get a short solve
+    _, c0 = evaluate(th0, data, req)
+    n_ok = np.sum(np.asarray(c0) >= 0, -1)
+    good = np.array([n_ok[v] >= max(1, Ss[i].options.n_starts // 2) for v, i in enumerate(pad)])
+    polish_on = np.array([bool(Ss[i].options.n_polish) for i in pad])
+    theta, f, c, stats = solve(th0, data, lo, hi, req, cb, feasibility=~good, short=good & polish_on)
     for v, i in enumerate(idx):
         th, fv, cv, polished = theta[v], f[v], c[v], None
         if Ss[i].options.n_polish:     # SLSQP polish of the member's best points, as the one-by-one tuner
             th, fv, cv, polished = qt._polish(Ss[i], problems[i][0], th, fv, cv)
         recs[i] = qt._search_record(Ss[i], sts[i], r, th, fv, cv, stats[v])
+        recs[i]["n_feasible_at_start"] = int(n_ok[v])
         if i in screened:
             recs[i]["screening"] = screened[i]
         if polished is not None:

@@ -7,7 +7,8 @@ reduced, as the tracking band near DC, keep at least half their starting margin)
 Jacobians (``jax.jacfwd``, one jitted call per point) on the constraints that are within
 ``active_db`` of active at the start (the others cannot become active in a local step; a point is
 accepted only if *every* margin meets its requirement). A polished point replaces its start only
-when it is feasible and no worse; an end point a hair short of feasibility (SLSQP stops on the
+when it is feasible and no worse, or when the start lacks the target margin that the polished
+point has; an end point a hair short of feasibility (SLSQP stops on the
 active set's edge) is first restored by raising the gain in small steps.
 """
 from __future__ import annotations
@@ -67,21 +68,32 @@ def polish(objective, constraints, key, theta0: np.ndarray, data, required, boun
         full = rq >= np.max(np.asarray(required, np.float64)) - 1e-12
         slack = np.where(full, np.maximum(margin_db - rq, 1e-9),
                          np.where(c0[act] > 0, np.minimum(margin_db - rq, 0.5 * c0[act]), 1e-9))
-        cons = {"type": "ineq", "fun": lambda x: fval(x)[1] - slack, "jac": lambda x: jval(x)[1]}
         rec = {"start_db": float(f0), "start_margin_db": float(np.min(c0))}
-        try:
-            r = minimize(lambda x: fval(x)[0], np.clip(th0, lo, hi), jac=lambda x: jval(x)[0], method="SLSQP",
-                         bounds=list(zip(lo, hi)), constraints=[cons], options={"maxiter": maxiter, "ftol": 1e-10})
+        x, f1, c1, sl = np.clip(th0, lo, hi), f0, c0, slack.copy()
+        for attempt in range(2):     # a second pass from the end point, asking more of what fell short
+            cons = {"type": "ineq", "fun": lambda z, sl=sl: fval(z)[1] - sl, "jac": lambda z: jval(z)[1]}
+            try:
+                r = minimize(lambda z: fval(z)[0], x, jac=lambda z: jval(z)[0], method="SLSQP",
+                             bounds=list(zip(lo, hi)), constraints=[cons], options={"maxiter": maxiter, "ftol": 1e-10})
+            except (ValueError, np.linalg.LinAlgError) as exc:     # a failed QP: keep what we have
+                rec["message"] = f"{type(exc).__name__}: {exc}"
+                break
             x = np.clip(r.x, lo, hi)
             f1, c1 = (np.asarray(a) for a in fc(jnp.asarray(x), data, req))
-            rec.update({"iterations": int(r.nit), "message": str(r.message)})
-        except (ValueError, np.linalg.LinAlgError) as exc:     # a failed QP: keep the start
-            x, f1, c1 = th0, f0, c0
-            rec["message"] = f"{type(exc).__name__}: {exc}"
+            rec.update({"iterations": rec.get("iterations", 0) + int(r.nit), "message": str(r.message),
+                        "passes": attempt + 1})
+            short = c1[act] < 0
+            if np.min(c1) >= 0 or not short.any() or np.min(c1) < -0.05:
+                break
+            sl = np.where(short, sl - 2.0 * c1[act] + 1e-9, sl)
         if not np.min(c1) >= 0 and np.min(c1) > -0.05 and gain_index is not None:
             x, f1, c1 = _restore_by_gain(fc, x, f1, c1, data, req, gain_index, hi[gain_index])
         ok1, ok0 = np.min(c1) >= 0 and np.isfinite(f1), np.min(c0) >= 0
-        if ok1 and (not ok0 or f1 <= f0):
+        # a start that lacks the target margin somewhere (it sits on a constraint of the tuner's
+        # grid: the verifier's denser grid may find it violated) gives way to a polished point
+        # that has it, even at a higher objective
+        short0 = np.min(c0[act] - slack) < -1e-6 if act.size else False
+        if ok1 and (not ok0 or f1 <= f0 or (short0 and np.min(c1[act] - slack) >= -1e-6)):
             out_th.append(x), out_f.append(float(f1)), out_c.append(float(np.min(c1)))
             rec.update({"end_db": float(f1), "end_margin_db": float(np.min(c1)), "accepted": True})
         else:

@@ -295,12 +295,19 @@ def _search(S: _TuneSetup, st: _TuneState, r: int, bar, built=None):
         if S.options.n_screen and S.options.n_starts >= 2:
             st.theta0, screened = _screened_starts(S, problem)
     tb = time.perf_counter()
-    theta, f, c, stats = S.solve(st.theta0, problem.data, cb, bounds=S.bounds, required=problem.required)
+    # when at least half the starts are feasible (jointly, prefilter included) the solver's
+    # feasibility-first phase is skipped, and with the SLSQP polish to follow its augmented-
+    # Lagrangian phase is kept short (min_outer iterations, no L-BFGS)
+    n_ok = int(np.sum(S.evaluate(st.theta0, problem.data, problem.required)[1] >= 0))
+    good = n_ok >= max(1, S.options.n_starts // 2)
+    theta, f, c, stats = S.solve(st.theta0, problem.data, cb, bounds=S.bounds, required=problem.required,
+                                 feasibility=not good, short=good and bool(S.options.n_polish))
     polished = None
     if S.options.n_polish:
         theta, f, c, polished = _polish(S, problem, theta, f, c)
     ts = time.perf_counter()
     rec = _search_record(S, st, r, theta, f, c, stats)
+    rec["n_feasible_at_start"] = n_ok
     if screened is not None:
         rec["screening"] = screened
     if polished is not None:
@@ -604,8 +611,9 @@ def _advice(status: str, diag: list, proof: list) -> str | None:
                 f"({e['loop']} loop; specs {e['blocking_specs'] or 'jointly'}): no controller meets the specs "
                 "there on the template plants; relax those specs or reduce the uncertainty")
     worst = min(diag, key=lambda d: d["margin_db"] if d.get("margin_db") is not None else 0.0, default=None)
-    where = ("" if worst is None else f" best margin reached {worst['margin_db']:.4g} dB ({worst['loop']} loop, "
-             f"{worst['spec']}, {worst['constraint']}"
+    where = ("" if worst is None else
+             (f" best margin reached {worst['margin_db']:.4g} dB" if worst.get("margin_db") is not None
+              else " failed") + f" ({worst['loop']} loop, {worst['spec']}, {worst['constraint']}"
              + ("" if worst.get("frequency_rad_s") is None else f" at {worst['frequency_rad_s']:.4g} rad/s") + ")")
     head = ("no feasible design found (not a proof of infeasibility: every bound is non-empty)"
             if status == "no_feasible_design_found" else "the best design found failed the classical verifier")

@@ -174,13 +174,14 @@ def _multiplier_update(K: _Kernels, P: _Problem, theta, lam, rho, prev):
     return lam, rho, worst
 
 
-def _outer_phase(K: _Kernels, P: _Problem, theta, best, lam, rho, progress):
-    """Augmented-Lagrangian outer loop; stops early once the best feasible objective is
-    stationary. Returns (theta, best, lam, rho, best feasible objective per outer step)."""
+def _outer_phase(K: _Kernels, P: _Problem, theta, best, lam, rho, progress, n_outer: int | None = None):
+    """Augmented-Lagrangian outer loop (``n_outer`` iterations at most, default the options');
+    stops early once the best feasible objective is stationary. Returns (theta, best, lam, rho,
+    best feasible objective per outer step)."""
     opts = K.opts
     prev = _f64(np.full(theta.shape[0], -np.inf))
     hist = []
-    for k in range(opts.n_outer):
+    for k in range(opts.n_outer if n_outer is None else n_outer):
         theta, best = _adam_loop(K, P, theta, best, lam, rho, opts.n_inner)
         lam, rho, prev = _multiplier_update(K, P, theta, lam, rho, prev)
         bf, bc = np.asarray(best[1]), np.asarray(best[2])
@@ -216,7 +217,8 @@ def _polish(K: _Kernels, P: _Problem, best, lam, rho):
     return theta, best, n_lb
 
 
-def _solve(K: _Kernels, theta0, data, progress=None, bounds=None, required=None):
+def _solve(K: _Kernels, theta0, data, progress=None, bounds=None, required=None, feasibility: bool = True,
+           short: bool = False):
     """See :func:`make_solver`; returns (theta, f, min_margin, SolverStats)."""
     opts = K.opts
     theta = _f64(theta0)
@@ -231,12 +233,13 @@ def _solve(K: _Kernels, theta0, data, progress=None, bounds=None, required=None)
     # every evaluated iterate is a candidate (Adam and L-BFGS phases alike)
     best = (theta, _f64(np.full(B, np.inf)), _f64(np.full(B, -np.inf)))
     n_adam = 0
-    if opts.n_feasibility:
+    if opts.n_feasibility and feasibility:
         theta, best = _feasibility_phase(K, P, theta, best, lam)
         n_adam += opts.n_feasibility
-    theta, best, lam, rho, hist = _outer_phase(K, P, theta, best, lam, rho, progress)
+    theta, best, lam, rho, hist = _outer_phase(K, P, theta, best, lam, rho, progress,
+                                               opts.min_outer if short else None)
     n_adam += opts.n_inner * len(hist)
-    theta, best, n_lb = _polish(K, P, best, lam, rho)
+    theta, best, n_lb = (theta, best, 0) if short else _polish(K, P, best, lam, rho)
     (_, (f, c)), _ = K.vg(theta, lam, rho, P.data)
     best = _keep(best, theta, f, c, P.required)
     best_th, best_f, best_c = (np.asarray(x) for x in best)
@@ -248,15 +251,17 @@ def _solve(K: _Kernels, theta0, data, progress=None, bounds=None, required=None)
 
 def make_solver(objective, constraints, opts: SolverOptions):
     """``objective(theta)``, ``constraints(theta, data)``; returns
-    ``solve(theta0 (B, n), data, progress_cb, bounds=None, required=None) -> (theta, f,
-    min_margin, SolverStats)`` (NumPy arrays) and ``evaluate(theta (B, n), data, required=None)
+    ``solve(theta0 (B, n), data, progress_cb, bounds=None, required=None, feasibility=True) ->
+    (theta, f, min_margin, SolverStats)`` (NumPy arrays; ``feasibility=False`` skips phase 1, for
+    starts that are already feasible; ``short=True`` stops after ``min_outer`` outer iterations
+    and skips the L-BFGS phase, for a solve whose best points a local method polishes next) and ``evaluate(theta (B, n), data, required=None)
     -> (f, min_margin)``. ``bounds = (lo, hi)`` per theta entry (projected steps; default
     ±THETA_CLIP); ``required`` (M,): margins a point must have to count as feasible (default 0).
     """
     K = _compile(objective, constraints, opts)
 
-    def solve(theta0, data, progress=None, bounds=None, required=None):
-        return _solve(K, theta0, data, progress, bounds, required)
+    def solve(theta0, data, progress=None, bounds=None, required=None, feasibility=True, short=False):
+        return _solve(K, theta0, data, progress, bounds, required, feasibility, short)
 
     def evaluate(theta, data, required=None):
         return _evaluate(K, theta, data, required)

@@ -112,3 +112,15 @@ def test_polish_restores_feasibility_of_an_infeasible_start():
                             (np.array([-5.0]), np.array([5.0])), gain_index=None)
     # the start is infeasible; the polish must reach feasibility at the optimum 1 + 0.05 (the margin)
     assert c[0] >= 0 and abs(th[0, 0] - 1.05) < 1e-5
+
+
+def test_advice_names_a_verifier_failure_without_a_margin():
+    """A stability failure of the verifier has no margin: the advice still says where (was a TypeError)."""
+    from optimize.qft_tuner import _advice
+    diag = [{"loop": "sampled 400 Hz", "constraint": "verifier", "spec": "stability (closed-loop poles)",
+             "frequency_rad_s": None, "margin_db": None}]
+    msg = _advice("not_verified", diag, [])
+    assert "failed the classical verifier" in msg and "stability (closed-loop poles)" in msg
+    msg = _advice("not_verified", diag + [{"loop": "continuous", "constraint": "verifier", "spec": "stability",
+                                           "frequency_rad_s": 2.0, "margin_db": -0.01}], [])
+    assert "-0.01 dB" in msg and "2 rad/s" in msg
