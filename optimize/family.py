@@ -416,9 +416,8 @@ def _family_search(Ss, sts, problems, idx, r: int, bar, recs, batching=None):
     # with the SLSQP polish to follow, get a short solve
     _, c0 = evaluate(th0, data, req)
     n_ok = np.sum(np.asarray(c0) >= 0, -1)
-    good = np.array([n_ok[v] >= max(1, Ss[i].options.n_starts // 2) for v, i in enumerate(pad)])
-    polish_on = np.array([bool(Ss[i].options.n_polish) for i in pad])
-    theta, f, c, stats = solve(th0, data, lo, hi, req, cb, feasibility=~good, short=good & polish_on)
+    flags = np.array([qt.solve_flags(Ss[i].options, int(n_ok[v])) for v, i in enumerate(pad)])
+    theta, f, c, stats = solve(th0, data, lo, hi, req, cb, feasibility=flags[:, 0], short=flags[:, 1])
     for v, i in enumerate(idx):
         th, fv, cv, polished = theta[v], f[v], c[v], None
         if Ss[i].options.n_polish:     # SLSQP polish of the member's best points, as the one-by-one tuner

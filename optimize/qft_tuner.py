@@ -296,12 +296,12 @@ def _search(S: _TuneSetup, st: _TuneState, r: int, bar, built=None):
             st.theta0, screened = _screened_starts(S, problem)
     tb = time.perf_counter()
     # when at least half the starts are feasible (jointly, prefilter included) the solver's
-    # feasibility-first phase is skipped, and with the SLSQP polish to follow its augmented-
+    # feasibility-first phase is skipped; when any is and the SLSQP polish follows, its augmented-
     # Lagrangian phase is kept short (min_outer iterations, no L-BFGS)
     n_ok = int(np.sum(S.evaluate(st.theta0, problem.data, problem.required)[1] >= 0))
-    good = n_ok >= max(1, S.options.n_starts // 2)
+    feasibility, short = solve_flags(S.options, n_ok)
     theta, f, c, stats = S.solve(st.theta0, problem.data, cb, bounds=S.bounds, required=problem.required,
-                                 feasibility=not good, short=good and bool(S.options.n_polish))
+                                 feasibility=feasibility, short=short)
     polished = None
     if S.options.n_polish:
         theta, f, c, polished = _polish(S, problem, theta, f, c)
@@ -313,6 +313,14 @@ def _search(S: _TuneSetup, st: _TuneState, r: int, bar, built=None):
     if polished is not None:
         rec["polish"] = polished
     return problem, n_cap, rec, (tr0, tb, ts)
+
+
+def solve_flags(options: TuneOptions, n_feasible_starts: int) -> tuple[bool, bool]:
+    """(run the solver's feasibility-first phase, keep its solve short) for starts of which
+    ``n_feasible_starts`` are feasible: phase 1 unless at least half are; a short solve when any
+    is and the SLSQP polish follows (it finishes from the best points)."""
+    return (n_feasible_starts < max(1, options.n_starts // 2),
+            n_feasible_starts >= 1 and bool(options.n_polish))
 
 
 def _polish(S: _TuneSetup, problem, theta, f, c):
