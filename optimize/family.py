@@ -210,8 +210,8 @@ def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=N
             h = hist[v]
             h.append(_best_feasible(bf[row], bc[row]))
             n_adam[v] += opts.n_inner
-            if k + 1 >= opts.min_outer and (short[v] or (np.isfinite(h[-1]) and len(h) >= 2
-                                                         and abs(h[-1] - h[-2]) < opts.stop_tol_db)):
+            if short[v] or (k + 1 >= opts.min_outer and np.isfinite(h[-1]) and len(h) >= 2
+                            and abs(h[-1] - h[-2]) < opts.stop_tol_db):
                 active[v] = False
         if progress is not None:
             progress(opts.n_inner, bf, bc)

@@ -295,9 +295,8 @@ def _search(S: _TuneSetup, st: _TuneState, r: int, bar, built=None):
         if S.options.n_screen and S.options.n_starts >= 2:
             st.theta0, screened = _screened_starts(S, problem)
     tb = time.perf_counter()
-    # when at least half the starts are feasible (jointly, prefilter included) the solver's
-    # feasibility-first phase is skipped; when any is and the SLSQP polish follows, its augmented-
-    # Lagrangian phase is kept short (min_outer iterations, no L-BFGS)
+    # feasible starts (jointly, prefilter included) skip the solver's feasibility-first phase and
+    # get a short augmented-Lagrangian phase when the SLSQP polish follows (solve_flags)
     n_ok = int(np.sum(S.evaluate(st.theta0, problem.data, problem.required)[1] >= 0))
     feasibility, short = solve_flags(S.options, n_ok)
     theta, f, c, stats = S.solve(st.theta0, problem.data, cb, bounds=S.bounds, required=problem.required,
@@ -317,10 +316,12 @@ def _search(S: _TuneSetup, st: _TuneState, r: int, bar, built=None):
 
 def solve_flags(options: TuneOptions, n_feasible_starts: int) -> tuple[bool, bool]:
     """(run the solver's feasibility-first phase, keep its solve short) for starts of which
-    ``n_feasible_starts`` are feasible: phase 1 unless at least half are; a short solve when any
-    is and the SLSQP polish follows (it finishes from the best points)."""
-    return (n_feasible_starts < max(1, options.n_starts // 2),
-            n_feasible_starts >= 1 and bool(options.n_polish))
+    ``n_feasible_starts`` are feasible. With the SLSQP polish to follow (it finishes from the best
+    points): neither phase 1 nor a long solve once any start is feasible. Without it: phase 1
+    unless at least half are, and the full solve."""
+    if options.n_polish:
+        return n_feasible_starts < 1, n_feasible_starts >= 1
+    return n_feasible_starts < max(1, options.n_starts // 2), False
 
 
 def _polish(S: _TuneSetup, problem, theta, f, c):

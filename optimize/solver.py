@@ -237,7 +237,7 @@ def _solve(K: _Kernels, theta0, data, progress=None, bounds=None, required=None,
         theta, best = _feasibility_phase(K, P, theta, best, lam)
         n_adam += opts.n_feasibility
     theta, best, lam, rho, hist = _outer_phase(K, P, theta, best, lam, rho, progress,
-                                               opts.min_outer if short else None)
+                                               1 if short else None)
     n_adam += opts.n_inner * len(hist)
     theta, best, n_lb = (theta, best, 0) if short else _polish(K, P, best, lam, rho)
     (_, (f, c)), _ = K.vg(theta, lam, rho, P.data)
@@ -253,7 +253,7 @@ def make_solver(objective, constraints, opts: SolverOptions):
     """``objective(theta)``, ``constraints(theta, data)``; returns
     ``solve(theta0 (B, n), data, progress_cb, bounds=None, required=None, feasibility=True) ->
     (theta, f, min_margin, SolverStats)`` (NumPy arrays; ``feasibility=False`` skips phase 1, for
-    starts that are already feasible; ``short=True`` stops after ``min_outer`` outer iterations
+    starts that are already feasible; ``short=True`` stops after one outer iteration
     and skips the L-BFGS phase, for a solve whose best points a local method polishes next) and ``evaluate(theta (B, n), data, required=None)
     -> (f, min_margin)``. ``bounds = (lo, hi)`` per theta entry (projected steps; default
     ±THETA_CLIP); ``required`` (M,): margins a point must have to count as feasible (default 0).
