@@ -243,7 +243,7 @@ class _TuneState:
     ver: dict | None = None             # last verifier report
     t_verify: float = 0.0
     init_theta: np.ndarray | None = None
-    margin_fn: tuple | None = None      # (g, grids) of the worst-case search, built once
+    margin_fn: object = None            # optimize.worst_case.MarginFn of the worst-case search, built once
 
 
 def _setup(plant, specs, design_omegas, structure: Structure, options: TuneOptions, reference
@@ -432,10 +432,10 @@ def _worst_case(S: _TuneSetup, st: _TuneState, r: int, thC):
     o = S.options
     if st.margin_fn is None:
         st.margin_fn = make_margin_fn(S.plant, S.structure, S.specs, S.design_omegas, S.disc, o.n_dense)
-    g, grids = st.margin_fn
+    g = st.margin_fn
     F_loops = tuple(None if S.pf is None else jitted(S.pf, "freqresp")(jnp.asarray(np.asarray(st.F_theta, np.float64)),
-                                                                      jnp.asarray(w if d is None else d.warp(w, np)))
-                    for w, d in zip(grids, S.loops))
+                                                                      jnp.asarray(w if d is None else d.warp(np.asarray(w), np)))
+                    for w, d in zip(g.grids, S.loops))
     bad, _, worst = worst_case_search(S.plant, g, jnp.asarray(thC), F_loops, o.worst_case_random,
                                       seed=o.seed + r)
     return bad, worst

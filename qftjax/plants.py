@@ -127,6 +127,15 @@ class UncertainPlant:
     fn: Callable[[dict], TransferFunction] = field(repr=False)
     description: str = "callable"
     radius: float | TransferFunction = 0.0
+    # what ``fn`` computes, independent of the box (None: only ``fn`` itself says): plants of equal
+    # key evaluate alike, so compiled evaluations (worst-case search, verifier) can serve them all
+    fn_key: tuple | None = field(default=None, compare=False, repr=False)
+
+    def evaluation_key(self) -> tuple:
+        """Hashable: equal for plants whose ``tf`` computes the same function of the parameters
+        (expression plants with the same expressions and parameter names; a callable plant: its
+        function object)."""
+        return self.fn_key if self.fn_key is not None else ("callable", id(self.fn))
 
     @classmethod
     def from_expressions(cls, num, den, box: ParameterBox, delay=0.0, radius=0.0,
@@ -155,7 +164,9 @@ class UncertainPlant:
             dd = jnp.stack([e(p) * one for e in den_e], axis=-1)
             return TransferFunction(nn, dd, delay_e(p) * one)
 
-        plant = cls(box, fn, f"num={list(num)}, den={list(den)}, delay={delay}", radius)
+        plant = cls(box, fn, f"num={list(num)}, den={list(den)}, delay={delay}", radius,
+                    ("expressions", tuple(e.text for e in num_e), tuple(e.text for e in den_e), delay_e.text,
+                     tuple(box.names)))
         plant._validate(field_name)
         return plant
 

@@ -46,15 +46,16 @@ def _bucket(n: int) -> int:
 
 def plant_coeffs_np(plant: UncertainPlant, samples: dict) -> NpTF:
     """(num, den, delay) of ``plant`` for the ``samples`` as NumPy arrays, from one jitted
-    evaluation of the plant per padded batch size (cached per plant object)."""
+    evaluation of the plant per padded batch size (cached per plant function: plants that differ
+    only in their box share it)."""
     import jax
 
     names = list(samples)
     n = n_samples(samples)
     nb = _bucket(n)
-    key = (id(plant), tuple(names))
+    key = (plant.evaluation_key(), tuple(names))
     if key not in _PLANT_FNS:
-        def fn(p):
+        def fn(p, plant=plant):
             t = plant.tf(p)
             import jax.numpy as jnp
             return t.num, t.den, jnp.broadcast_to(jnp.asarray(t.delay, float), t.num.shape[:-1])
