@@ -7,23 +7,24 @@ from 1.2 to 2.4 kg. The mass itself does not enter the attitude plant
 P(s) = 1/(I·s²·(τ_m·s + 1)) (``sims.vehicle.axis_model``), so each member scales the pitch
 (and roll, tied) inertia with the mass, I ∝ m at fixed geometry: ``vehicle.iyy``/``vehicle.ixx``
 nominal and range are the config's times m / 1.5 kg (the config's nominal mass). 64 members in
-full mode with 16 starts and 2 worst-case rounds (about 25 min per method and phase on 2 cores;
-the config's 64 starts × 4 rounds would take hours one by one), 3 in quick mode with 4 starts and
-one round, unless ``--n-starts`` / ``--max-rounds`` say otherwise. With 4 starts and one round no
-member of the 64-member family found a feasible design with either method (measured), so a
-comparison at that setting compares failures.
+full mode with the config's 16 starts and 2 worst-case rounds (``--max-rounds``; the config has
+4), 3 in quick mode with 4 starts and one round, unless ``--n-starts`` / ``--max-rounds`` say
+otherwise. The vectorised method solves chunks of ``qftjax sweep``'s default size
+(:data:`experiments.commands.sweep.DEFAULT_CHUNK`) unless ``--chunk-size`` says otherwise.
 
 Each method runs in a fresh Python process (so "cold" includes every compilation: solver,
 worst-case search, verifier), then again in the same process ("warm"). Reported: wall times,
 the speed-up (one by one / vectorised), and the equal-accuracy check (max relative HF-gain
 difference between the two methods' designs, verdict and status agreement). Load averages
-are recorded with every timing (the machine may be shared).
+are recorded with every timing (the machine may be shared), and each process's peak resident
+memory (a long in-process sweep once ran out of memory: every member compiled new functions).
 """
 from __future__ import annotations
 
 import copy
 import json
 import os
+import resource
 import subprocess
 import sys
 import time
@@ -101,6 +102,7 @@ def _one(method: str, n_members: int, n_starts, max_rounds, chunk: int | None) -
                       "results": _summary(res)}
     out["masses_kg"] = masses
     out["chunk_size"] = None if method == "sequential" else (chunk or len(members))
+    out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return out
 
 
@@ -138,6 +140,9 @@ def run(quick: bool = False, n_members: int | None = None, n_starts: int | None 
     if quick:
         n_members = n_members or 3
     n_members, n_starts, max_rounds = n_members or 64, n_starts or (4 if quick else 16), max_rounds or (1 if quick else 2)
+    if chunk is None:
+        from experiments.commands.sweep import DEFAULT_CHUNK
+        chunk = DEFAULT_CHUNK
     seq = _sub("sequential", n_members, n_starts, max_rounds, None)
     vec = _sub("vectorised", n_members, n_starts, max_rounds, chunk)
     res = {"name": NAME, "quick": quick, "family": {
@@ -154,7 +159,8 @@ def run(quick: bool = False, n_members: int | None = None, n_starts: int | None 
                       f"warm ({seq['cold']['wall_time_s']:.1f} s cold), vectorised {vec['warm']['wall_time_s']:.1f} s "
                       f"warm ({vec['cold']['wall_time_s']:.1f} s cold): x{c['speedup_warm']:.2f} warm, "
                       f"x{c['speedup_cold']:.2f} cold; max rel HF-gain diff {c['max_rel_hf_gain_diff']:.2g}, "
-                      f"verdicts agree: {c['verdicts_agree']}")
+                      f"verdicts agree: {c['verdicts_agree']}; peak memory {seq['peak_rss_mib']:.0f} / "
+                      f"{vec['peak_rss_mib']:.0f} MiB")
     res["note"] = ("wall times of the whole tuning of every member (rounds, prefilter, worst-case search, "
                    "verifier); cold = first run in a fresh process (every compilation), warm = the same run "
                    "again in that process. Timings on a shared machine: see the load averages.")
