@@ -172,11 +172,14 @@ def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=N
     n_adam = np.zeros(V, int)
     feas = np.ones(V, bool) if feasibility is None else np.asarray(feasibility, bool)
     short = np.zeros(V, bool) if short is None else np.asarray(short, bool)
-    if opts.n_feasibility and feas.any():      # phase 1 (the members that run it run it in full)
-        rf = _f64(np.full((V, B), opts.rho_max))
-        th1, best1 = _adam_loop(FK, P, theta, best, lam, rf, opts.n_feasibility)
+    min_batch = max(1, V // 8)
+    if opts.n_feasibility and feas.any():      # phase 1, in a batch of the members that run it
+        ids1 = _batch_ids(np.flatnonzero(feas), V, min_batch)
+        P1 = {key: _take(v, ids1) for key, v in P.items()}
+        th1, best1 = _adam_loop(FK, P1, _take(theta, ids1), _take(best, ids1), _take(lam, ids1),
+                                _f64(np.full((len(ids1), B), opts.rho_max)), opts.n_feasibility)
         th1 = jnp.where((best1[2] >= 0)[..., None], best1[0], th1)
-        theta, best = FK.select(jnp.asarray(feas), (th1, best1), (theta, best))
+        theta, best = _scatter((theta, best), ids1, (th1, best1))
         n_adam[feas] += opts.n_feasibility
     # augmented-Lagrangian outer loop, stationary stop per member; once at most half of the
     # batch is still running, the running members move to a smaller batch (a power of two, at
@@ -187,7 +190,6 @@ def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=N
     state = (theta, best, lam, rho, prev)       # of every member (rows of the batch ``ids`` are current)
     ids = np.arange(V)                          # batch row -> member (padding rows repeat one)
     Pc, cur = P, state
-    min_batch = max(1, V // 8)
     for k in range(opts.n_outer):
         if not active.any():
             break
@@ -216,29 +218,44 @@ def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=N
         if progress is not None:
             progress(opts.n_inner, bf, bc)
     theta, best, lam, rho, prev = _scatter(state, ids, cur)
-    # L-BFGS polish from each start's best point, stationary stop per member
-    theta = best[0]
-    st = FK.lbfgs_init(theta)
-    active = ~short               # a short solve has no L-BFGS phase
+    # L-BFGS polish from each start's best point, stationary stop per member, in a batch of the
+    # members still polishing (a short solve has no L-BFGS phase); the batch shrinks as above
+    theta_outer, theta = theta, best[0]
+    active = ~short
     n_lb = np.zeros(V, int)
     last = [None] * V
+    full = (theta, FK.lbfgs_init(theta), best)
+    ids, Pc, cur, lr_c = np.arange(V), P, full, (lam, rho)
     for i in range(opts.lbfgs_steps):
         if not active.any():
             break
-        (_, (f, c)), g = FK.vg(theta, lam, rho, data)
-        th2, st2, best2 = FK.lbfgs_step(theta, g, st, f, c, best, lo, hi, P["req"])
-        theta, st, best = FK.select(jnp.asarray(active), (th2, st2, best2), (theta, st, best))
-        n_lb[active] += 1
+        run = np.flatnonzero(active)
+        if len(_batch_ids(run, V, min_batch)) < len(ids):
+            full = _scatter(full, ids, cur)
+            ids = _batch_ids(run, V, min_batch)
+            Pc = {key: _take(v, ids) for key, v in P.items()}
+            cur, lr_c = _take(full, ids), _take((lam, rho), ids)
+        th_c, st_c, best_c = cur
+        (_, (f, c)), g = FK.vg(th_c, *lr_c, Pc["data"])
+        th2, st2, best2 = FK.lbfgs_step(th_c, g, st_c, f, c, best_c, Pc["lo"], Pc["hi"], Pc["req"])
+        cur = FK.select(jnp.asarray(active[ids]), (th2, st2, best2), cur)
+        n_lb[run] += 1
         if i % 5 == 4:
-            bf, bc = np.asarray(best[1]), np.asarray(best[2])
-            for v in np.flatnonzero(active):
-                top = np.sort(np.where(bc[v] >= 0, bf[v], np.inf))[:opts.n_polish]
+            bf, bc = np.asarray(cur[2][1]), np.asarray(cur[2][2])
+            seen = set()
+            for row, v in enumerate(ids):
+                if not active[v] or v in seen:
+                    continue
+                seen.add(v)
+                top = np.sort(np.where(bc[row] >= 0, bf[row], np.inf))[:opts.n_polish]
                 fin = np.isfinite(top)
                 if (last[v] is not None and fin.any() and np.array_equal(fin, np.isfinite(last[v]))
                         and np.max(np.abs(top[fin] - last[v][fin])) < 1e-3):
                     active[v] = False
                 else:
                     last[v] = top
+    theta, _, best = _scatter(full, ids, cur)
+    theta = FK.select(jnp.asarray(short), theta_outer, theta)   # a short solve's last iterate is a candidate too
     (_, (f, c)), _ = FK.vg(theta, lam, rho, data)
     best = FK.keep(best, theta, f, c, P["req"])
     best_th, best_f, best_c = (np.asarray(x) for x in best)
@@ -288,6 +305,13 @@ def _signature(S, problem) -> tuple:
 
 def _pow2(n: int) -> int:
     return 1 << max(0, int(n - 1).bit_length())
+
+
+def _batch_ids(run, V: int, min_batch: int) -> np.ndarray:
+    """Batch rows for the members ``run`` of a family of ``V``: the members, padded (repeating
+    the first) to a power of two of at least ``min_batch`` (at most V): a few compiled sizes."""
+    size = min(V, max(_pow2(len(run)), min_batch))
+    return np.concatenate([run, np.repeat(run[:1], size - len(run))]).astype(int)
 
 
 def _stack(trees):

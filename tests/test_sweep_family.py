@@ -178,3 +178,33 @@ def test_vectorised_sweep_interrupted_then_resumed(tmp_path, monkeypatch):
     assert [r["mode"] for r in b["rows"]] == ["vectorised"] * 3
     strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rows]   # noqa: E731
     assert strip(a["rows"]) == strip(b["rows"])
+
+
+def test_family_solver_with_mixed_flags_matches_solver_per_member():
+    """Members that run phase 1 or the L-BFGS phase and members that do not (short solves) in one
+    family: the phases run in batches of the members that need them; each member's result is
+    still its own solve's."""
+    import jax.numpy as jnp
+    from optimize.family import make_family_solver
+    from optimize.solver import SolverOptions, make_solver
+
+    opts = SolverOptions(n_outer=4, n_inner=10, lbfgs_steps=10, n_feasibility=5)
+    objective = lambda th: jnp.sum(th ** 2)                          # noqa: E731
+    constraints = lambda th, d: jnp.stack([th[0] - d["a"], d["b"] - th[1]])   # noqa: E731
+    rng = np.random.default_rng(1)
+    V, B = 8, 4
+    th0 = rng.normal(size=(V, B, 2))
+    data = {"a": jnp.asarray(rng.uniform(0, 2, V)), "b": jnp.asarray(rng.uniform(-1, 0, V))}
+    lo, hi = np.full((V, 2), -5.0), np.full((V, 2), 5.0)
+    req = np.zeros((V, 2))
+    feas = np.array([1, 0, 0, 1, 0, 0, 0, 0], bool)
+    short = np.array([0, 1, 1, 0, 1, 0, 1, 1], bool)
+    solve, _ = make_solver(objective, constraints, opts)
+    fsolve, _ = make_family_solver(objective, constraints, opts)
+    th, f, c, stats = fsolve(th0, data, lo, hi, req, feasibility=feas, short=short)
+    for v in range(V):
+        t1, f1, c1, s1 = solve(th0[v], {"a": data["a"][v], "b": data["b"][v]}, bounds=(lo[v], hi[v]),
+                               required=req[v], feasibility=bool(feas[v]), short=bool(short[v]))
+        np.testing.assert_allclose(th[v], t1, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(f[v], f1, rtol=1e-9, atol=1e-12)
+        assert stats[v] == s1
