@@ -114,7 +114,7 @@ def test_sweep_vectorised_equals_sequential_and_heatmaps(tmp_path):
     from experiments.cli import main
     argv = ["sweep", "--config", "textbook_integrator", "--vary", "plant.parameters.k.range.1=8:10:2",
             "--vary", "plant.parameters.a.range.1=9:10:2", "--n-starts", "2", "--no-progress"]
-    assert main(argv + ["--out", str(tmp_path / "v")]) == 0
+    assert main(argv + ["--out", str(tmp_path / "v"), "--mode", "vectorised"]) == 0
     assert main(argv + ["--out", str(tmp_path / "s"), "--mode", "sequential"]) == 0
     dv, rv = _rows(tmp_path / "v")
     ds, rs = _rows(tmp_path / "s")
@@ -135,7 +135,7 @@ def test_sweep_ray_equals_local(tmp_path):
     import ray
     from experiments.cli import main
     argv = ["sweep", "--config", "textbook_integrator", "--vary", "plant.parameters.k.range.1=8:10:3",
-            "--n-starts", "2", "--no-progress", "--chunk-size", "2"]
+            "--n-starts", "2", "--no-progress", "--chunk-size", "2", "--mode", "vectorised"]
     assert main(argv + ["--out", str(tmp_path / "local")]) == 0
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
@@ -159,7 +159,7 @@ def test_vectorised_sweep_interrupted_then_resumed(tmp_path, monkeypatch):
     import experiments.commands.sweep as sweep
     from experiments.cli import main
     argv = ["sweep", "--config", "textbook_integrator", "--vary", "plant.parameters.k.range.1=8:10:3",
-            "--n-starts", "2", "--no-progress"]
+            "--n-starts", "2", "--no-progress", "--mode", "vectorised"]
     assert main(argv + ["--out", str(tmp_path / "full")]) == 0
     real = sweep.write_json
 
@@ -208,3 +208,14 @@ def test_family_solver_with_mixed_flags_matches_solver_per_member():
         np.testing.assert_allclose(th[v], t1, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(f[v], f1, rtol=1e-9, atol=1e-12)
         assert stats[v] == s1
+
+
+def test_sweep_auto_mode_is_sequential_on_cpu():
+    """--mode auto (the default): one by one on CPU, where the family solve is not faster."""
+    import jax
+    from experiments.commands.sweep import resolve_mode
+    from qftjax.errors import QFTInputError
+    assert resolve_mode("auto") == ("sequential" if jax.default_backend() == "cpu" else "vectorised")
+    assert resolve_mode("vectorised") == "vectorised" and resolve_mode("sequential") == "sequential"
+    with pytest.raises(QFTInputError, match="--mode"):
+        resolve_mode("parallel")

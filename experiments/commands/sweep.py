@@ -8,7 +8,10 @@ when the key holds an integer). Every variant is tuned with the config's ``[desi
 (or the paper structure K(s+z1)(s+z2)/s when it has none) and verified by the classical
 verifier.
 
-Modes (``--mode``): ``vectorised`` (default) tunes the variants of a chunk together
+Modes (``--mode``): ``auto`` (default) is ``vectorised`` on an accelerator backend and
+``sequential`` on CPU, where the vmapped family solve is not faster than one variant after
+another (each variant's solve already batches its starts; measured by the ``sweep_family``
+benchmark, ``qftjax bench --only sweep_family``). ``vectorised`` tunes the variants of a chunk together
 (:func:`optimize.family.tune_family`): each round's multi-start search of every variant that
 shares the solver's shapes (structure, starts, template bucket, grids) is one family solve,
 each solver step one jitted call of the kernels vmapped over variants × starts; the cheap
@@ -16,8 +19,8 @@ stages (prefilter fit, worst-case search, verification) run per variant. A varia
 tuned one by one, and its row says so (``mode``). ``sequential`` tunes one variant after
 another (all sharing one compiled solver). Both run the same iterations per variant; the
 designs agree bitwise on small families (tests) but the batched kernels may round differently,
-which the multi-start search can turn into another local optimum (the 8-member paper
-benchmark: verdicts equal, HF gains within 4.3 %).
+which the multi-start search can turn into another local optimum (the benchmark reports the
+largest HF-gain difference and whether the verdicts agree).
 
 Chunks (``--chunk-size``, default 32) are fixed slices of the family; ``--executor ray``
 (``--address``) runs each chunk as a Ray task (:mod:`sims.montecarlo.executors`), the same
@@ -51,7 +54,7 @@ NAME = "sweep"
 HELP = "tune a family of QFT problems (--vary KEY=START:STOP:COUNT) and tabulate HF gain, crossover, margins, verdict"
 FIGURES = ("hf_gain", "crossover_min_rad_s", "crossover_max_rad_s", "min_phase_margin_deg", "min_gain_margin_db")
 DEFAULT_TUNE = {"integrators": 1, "real_zeros": 2}
-MODES = ("vectorised", "sequential")
+MODES = ("auto", "vectorised", "sequential")
 DEFAULT_CHUNK = 32      # fixed (not per executor): a chunk's members solve together, the same everywhere
 
 
@@ -64,10 +67,11 @@ def add_arguments(p):
     p.add_argument("--resume", action="store_true",
                    help="reuse the variants finished by an interrupted run (its checkpoint next to --out)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.add_argument("--mode", choices=MODES, default="vectorised",
-                   help="vectorised (default): one family solve of the search stage for the variants of a chunk "
-                        "that share the solver's shapes (the others one by one); sequential: one variant after "
-                        "another")
+    p.add_argument("--mode", choices=MODES, default="auto",
+                   help="auto (default): vectorised on an accelerator, sequential on CPU (where the family solve "
+                        "is not faster); vectorised: one family solve of the search stage for the variants of a "
+                        "chunk that share the solver's shapes (the others one by one); sequential: one variant "
+                        "after another")
     p.add_argument("--executor", choices=("local", "ray"), default="local",
                    help="where the chunks run: this process (default) or one Ray task per chunk")
     p.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray)")
@@ -165,6 +169,7 @@ def run(args) -> int:
         variants.append((values, raw, key))
     n = len(variants)
     chunk = args.chunk_size or DEFAULT_CHUNK
+    mode = resolve_mode(args.mode)
     ckpt = Path(args.out).parent / f".{Path(args.out).name}.sweep-checkpoint"
     if not args.resume and ckpt.exists():
         shutil.rmtree(ckpt)
@@ -185,7 +190,7 @@ def run(args) -> int:
         from sims.montecarlo.executors import run_tasks
         local = args.executor != "ray"
         task = SweepTask(source, tuple((i, values, raw, i not in done) for i, (values, raw, _) in enumerate(variants)),
-                         args.mode, progress=local and not args.no_progress, on_done=finish if local else None)
+                         mode, progress=local and not args.no_progress, on_done=finish if local else None)
         for _, _, out in run_tasks(task, ranges, args.executor or "local", args.address, setup=qftjax.enable_x64):
             for i, row, detail in out["variants"]:
                 if i not in done:
@@ -193,7 +198,7 @@ def run(args) -> int:
     rows = [done[i]["row"] for i in range(n)]
     details = [done[i]["detail"] for i in range(n)]
     modes = {m: sum(r.get("mode") == m for r in rows) for m in ("vectorised", "sequential")}
-    mode_note = {"requested": args.mode, "executor": args.executor or "local", "chunk_size": chunk,
+    mode_note = {"requested": args.mode, "resolved": mode, "backend": _backend(), "executor": args.executor or "local", "chunk_size": chunk,
                  "n_vectorised": modes["vectorised"], "n_sequential": modes["sequential"],
                  "note": ("vectorised: the search stage of every variant of a chunk sharing the solver's shapes "
                           "runs in one family solve (optimize.family); variants alone with their shapes are tuned "
@@ -212,10 +217,24 @@ def run(args) -> int:
     shutil.rmtree(ckpt, ignore_errors=True)
     n_ok = sum(r["passed"] for r in rows)
     how = (f"{modes['vectorised']} vectorised, {modes['sequential']} one by one"
-           + (" (alone with their problem shapes in their chunk)" if args.mode == "vectorised"
+           + (" (alone with their problem shapes in their chunk)" if mode == "vectorised"
               and modes["sequential"] else ""))
     print(f"sweep: {n_ok}/{len(rows)} variants verified ({how}); results in {args.out}")
     return 0
+
+
+def _backend() -> str:
+    import jax
+    return jax.default_backend()
+
+
+def resolve_mode(mode: str) -> str:
+    """``auto`` -> ``vectorised`` on an accelerator backend (GPU/TPU), ``sequential`` on CPU."""
+    if mode not in MODES:
+        raise QFTInputError("--mode", mode, f"one of {list(MODES)}")
+    if mode != "auto":
+        return mode
+    return "sequential" if _backend() == "cpu" else "vectorised"
 
 
 def _row(values: dict, res, mode: str) -> dict:
