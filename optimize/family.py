@@ -9,8 +9,11 @@ leading *family* axis and every solver step is one jitted call of the same kerne
 (members, starts). XLA may round a vmapped batch differently from the one-member solver (seen
 on CPU for some batch sizes and problems), and the multi-start non-convex search can turn that
 round-off into another local optimum of similar HF gain: see the benchmark
-``experiments/benchmarks/sweep_family.py``. The cheap per-member stages (prefilter fit, worst-case search, classical
-verification, template augmentation) then run member by member with the tuner's own functions.
+``experiments/benchmarks/sweep_family.py``. The other stages (the Sobol screen, the SLSQP polish,
+prefilter fit, worst-case search, classical verification, template augmentation) run member by
+member with the tuner's own functions; with the polish on they are most of a member's time.
+On CPU the vmapped solve costs more per member than the one-member solver (which already
+batches its starts), so ``qftjax sweep --mode auto`` tunes one by one there.
 
 Equivalence with one-by-one tuning: every member runs exactly the iterations it would run
 alone — the solver's early stops (outer loop, L-BFGS polish) are decided per member, and a

@@ -29,6 +29,7 @@ def test_compare():
     c = compare(seq, vec)
     assert c["speedup_warm"] == 4.0 and c["speedup_cold"] == 2.0
     assert abs(c["max_rel_hf_gain_diff"] - 1e-3) < 1e-12 and c["verdicts_agree"] and c["cold_equals_warm"]
+    assert c["max_rel_hf_gain_diff_verified"] == 0.0      # the differing member is not verified
 
 
 @pytest.mark.slow

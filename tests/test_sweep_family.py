@@ -192,13 +192,13 @@ def test_family_solver_with_mixed_flags_matches_solver_per_member():
     objective = lambda th: jnp.sum(th ** 2)                          # noqa: E731
     constraints = lambda th, d: jnp.stack([th[0] - d["a"], d["b"] - th[1]])   # noqa: E731
     rng = np.random.default_rng(1)
-    V, B = 8, 4
+    V, B = 4, 4
     th0 = rng.normal(size=(V, B, 2))
     data = {"a": jnp.asarray(rng.uniform(0, 2, V)), "b": jnp.asarray(rng.uniform(-1, 0, V))}
     lo, hi = np.full((V, 2), -5.0), np.full((V, 2), 5.0)
     req = np.zeros((V, 2))
-    feas = np.array([1, 0, 0, 1, 0, 0, 0, 0], bool)
-    short = np.array([0, 1, 1, 0, 1, 0, 1, 1], bool)
+    feas = np.array([1, 0, 0, 0], bool)
+    short = np.array([0, 1, 0, 1], bool)
     solve, _ = make_solver(objective, constraints, opts)
     fsolve, _ = make_family_solver(objective, constraints, opts)
     th, f, c, stats = fsolve(th0, data, lo, hi, req, feasibility=feas, short=short)

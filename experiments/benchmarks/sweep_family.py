@@ -126,6 +126,10 @@ def compare(seq: dict, vec: dict) -> dict:
     a, b = seq["warm"]["results"], vec["warm"]["results"]
     rel = [abs(y["hf_gain"] - x["hf_gain"]) / abs(x["hf_gain"]) for x, y in zip(a, b)]
     out["max_rel_hf_gain_diff"] = float(max(rel))
+    # the designs that count: members both methods verified (an unverified member's HF gain is its
+    # least-violating point, not a design)
+    both = [r for r, x, y in zip(rel, a, b) if x["passed"] and y["passed"]]
+    out["max_rel_hf_gain_diff_verified"] = float(max(both)) if both else None
     out["verdicts_agree"] = all(x["passed"] == y["passed"] for x, y in zip(a, b))
     out["statuses_agree"] = all(x["status"] == y["status"] for x, y in zip(a, b))
     out["n_verified"] = {"sequential": sum(x["passed"] for x in a), "vectorised": sum(y["passed"] for y in b)}
@@ -158,7 +162,8 @@ def run(quick: bool = False, n_members: int | None = None, n_starts: int | None 
     res["summary"] = (f"{n_members} members, {seq['n_starts']} starts: one by one {seq['warm']['wall_time_s']:.1f} s "
                       f"warm ({seq['cold']['wall_time_s']:.1f} s cold), vectorised {vec['warm']['wall_time_s']:.1f} s "
                       f"warm ({vec['cold']['wall_time_s']:.1f} s cold): x{c['speedup_warm']:.2f} warm, "
-                      f"x{c['speedup_cold']:.2f} cold; max rel HF-gain diff {c['max_rel_hf_gain_diff']:.2g}, "
+                      f"x{c['speedup_cold']:.2f} cold; max rel HF-gain diff {c['max_rel_hf_gain_diff']:.2g} "
+                      f"({c['max_rel_hf_gain_diff_verified'] or 0:.2g} over the verified designs), "
                       f"verdicts agree: {c['verdicts_agree']}; peak memory {seq['peak_rss_mib']:.0f} / "
                       f"{vec['peak_rss_mib']:.0f} MiB")
     res["note"] = ("wall times of the whole tuning of every member (rounds, prefilter, worst-case search, "
