@@ -207,11 +207,7 @@ def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=N
         lam2, rho2, prev2 = _multiplier_update(FK, Pc, th2, lam, rho, prev)
         cur = FK.select(jnp.asarray(active[ids]), (th2, best2, lam2, rho2, prev2), cur)
         bf, bc = np.asarray(cur[1][1]), np.asarray(cur[1][2])
-        seen = set()
-        for row, v in enumerate(ids):
-            if not active[v] or v in seen:
-                continue
-            seen.add(v)
+        for row, v in _active_rows(ids, active):
             h = hist[v]
             h.append(_best_feasible(bf[row], bc[row]))
             n_adam[v] += opts.n_inner
@@ -245,11 +241,7 @@ def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=N
         n_lb[run] += 1
         if i % 5 == 4:
             bf, bc = np.asarray(cur[2][1]), np.asarray(cur[2][2])
-            seen = set()
-            for row, v in enumerate(ids):
-                if not active[v] or v in seen:
-                    continue
-                seen.add(v)
+            for row, v in _active_rows(ids, active):
                 top = np.sort(np.where(bc[row] >= 0, bf[row], np.inf))[:opts.n_polish]
                 fin = np.isfinite(top)
                 if (last[v] is not None and fin.any() and np.array_equal(fin, np.isfinite(last[v]))
@@ -308,6 +300,15 @@ def _signature(S, problem) -> tuple:
 
 def _pow2(n: int) -> int:
     return 1 << max(0, int(n - 1).bit_length())
+
+
+def _active_rows(ids, active):
+    """(batch row, member) of the first row of each still-active member in the batch ``ids``."""
+    seen = set()
+    for row, v in enumerate(ids):
+        if active[v] and v not in seen:
+            seen.add(v)
+            yield row, int(v)
 
 
 def _batch_ids(run, V: int, min_batch: int) -> np.ndarray:
