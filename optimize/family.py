@@ -184,9 +184,9 @@ def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=N
         th1 = jnp.where((best1[2] >= 0)[..., None], best1[0], th1)
         theta, best = _scatter((theta, best), ids1, (th1, best1))
         n_adam[feas] += opts.n_feasibility
-    # augmented-Lagrangian outer loop, stationary stop per member; once at most half of the
-    # batch is still running, the running members move to a smaller batch (a power of two, at
-    # least V / 8: a few compiled sizes), the others keep their final state
+    # augmented-Lagrangian outer loop, stationary stop per member; once the running members fit a
+    # smaller batch (a power of two, at least V / 8: a few compiled sizes) they move to it, the
+    # others keep their final state
     prev = _f64(np.full((V, B), -np.inf))
     hist = [[] for _ in range(V)]
     active = np.ones(V, bool)
@@ -196,12 +196,7 @@ def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=N
     for k in range(opts.n_outer):
         if not active.any():
             break
-        run = np.flatnonzero(active)
-        if len(ids) > 1 and _pow2(len(run)) <= len(ids) // 2 and _pow2(len(run)) >= min_batch:
-            state = _scatter(state, ids, cur)
-            ids = np.concatenate([run, np.repeat(run[:1], _pow2(len(run)) - len(run))])
-            Pc = {key: _take(v, ids) for key, v in P.items()}
-            cur = _take(state, ids)
+        state, ids, Pc, cur = _rebatch(state, ids, Pc, cur, P, np.flatnonzero(active), V, min_batch)
         theta, best, lam, rho, prev = cur
         th2, best2 = _adam_loop(FK, Pc, theta, best, lam, rho, opts.n_inner)
         lam2, rho2, prev2 = _multiplier_update(FK, Pc, th2, lam, rho, prev)
@@ -224,18 +219,14 @@ def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=N
     n_lb = np.zeros(V, int)
     last = [None] * V
     full = (theta, FK.lbfgs_init(theta), best)
-    ids, Pc, cur, lr_c = np.arange(V), P, full, (lam, rho)
+    ids, Pc, cur = np.arange(V), P, full
     for i in range(opts.lbfgs_steps):
         if not active.any():
             break
         run = np.flatnonzero(active)
-        if len(_batch_ids(run, V, min_batch)) < len(ids):
-            full = _scatter(full, ids, cur)
-            ids = _batch_ids(run, V, min_batch)
-            Pc = {key: _take(v, ids) for key, v in P.items()}
-            cur, lr_c = _take(full, ids), _take((lam, rho), ids)
+        full, ids, Pc, cur = _rebatch(full, ids, Pc, cur, P, run, V, min_batch)
         th_c, st_c, best_c = cur
-        (_, (f, c)), g = FK.vg(th_c, *lr_c, Pc["data"])
+        (_, (f, c)), g = FK.vg(th_c, *_take((lam, rho), ids), Pc["data"])
         th2, st2, best2 = FK.lbfgs_step(th_c, g, st_c, f, c, best_c, Pc["lo"], Pc["hi"], Pc["req"])
         cur = FK.select(jnp.asarray(active[ids]), (th2, st2, best2), cur)
         n_lb[run] += 1
@@ -309,6 +300,17 @@ def _active_rows(ids, active):
         if active[v] and v not in seen:
             seen.add(v)
             yield row, int(v)
+
+
+def _rebatch(full, ids, Pc, cur, P, run, V: int, min_batch: int):
+    """Move the members ``run`` to a smaller batch when :func:`_batch_ids` gives one: returns
+    (every member's state with the batch's rows written back, new batch rows, the batch's problem
+    data, the batch's state); unchanged when the batch would not shrink."""
+    new = _batch_ids(run, V, min_batch)
+    if len(new) >= len(ids):
+        return full, ids, Pc, cur
+    full = _scatter(full, ids, cur)
+    return full, new, {key: _take(v, new) for key, v in P.items()}, _take(full, new)
 
 
 def _batch_ids(run, V: int, min_batch: int) -> np.ndarray:

@@ -36,12 +36,17 @@ class MarginFn:
     """The per-plant worst margin of a problem: ``g(params, theta, F_loops, data)`` (pure: the
     problem's grids and spec weights are the ``data`` argument), what it depends on besides
     ``data`` (``key``: the plant's evaluation key, the structure, the sampled loops and the spec
-    kinds; problems of equal key share one compiled search), ``data`` and the dense ``grids``."""
+    kinds; problems of equal key share one compiled search) and ``data`` (per loop: the dense
+    grid and the spec rows)."""
 
     key: tuple
     g: object
     data: tuple
-    grids: list
+
+    @property
+    def grids(self) -> list:
+        """The dense grid (rad/s) of each loop."""
+        return [w for w, _ in self.data]
 
     def __call__(self, params, theta, F_loops):
         return self.g(params, theta, F_loops, self.data)
@@ -54,7 +59,7 @@ def make_margin_fn(plant, structure: Structure, specs, design_omegas, disc, n_de
     """The :class:`MarginFn` of a problem: ``g(params: dict of (n,), theta, F_loops) -> (n,)``
     per-plant worst margin (dB), jit-able. ``F_loops`` is a tuple of prefilter responses per loop
     (or None entries: tracking skipped)."""
-    layout, data, grids = [], [], []
+    layout, data = [], []
     for d in ([None] if disc is None else [None, disc]):
         w_max = None if d is None else 0.999 * np.pi * d.rate_hz
         w = dense_grid(design_omegas, n_dense, w_max=w_max)
@@ -72,11 +77,10 @@ def make_margin_fn(plant, structure: Structure, specs, design_omegas, disc, n_de
                 rows.append((jnp.asarray(m), jnp.asarray(_weight_db(s, w)), None))
         layout.append((d, tuple(kinds)))
         data.append((jnp.asarray(w), tuple(rows)))
-        grids.append(jnp.asarray(w))
     key = (plant.evaluation_key(), structure, tuple(layout))
     if key not in _KERNELS:
         _KERNELS[key] = _margin_kernel(plant, structure, tuple(layout))
-    return MarginFn(key, _KERNELS[key], tuple(data), grids)
+    return MarginFn(key, _KERNELS[key], tuple(data))
 
 
 def _margin_kernel(plant, structure: Structure, layout):

@@ -55,7 +55,7 @@ def plant_coeffs_np(plant: UncertainPlant, samples: dict) -> NpTF:
     nb = _bucket(n)
     key = (plant.evaluation_key(), tuple(names))
     if key not in _PLANT_FNS:
-        def fn(p, plant=plant):
+        def fn(p):
             t = plant.tf(p)
             import jax.numpy as jnp
             return t.num, t.den, jnp.broadcast_to(jnp.asarray(t.delay, float), t.num.shape[:-1])
