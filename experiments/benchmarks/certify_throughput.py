@@ -45,7 +45,8 @@ def run(quick: bool = False) -> dict:
         try:
             import ray
         except ImportError:
-            out["ray"] = "not installed (pip install -e '.[distributed]')"
+            from qftjax.optional import install_command
+            out["ray"] = f"not measured: ray is not installed ({install_command('ray')})"
             return out
         t0 = time.perf_counter()
         try:

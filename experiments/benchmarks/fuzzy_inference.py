@@ -16,7 +16,8 @@ NAME = "fuzzy_inference"
 
 
 def _skfuzzy_controller(ctrl, n_out):
-    import skfuzzy as fz
+    from qftjax.optional import import_optional
+    fz = import_optional("skfuzzy", "the fuzzy_inference benchmark's baseline (scikit-fuzzy)")
 
     def mfs(bp, grid):
         bp = np.asarray(bp)
@@ -64,11 +65,7 @@ def run(quick: bool = False) -> dict:
         out[f"qftjax_{name}_us_per_eval"] = min(reps) / n_jax * 1e6
     y_exact = np.asarray(jax.jit(jax.vmap(ctrl.normalised))(jnp.asarray(e[:n_sk]),
                                                             jnp.asarray(r[:n_sk])))
-    try:
-        sk = _skfuzzy_controller(ctrl, 1001)
-    except ImportError:
-        out["summary"] = "scikit-fuzzy not installed: no baseline"
-        return out
+    sk = _skfuzzy_controller(ctrl, 1001)
     t0 = time.perf_counter()
     y_sk = np.array([sk(a, b) for a, b in zip(e[:n_sk], r[:n_sk])])
     out["skfuzzy_1001pt_us_per_eval"] = (time.perf_counter() - t0) / n_sk * 1e6

@@ -58,7 +58,8 @@ def _worker(n_samples: int, duration_s: float) -> dict:
 
 
 def _compare(duration_s: float, n_plants: int, n_wind: int, budget_s: float) -> dict:
-    import cma
+    from qftjax.optional import import_optional
+    cma = import_optional("cma", "the joint_tuning benchmark's CMA-ES baseline")
     import jax
     import numpy as np
     import optax

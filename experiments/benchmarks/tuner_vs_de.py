@@ -133,7 +133,8 @@ def _de_search(batch, box, quick: bool, seeds):
 def _cma_search(batch, box, quick: bool, seeds):
     """CMA-ES from the best classical seed (by penalty; the tuner's own prior information),
     sigma0 = 0.1 of the box per coordinate, IPOP restarts."""
-    import cma
+    from qftjax.optional import import_optional
+    cma = import_optional("cma", "the tuner_vs_de benchmark's CMA-ES baseline")
     lo, hi = (np.array(a, float) for a in zip(*box))
     x0 = np.clip((seeds[int(np.argmin(batch(seeds)[0]))] - lo) / (hi - lo), 0.0, 1.0)
 

@@ -208,7 +208,8 @@ class PythonControlVerifier:
     the controller's and prefilter's realisations and the spec weights, built once)."""
 
     def __init__(self, cfg, n_freq):
-        import control as ct
+        from qftjax.optional import import_optional
+        ct = import_optional("control", "the verify_speed benchmark's python-control baseline")
 
         from qftjax.verify import dense_grid
         self.ct = ct
@@ -351,8 +352,8 @@ def _machine() -> dict:
         info["loadavg_1_5_15"] = [round(x, 2) for x in os.getloadavg()]
     except OSError:
         info["loadavg_1_5_15"] = None
-    import control
-    info["python_control"] = control.__version__
+    from qftjax.optional import import_optional
+    info["python_control"] = import_optional("control", "the verify_speed benchmark's python-control baseline").__version__
     return info
 
 

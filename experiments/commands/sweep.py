@@ -148,9 +148,8 @@ def run(args) -> int:
     if args.address and args.executor != "ray":
         raise QFTInputError("--address", args.address, "only with --executor ray")
     if args.executor == "ray":
-        import importlib.util
-        if importlib.util.find_spec("ray") is None:
-            raise QFTInputError("--executor", "ray", "the distributed extra: pip install -e '.[distributed]'")
+        from qftjax.optional import require_installed
+        require_installed("ray", "--executor ray (the sweep's chunks as Ray tasks)")
     base.setdefault("design", {}).setdefault("tune", dict(DEFAULT_TUNE))
     if args.n_starts is not None:
         base["design"]["tune"]["n_starts"] = int(args.n_starts)

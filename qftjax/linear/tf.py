@@ -235,7 +235,8 @@ class TransferFunction:
         return cls(np.asarray(sys.num, float), np.asarray(sys.den, float), 0.0, sys.dt)
 
     def to_control(self):
-        import control
+        from qftjax.optional import import_optional
+        control = import_optional("control", "TransferFunction.to_control (python-control)")
 
         _require_unbatched(self)
         num, den = K.trim(np.asarray(self.num), np), K.trim(np.asarray(self.den), np)
@@ -244,7 +245,8 @@ class TransferFunction:
 
     @classmethod
     def from_control(cls, sys) -> "TransferFunction":
-        import control
+        from qftjax.optional import import_optional
+        control = import_optional("control", "TransferFunction.from_control (python-control)")
 
         sys = control.tf(sys)
         if sys.ninputs != 1 or sys.noutputs != 1:

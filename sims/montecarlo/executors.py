@@ -24,10 +24,8 @@ def run_ray(fn: Callable, ranges, address: str | None = None, num_cpus: int | No
     """Each chunk a Ray task (``ray.init(address)``; local cluster when ``address`` is None).
     ``setup()`` runs in the worker before each task (e.g. ``qftjax.enable_x64``: a worker is a
     fresh process with none of the caller's runtime choices)."""
-    try:
-        import ray
-    except ImportError:
-        raise QFTInputError("executor", "ray", "the distributed extra: pip install -e '.[distributed]'") from None
+    from qftjax.optional import import_optional
+    ray = import_optional("ray", "the ray executor")
     if not ray.is_initialized():
         kw = dict(ignore_reinit_error=True, include_dashboard=False, log_to_driver=False)
         if address:

@@ -20,12 +20,9 @@ _NAME = re.compile(r"chunk_(\d{9})_(\d{9})\.parquet$")
 
 
 def _pa():
-    try:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-    except ImportError:  # pragma: no cover - pyarrow is a runtime dependency
-        raise QFTInputError("store", "pyarrow", "pyarrow installed (pip install pyarrow)") from None
-    return pa, pq
+    from qftjax.optional import import_optional
+    feature = "the Monte Carlo chunk store (Parquet)"
+    return import_optional("pyarrow", feature), import_optional("pyarrow.parquet", feature)
 
 
 class ChunkStore:
