@@ -22,7 +22,7 @@ from sims.controllers.arducopter import ArduCopterConfig
 from sims.controllers.fuzzy_position import FuzzyPositionConfig
 from sims.controllers.qft_attitude import AttitudeConfig
 from sims.environment.wind import WindConfig
-from sims.montecarlo.config import CertifyConfig
+from sims.montecarlo.config import CertifyConfig, certify_seeds, check_fresh_seed
 from sims.navigation import NavigationConfig
 from sims.rollout import SimConfig
 from sims.scenarios import SCENARIOS, ScenarioSettings, load_param_file, scenario_settings
@@ -111,11 +111,15 @@ def parse_study(raw: dict, text: str = "", source: str = "") -> StudyConfig:
     loop = problem.loop if problem.loop is not None else SampledLoop()
     sec = _simulator_sections(raw, vehicle, loop)
     check_study_limits(loop, sec)
-    return StudyConfig(problem, loop, vehicle, sec["wind"], sec["sensors"], sec["sim"], sec["attitude"],
-                       sec["fuzzy"], sec["arducopter"], sec["scenarios"], axis, source, problem.sha256,
-                       text, problem.contains_recon,
-                       certify=CertifyConfig.from_dict(raw.get("certify")),
-                       navigation=sec["navigation"])
+    study = StudyConfig(problem, loop, vehicle, sec["wind"], sec["sensors"], sec["sim"], sec["attitude"],
+                        sec["fuzzy"], sec["arducopter"], sec["scenarios"], axis, source, problem.sha256,
+                        text, problem.contains_recon,
+                        certify=CertifyConfig.from_dict(raw.get("certify")),
+                        navigation=sec["navigation"])
+    # the certificate's seed against this file's design, scenario and development seeds (the
+    # commands add the tuning's seeds, which [tuning]'s own parser reads)
+    check_fresh_seed(study.certify.seed, certify_seeds(study))
+    return study
 
 
 def parse_sections(raw: dict, names=SIM_SECTIONS) -> dict:

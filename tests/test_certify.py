@@ -29,6 +29,26 @@ def test_seed_overlapping_design_is_refused():
     check_fresh_seed(987654, used)
 
 
+def test_shipped_certificate_seed_is_fresh_and_development_seeds_are_refused(tmp_path):
+    """The shipped seed is none of the recorded development seeds, and a file whose certificate
+    seed is one of them is refused when it is loaded (the error names the list)."""
+    from _configs import config_text
+    st = load_study("paper")
+    assert 7001 in st.certify.development_seeds       # the seed whose outcomes moved the W_i corner
+    assert st.certify.seed not in st.certify.development_seeds
+    check_fresh_seed(st.certify.seed, certify_seeds(st))
+    for seed in st.certify.development_seeds:
+        f = tmp_path / f"s{seed}.toml"
+        f.write_text(config_text("paper", {"certify.seed": seed}))
+        with pytest.raises(QFTInputError, match="certify.seed") as e:
+            load_study(str(f))
+        assert "certify.development_seeds" in str(e.value) or seed in (0, 1)   # 0, 1 also design seeds
+    f = tmp_path / "bad_list.toml"
+    f.write_text(config_text("paper", {"certify.development_seeds": [3, "x"]}))
+    with pytest.raises(QFTInputError, match=r"certify.development_seeds\[1\]"):
+        load_study(str(f))
+
+
 def test_frequency_requirements_independent_of_chunking_and_executor(tmp_path):
     a = run_certificate(_study(["frequency"], 7), 20, 4242, ChunkStore(tmp_path / "a", "h"))
     b = run_certificate(_study(["frequency"], 3), 20, 4242, ChunkStore(tmp_path / "b", "h"))
@@ -77,15 +97,10 @@ def test_time_domain_independent_of_chunking(tmp_path):
 
 
 def test_cli_certificate(tmp_path):
-    cfg = tmp_path / "c.toml"
-    body = load_study("paper").text     # certify the hand design (no tuning), frequency checks only
-    start = body.index("[design.tune]")
-    nxt = body.index("\n[", start + 5)
-    while body[nxt + 1:nxt + 8] == "[design":   # drop [design.tune] and its sub-tables
-        nxt = body.index("\n[", nxt + 5)
-    body = body[:start] + body[nxt + 1:]
-    body += '\n[certify]\nn_samples = 30\nrequirements = ["frequency"]\nchunk_size = 16\n'
-    cfg.write_text(body)
+    from _configs import config_text
+    cfg = tmp_path / "c.toml"       # certify the hand design (no tuning), frequency checks only
+    cfg.write_text(config_text("paper", {"certify.n_samples": 30, "certify.requirements": ["frequency"],
+                                         "certify.chunk_size": 16}, drop=("design.tune",)))
     out = tmp_path / "out"
     r = subprocess.run([sys.executable, "-m", "qftjax", "certify", "--config", str(cfg), "--out", str(out),
                         "--no-progress", "--no-worst-case"], capture_output=True, text=True)
@@ -95,6 +110,10 @@ def test_cli_certificate(tmp_path):
               "failures_per_requirement", "seeds", "design_hash", "wall_time_s"):
         assert k in c
     assert c["n_samples"] == 30
+    st = load_study("paper")
+    assert c["seeds"]["certify"] == st.certify.seed
+    assert set(st.certify.development_seeds) <= set(c["seeds"]["excluded_seeds"])
+    assert c["seeds"]["certify"] not in c["seeds"]["excluded_seeds"]
     assert c["certified"] == (c["violation_upper_bound"] <= c["epsilon"])
     assert c["n_failures"] >= max(c["failures_per_requirement"].values())
     assert (out / "report" / "histograms.png").is_file() and (out / "report" / "failures_scatter.png").is_file()

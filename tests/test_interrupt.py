@@ -175,11 +175,10 @@ def test_certify_killed_after_a_chunk_resumes_to_the_uninterrupted_certificate(t
     """``qftjax certify`` (frequency-domain requirements, small chunks): SIGTERM once a chunk is
     stored, then a re-run into the same directory finishes from the stored chunks and gives the
     uninterrupted certificate."""
-    from qftjax.config import shipped_config_text
-    from sims.study import STUDY_PRESETS
+    from _configs import config_text
     cfg = tmp_path / "cert.toml"
-    cfg.write_text(shipped_config_text("paper", STUDY_PRESETS)
-                   + '\n[certify]\nrequirements = ["frequency"]\nn_samples = 600\nchunk_size = 20\n')
+    cfg.write_text(config_text("paper", {"certify.requirements": ["frequency"], "certify.n_samples": 600,
+                                         "certify.chunk_size": 20}))
     design = tmp_path / "design.json"
     design.write_text(json.dumps({"controller": {"num": [0.3272880926849052, 1.6304755965085451, 1.3176428936924969],
                                                  "den": [1.0, 0.0]}}))

@@ -94,9 +94,8 @@ def test_bad_run_options_exit_2_before_any_work(tmp_path, capsys):
     assert main(["run", "--out", str(f), "--no-progress"]) == 2
     # a certificate seed equal to a tuning seed is refused at load, before the design stage
     cfg = tmp_path / "clash.toml"
-    from qftjax.config import shipped_config_text
-    from sims.study import STUDY_PRESETS
-    cfg.write_text(shipped_config_text("paper", STUDY_PRESETS) + "\n[certify]\nseed = 3000\n")
+    from _configs import config_text
+    cfg.write_text(config_text("paper", {"certify.seed": 3000}))
     assert main(["run", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "certify.seed" in err and "tuning.seeds.test" in err and not out.exists()

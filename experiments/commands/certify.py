@@ -100,9 +100,8 @@ def run(args) -> int:
         used.update(_flat_seeds(given[2]))
     check_fresh_seed(cfg.seed, used)
     if cfg.executor == "ray":
-        import importlib.util
-        if importlib.util.find_spec("ray") is None:
-            raise QFTInputError("--executor", "ray", "the distributed extra: pip install -e '.[distributed]'")
+        from qftjax.optional import require_installed
+        require_installed("ray", "--executor ray (the certificate's chunks as Ray tasks)")
     out = Path(args.out)
     t0 = time.time()
     design_note = "config"
@@ -142,7 +141,7 @@ def _design_hash(study) -> str:
 
 def _certify(study, cfg, used, out, args, t0, design_note) -> int:
     from qftjax.stats import certificate_statement
-    from sims.montecarlo.certify import failures_by_requirement, run_certificate
+    from sims.montecarlo.certify import excluded_seeds, failures_by_requirement, run_certificate
     from sims.montecarlo.store import ChunkStore
     n = cfg.sample_count
     dh = _design_hash(study)
@@ -174,7 +173,8 @@ def _certify(study, cfg, used, out, args, t0, design_note) -> int:
     from experiments.output import provenance
     result = dict(cert, failures_per_requirement=failures_by_requirement(cols, cfg.requirements),
                   requirements=list(cfg.requirements), thresholds=cfg.to_json(),
-                  seeds={"certify": cfg.seed, "refused_if_equal_to": used},
+                  seeds={"certify": cfg.seed, "refused_if_equal_to": used,
+                         "excluded_seeds": excluded_seeds(used)},
                   design_hash=dh, design_source=design_note, config_sha256=study.sha256,
                   executor=cfg.executor, wall_time_s=time.time() - t0, worst_case_search=worst,
                   metrics_summary=_summary(cols), provenance=provenance(study),

@@ -16,33 +16,10 @@ import numpy as np
 
 from qftjax.errors import QFTInputError
 from sims.montecarlo import requirements as R
+from sims.montecarlo.config import certify_seeds, check_fresh_seed, excluded_seeds  # noqa: F401 (public here too)
 
 # streams of the certificate's own draws (never those of design or tuning)
 _VEHICLE_STREAM, _WIND_STREAM = 0xCE27, 0x3D1D
-
-
-def certify_seeds(study) -> dict:
-    """Seeds that fixed the design or its tuning, which a certificate must not reuse."""
-    p = study.problem
-    used = {"template.seed": p.template.seed, "verification.seed": p.verification.seed}
-    if p.tune is not None:
-        t = p.tune if isinstance(p.tune, dict) else getattr(p.tune, "__dict__", {})
-        if "seed" in t:
-            used["design.tune.seed"] = t["seed"]
-    for name, s in study.scenarios:
-        used[f"scenarios.{name}.seed"] = s["seed"]
-    tuning = getattr(study, "tuning", None)
-    for k in ("train_seed", "validation_seed", "test_seed"):
-        if tuning is not None and hasattr(tuning, k):
-            used[f"tuning.{k}"] = getattr(tuning, k)
-    return used
-
-
-def check_fresh_seed(seed: int, used: dict) -> None:
-    clash = sorted(k for k, v in used.items() if v == seed or (isinstance(v, (list, tuple)) and seed in v))
-    if clash:
-        raise QFTInputError("certify.seed", seed, "a seed never used to design or tune this design "
-                            f"(it equals {', '.join(clash)}); a certificate counts only on fresh samples")
 
 
 @lru_cache(maxsize=4)

@@ -22,12 +22,15 @@ class CertifyConfig:
     of the peak within the time), square_pos_aad_m (x, y, z), square_att_aad_deg (roll, pitch),
     max_sat_fraction (share of ticks with a rotor at a limit), freq_margin_db (every QFT spec's
     margin ≥ this on the dense grid), min_phase_margin_deg. worst_case_*: the separate adversarial
-    search (gradient ascent from starts through the simulator)."""
+    search (gradient ascent from starts through the simulator). development_seeds: every seed whose
+    outcomes informed a design or configuration choice (tuning, studies that guided a spec),
+    refused for the certificate like the design and tuning seeds."""
 
     epsilon: float = 0.01
     beta: float = 1e-6
     n_samples: int | None = None
-    seed: int = 7001
+    seed: int = 52817
+    development_seeds: tuple = ()
     chunk_size: int = 128
     executor: str = "local"
     address: str | None = None
@@ -62,6 +65,10 @@ class CertifyConfig:
                 kw[k] = integer(v, p, lo=1, hi=MAX_SAMPLES)
             elif k in ("seed",):
                 kw[k] = integer(v, p, lo=0)
+            elif k == "development_seeds":
+                if not isinstance(v, list):
+                    raise QFTInputError(p, v, "a list of integer seeds (0 or more), e.g. [7001]")
+                kw[k] = tuple(integer(x, f"{p}[{i}]", lo=0) for i, x in enumerate(v))
             elif k == "chunk_size":
                 kw[k] = integer(v, p, lo=1, hi=65536)
             elif k == "executor":
@@ -92,3 +99,39 @@ class CertifyConfig:
 
     def to_json(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+def certify_seeds(study) -> dict:
+    """Seeds that fixed the design or its tuning, or whose outcomes informed a design choice
+    (``[certify] development_seeds``), which a certificate must not reuse."""
+    p = study.problem
+    used = {"template.seed": p.template.seed, "verification.seed": p.verification.seed}
+    if p.tune is not None:
+        t = p.tune if isinstance(p.tune, dict) else getattr(p.tune, "__dict__", {})
+        if "seed" in t:
+            used["design.tune.seed"] = t["seed"]
+    for name, s in study.scenarios:
+        used[f"scenarios.{name}.seed"] = s["seed"]
+    tuning = getattr(study, "tuning", None)
+    for k in ("train_seed", "validation_seed", "test_seed"):
+        if tuning is not None and hasattr(tuning, k):
+            used[f"tuning.{k}"] = getattr(tuning, k)
+    dev = getattr(getattr(study, "certify", None), "development_seeds", ())
+    if dev:
+        used["certify.development_seeds"] = list(dev)
+    return used
+
+
+def excluded_seeds(used: dict) -> list[int]:
+    """The distinct seeds of :func:`certify_seeds` (and any added to it), sorted."""
+    out = set()
+    for v in used.values():
+        out.update(int(x) for x in (v if isinstance(v, (list, tuple)) else [v]))
+    return sorted(out)
+
+
+def check_fresh_seed(seed: int, used: dict) -> None:
+    clash = sorted(k for k, v in used.items() if v == seed or (isinstance(v, (list, tuple)) and seed in v))
+    if clash:
+        raise QFTInputError("certify.seed", seed, "a seed never used to design or tune this design "
+                            f"(it equals {', '.join(clash)}); a certificate counts only on fresh samples")
