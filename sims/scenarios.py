@@ -249,14 +249,15 @@ def _first_below_after_peak(t, err, band, t0):
     return float(tt[k + idx[0]] - t0) if idx.size else math.inf
 
 
-# [RECON] tracking envelope of NOTES.md, used when the config has no tracking spec
+# [RECON] tracking envelope of sims/configs/reconstruction.md, used when the config has no
+# tracking spec
 _TU = ([25.0 / 6.0, 25.0], [1.0, 8.0, 25.0])
 _TL = ([100.0], [1.0, 17.0, 80.0, 100.0])
 
 
 def tracking_envelope(specs=None):
     """(TU, TL) as (num, den) from the first tracking spec of ``specs`` (typed
-    ``qftjax.specs.Spec``), else the NOTES.md [RECON] models."""
+    ``qftjax.specs.Spec``), else the [RECON] models (sims/configs/reconstruction.md)."""
     for sp in specs or ():
         if sp.kind == "tracking":
             return ((np.asarray(sp.upper.num, float), np.asarray(sp.upper.den, float)),
@@ -320,7 +321,8 @@ def run_scenario(name: str, study, n_plants: int | None = None, n_wind: int | No
                            if name == "square" else "")),
                    navigation=_nav_summary(nav),
                    provenance="vehicle, uncertainty, wind, fuzzy and QFT defaults are [RECON] "
-                              "reconstructions (NOTES.md), not the paper's numbers")
+                              "reconstructions (sims/configs/reconstruction.md), not the paper's "
+                              "numbers")
     series = {st: {} for st in s["stacks"]}
     for case, mode, traj, dist, windy, dur, ev in _cases(name, s):
         cfg = replace(base, duration_s=_round_duration(dur, base.pos_rate_hz), mode=mode,

@@ -150,7 +150,8 @@ def run(args) -> int:
         write_json(tmp / "config.json", {
             "source": source, "sha256": sha, "qftjax_version": qftjax.__version__,
             "mass_kg_thrust_universe": mass, "fuzzy": dataclasses.asdict(cfg),
-            "provenance": "defaults are the NOTES.md reconstruction [RECON], not the paper's numbers"})
+            "provenance": "defaults are the reconstruction [RECON] of "
+                          "sims/configs/reconstruction.md, not the paper's numbers"})
         for axis in ("x", "y", "z"):
             c, axc = getattr(ctrl, axis), getattr(cfg, axis)
             command, unit, scale, relation = _AXES[axis]

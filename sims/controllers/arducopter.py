@@ -58,7 +58,7 @@ CDEG = math.pi / 18000.0       # centi-degree → rad
 _ACC_CTRL_MIN = tuple(math.radians(v) for v in (40.0, 40.0, 10.0))
 _ACC_CTRL_MAX = tuple(math.radians(v) for v in (720.0, 720.0, 120.0))
 
-# ArduCopter 4.x library defaults (NOTES.md "Baseline: ArduCopter as shipped").
+# ArduCopter 4.x library defaults (sims/configs/reconstruction.md, "[arducopter]").
 ARDUCOPTER_DEFAULT = {
     "ATC_INPUT_TC": 0.15, "ATC_RATE_FF_ENAB": 1.0,
     "ATC_ANG_RLL_P": 4.5, "ATC_ANG_PIT_P": 4.5, "ATC_ANG_YAW_P": 4.5,
@@ -76,7 +76,8 @@ ARDUCOPTER_DEFAULT = {
     "WPNAV_SPEED": 1000.0, "WPNAV_ACCEL": 250.0, "WPNAV_SPEED_UP": 250.0,
     "WPNAV_SPEED_DN": 150.0, "WPNAV_ACCEL_Z": 100.0,
 }
-# 3DR Iris+ frame-file values (NOTES.md); everything else as the library defaults.
+# 3DR Iris+ frame-file values (sims/configs/reconstruction.md); everything else as the library
+# defaults.
 IRIS_PLUS = {**ARDUCOPTER_DEFAULT,
              "ATC_ANG_RLL_P": 11.25, "ATC_ANG_PIT_P": 11.25,
              "ATC_RAT_RLL_P": 0.18225, "ATC_RAT_RLL_I": 0.18225, "ATC_RAT_RLL_D": 0.01125,

@@ -16,9 +16,10 @@ Yaw: ``yaw_rate = yaw_p · wrap(ref.yaw − ψ)``; the default ``yaw_p = 0`` is 
 setpoint 0 [PAPER]. In attitude-reference mode (``ref.use_attitude_ref``, gimbal tests) roll and
 pitch come from ``ref.euler`` and thrust still from the z controller.
 
-Defaults are the NOTES.md reconstruction [RECON], not the paper's numbers: universes x/y error
-±4 m, z ±2 m, x/y velocity error ±2 m/s, z ±1 m/s, angle outputs ±15°, thrust m·g·[0.7, 1.3]
-(m = 1.5 kg nominal), five evenly spaced MFs, rule output = round((e+ė)/2), centroid.
+Defaults are the reconstruction [RECON] of sims/configs/reconstruction.md, not the paper's
+numbers: universes x/y error ±4 m, z ±2 m, x/y velocity error ±2 m/s, z ±1 m/s, angle outputs
+±15°, thrust m·g·[0.7, 1.3] (m = 1.5 kg nominal), five evenly spaced MFs, rule output =
+round((e+ė)/2), centroid.
 With these defaults the centroid saturates at ±5/6 of the output half-range (±12.5°, and
 m·g·(1 ± 0.25)) when both inputs are beyond their universes: the PB set is a half-triangle.
 """

@@ -17,7 +17,8 @@ from qftjax.errors import QFTInputError
 
 GRAVITY_MSS = 9.80665
 
-# [RECON] vehicle of NOTES.md (as sims.vehicle.params.RECON_VEHICLE nominal values).
+# [RECON] vehicle of sims/configs/reconstruction.md (as sims.vehicle.params.RECON_VEHICLE
+# nominal values).
 RECON = dict(mass=1.5, arm=0.25, b=1.4e-5, d=2.35e-7, omega_max=838.0, frame="+")
 
 

@@ -6,9 +6,10 @@ up to two zeros", ``IC(s) = (a2·s² + a1·s + a0)/(c·s)``, i.e. the PID form
 
     IC(s) = Kp + Ki/s + Kd·s,   Kp = a1/c, Ki = a0/c, Kd = a2/c
 
-(default [RECON] hand design of NOTES.md: 0.38·(s+1)²/s → Kp 0.76, Ki 0.38, Kd 0.38). The pure
-derivative makes IC improper, which is why the paper low-passes the angle error at 20 Hz,
-F(s) = ω_f/(s+ω_f), before differentiating. Realised continuous controller (``realised_tf``):
+(default [RECON] hand design of sims/configs/reconstruction.md: 0.38·(s+1)²/s → Kp 0.76,
+Ki 0.38, Kd 0.38). The pure derivative makes IC improper, which is why the paper low-passes the
+angle error at 20 Hz, F(s) = ω_f/(s+ω_f), before differentiating. Realised continuous controller
+(``realised_tf``):
 
 * ``filter_mode="error"`` (the whole error is filtered, as the paper words it)
   C(s) = IC(s)·F(s) = (Kd·s² + Kp·s + Ki)·ω_f / (s·(s + ω_f))

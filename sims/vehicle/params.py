@@ -1,8 +1,8 @@
 """Vehicle parameters as a pytree (scalars or a leading batch axis) and the vehicle config.
 
-Defaults are the NOTES.md reconstruction [RECON] (a PX4-SITL-"iris"-like 1.5 kg "+" quadrotor),
-*not* numbers from the paper. The same ParameterBox samples feed the QFT templates (through
-:mod:`sims.vehicle.linearise`) and the simulator.
+Defaults are the reconstruction [RECON] of sims/configs/reconstruction.md (a PX4-SITL-"iris"-like
+1.5 kg "+" quadrotor), *not* numbers from the paper. The same ParameterBox samples feed the QFT
+templates (through :mod:`sims.vehicle.linearise`) and the simulator.
 """
 from __future__ import annotations
 
@@ -23,7 +23,8 @@ PARAM_NAMES = ("mass", "ixx", "iyy", "izz", "arm", "b", "d", "tau_m", "drag_lin_
                "omega_min", "omega_max")
 _POSITIVE = {"mass", "ixx", "iyy", "izz", "arm", "b", "d", "tau_m", "omega_max"}
 
-# [RECON] nominal values and uncertainty ranges (NOTES.md table); range None = fixed.
+# [RECON] nominal values and uncertainty ranges (sims/configs/reconstruction.md, [vehicle]);
+# range None = fixed.
 RECON_VEHICLE = {
     "mass": (1.5, (1.4, 1.6)),            # kg
     "ixx": (0.029, (0.023, 0.035)),       # kg m^2
