@@ -71,6 +71,39 @@ def test_report_of_a_run_without_flights_has_nulls_not_errors():
     assert rep["design"]["passed"] is False
 
 
+def test_a_failed_stage_is_the_headline_and_its_sections_say_failed():
+    """The first element of the page and its title name the failed stage, why and the fix; the
+    sections fed by the failed stage (and by the stages skipped after it) say so, not 'not run'."""
+    run = FakeRun({"design": _results()["design"], "verify": {"passed": True}})
+    run.summary_status = {
+        "design": {"status": "completed"}, "verify": {"status": "completed"},
+        "tune": {"status": "failed", "error": "MissingPackageError: the store needs 'pyarrow'",
+                 "fix": "install the missing package: python -m pip install pyarrow"},
+        "simulate_square": {"status": "skipped", "note": "stage tune failed"},
+        "certify": {"status": "skipped", "note": "stage tune failed"}}
+    rep = build_report(run)
+    assert rep["failure"] == ("Stage tune FAILED: MissingPackageError: the store needs 'pyarrow'. "
+                              "Fix: install the missing package: python -m pip install pyarrow.")
+    assert "certificate skipped (stage certify): stage tune failed" in rep["headline"]
+    page, _ = render(rep, Path("/nonexistent"))
+    body = page[page.index("<body>") + len("<body>"):].lstrip()
+    assert body.startswith('<div class="failed" id="failure"><b>Stage tune FAILED: MissingPackageError')
+    assert "<title>FAILED: " in page
+    tuning = page[page.index("<h2>Joint tuning (test flights)</h2>"):]
+    assert tuning.startswith("<h2>Joint tuning (test flights)</h2><p class=failed>failed (stage tune): MissingPackageError")
+    cert = page[page.index("<h2>Certificate</h2>"):]
+    assert cert.startswith("<h2>Certificate</h2><p class=failed>skipped (stage certify): stage tune failed")
+    comp = page[page.index("<h2>Against the paper</h2>"):]
+    assert comp.startswith("<h2>Against the paper</h2><p class=failed>skipped (stage simulate_square)")
+    assert "Training and validation loss: failed (stage tune)" in page        # its figures too
+    # a run where nothing failed has no failure banner
+    ok = build_report(FakeRun(_results()))
+    ok_run = FakeRun(_results())
+    ok_run.summary_status = {"design": {"status": "completed"}}
+    assert build_report(ok_run)["failure"] is None and ok["failure"].startswith("Stage certify FAILED")
+    assert 'id="failure"' not in render(build_report(ok_run), Path("/nonexistent"))[0]
+
+
 def _png(path: Path, seed: int):
     path.parent.mkdir(parents=True, exist_ok=True)
     fig = Figure(figsize=(4, 3))

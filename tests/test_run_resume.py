@@ -64,7 +64,28 @@ def test_failing_stage_keeps_finished_work_and_says_why(tmp_path, monkeypatch, c
     assert "RuntimeError: solver diverged" in summary["stage_status"]["second"]["error"]
     assert (out / "first" / "a.txt").exists() and not (out / "second").exists()
     assert json.loads((out / "report" / "report.json").read_text()) == {"seen": ["first"]}
-    assert "[2/3 second] FAILED: RuntimeError: solver diverged" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "[2/3 second] FAILED: RuntimeError: solver diverged" in printed
+    last = printed.strip().splitlines()[-1]              # the summary line names stage, why and fix
+    assert last.startswith("run complete: Stage second FAILED: RuntimeError: solver diverged. Fix: an internal "
+                           "error: the traceback is in summary.json (stage_status.second.traceback)"), last
+    assert summary["stage_status"]["second"]["fix"].startswith("an internal error")
+
+
+def test_failing_stage_for_a_missing_package_says_how_to_install_it(tmp_path, monkeypatch, capsys):
+    from qftjax.optional import import_optional
+    cfg = tmp_path / "small.toml"
+    cfg.write_text(SMALL)
+
+    def needs_package(run, tmp):
+        import_optional("qftjax_absent_package", "the second stage's store")
+    monkeypatch.setattr(run_cmd, "stages", lambda: [("second", needs_package, False)])
+    out = tmp_path / "run"
+    assert main(["run", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 1
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert ("Stage second FAILED: MissingPackageError: the second stage's store needs the Python package "
+            "'qftjax_absent_package'") in last
+    assert "Fix: install the missing package: python -m pip install qftjax_absent_package" in last
 
 
 def test_real_stages_on_a_siso_problem_skip_the_flight_stages(tmp_path):

@@ -20,6 +20,7 @@ from pathlib import Path
 from qftjax.errors import QFTInputError
 
 from experiments.output import atomic_output_dir, provenance, write_json
+from experiments.report.failures import failure_headline, fix_hint
 
 NAME = "run"
 HELP = ("run the whole study on a config (default: the shipped paper config): design, verify, tune, "
@@ -316,6 +317,7 @@ def run(args) -> int:
         except Exception as exc:          # a stage failure is reported, the finished stages kept
             failed = name
             summary["stage_status"][name] = {"status": "failed", "error": f"{type(exc).__name__}: {exc}",
+                                             "fix": fix_hint(exc, name),
                                              "traceback": traceback.format_exc(limit=8),
                                              "wall_time_s": time.time() - t0}
             print(f"{head} FAILED: {type(exc).__name__}: {exc}")
@@ -333,8 +335,9 @@ def run(args) -> int:
     summary["passed"] = ok
     write_json(out / "summary.json", summary)
     rep = out / "report" / "report.html"
-    print(f"run complete: {'all stages passed' if ok else ('stage ' + failed + ' FAILED') if failed else 'a check FAILED'}"
-          f"; summary {out / 'summary.json'}" + (f", report {rep}" if rep.is_file() else ""))
+    verdict = ("all stages passed" if ok else failure_headline(summary["stage_status"]) if failed
+               else "a check FAILED")
+    print(f"run complete: {verdict}; summary {out / 'summary.json'}" + (f", report {rep}" if rep.is_file() else ""))
     return 0 if ok else 1
 
 

@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 
 from experiments.output import json_ready
+from experiments.report.failures import failure_headline, section_status
 
 # The paper's flight results [PAPER]: square mission outdoors in 15 +- 5 km/h wind, five flights
 # per controller; hanging-mass test on the gimbal. Its per-axis tables (3 and 4) did not survive
-# in our copy (see the paper's NOTES.md), so only these aggregates exist.
+# in our copy (see sims/configs/reconstruction.md), so only these aggregates exist.
 PAPER = {"attitude_aad_deg": {"qft": 0.51, "arducopter": 1.28},
          "position_aad_m": {"qft": 0.66, "arducopter": 1.05},
          "disturbance_peak_deg": 20.0, "disturbance_recovery_s": 1.0,
@@ -139,6 +140,7 @@ def build_report(run) -> dict:
         "stages": run.summary_status if hasattr(run, "summary_status") else {},
         "provenance": getattr(run, "provenance", None),
     }
+    report["failure"] = failure_headline(report["stages"])
     report["headline"] = _headline(report)
     return json_ready(report)
 
@@ -164,4 +166,6 @@ def _headline(r: dict) -> str:
     if c:
         parts.append(("CERTIFIED" if c["certified"] else "not certified")
                      + f" (N = {c['n_samples']}, upper bound {f(c['violation_upper_bound'], 3)})")
+    else:
+        parts.append(f"certificate {section_status(r['stages'], 'certify')}")
     return "; ".join(parts)

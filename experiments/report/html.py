@@ -7,6 +7,8 @@ import html
 import json
 from pathlib import Path
 
+from experiments.report.failures import section_status
+
 # (section title, [(stage dir, file, caption)]) in reading order; missing files are listed as such
 FIGURES = [
     ("QFT design: Nichols chart, bounds, envelopes", [
@@ -49,7 +51,8 @@ table{border-collapse:collapse;margin:.6em 0}td,th{border:1px solid #ccc;padding
 th{background:#f3f3f3}td.l,th.l{text-align:left}.recon{background:#fff4d6;border:1px solid #e0b84c;
 padding:.5em .8em;margin:1em 0}.ok{color:#176b1a;font-weight:600}.bad{color:#a31515;font-weight:600}
 figure{margin:1em 0}figure img{max-width:100%;border:1px solid #ddd}figcaption{font-size:.9em;color:#555}
-.missing{color:#888;font-style:italic}code,pre{font-size:.85em;background:#f6f6f6}pre{padding:.6em;overflow:auto}
+.missing{color:#888;font-style:italic}.failed{background:#fde8e8;border:2px solid #a31515;
+padding:.6em .9em;margin:1em 0;color:#7a0f0f}p.failed{font-style:normal}code,pre{font-size:.85em;background:#f6f6f6}pre{padding:.6em;overflow:auto}
 """
 
 # marks the page once loaded: data-images="decoded/total", so a headless browser can check it
@@ -91,14 +94,18 @@ def _img(path: Path) -> str:
     return f'<img alt="{_e(path.name)}" src="data:image/png;base64,{data}">'
 
 
-def _figures(run_dir: Path) -> tuple[str, list[str]]:
+def _figures(run_dir: Path, stages: dict) -> tuple[str, list[str]]:
     parts, used = [], []
     for title, figs in FIGURES:
         sec = [f"<h2>{_e(title)}</h2>"]
         for stage, pattern, caption in figs:
             files = sorted((run_dir / stage).glob(pattern)) if (run_dir / stage).is_dir() else []
             if not files:
-                sec.append(f'<p class="missing">{_e(caption)}: not produced in this run ({_e(stage)}/{_e(pattern)})</p>')
+                status = section_status(stages, stage)
+                if status == "not run":
+                    sec.append(f'<p class="missing">{_e(caption)}: not produced in this run ({_e(stage)}/{_e(pattern)})</p>')
+                else:
+                    sec.append(f'<p class="failed">{_e(caption)}: {_e(status)}</p>')
                 continue
             for f in files:
                 used.append(f"{stage}/{f.name}")
@@ -108,8 +115,16 @@ def _figures(run_dir: Path) -> tuple[str, list[str]]:
     return "\n".join(parts), used
 
 
+def _missing(title: str, rep: dict, stage: str) -> str:
+    """A section with no result: 'failed'/'skipped' (with why) when its stage did not complete."""
+    status = section_status(rep.get("stages"), stage)
+    return f"<h2>{_e(title)}</h2><p class={'missing' if status == 'not run' else 'failed'}>{_e(status)}</p>"
+
+
 def _comparison(rep: dict) -> str:
     pc = rep["paper_comparison"]
+    if pc["position_aad_m"]["qft"] is None and pc["attitude_aad_deg"]["qft"] is None:
+        return _missing("Against the paper", rep, "simulate_square")
     rows = []
     for key, label in (("attitude_aad_deg", "attitude AAD (deg)"), ("position_aad_m", "position AAD (m)")):
         b = pc[key]
@@ -137,6 +152,8 @@ def _comparison(rep: dict) -> str:
 
 def _disturbance(rep: dict) -> str:
     d = rep["disturbance"]
+    if not d["cases"]:
+        return _missing("Hanging-mass disturbance", rep, "simulate_disturbance")
     rows = []
     for case, stacks in d["cases"].items():
         for st, m in stacks.items():
@@ -150,6 +167,9 @@ def _disturbance(rep: dict) -> str:
 
 def _design(rep: dict) -> str:
     d = rep["design"]
+    if d["passed"] is None and not d["controller"]:
+        return _missing("Design and verification", rep, "design" if section_status(
+            rep.get("stages"), "design") != "not run" else "verify")
 
     def tf(t):
         return "n/a" if not t else f"num {_e(t['num'])} / den {_e(t['den'])}"
@@ -167,7 +187,7 @@ def _design(rep: dict) -> str:
 def _tuning(rep: dict) -> str:
     t = rep.get("tuning")
     if not t or not t.get("test"):
-        return "<h2>Joint tuning (test flights)</h2><p class=missing>not run</p>"
+        return _missing("Joint tuning (test flights)", rep, "tune")
     rows = []
     for name, m in t["test"].items():
         if isinstance(m, dict):
@@ -183,7 +203,7 @@ def _tuning(rep: dict) -> str:
 def _certificate(rep: dict) -> str:
     c = rep.get("certificate")
     if not c:
-        return "<h2>Certificate</h2><p class=missing>not run</p>"
+        return _missing("Certificate", rep, "certify")
     fails = "".join(f'<tr><td class="l">{_e(k)}</td><td>{_num(v)}</td></tr>'
                     for k, v in (c.get("failures_per_requirement") or {}).items())
     return ("<h2>Monte Carlo certificate</h2>"
@@ -200,13 +220,15 @@ def _stages(rep: dict) -> str:
 
 
 def render(rep: dict, run_dir: Path) -> tuple[str, list[str]]:
-    figs, used = _figures(run_dir)
+    figs, used = _figures(run_dir, rep.get("stages") or {})
     cfg = rep["config"]
     banner = (f'<div class="recon"><b>Reconstruction.</b> {_e(cfg["note"])}.'
               + (" <b>--quick run</b>: small sample counts, a smoke test, not a result." if cfg.get("quick") else "")
               + "</div>")
     prov = _e(json.dumps(rep.get("provenance"), indent=1))
+    failure = rep.get("failure")
     body = "\n".join([
+        *([f'<div class="failed" id="failure"><b>{_e(failure)}</b></div>'] if failure else []),
         f"<h1>{_e(rep['title'])}</h1>",
         f"<p>config <code>{_e(cfg['source'])}</code> (SHA-256 <code>{_e(cfg['sha256'][:16])}</code>)</p>",
         banner, f"<p><b>{_e(rep.get('headline', ''))}</b></p>",
@@ -215,7 +237,7 @@ def render(rep: dict, run_dir: Path) -> tuple[str, list[str]]:
     page = ("<!DOCTYPE html>\n<html lang=en><head><meta charset=utf-8>"
             f'<meta http-equiv="Content-Security-Policy" content="{CSP}">'
             '<meta name=viewport content="width=device-width, initial-scale=1">'
-            f"<title>{_e(rep['title'])}</title><style>{STYLE}</style><script>{SCRIPT}</script></head>"
+            f"<title>{'FAILED: ' if failure else ''}{_e(rep['title'])}</title><style>{STYLE}</style><script>{SCRIPT}</script></head>"
             f"<body>\n{body}\n</body></html>\n")
     return page, used
 
