@@ -135,3 +135,15 @@ def test_cli_refuses_ray_executor_without_ray_naming_the_install(tmp_path):
     last = r.stderr.strip().splitlines()[-1]
     assert "needs the Python package 'ray'" in last and '.[distributed]' in last, last
     assert not out.exists()
+
+
+def test_ci_runs_the_readme_test_command_in_a_new_environment():
+    readme = (ROOT / "README.md").read_text()
+    ci = (ROOT / ".ci" / "run").read_text()
+    cmds = re.findall(r"```bash\n(python -m pip install -e \"\.\[test[^\n]*pytest)\n```", readme)
+    assert len(cmds) == 1, cmds                      # the README's one test command ...
+    assert cmds[0] in ci.splitlines()                # ... is a line of .ci/run, verbatim
+    lines = [ln.strip() for ln in ci.splitlines()]
+    assert any(ln.startswith("python3 -m venv ") for ln in lines)     # made by CI itself
+    assert lines.index(next(ln for ln in lines if ln.startswith("source "))) < lines.index(cmds[0])
+    assert "python -m pytest -m slow" in lines       # and the slow tests run too
