@@ -162,7 +162,7 @@ def test_outline_reduction_matches_every_point_bounds():
 
 
 # ------------------------------------------------------------------- exact tracking bounds
-from hypothesis import given, settings, strategies as st  # noqa: E402
+from hypothesis import example, given, settings, strategies as st  # noqa: E402
 
 from qftjax.bounds import EDGE_REL  # noqa: E402
 
@@ -471,11 +471,13 @@ def test_reduced_tracking_pairs_match_all_pairs(seed):
 
 @settings(max_examples=25, deadline=None)
 @given(narrow_gap_case())
+@example(case=(np.array([1.0, 1.00000115 + 0j]), -2 * np.pi, 0.5))   # next to the critical point
 def test_reduced_tracking_matches_all_pairs_on_narrow_gaps(case):
     """Same comparison on the few-point templates with 0.01-0.5 dB wide forbidden bands. Where the
-    two differ by more than 1e-9 dB the edge must be ill-conditioned: the spread spec is met or
-    violated there only at rounding level (relative violation <= 1e-12 between the two edges),
-    as when the allowed spread equals r_i/r_j and the edge sits at x -> 0."""
+    two differ by more than 1e-9 dB the edge must be ill-conditioned: between the two edges the
+    spread spec is met or violated only by what a change of |L| by their gap can move it
+    (d ln|T|^2 / d ln|L| = 2 Re 1/(1+L), at most 2/|1+L|: large next to the critical point) plus
+    rounding (1e-12), as when the allowed spread equals r_i/r_j and the edge sits at x -> 0."""
     rel, phi, width = case
     delta = _delta_for_width(rel, phi, width)
     if delta is None:
@@ -491,4 +493,6 @@ def test_reduced_tracking_matches_all_pairs_on_narrow_gaps(case):
         for p in np.flatnonzero(np.abs(a[0] - b[0]) > 1e-9):
             mags = np.linspace(min(a[0, p], b[0, p]), max(a[0, p], b[0, p]), 41)
             L0 = 10 ** (mags / 20) * np.exp(1j * ph[p])
-            assert np.max(np.abs(_spread_violation(rel, L0, d2))) <= 1e-12, (phases[p], a[0, p], b[0, p])
+            gap = abs(a[0, p] - b[0, p]) * np.log(10) / 20               # |L| change, natural-log units
+            tol = 1e-12 + 2 * 2 * gap / np.min(np.abs(1 + L0[:, None] * rel[None, :]))
+            assert np.max(np.abs(_spread_violation(rel, L0, d2))) <= tol, (phases[p], a[0, p], b[0, p], tol)

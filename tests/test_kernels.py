@@ -120,8 +120,11 @@ def test_tustin_matches_scipy_bilinear(xp, prewarp):
                np.polyval(NUM, 1j * prewarp) / np.polyval(DEN, 1j * prewarp), 1e-10)
     nb, db = K.bilinear(nz, dz, K.tustin_constant(DT, prewarp), inverse=True, xp=xp)   # round trip
     nb, db = K.trim(nb), K.trim(db)
-    _close(np.asarray(db) / np.asarray(db)[0], DEN / DEN[0], 1e-8)
-    _close(np.asarray(nb)[-3:] / np.asarray(db)[0], NUM / DEN[0], 1e-8, 1e-10)
+    # the inverse map scales the coefficient of s^k by (2/T)^k: rounding of the z-domain
+    # coefficients (eps) comes back amplified by up to (2/T)^n for an n-th order system
+    rt = 10 * np.finfo(float).eps * (2 / DT) ** (len(DEN) - 1)
+    _close(np.asarray(db) / np.asarray(db)[0], DEN / DEN[0], rt)
+    _close(np.asarray(nb)[-3:] / np.asarray(db)[0], NUM / DEN[0], rt, 1e-10)
 
 
 def test_derivative_filter_modes_match_direct_algebra():

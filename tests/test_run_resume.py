@@ -1,8 +1,11 @@
 """qftjax run: stages are written atomically, a re-run resumes after an interruption, a failing
 stage keeps what finished and says why; the real stages on a SISO problem (no flight stages)."""
+import base64
 import json
+import re
 
 import experiments.commands.run as run_cmd
+from _plots import assert_png_drawn
 from experiments.cli import main
 
 from test_cli_design import SMALL
@@ -102,7 +105,13 @@ def test_real_stages_on_a_siso_problem_skip_the_flight_stages(tmp_path):
     v = json.loads((out / "verify" / "verification.json").read_text())
     assert rep["design"]["passed"] is v["passed"] and rc == (0 if v["passed"] else 1)
     assert rep["paper_comparison"]["position_aad_m"]["qft"] is None and rep["certificate"] is None
-    assert (out / "report" / "report.html").stat().st_size > 10_000      # design figures embedded
+    # the design figures are embedded: exactly the design stage's PNGs, byte for byte, each drawn
+    imgs = re.findall(r'<img alt="([^"]+)" src="data:image/png;base64,([^"]+)">',
+                      (out / "report" / "report.html").read_text())
+    assert [name for name, _ in imgs] == ["nichols.png", "bode_envelopes.png"]   # no tracking spec: no step plot
+    for name, data in imgs:
+        assert base64.b64decode(data) == (out / "design" / name).read_bytes()
+        assert_png_drawn(out / "design" / name)
     assert (out / "config.toml").read_text() == SMALL
 
 
@@ -116,7 +125,7 @@ def test_bad_run_options_exit_2_before_any_work(tmp_path, capsys):
     # a certificate seed equal to a tuning seed is refused at load, before the design stage
     cfg = tmp_path / "clash.toml"
     from _configs import config_text
-    cfg.write_text(config_text("paper", {"certify.seed": 3000}))
+    cfg.write_text(config_text("paper", {"certify.seed": 4242, "tuning.seeds.test": 4242}))
     assert main(["run", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "certify.seed" in err and "tuning.seeds.test" in err and not out.exists()
