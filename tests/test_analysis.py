@@ -149,18 +149,48 @@ def test_verify_reference_hand_design(small_problem):
     assert j["stability"]["method"] == j["discrete"]["stability"]["method"] == "nyquist+poles"
     assert j["discrete"]["stability"]["n_pole_nyquist_disagreements"] == 0
     s = {x["name"]: x for x in j["specs"]}
-    # the hand design meets the continuous stability spec (max|T| ~ 1.197 < 1.2) ...
-    assert s["stability"]["passed"] and 0 < s["stability"]["worst_margin_db"] < 0.1
-    assert j["stability"]["max_peak_T"] == pytest.approx(1.197, abs=0.01)
-    # ... and fails it in the flown 400 Hz loop with the 20 Hz derivative filter (NOTES: ~1.30)
     d = {x["name"]: x for x in j["discrete"]["specs"]}
-    assert not d["stability"]["passed"] and j["discrete"]["stability"]["max_peak_T"] > 1.28
+    peak_c, peak_d = _reference_peaks_T(plant, samples, 30, 0)
+    # the hand design meets the continuous stability spec (max|T| just below 1.2) ...
+    assert peak_c < 1.2 and s["stability"]["passed"]
+    assert j["stability"]["max_peak_T"] == pytest.approx(peak_c, rel=1e-4)
+    assert j["stability"]["max_peak_T"] <= peak_c * (1 + 1e-6)        # a grid maximum: not above the peak
+    assert s["stability"]["worst_margin_db"] == pytest.approx(20 * np.log10(1.2 / peak_c), abs=2e-3)
+    # ... and fails it in the flown 400 Hz loop with the 20 Hz derivative filter
+    # (sims/configs/reconstruction.md)
+    assert peak_d > 1.2 and not d["stability"]["passed"]
+    assert j["discrete"]["stability"]["max_peak_T"] == pytest.approx(peak_d, rel=1e-3)
+    assert j["discrete"]["stability"]["max_peak_T"] <= peak_d * (1 + 1e-6)
+    assert d["stability"]["worst_margin_db"] == pytest.approx(20 * np.log10(1.2 / peak_d), abs=1e-2)
     assert j["passed"] is False
     # the reported worst margin is reproduced by a direct evaluation at the worst plant/frequency
     wp = s["stability"]["worst_plant"]["parameters"]
     Pw = tf([wp["k"]], [wp["tau"], 1.0, 0.0, 0.0])
     L = complex(np.asarray((G * Pw).freqresp(np.array([s["stability"]["worst_frequency_rad_s"]])))[0])
     assert 20 * np.log10(1.2) - 20 * np.log10(abs(L / (1 + L))) == pytest.approx(s["stability"]["worst_margin_db"], abs=1e-9)
+
+
+def _reference_peaks_T(plant, samples, n_random, seed):
+    """max |T| = |L/(1 + L)| of the hand design 0.38 (s + 1)^2 / s over the verifier's plants
+    (template plus its random draws), with python-control on dense grids: the continuous loop,
+    and the flown 400 Hz loop (derivative part through the 20 Hz low-pass, Tustin; ZOH plant;
+    one sample of computation delay)."""
+    from qftjax.verify import verification_samples
+    dt, wf = 1 / 400, 2 * np.pi * 20.0
+    C = control.tf([0.38, 0.76, 0.38], [1.0, 0.0])
+    Cf = control.tf([0.76], [1.0]) + control.tf([0.38], [1.0, 0.0]) + control.tf([0.38 * wf, 0.0], [1.0, wf])
+    Cd = control.sample_system(Cf, dt, "tustin")
+    delay = control.tf([1.0], [1.0, 0.0], dt)
+    w = np.logspace(-3, 4, 20000)
+    zd = np.exp(1j * np.logspace(-3, np.log10(0.999 * np.pi / dt), 20000) * dt)
+    peak_c = peak_d = 0.0
+    allp = verification_samples(plant, samples, n_random, seed)
+    for k, tau in zip(allp["k"], allp["tau"]):
+        P = control.tf([k], [tau, 1.0, 0.0, 0.0])
+        peak_c = max(peak_c, np.abs(control.feedback(C * P, 1)(1j * w)).max())
+        L = Cd * control.sample_system(P, dt, "zoh") * delay
+        peak_d = max(peak_d, np.abs(control.feedback(L, 1)(zd)).max())
+    return float(peak_c), float(peak_d)
 
 
 def test_verify_flags_unstable_design(small_problem):

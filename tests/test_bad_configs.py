@@ -1,15 +1,16 @@
 """A corpus of bad configurations: every one is refused when the file is loaded, as a
-QFTInputError naming the key path, quickly (before any template, compile or simulation). Each case
-is one small edit of a shipped config (the paper study or a textbook problem). A handful run the
-real CLI in a subprocess (exit 2, one line on stderr, no traceback, no output directory)."""
+QFTInputError naming the key path, before any costly work (no template, bound, verification or
+simulation runs: stubs say so, not a clock). Each case is one small edit of a shipped config (the
+paper study or a textbook problem). A handful run the real CLI in a subprocess (exit 2, one line
+on stderr, no traceback, no output directory)."""
 from __future__ import annotations
 
+import ast
 import copy
 import math
 import os
 import subprocess
 import sys
-import time
 import tomllib
 
 import pytest
@@ -211,16 +212,57 @@ def test_corpus_size():
     assert len(REFUSED) >= 60
 
 
+# the costly work a config leads to: none of it may run while a config is loaded and refused
+HEAVY_WORK = [("qftjax.templates", "compute_template"), ("qftjax.bounds", "compute_bounds"),
+              ("qftjax.verify", "verify"), ("qftjax.verify", "verification_samples"),
+              ("sims.rollout", "rollout"), ("sims.rollout", "simulate"), ("sims.rollout", "simulate_chunked")]
+
+
+@pytest.fixture
+def heavy_work_calls(monkeypatch):
+    """Replace every entry point of HEAVY_WORK (in each project module holding it, so ``from x
+    import f`` copies too) and ``ProblemConfig.template_samples`` by a stub that records the call
+    and raises: the list of calls made (empty when loading did no template, bound, verification
+    or simulation)."""
+    import importlib
+
+    from qftjax.config.problem import ProblemConfig
+    calls, stubs = [], {}
+
+    def project_modules():
+        return [m for m in list(sys.modules.values())
+                if getattr(m, "__name__", "").split(".")[0] in ("qftjax", "sims", "optimize", "experiments")]
+
+    def stub(name):
+        def refuse(*args, **kwargs):
+            calls.append(name)
+            raise AssertionError(f"{name} ran while the config was being loaded")
+        return refuse
+    for modname, attr in HEAVY_WORK:
+        real = getattr(importlib.import_module(modname), attr)
+        stubs[attr, modname] = (stub(f"{modname}.{attr}"), real)
+        for mod in project_modules():
+            if getattr(mod, attr, None) is real:
+                monkeypatch.setattr(mod, attr, stubs[attr, modname][0])
+    monkeypatch.setattr(ProblemConfig, "template_samples", stub("ProblemConfig.template_samples"))
+    yield calls
+    # a module first imported during the test bound a stub: give it the real function back
+    for (attr, _), (fake, real) in stubs.items():
+        for mod in project_modules():
+            if getattr(mod, attr, None) is fake:
+                setattr(mod, attr, real)
+
+
 @pytest.mark.parametrize("base,path,value,field,what", CASES, ids=[f"{c[1]}:{c[4]}" for c in CASES])
-def test_bad_config_refused_at_load(base, path, value, field, what):
+def test_bad_config_refused_at_load(base, path, value, field, what, heavy_work_calls):
     raw = edited(PAPER if base == P else TEXTBOOK, path, value)
-    t0 = time.perf_counter()
     if field is None:
         parse_study(raw)
+        assert heavy_work_calls == []
         return
     with pytest.raises(QFTInputError) as e:
         parse_study(raw)
-    assert time.perf_counter() - t0 < 5.0, "refused, but not quickly"
+    assert heavy_work_calls == [], "refused, but only after costly work"
     assert e.value.field.startswith(field if isinstance(field, tuple) else (field,)), (e.value.field, str(e.value))
     text = str(e.value)
     assert "\n" not in text and len(text) < 2000
@@ -362,12 +404,25 @@ def test_expressions_evaluate_like_python(text, a, b, k):
 @settings(max_examples=300, deadline=None)
 @given(st.text(max_size=80) | st.from_regex(r"[\w\s\(\)\*\+\-/\.\[\]'\",:=<>!~%&|^@]{0,60}", fullmatch=True))
 def test_random_text_never_escapes_as_other_errors(text):
-    t0 = time.perf_counter()
-    try:
-        parse_expression(text, set(NAMES), "plant.num[0]")
-    except QFTInputError:
-        pass
-    assert time.perf_counter() - t0 < 1.0
+    """Any text: a QFTInputError or a small arithmetic tree, found without evaluating anything
+    (parsing cannot run long: it never computes, and what it accepts is bounded)."""
+    from unittest import mock
+
+    from qftjax import plants
+    with mock.patch.object(plants, "_eval", side_effect=AssertionError("parsing evaluated the expression")):
+        try:
+            e = parse_expression(text, set(NAMES), "plant.num[0]")
+        except QFTInputError:
+            return
+    nodes = list(ast.walk(e.tree))
+    assert len(nodes) <= plants.MAX_EXPRESSION_NODES and _depth(e.tree) <= plants.MAX_EXPRESSION_DEPTH
+    assert all(isinstance(n, (ast.BinOp, ast.UnaryOp, ast.Name, ast.Constant, ast.operator, ast.unaryop, ast.Load))
+               for n in nodes), ast.dump(e.tree)
+    assert e.names <= set(NAMES)
+
+
+def _depth(node) -> int:
+    return 1 + max((_depth(c) for c in ast.iter_child_nodes(node)), default=0)
 
 
 _JUNK = st.one_of(st.none(), st.booleans(), st.integers(-10 ** 20, 10 ** 20),

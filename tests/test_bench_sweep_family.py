@@ -41,4 +41,21 @@ def test_bench_quick(tmp_path):
     c = r["comparison"]
     assert c["verdicts_agree"] and c["statuses_agree"] and c["max_rel_hf_gain_diff"] <= 1e-6
     assert c["n_vectorised_members"] == r["family"]["n_members"] == 3
-    assert r["sequential"]["warm"]["wall_time_s"] > 0 and r["vectorised"]["cold"]["wall_time_s"] > 0
+    # the configured quick family: 3 members of 4 starts and one round, each result there
+    from experiments.commands.sweep import DEFAULT_CHUNK
+    seq, vec = r["sequential"], r["vectorised"]
+    for m in (seq, vec):
+        assert (m["n_members"], m["n_starts"], m["max_rounds"]) == (3, 4, 1)
+        np.testing.assert_allclose(m["masses_kg"], [1.2, 1.8, 2.4])
+        for phase in ("cold", "warm"):
+            assert len(m[phase]["results"]) == 3 and all(x["rounds"] == 1 for x in m[phase]["results"])
+    assert seq["chunk_size"] is None and vec["chunk_size"] == DEFAULT_CHUNK
+    # the comparison is of these runs: speed-ups are the ratios of their wall times, the verified
+    # counts those of their results; the one-by-one search time is part of its wall time
+    for phase in ("cold", "warm"):
+        assert c[f"speedup_{phase}"] == pytest.approx(seq[phase]["wall_time_s"] / vec[phase]["wall_time_s"], rel=1e-12)
+        assert seq[phase]["search_time_s"] <= seq[phase]["wall_time_s"] and vec[phase]["search_time_s"] is None
+    assert c["n_verified"] == {"sequential": sum(x["passed"] for x in seq["warm"]["results"]),
+                               "vectorised": sum(x["passed"] for x in vec["warm"]["results"])}
+    assert c["n_verified"]["sequential"] == c["n_verified"]["vectorised"]        # verdicts agree
+    assert c["cold_equals_warm"]

@@ -1,7 +1,8 @@
 """Benchmark verify_speed: the python-control reference realises the flown controller as qftjax
-does, and (slow) the quick run through ``qftjax bench``: JSON fields, agreement, a positive ratio,
-both qftjax configurations (poles only, the default; with the Nyquist cross-check) timed and
-checked (the 50x speed target is the benchmark's to report, not asserted here)."""
+does, and (slow) the quick run through ``qftjax bench``: JSON fields, agreement, the extrapolation
+and speed-ups consistent with the recorded times and counts, both qftjax configurations (poles
+only, the default; with the Nyquist cross-check) timed and checked (the 50x speed target is the
+benchmark's to report, not asserted here)."""
 import json
 
 import numpy as np
@@ -41,7 +42,13 @@ def test_bench_quick(tmp_path):
     assert s["n_plants"] == 500 and s["n_frequencies_requested"] == 300
     assert r["python_control"]["extrapolated_from_n_plants"] == 20
     q, pc = r["qftjax"], r["python_control"]
-    assert q["warm_s"] > 0 and q["cold_s"] > 0 and pc["per_plant_s"] > 0 and pc["extrapolated_total_s"] > 0
+    # the extrapolation is the measured per-plant time times the plant count; the half subset is
+    # every other plant of the subset
+    assert pc["per_plant_s"] == pytest.approx(pc["measured_s"] / 20, rel=1e-12)
+    assert pc["half_subset_n_plants"] == 10
+    assert pc["per_plant_s_at_half_subset"] == pytest.approx(pc["measured_half_subset_s"] / 10, rel=1e-12)
+    assert pc["extrapolated_total_s"] == pytest.approx(pc["per_plant_s"] * s["n_plants"], rel=1e-12)
+    assert s["n_template_plants"] + s["n_random_plants"] == s["n_plants"]
     assert 0.5 < pc["per_plant_ratio_full_to_half_subset"] < 2.0
     a = r["accuracy"]
     assert a["tolerances"]["margin_db"] == MARGIN_TOL_DB
@@ -50,8 +57,8 @@ def test_bench_quick(tmp_path):
         assert a[key]["stability_verdicts_agree"] and a[key]["pass_verdicts_agree"]
         assert a[key]["agree"]
     assert a["verify_on_subset_max_abs_diff_db"] <= MARGIN_TOL_DB and a["agree"] and r["speedup_counts"]
-    assert r["speedup_warm"] > 0 and np.isfinite(r["speedup_warm"])
-    assert r["target_speedup"] == 50.0 and isinstance(r["met"], bool)
+    assert r["speedup_warm"] == pytest.approx(pc["extrapolated_total_s"] / q["warm_s"], rel=1e-12)
+    assert r["target_speedup"] == 50.0 and r["met"] == (a["agree"] and r["speedup_warm"] >= 50.0)
     assert "cpu_count" in r["machine"]
     # both configurations timed, each with its own equal-accuracy check and recorded method
     c = r["configurations"]
@@ -60,7 +67,13 @@ def test_bench_quick(tmp_path):
     assert c["default_poles"]["stability_method"] == ["poles", "poles"]
     assert c["nyquist_cross_check"]["stability_method"] == ["nyquist+poles", "nyquist+poles"]
     for k in c.values():
-        assert k["warm_s"] > 0 and k["cold_s"] > 0 and k["speedup_warm"] > 0 and k["speedup_cold"] > 0
+        # warm: the best of the quick run's 2 warm calls; cold: a fresh process's first call (it
+        # ran: no error); the speed-ups are the python-control total over these times
+        assert len(k["warm_runs_s"]) == 2 and k["warm_s"] == min(k["warm_runs_s"])
+        assert "error" not in k["cold"] and k["cold_s"] == k["cold"]["cold_s"]
+        assert k["speedup_warm"] == pytest.approx(pc["extrapolated_total_s"] / k["warm_s"], rel=1e-12)
+        assert k["speedup_cold"] == pytest.approx(pc["extrapolated_total_s"] / k["cold_s"], rel=1e-12)
+        assert k["met"] == (k["accuracy"]["agree"] and k["speedup_warm"] >= r["target_speedup"])
         assert k["accuracy"]["agree"] and k["speedup_counts"] and isinstance(k["met"], bool)
         for key in ("continuous", "sampled"):
             assert k["accuracy"][key]["stability_verdicts_agree"] and k["accuracy"][key]["pass_verdicts_agree"]

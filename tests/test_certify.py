@@ -9,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from _plots import assert_png_drawn, png_stats
 from qftjax.errors import QFTInputError
 from sims.montecarlo.certify import certify_seeds, check_fresh_seed, run_certificate
 from sims.montecarlo.store import ChunkStore
@@ -116,7 +117,11 @@ def test_cli_certificate(tmp_path):
     assert c["seeds"]["certify"] not in c["seeds"]["excluded_seeds"]
     assert c["certified"] == (c["violation_upper_bound"] <= c["epsilon"])
     assert c["n_failures"] >= max(c["failures_per_requirement"].values())
-    assert (out / "report" / "histograms.png").is_file() and (out / "report" / "failures_scatter.png").is_file()
+    # the plots, read back: drawn, with the red threshold lines on the histograms, and red points
+    # in the scatter exactly when samples failed (the rest is grey)
+    assert_png_drawn(out / "report" / "histograms.png")
+    assert_png_drawn(out / "report" / "failures_scatter.png", min_coloured_fraction=0.0)
+    assert (png_stats(out / "report" / "failures_scatter.png")["coloured_fraction"] > 0) == (c["n_failures"] > 0)
     bad = subprocess.run([sys.executable, "-m", "qftjax", "certify", "--config", str(cfg), "--out",
                           str(tmp_path / "o2"), "--seed", "1", "--no-progress"], capture_output=True, text=True)
     assert bad.returncode == 2 and "certify.seed" in bad.stderr.strip().splitlines()[-1]

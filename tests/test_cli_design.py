@@ -1,9 +1,12 @@
 """The qftjax command: design outputs, config listing, bad input (exit 2, nothing written)."""
 import json
 
+import numpy as np
 import pytest
 
+from _plots import assert_png_drawn, capture_saved_figures, line
 from experiments.cli import main
+from sims.study import load_study
 
 SMALL = """
 name = "small"
@@ -33,10 +36,11 @@ n_frequencies = 120
 """
 
 
-def test_design_writes_all_outputs(tmp_path):
+def test_design_writes_all_outputs(tmp_path, monkeypatch):
     cfg = tmp_path / "small.toml"
     cfg.write_text(SMALL)
     out = tmp_path / "out"
+    figs = capture_saved_figures(monkeypatch)
     rc = main(["design", "--config", str(cfg), "--out", str(out), "--no-progress"])
     v = json.loads((out / "verification.json").read_text())
     assert rc == (0 if v["passed"] else 1)
@@ -49,7 +53,43 @@ def test_design_writes_all_outputs(tmp_path):
     assert d["controller"]["num"] == [0.38, 0.76, 0.38] and d["controller_hf_gain"] == pytest.approx(0.38)
     b = json.loads((out / "bounds.json").read_text())
     assert len(b["frequencies"]) == 4 and len(b["phases_deg"]) == 73
-    assert (out / "nichols.png").stat().st_size > 10_000 and (out / "bode_envelopes.png").exists()
+    assert d["plots"] == ["nichols.png", "bounds.png", "bode_envelopes.png"]     # no tracking spec: no step plot
+    for name in d["plots"]:
+        assert_png_drawn(out / name)
+    _check_design_figures(figs, b, d["controller"], samples=load_study(str(cfg)).problem.template_samples())
+
+
+def _check_design_figures(figs, bounds_json, controller, samples):
+    """The saved figures plot the command's numbers: the Nichols chart's bound curves are
+    bounds.json's composite bounds and its nominal loop is C(jw) P0(jw) (python-control); the
+    Bode envelope spans |T| = |L/(1 + L)| over the template plants (python-control)."""
+    import control
+    from qftjax.verify import dense_grid
+    C = control.tf(controller["num"], controller["den"])
+    plants = [control.tf([k], [tau, 1.0, 0.0, 0.0]) for k, tau in zip(samples["k"], samples["tau"])]
+    # Nichols chart: one set of axes; one bound curve per design frequency; the nominal loop
+    ax, = figs["nichols.png"].axes
+    phases = np.asarray(bounds_json["phases_deg"])
+    for f in bounds_json["frequencies"]:
+        ln = line(ax, f"B({f['omega_rad_s']:g} rad/s)")
+        np.testing.assert_array_equal(ln.get_xdata(), phases)
+        np.testing.assert_allclose(ln.get_ydata(), np.array(f["composite"]["lo_db"], float), atol=1e-6)
+    w = np.logspace(np.log10(0.5) - 1, np.log10(50.0) + 1, 600)
+    L0 = (C * plants[0])(1j * w)                          # samples[0] is the nominal plant
+    ln = line(ax, "nominal L0")
+    np.testing.assert_allclose(ln.get_ydata(), 20 * np.log10(np.abs(L0)), rtol=1e-9, atol=1e-9)
+    dphase = (np.asarray(ln.get_xdata()) - np.degrees(np.angle(L0)) + 180.0) % 360.0 - 180.0
+    np.testing.assert_allclose(dphase, 0.0, atol=1e-6)
+    # Bode envelopes: one set of axes, the band of |T| (template plants) and of |F T|
+    ax, = figs["bode_envelopes.png"].axes
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == [
+        "|T| without prefilter (all plants)", "|F T| with prefilter (all plants)"]
+    wd = dense_grid([0.5, 2, 10, 50], 300)
+    T_db = np.array([20 * np.log10(np.abs(control.feedback(C * P, 1)(1j * wd))) for P in plants])
+    band = ax.collections[0].get_paths()[0].vertices           # fill_between: the upper edge, then the lower
+    inside = (band[:, 0] >= wd[0]) & (band[:, 0] <= wd[-1])
+    assert np.max(band[inside, 1]) == pytest.approx(T_db.max(), abs=1e-9)
+    assert np.min(band[inside, 1]) == pytest.approx(T_db.min(), abs=1e-9)
 
 
 @pytest.mark.parametrize("edit,field", [

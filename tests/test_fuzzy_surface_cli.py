@@ -6,7 +6,9 @@ import json
 import math
 
 import numpy as np
+import pytest
 
+from _plots import assert_png_drawn, capture_saved_figures
 from experiments.cli import main
 from sims.controllers.fuzzy_position import FuzzyPositionConfig
 
@@ -30,16 +32,27 @@ output_range_hover = [0.75, 1.25]
 """
 
 
-def test_fuzzy_surface_writes_definitions_grid_and_plots(tmp_path):
+def test_fuzzy_surface_writes_definitions_grid_and_plots(tmp_path, monkeypatch):
     cfg_path = tmp_path / "c.toml"
     cfg_path.write_text(CONFIG)
     out = tmp_path / "out"
+    figs = capture_saved_figures(monkeypatch)
     assert main(["fuzzy-surface", "--config", str(cfg_path), "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        ["config.json"] + [f"fuzzy_{a}{s}" for a in "xyz" for s in (".json", "_surface.csv", "_surface.png")])
+    assert json.loads((out / "config.json").read_text())["mass_kg_thrust_universe"] == 1.6
     for axis in "xyz":
-        for suffix in (".json", "_surface.csv", "_surface.png"):
-            assert (out / f"fuzzy_{axis}{suffix}").stat().st_size > 0
-    assert (out / "config.json").is_file()
-    assert (out / "fuzzy_x_surface.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert set(json.loads((out / f"fuzzy_{axis}.json").read_text())) >= {"rules", "error", "output"}
+        with open(out / f"fuzzy_{axis}_surface.csv") as fh:
+            surf = np.array(list(csv.reader(fh))[1:], float)
+        assert surf.shape[0] == 101 * 101
+        # the plot: read back, not blank; the figure drew this surface (3-D surface, contour map
+        # and its colour bar; the contour map's data range is the CSV's output range)
+        assert_png_drawn(out / f"fuzzy_{axis}_surface.png")
+        fig = figs[f"fuzzy_{axis}_surface.png"]
+        assert len(fig.axes) == 3 and fig.axes[0].name == "3d"
+        cs = fig.axes[1].collections[0]
+        assert (cs.zmin, cs.zmax) == pytest.approx((surf[:, 2].min(), surf[:, 2].max()), rel=1e-9, abs=1e-9)
 
     dx = json.loads((out / "fuzzy_x.json").read_text())
     assert dx["rules"]["labels"][2][4] == "PS"            # error ZR, rate PB -> PS

@@ -1,5 +1,9 @@
 """Ctrl-C / SIGTERM: the command stops cleanly (exit 130 / 143, one last line on stderr), leaves
-no directory that looks complete, keeps its checkpoint, and a re-run resumes to the same result."""
+no directory that looks complete, keeps its checkpoint, and a re-run resumes to the same result.
+
+The kill-and-resume tests start the command with the test hook
+``QFTJAX_TEST_PAUSE_AFTER_CHECKPOINT`` (:mod:`qftjax.testhooks`): it pauses right after its first
+checkpoint, so the signal always arrives there and the command cannot finish first."""
 from __future__ import annotations
 
 import json
@@ -13,10 +17,11 @@ from pathlib import Path
 import pytest
 
 ENV = {**os.environ, "JAX_PLATFORMS": "cpu"}
+PAUSED = {**ENV, "QFTJAX_TEST_PAUSE_AFTER_CHECKPOINT": "60"}     # test hook, see the module docstring
 
 
-def _start(argv, cwd):
-    return subprocess.Popen([sys.executable, "-m", "experiments.cli", *argv], cwd=cwd, env=ENV,
+def _start(argv, cwd, env=ENV):
+    return subprocess.Popen([sys.executable, "-m", "experiments.cli", *argv], cwd=cwd, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -27,6 +32,21 @@ def _wait_for(cond, timeout_s: float) -> bool:
             return True
         time.sleep(0.2)
     return False
+
+
+def _sigterm_at_first_checkpoint(argv, cwd, checkpointed, timeout_s: float = 600) -> tuple[int, str]:
+    """Run the command paused after its first checkpoint (the test hook), wait until
+    ``checkpointed()``, send SIGTERM there: (exit status, stderr)."""
+    p = _start(argv, cwd, env=PAUSED)
+    _wait_for(lambda: checkpointed() or p.poll() is not None, timeout_s)
+    if p.poll() is not None or not checkpointed():
+        p.kill()
+        _, err = p.communicate()
+        pytest.fail(f"no checkpoint before the command ended or {timeout_s} s passed (exit {p.returncode}):\n"
+                    + err[-2000:])
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=600)
+    return p.returncode, err
 
 
 def test_sigterm_handler_raises_keyboard_interrupt():
@@ -88,16 +108,11 @@ def test_sweep_killed_then_resumed_equals_uninterrupted(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     out = tmp_path / "resumed"
     ckpt = tmp_path / ".resumed.sweep-checkpoint"
-    p = _start([*argv, "--out", str(out)], tmp_path)
-    assert _wait_for(lambda: ckpt.is_dir() and any(ckpt.glob("variant_*.json")), 600), "no variant finished"
-    p.send_signal(signal.SIGTERM)
-    _, err = p.communicate(timeout=600)
-    if p.returncode == 0:
-        pytest.skip("the sweep finished before the signal arrived")
-    assert p.returncode == 143, err[-2000:]
+    rc, err = _sigterm_at_first_checkpoint([*argv, "--out", str(out)], tmp_path,
+                                           lambda: ckpt.is_dir() and any(ckpt.glob("variant_*.json")))
+    assert rc == 143, err[-2000:]
     assert not out.exists() and ckpt.is_dir()
-    n_done = len(list(ckpt.glob("variant_*.json")))
-    assert 1 <= n_done < 3
+    assert len(list(ckpt.glob("variant_*.json"))) == 1          # stopped in the pause after the first
     r = subprocess.run([sys.executable, "-m", "experiments.cli", *argv, "--out", str(out), "--resume"],
                        cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -122,13 +137,8 @@ def test_design_killed_after_the_search_resumes_to_the_same_design(tmp_path):
     assert not (tmp_path / ".full.design-checkpoint").exists()           # removed once the design is written
     out = tmp_path / "resumed"
     ckpt = tmp_path / ".resumed.design-checkpoint" / "tuner.pkl"
-    p = _start([*argv, "--out", str(out)], tmp_path)
-    assert _wait_for(lambda: ckpt.is_file() or p.poll() is not None, 600)
-    p.send_signal(signal.SIGTERM)
-    _, err = p.communicate(timeout=600)
-    if p.returncode in (0, 1):
-        pytest.skip("the design finished before the signal arrived")
-    assert p.returncode == 143, err[-2000:]
+    rc, err = _sigterm_at_first_checkpoint([*argv, "--out", str(out)], tmp_path, ckpt.is_file)
+    assert rc == 143, err[-2000:]
     assert not out.exists() and ckpt.is_file()
     r2 = subprocess.run([sys.executable, "-m", "experiments.cli", *argv, "--out", str(out), "--resume"],
                         cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=900)
@@ -139,7 +149,8 @@ def test_design_killed_after_the_search_resumes_to_the_same_design(tmp_path):
     assert a["controller"] == b["controller"] and a["prefilter"] == b["prefilter"]
     assert _strip_times(a["tuning"]["rounds"]) == _strip_times(b["tuning"]["rounds"])
     assert a["passed"] == b["passed"]
-    assert a["tuning"]["resumed_from"] is None and b["tuning"]["resumed_from"]["round"] == 1
+    assert a["tuning"]["resumed_from"] is None
+    assert b["tuning"]["resumed_from"] == {"round": 1, "after_search": True}    # the first checkpoint
 
 
 def test_run_killed_in_the_design_stage_resumes_to_the_uninterrupted_result(tmp_path):
@@ -155,13 +166,9 @@ def test_run_killed_in_the_design_stage_resumes_to_the_uninterrupted_result(tmp_
                        env=ENV, capture_output=True, text=True, timeout=900)
     assert r.returncode in (0, 1), r.stderr[-2000:]
     out = tmp_path / "resumed"
-    p = _start([*argv, "--out", str(out)], tmp_path)
-    assert _wait_for(lambda: any(out.glob(".work/design-*/tuner.pkl")) or p.poll() is not None, 600)
-    p.send_signal(signal.SIGTERM)
-    _, err = p.communicate(timeout=600)
-    if p.returncode in (0, 1):
-        pytest.skip("the run finished before the signal arrived")
-    assert p.returncode == 143, err[-2000:]
+    rc, err = _sigterm_at_first_checkpoint([*argv, "--out", str(out)], tmp_path,
+                                           lambda: any(out.glob(".work/design-*/tuner.pkl")))
+    assert rc == 143, err[-2000:]
     assert not (out / "design").exists() and json.loads((out / "summary.json").read_text())["interrupted_in"] == "design"
     r2 = subprocess.run([sys.executable, "-m", "experiments.cli", *argv, "--out", str(out)], cwd=tmp_path,
                         env=ENV, capture_output=True, text=True, timeout=900)
@@ -188,15 +195,11 @@ def test_certify_killed_after_a_chunk_resumes_to_the_uninterrupted_certificate(t
                        env=ENV, capture_output=True, text=True, timeout=900)
     assert r.returncode in (0, 1), r.stderr[-2000:]
     out = tmp_path / "resumed"
-    p = _start([*argv, "--out", str(out)], tmp_path)
-    assert _wait_for(lambda: any((out / ".samples").glob("chunk_*.parquet")) or p.poll() is not None, 600)
-    p.send_signal(signal.SIGTERM)
-    _, err = p.communicate(timeout=600)
-    if p.returncode in (0, 1):
-        pytest.skip("the certificate finished before the signal arrived")
-    assert p.returncode == 143, err[-2000:]
+    rc, err = _sigterm_at_first_checkpoint([*argv, "--out", str(out)], tmp_path,
+                                           lambda: any((out / ".samples").glob("chunk_*.parquet")))
+    assert rc == 143, err[-2000:]
     n_kept = len(list((out / ".samples").glob("chunk_*.parquet")))
-    assert 1 <= n_kept < 30 and not (out / "certificate.json").exists()
+    assert n_kept == 1 and not (out / "certificate.json").exists()      # stopped after the first chunk
     r2 = subprocess.run([sys.executable, "-m", "experiments.cli", *argv, "--out", str(out)], cwd=tmp_path,
                         env=ENV, capture_output=True, text=True, timeout=900)
     assert r2.returncode == r.returncode, r2.stderr[-2000:]

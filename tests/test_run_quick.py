@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from experiments.commands.run import STAGES
@@ -28,9 +29,7 @@ def _run(out: Path, *extra, timeout=3000):
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("quick") / "run"
-    t0 = time.time()
-    r = _run(out)
-    return out, r, time.time() - t0
+    return out, _run(out)
 
 
 def _strip_times(o):
@@ -42,7 +41,7 @@ def _strip_times(o):
 
 
 def test_quick_run_completes_every_stage(quick_run):
-    out, r, _ = quick_run
+    out, r = quick_run
     summary = json.loads((out / "summary.json").read_text())
     assert r.returncode == (0 if summary["passed"] else 1), r.stdout[-3000:] + r.stderr[-3000:]
     assert summary["failed_stage"] is None, summary["stage_status"]
@@ -54,32 +53,37 @@ def test_quick_run_completes_every_stage(quick_run):
 
 
 def test_report_json_fields_for_tools(quick_run):
-    out, _, _ = quick_run
+    out, _ = quick_run
     rep = json.loads((out / "report" / "report.json").read_text())
     pc = rep["paper_comparison"]
-    for key in ("attitude_aad_deg", "position_aad_m"):
+    sq = json.loads((out / "simulate_square" / "summary.json").read_text())
+    case = next(iter(sq["cases"].values()))
+    for key, stage_key in (("attitude_aad_deg", "att_aad_deg"), ("position_aad_m", "pos_aad_m")):
         assert set(pc[key]) >= {"qft", "arducopter", "paper_qft", "paper_arducopter"}
-        assert pc[key]["qft"] > 0 and pc[key]["arducopter"] > 0
+        for ours, stack in (("qft", "qft_fuzzy"), ("arducopter", "arducopter")):   # the square stage's numbers
+            assert pc[key][ours] == pytest.approx(float(np.mean(case[stack][stage_key])), rel=1e-12)
     assert (pc["attitude_aad_deg"]["paper_qft"], pc["attitude_aad_deg"]["paper_arducopter"]) == (0.51, 1.28)
     assert (pc["position_aad_m"]["paper_qft"], pc["position_aad_m"]["paper_arducopter"]) == (0.66, 1.05)
     q, a = pc["position_aad_m"]["qft"], pc["position_aad_m"]["arducopter"]
     assert rep["position_reduction_percent"] == pytest.approx(100 * (1 - q / a))
-    assert rep["disturbance"]["peak_deg"] > 0 and rep["disturbance"]["recovery_s"] is not None
+    dist = json.loads((out / "simulate_disturbance" / "summary.json").read_text())["cases"]["gimbal"]["qft_fuzzy"]
+    assert rep["disturbance"]["case"] == "gimbal"                                  # the disturbance stage's numbers
+    assert rep["disturbance"]["peak_deg"] == pytest.approx(max(dist["att_peak_deg"]), rel=1e-12)
+    assert rep["disturbance"]["recovery_s"] is not None
+    assert rep["disturbance"]["recovery_s"] == pytest.approx(dist["recovery_time_s"]["mean"], rel=1e-12)
     assert isinstance(rep["design"]["passed"], bool)
     c = rep["certificate"]
     assert isinstance(c["certified"], bool) and c["n_samples"] == 48 and 0 < c["violation_upper_bound"] <= 1
     assert not c["certified"]                  # 48 samples cannot certify eps = 0.01, beta = 1e-6
     assert rep["config"]["reconstructed"] is True and rep["config"]["quick"] is True
     # the numbers are the stages' numbers
-    sq = json.loads((out / "simulate_square" / "summary.json").read_text())
-    case = next(iter(sq["cases"].values()))
     assert q == pytest.approx(sum(case["qft_fuzzy"]["pos_aad_m"]) / 3)
     cert = json.loads((out / "certify" / "certificate.json").read_text())
     assert c["violation_upper_bound"] == pytest.approx(cert["violation_upper_bound"])
 
 
 def test_report_html_as_a_person_sees_it(quick_run):
-    out, _, _ = quick_run
+    out, _ = quick_run
     page = _browser.load(out / "report" / "report.html")
     n_ok, n = map(int, page["body"]["data-images"].split("/"))
     assert n >= 10 and n_ok == n
@@ -88,18 +92,25 @@ def test_report_html_as_a_person_sees_it(quick_run):
 
 
 def test_rerun_resumes_every_stage(quick_run):
-    out, _, first = quick_run
+    """The re-run reuses every stage (summary.json says so per stage) and runs none: no stage
+    directory is written again."""
+    out, _ = quick_run
     before = json.loads((out / "report" / "report.json").read_text())
-    t0 = time.time()
+    stage_files = {n: ((out / n / "stage.json").read_bytes(), (out / n / "stage.json").stat().st_mtime_ns)
+                   for n in STAGES}
     r = _run(out, timeout=900)
     assert r.stdout.count("] already complete") == len(STAGES), r.stdout[-2000:]
-    assert time.time() - t0 < first
+    assert " running ..." not in r.stdout, r.stdout[-2000:]
+    status = json.loads((out / "summary.json").read_text())["stage_status"]
+    assert [n for n in STAGES if status[n]["status"] == "completed" and status[n].get("reused") is True] == list(STAGES)
+    assert {n: ((out / n / "stage.json").read_bytes(), (out / n / "stage.json").stat().st_mtime_ns)
+            for n in STAGES} == stage_files
     assert json.loads((out / "report" / "report.json").read_text()) == before
 
 
 @pytest.mark.slow
 def test_run_killed_in_tune_then_rerun_equals_uninterrupted(quick_run, tmp_path):
-    ref_out, _, _ = quick_run
+    ref_out, _ = quick_run
     out = tmp_path / "run"
     p = subprocess.Popen([sys.executable, "-m", "experiments.cli", "run", "--quick", "--out", str(out), "--no-progress"],
                          cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

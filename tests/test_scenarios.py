@@ -7,6 +7,7 @@ import jax
 import numpy as np
 import pytest
 
+from _plots import assert_png_drawn
 from experiments.cli import main
 from qftjax.config import shipped_config_text
 from qftjax.errors import QFTInputError
@@ -86,8 +87,7 @@ def _check_summary(out, scenario, stacks):
             assert m["att_peak_deg"][0] >= m["att_aad_deg"][0]
             assert "recovery_definition" in m
         for name in ("attitude", "position", "trajectory_xy", "controls"):
-            png = out / f"{case}_{name}.png"
-            assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+            assert_png_drawn(out / f"{case}_{name}.png")
     return s
 
 
@@ -104,7 +104,9 @@ def test_cli_step_both_stacks(small_config, tmp_path):
         assert 0.9 * 15.0 <= g[st]["att_peak_deg"][1] < 30.0
         assert set(g[st]["recovery_time_s"]) == {"5.0", "15.0"}
         assert set(g[st]["envelope"]) == {"5.0", "15.0"}
-        assert g[st]["envelope"]["15.0"]["max_violation"] >= 0.0
+        for env in g[st]["envelope"].values():   # worst violation and inside fraction of the same samples
+            assert np.isfinite(env["max_violation"]) and 0.0 <= env["inside_fraction"] <= 1.0
+            assert (env["inside_fraction"] == 1.0) == (env["max_violation"] <= 0.02)
     assert set(g["comparison"]) == {"att_aad_deg", "pos_aad_norm_m"}
     assert s["run"]["config_sha256"]
 
@@ -152,7 +154,7 @@ def test_cli_square_and_hover(small_config, tmp_path):
     tab = json.loads((out / "tables.json").read_text())
     assert len(tab["rows"]) == len(rows)
     for name in ("square_deviation.png", "monte_carlo_distributions.png"):
-        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert_png_drawn(out / name)
     out = tmp_path / "hv"
     assert main(["simulate", "--config", str(small_config), "--scenario", "hover",
                  "--out", str(out), "--n-plants", "1"]) == 0

@@ -1,9 +1,11 @@
 """qftjax sweep: argument parsing, key setting, bad input (exit 2), and (slow) an end-to-end sweep."""
+import csv
 import json
 
 import numpy as np
 import pytest
 
+from _plots import assert_png_drawn, capture_saved_figures
 from qftjax.errors import QFTInputError
 from experiments.commands.sweep import parse_vary, set_key
 
@@ -35,14 +37,29 @@ def test_cli_bad_key_exits_2(tmp_path):
 
 
 @pytest.mark.slow
-def test_sweep_end_to_end(tmp_path):
+def test_sweep_end_to_end(tmp_path, monkeypatch):
     from experiments.cli import main
+    from experiments.commands.sweep import FIGURES
     out = tmp_path / "sw"
-    rc = main(["sweep", "--config", "textbook_wide_gain", "--vary", "plant.parameters.k.range.1=20:40:2",
+    figs = capture_saved_figures(monkeypatch)
+    key = "plant.parameters.k.range.1"
+    rc = main(["sweep", "--config", "textbook_wide_gain", "--vary", f"{key}=20:40:2",
                "--out", str(out), "--no-progress"])
     assert rc == 0
     data = json.loads((out / "sweep.json").read_text())
-    assert len(data["rows"]) == 2 and (out / "sweep.csv").exists() and (out / "hf_gain.png").exists()
+    assert len(data["rows"]) == 2 and [r[key] for r in data["rows"]] == [20.0, 40.0]
+    with open(out / "sweep.csv", newline="") as fh:
+        table = list(csv.DictReader(fh))
+    assert [float(r["hf_gain"]) for r in table] == [r["hf_gain"] for r in data["rows"]]
+    # one plot per figure, read back (not blank), plotting the JSON's numbers against the varied key
+    for name in FIGURES:
+        assert_png_drawn(out / f"{name}.png")
+        ax, = figs[f"{name}.png"].axes
+        curve = ax.get_lines()[0]
+        np.testing.assert_array_equal(curve.get_xdata(), [20.0, 40.0])
+        np.testing.assert_array_equal(curve.get_ydata(),
+                                      [np.nan if r[name] is None else r[name] for r in data["rows"]])
+        assert ax.get_ylabel() == name and ax.get_xlabel() == key
     # the wider gain range cannot need a lower HF gain than the narrower one (verified variants)
     rows = [r for r in data["rows"] if r["passed"]]
     if len(rows) == 2:

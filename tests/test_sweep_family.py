@@ -7,6 +7,8 @@ import json
 import numpy as np
 import pytest
 
+from _plots import assert_png_drawn
+
 HF_RTOL = 1e-6       # same designs up to solver round-off (observed: bitwise equal on CPU)
 
 
@@ -124,7 +126,8 @@ def test_sweep_vectorised_equals_sequential_and_heatmaps(tmp_path):
         assert a["passed"] == b["passed"] and a["status"] == b["status"]
         np.testing.assert_allclose(a["hf_gain"], b["hf_gain"], rtol=HF_RTOL)
     for fig in ("hf_gain", "crossover_min_rad_s", "min_phase_margin_deg"):
-        assert (tmp_path / "v" / f"{fig}.png").is_file() and (tmp_path / "v" / f"{fig}_heatmap.png").is_file()
+        assert_png_drawn(tmp_path / "v" / f"{fig}.png")
+        assert_png_drawn(tmp_path / "v" / f"{fig}_heatmap.png")
 
 
 @pytest.mark.slow

@@ -30,13 +30,14 @@ def test_tuner_verifies_its_own_loop(loop, monkeypatch):
         seen.append(kw.get("loop"))
         return real_verify(*a, **kw)
     monkeypatch.setattr(qt, "verify", recording_verify)
-    opts = qt.TuneOptions(n_starts=8, max_rounds=1, n_sobol=0, n_dense=40, prefilter=None, n_verify_random=20,
-                          worst_case_random=16, discrete=loop,
+    opts = qt.TuneOptions(n_starts=8, seed=0, max_rounds=1, n_sobol=0, n_dense=40, prefilter=None,
+                          n_verify_random=20, worst_case_random=16, discrete=loop,
                           solver=SolverOptions(n_outer=2, n_inner=10, lbfgs_steps=3))
     res = qt.tune(plant, specs, W, PAPER_CONTROLLER, opts, progress=False)
-    if res.status == "infeasible":
-        pytest.skip("tiny solve found no feasible start; nothing was verified")
-    assert seen and all(s is loop for s in seen)
+    # the search is deterministic (seed 0): this problem gives feasible starts in round 1 (6 of 8
+    # for both loops), so the round's design is always verified: an infeasible solve is a failure
+    assert res.rounds[0]["n_feasible_starts"] >= 1 and res.status in ("verified", "not_verified"), res.status
+    assert len(seen) == 1 and seen[0] is loop
     d = res.verification["discrete"]
     assert {k: d[k] for k in loop.to_json()} == loop.to_json()
     assert np.isfinite(d["stability"]["max_peak_T"])

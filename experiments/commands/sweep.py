@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from qftjax.errors import QFTInputError
+from qftjax.testhooks import pause_after_checkpoint
 
 from experiments.output import atomic_output_dir, provenance, write_json
 
@@ -183,6 +184,7 @@ def run(args) -> int:
         ckpt.mkdir(parents=True, exist_ok=True)
         write_json(ckpt / f"variant_{i:05d}.json", {"key": variants[i][2], "row": row, "detail": detail})
         done[i] = _checkpointed(ckpt, i, variants[i][2])   # the same JSON round trip as a resumed variant
+        pause_after_checkpoint()
 
     if todo:
         import qftjax

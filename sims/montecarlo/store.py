@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from qftjax.errors import QFTInputError
+from qftjax.testhooks import pause_after_checkpoint
 
 _NAME = re.compile(r"chunk_(\d{9})_(\d{9})\.parquet$")
 
@@ -86,6 +87,7 @@ class ChunkStore:
         tmp = path.with_suffix(".parquet.tmp")
         pq.write_table(table, tmp)
         os.replace(tmp, path)
+        pause_after_checkpoint()
         return path
 
     def read(self, n: int | None = None) -> dict:
