@@ -50,6 +50,7 @@ def test_shipped_certificate_seed_is_fresh_and_development_seeds_are_refused(tmp
         load_study(str(f))
 
 
+@pytest.mark.slow
 def test_frequency_requirements_independent_of_chunking_and_executor(tmp_path):
     a = run_certificate(_study(["frequency"], 7), 20, 4242, ChunkStore(tmp_path / "a", "h"))
     b = run_certificate(_study(["frequency"], 3), 20, 4242, ChunkStore(tmp_path / "b", "h"))

@@ -123,6 +123,7 @@ def test_sweep_killed_then_resumed_equals_uninterrupted(tmp_path):
     assert a == b
 
 
+@pytest.mark.slow
 def test_design_killed_after_the_search_resumes_to_the_same_design(tmp_path):
     """The tuner checkpoints after each round's search (and after each round); SIGTERM after the
     search, then ``design --resume``, gives the uninterrupted design exactly."""
@@ -153,6 +154,7 @@ def test_design_killed_after_the_search_resumes_to_the_same_design(tmp_path):
     assert b["tuning"]["resumed_from"] == {"round": 1, "after_search": True}    # the first checkpoint
 
 
+@pytest.mark.slow
 def test_run_killed_in_the_design_stage_resumes_to_the_uninterrupted_result(tmp_path):
     """``qftjax run`` on a SISO problem with tuning (design, verify, report): SIGTERM once the
     design stage's tuner has checkpointed, then a plain re-run: the stages' results equal an

@@ -40,6 +40,7 @@ def _strip_times(o):
     return o
 
 
+@pytest.mark.slow
 def test_quick_run_completes_every_stage(quick_run):
     out, r = quick_run
     summary = json.loads((out / "summary.json").read_text())
@@ -52,6 +53,7 @@ def test_quick_run_completes_every_stage(quick_run):
     assert summary["quick"] is True and summary["overrides"]
 
 
+@pytest.mark.slow
 def test_report_json_fields_for_tools(quick_run):
     out, _ = quick_run
     rep = json.loads((out / "report" / "report.json").read_text())
@@ -82,6 +84,7 @@ def test_report_json_fields_for_tools(quick_run):
     assert c["violation_upper_bound"] == pytest.approx(cert["violation_upper_bound"])
 
 
+@pytest.mark.slow
 def test_report_html_as_a_person_sees_it(quick_run):
     out, _ = quick_run
     page = _browser.load(out / "report" / "report.html")
@@ -91,6 +94,7 @@ def test_report_html_as_a_person_sees_it(quick_run):
     assert "0.51" in page["dom"] and "1.28" in page["dom"] and "NOT certified" in page["dom"]
 
 
+@pytest.mark.slow
 def test_rerun_resumes_every_stage(quick_run):
     """The re-run reuses every stage (summary.json says so per stage) and runs none: no stage
     directory is written again."""

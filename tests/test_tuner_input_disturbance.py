@@ -2,12 +2,14 @@
 input-disturbance spec W_i = 2.0 (continuous loop), which the hand design 0.38(s+1)^2/s meets,
 must come back verified, checked again here by an independent verifier run on fresh plants."""
 import numpy as np
+import pytest
 
 from qftjax.verify import verify
 from sims.study import load_study
 from optimize.qft_tuner import options_from_config, tune
 
 
+@pytest.mark.slow
 def test_paper_with_input_disturbance_is_tuned_and_verified():
     cfg = load_study("paper_input_disturbance").problem
     specs = list(cfg.specs)
