@@ -9,6 +9,11 @@ and an *attitude* controller ``step(state, obs, setpoint, dt) -> (torques (3,) N
 ``setpoint.yaw_rate``). Both must be pytrees (``jax.tree_util.register_dataclass``) with their
 tunable numbers as leaves, so ``jax.grad`` reaches them. They see one plant (unbatched
 ``Observation``); the simulator vmaps. Pass them as ``ControllerStack(position, attitude)``.
+A position controller whose class sets ``runs_every_attitude_tick = True`` (ArduCopter's
+AC_PosControl: ``update_flight_mode`` is a 400 Hz fast task) is stepped at every attitude tick
+with ``dt`` = 1/att_rate_hz; between estimator updates it reads the navigation estimate
+propagated by the bias-corrected IMU acceleration (the EKF's output predictor), or the last
+measured position and velocity without a navigation model.
 Per tick: sensors -> (every pos tick) position controller -> setpoint; if
 ``Reference.use_attitude_ref`` the setpoint is (ref.euler roll, pitch, yaw_rate 0, thrust = m g of
 the true plant) instead -> attitude controller -> torques -> mixer (+ clipping) -> rotor commands,
@@ -49,7 +54,7 @@ from sims.vehicle.params import GRAVITY, VehicleParams, validate_params
 from sims import navigation as navm
 from sims.navigation import NavigationConfig, NavState
 from sims.rng import key_words, normals
-from sims.sensors import SensorConfig, sense
+from sims.sensors import SensorConfig, lowpass2p_coeffs, lowpass2p_reset, lowpass2p_step, sense
 from sims.environment.wind import N_DRYDEN, WindCases, dryden_step, wind_at
 
 STATUS_OK, STATUS_ATTITUDE, STATUS_POSITION, STATUS_NONFINITE, STATUS_SATURATED = 0, 1, 2, 3, 4
@@ -240,7 +245,19 @@ class RolloutCarry:
     status: jax.Array       # () int32 STATUS_* (0 while alive)
     fail_t: jax.Array       # () time of the first failure, s (inf while alive)
     m: MetricSums
+    imu: object = None      # ImuCarry: the IMU's two-pole filter states
     nav: object = None      # NavCarry with a navigation model, else None (empty pytree)
+    held_pv: tuple = ()     # (pos (3,), vel (3,)) the position loop read on the last position tick
+
+
+@_pytree
+class ImuCarry:
+    """IMU filter states (ArduPilot LowPassFilter2p delay elements) and the true velocity of the
+    previous attitude tick (the accelerometer senses its backward difference)."""
+
+    gyro: tuple             # (d1, d2), each (3,) rad/s
+    acc: tuple              # (d1, d2), each (3,) m/s²
+    vel_prev: tuple         # (3,) m/s
 
 
 @_pytree
@@ -284,16 +301,37 @@ class _SampleRun:
     def gimbal(self) -> bool:
         return self.cfg.mode == "gimbal"
 
+    @property
+    def gyro_coeffs(self):
+        return lowpass2p_coeffs(self.cfg.att_rate_hz, self.scfg.gyro_filter_hz)
+
+    @property
+    def acc_coeffs(self):
+        return lowpass2p_coeffs(self.cfg.att_rate_hz, self.scfg.accel_filter_hz)
+
+    @property
+    def position_every_tick(self) -> bool:
+        return bool(getattr(type(self.ctrl.position), "runs_every_attitude_tick", False))
+
+    @property
+    def senses_acc(self) -> bool:
+        """The controllers get an accelerometer reading (only from a navigation model)."""
+        return self.nav is not None
+
     def init_carry(self, x0: PlantState) -> RolloutCarry:
         dtype = self.dtype
         zero = jnp.zeros((), dtype)
         eu0 = euler_from_quat(x0.quat)
         sp0 = AttitudeSetpoint(roll=zero, pitch=zero, yaw_rate=zero, thrust=self.p.mass * GRAVITY)
+        z3 = jnp.zeros(3, dtype)
+        imu = ImuCarry(gyro=lowpass2p_reset(jnp.stack(x0.omega), self.gyro_coeffs),
+                       acc=lowpass2p_reset(z3, self.acc_coeffs), vel_prev=tuple(x0.vel))
         carry = RolloutCarry(x=x0, eu=tuple(eu0), dry=tuple(self.wc.x0[i] for i in range(N_DRYDEN)),
                              filt=tuple(eu0), att_s=self.ctrl.attitude.init(),
                              pos_s=self.ctrl.position.init(), sp=sp0,
                              status=jnp.zeros((), jnp.int32), fail_t=jnp.asarray(jnp.inf, dtype),
-                             m=MetricSums.zeros(zero), nav=self.init_nav(x0))
+                             m=MetricSums.zeros(zero), imu=imu, nav=self.init_nav(x0),
+                             held_pv=(jnp.stack(x0.pos), jnp.stack(x0.vel)) if self.position_every_tick else ())
         return jax.tree_util.tree_map(
             lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a,
             carry)
@@ -314,9 +352,17 @@ class _SampleRun:
         vel = jnp.stack(x.vel)
         acc = (vel - jnp.stack(c.nav.vel_prev)) / dtp
         w = jnp.stack(normals(self.kw, kp, 3, navm.N_NORMALS, dtype))
-        (pe, ve, ae), ns = navm.step(self.nav, c.nav.s, jnp.stack(x.pos), vel, acc, w)
-        obs = replace(obs, pos=pe.astype(dtype), vel=ve.astype(dtype), acc=ae.astype(dtype))
+        (pe, ve, _), ns = navm.step(self.nav, c.nav.s, jnp.stack(x.pos), vel, acc, w)
+        obs = replace(obs, pos=pe.astype(dtype), vel=ve.astype(dtype))
         return replace(c, nav=NavCarry(ns, tuple(x.vel))), obs
+
+    def predicted_estimate(self, c: RolloutCarry, j):
+        """Position and velocity estimate ``j`` attitude ticks after the last estimator update,
+        propagated by its bias-corrected IMU acceleration (the EKF output predictor)."""
+        x = c.nav.s.x
+        a = c.nav.s.imu - x[:, 2]
+        tau = jnp.asarray(j, self.dtype) * self.cfg.dt_att
+        return x[:, 0] + x[:, 1] * tau + 0.5 * a * tau * tau, x[:, 1] + a * tau
 
     def setpoint(self, ref: Reference, sp_pos: AttitudeSetpoint) -> AttitudeSetpoint:
         """The position loop's setpoint, or the attitude reference when the loop is bypassed."""
@@ -380,12 +426,39 @@ class _SampleRun:
         if self.cfg.turbulence:
             c = replace(c, dry=dryden_step(self.wc, c.dry, normals(self.kw, k, 1, N_DRYDEN, dtype)))
         obs, filt = sense(self.scfg, self.cfg.dt_att, x.pos, x.vel, c.eu, x.omega, c.filt, noise)
-        return c, obs, filt
+        rates, gyro = lowpass2p_step(obs.rates, c.imu.gyro, self.gyro_coeffs)
+        acc_d = c.imu.acc
+        if self.senses_acc:
+            # accelerometer: this tick's velocity change + the navigation model's true bias and
+            # white noise (its per-estimator-sample sigma scaled to the attitude rate), filtered at
+            # INS_ACCEL_FILTER, corrected by the estimator's bias estimate
+            a = (jnp.stack(x.vel) - jnp.stack(c.imu.vel_prev)) / self.cfg.dt_att + c.nav.s.acc_bias
+            if self.cfg.sensor_noise:
+                a = a + self.nav.accel_noise_m_s2 * math.sqrt(self.cfg.ratio) * jnp.stack(
+                    normals(self.kw, k, 5, 3, dtype))
+            a_f, acc_d = lowpass2p_step(a, acc_d, self.acc_coeffs)
+            obs = replace(obs, acc=(a_f - c.nav.s.x[:, 2]).astype(dtype))
+        c = replace(c, imu=ImuCarry(gyro=gyro, acc=acc_d, vel_prev=tuple(x.vel)))
+        return c, replace(obs, rates=rates.astype(dtype)), filt
 
-    def inner_tick(self, c: RolloutCarry, k, ref: Reference):
-        """An attitude tick without a position update."""
+    def inner_tick(self, c: RolloutCarry, k, ref: Reference, j=None):
+        """An attitude tick without an estimator update (``j``: ticks since the last one); a
+        position controller that runs every attitude tick steps here too."""
         c, obs, filt = self.observe(c, k)
+        if self.position_every_tick:
+            if self.nav is not None:
+                pe, ve = self.predicted_estimate(c, j)
+            else:
+                pe, ve = c.held_pv
+            c = self.position_step(c, replace(obs, pos=pe.astype(self.dtype), vel=ve.astype(self.dtype)),
+                                   ref, self.cfg.dt_att)
         return self.att_tick(c, k, ref, obs, filt)
+
+    def position_step(self, c: RolloutCarry, obs: Observation, ref: Reference, dt) -> RolloutCarry:
+        """The position controller on ``obs``; its setpoint is held until its next step."""
+        sp_new, pos_s = self.ctrl.position.step(c.pos_s, obs, ref, dt)
+        live = c.status == 0
+        return replace(c, sp=_select(live, sp_new, c.sp), pos_s=_select(live, pos_s, c.pos_s))
 
     def pos_tick(self, c: RolloutCarry, xs):
         """One position tick: position controller, then ``ratio`` attitude ticks."""
@@ -396,13 +469,14 @@ class _SampleRun:
         c, obs, filt = self.observe(c, k0, kp)
         if self.nav is not None:
             c, obs = self.navigate(c, kp, obs)
-        sp_new, pos_s = self.ctrl.position.step(c.pos_s, obs, ref, cfg.dt_att * cfg.ratio)
-        live = c.status == 0
-        c = replace(c, sp=_select(live, sp_new, c.sp), pos_s=_select(live, pos_s, c.pos_s))
+        every = self.position_every_tick
+        if every:
+            c = replace(c, held_pv=(obs.pos, obs.vel))
+        c = self.position_step(c, obs, ref, cfg.dt_att if every else cfg.dt_att * cfg.ratio)
         c, sp_out = self.att_tick(c, k0, ref, obs, filt)
 
         def inner(c, j):
-            return self.inner_tick(c, k0 + j, jax.tree_util.tree_map(lambda a: a[j], refs))
+            return self.inner_tick(c, k0 + j, jax.tree_util.tree_map(lambda a: a[j], refs), j)
         if cfg.ratio > 1:
             if cfg.unroll:
                 for j in range(1, cfg.ratio):

@@ -1,6 +1,14 @@
-"""Sensor model: additive Gaussian noise on attitude, rates, position, velocity, and a first-order
+"""Sensor model: additive Gaussian noise on attitude, rates, position, velocity, a first-order
 low-pass (20 Hz default [PAPER]: the paper filters the Euler-angle errors before differentiating)
-on the Euler angles that feed derivative action.
+on the Euler angles that feed derivative action, and the IMU's two-pole low-pass filters.
+
+IMU filters (ArduPilot ``AP_InertialSensor``): the gyro rates every controller reads pass through
+``LowPassFilter2p`` at ``INS_GYRO_FILTER`` (20 Hz default), the accelerometer at
+``INS_ACCEL_FILTER`` (20 Hz): a second-order Butterworth by the bilinear transform with prewarp
+(``DigitalBiquadFilter::compute_params``, cutoff clamped to 0.4 × the sample rate), direct form II,
+reset to the first sample. Here it runs at the attitude-loop rate; the firmware runs it at the
+sensor's own sample rate (≥ 1 kHz on most boards). The attitude estimate is not filtered: the
+EKF integrates the raw delta angles and delta velocities.
 
 Noise levels are [RECON] defaults (not from the paper).
 """
@@ -26,6 +34,8 @@ class SensorConfig:
     pos_noise_m: float = 0.1           # [RECON]
     vel_noise_m_s: float = 0.05        # [RECON]
     lowpass_hz: float = 20.0           # [PAPER] 20 Hz filter before the derivatives
+    gyro_filter_hz: float = 20.0       # INS_GYRO_FILTER (0 = off)
+    accel_filter_hz: float = 20.0      # INS_ACCEL_FILTER (0 = off)
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "SensorConfig":
@@ -40,7 +50,8 @@ class SensorConfig:
             v = getattr(self, k)
             ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
             ok = ok and (v > 0 if k == "lowpass_hz" else v >= 0)
-            require(ok, f"sensors.{k}", v, "a finite number " + ("> 0" if k == "lowpass_hz" else ">= 0"))
+            require(ok, f"sensors.{k}", v, "a finite number " + ("> 0" if k == "lowpass_hz" else ">= 0")
+                    + (" (0 = off)" if k.endswith("_filter_hz") else ""))
 
     @property
     def noisy(self) -> bool:
@@ -55,6 +66,37 @@ class SensorConfig:
     def lowpass_alpha(self, dt: float) -> float:
         """Exact discretisation of 1/(tau s + 1): y += alpha (x - y), alpha = 1 - exp(-2 pi f dt)."""
         return 1.0 - math.exp(-2 * math.pi * self.lowpass_hz * dt)
+
+
+def lowpass2p_coeffs(sample_hz: float, cutoff_hz: float):
+    """(b0, b1, b2, a1, a2) of ArduPilot's ``LowPassFilter2p`` (``DigitalBiquadFilter::
+    compute_params``), or None for a pass-through (cutoff 0)."""
+    fc = min(cutoff_hz, 0.4 * sample_hz)
+    if not fc > 0:
+        return None
+    ohm = math.tan(math.pi * fc / sample_hz)
+    c = 1.0 + 2.0 * math.cos(math.pi / 4) * ohm + ohm * ohm
+    b0 = ohm * ohm / c
+    return (b0, 2.0 * b0, b0, 2.0 * (ohm * ohm - 1.0) / c, (1.0 - 2.0 * math.cos(math.pi / 4) * ohm + ohm * ohm) / c)
+
+
+def lowpass2p_reset(value, coeffs):
+    """Delay elements (d1, d2) of a filter reset to ``value`` (its output is then ``value``)."""
+    if coeffs is None:
+        return (value * 0.0, value * 0.0)
+    _, _, _, a1, a2 = coeffs
+    d = value * (1.0 / (1.0 + a1 + a2))
+    return (d, d)
+
+
+def lowpass2p_step(x, delay, coeffs):
+    """One sample of ``DigitalBiquadFilter::apply`` (direct form II): (output, new delays)."""
+    if coeffs is None:
+        return x, delay
+    b0, b1, b2, a1, a2 = coeffs
+    d1, d2 = delay
+    d0 = x - d1 * a1 - d2 * a2
+    return d0 * b0 + d1 * b1 + d2 * b2, (d0, d1)
 
 
 def _wrap(a):

@@ -5,6 +5,7 @@ from dataclasses import replace
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.signal
 import pytest
 from scipy.integrate import solve_ivp
 
@@ -55,13 +56,16 @@ def _reference_closed_loop(p, w, cfg):
     wind = (w.mean_speed * jnp.cos(w.mean_dir), w.mean_speed * jnp.sin(w.mean_dir), 0.0 * w.mean_speed)
     env = Env(wind, (0.0,) * 3, (0.0,) * 3, (0.0,) * 3, (0.0,) * 3)
     alpha = 1 - np.exp(-2 * np.pi * 20.0 * dt)
+    # the IMU's gyro filter: a 20 Hz second-order Butterworth (bilinear with prewarp), from rest
+    gb, ga = scipy.signal.butter(2, 20.0, fs=1 / dt)
+    gyro_zi = np.zeros((3, 2))
 
     @jax.jit
-    def ctrl_tick(y, filt, pos_s, att_s, sp, k, do_pos):
+    def ctrl_tick(y, rates, filt, pos_s, att_s, sp, k, do_pos):
         x = vec_to_state(y)
         eu = jnp.stack(euler_from_quat(x.quat))
         filt = filt + alpha * (eu - filt)
-        obs = Observation(jnp.stack(x.pos), jnp.stack(x.vel), eu, jnp.stack(x.omega), filt)
+        obs = Observation(jnp.stack(x.pos), jnp.stack(x.vel), eu, rates, filt)
         ref = jax.tree_util.tree_map(lambda a: a[k], tab)
         sp2, pos_s2 = CTRL.position.step(pos_s, obs, ref, dt * cfg.ratio)
         sp = jax.tree_util.tree_map(lambda a, b: jnp.where(do_pos, a, b), sp2, sp)
@@ -79,7 +83,11 @@ def _reference_closed_loop(p, w, cfg):
     sp = AttitudeSetpoint(0.0, 0.0, 0.0, float(p.mass) * 9.80665)
     sp = jax.tree_util.tree_map(jnp.asarray, sp)
     for k in range(cfg.n_pos * cfg.ratio):
-        filt, pos_s, att_s, sp, cmd = ctrl_tick(jnp.asarray(y), filt, pos_s, att_s, sp, k,
+        rates = np.empty(3)
+        for a in range(3):
+            out, gyro_zi[a] = scipy.signal.lfilter(gb, ga, [y[10 + a]], zi=gyro_zi[a])
+            rates[a] = out[0]
+        filt, pos_s, att_s, sp, cmd = ctrl_tick(jnp.asarray(y), jnp.asarray(rates), filt, pos_s, att_s, sp, k,
                                                 k % cfg.ratio == 0)
         sol = solve_ivp(lambda t, yy: np.asarray(f(jnp.asarray(yy), cmd)), (0, dt), y,
                         method="DOP853", rtol=1e-10, atol=1e-12)
@@ -212,6 +220,7 @@ def test_bad_sim_config_raises(batch):
         simulate(p, w.index(slice(0, 2)), CTRL, TRAJ, cfg=CFG)
 
 
+@pytest.mark.slow
 def test_sharded_simulate_equals_one_call(batch, monkeypatch):
     """Shards run concurrently on a thread pool (last one padded) give the same samples as one
     call, noise and turbulence included (per-sample counter-based draws)."""

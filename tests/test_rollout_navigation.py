@@ -1,7 +1,6 @@
-"""Navigation wired into the rollout: disabled = the numbers of the rollout before navigation
-existed (values recorded from commit 4460bdb with the same case), enabled = the position loop
-flies on the estimate (a GPS bias moves the true vehicle, not the estimate), gradients vs finite
-differences."""
+"""Navigation wired into the rollout: disabled = the rollout without a navigation model, enabled =
+the position loop flies on the estimate (a GPS bias moves the true vehicle, not the estimate),
+gradients vs finite differences."""
 from __future__ import annotations
 
 import dataclasses
@@ -22,18 +21,6 @@ from sims.trajectory import TrajectoryBuilder, constant_reference
 from sims.vehicle.params import VehicleConfig
 from qftjax.errors import QFTInputError
 
-# recorded at commit 4460bdb (before navigation) by the same case as _nav_off_case()
-BEFORE = dict(
-    pos_mae_m=[[0.07531985447202812, 0.05470210587174244, 0.008452629922576272],
-               [0.10563004145060394, 0.009451423286809958, 0.02009617339136487]],
-    att_mae_rad=[[0.07190421883108826, 0.15809621633267762],
-                 [0.051465301679772986, 0.1681247072328871]],
-    final_pos=[[0.08721975841970617, -0.027119286097205982, 5.03210490063414],
-               [0.006173560298554678, 0.09357497940149458, 5.009768608205424]],
-    euler_end=[[-0.2139534191341332, 0.4006762071761074, -0.03842403785393277],
-               [-0.11935921633308155, 0.4669547658079113, -0.03218263619793187]])
-
-
 def _nav_off_case(**kw):
     cfg = SimConfig(duration_s=0.6, dtype="float64", record_every=1)
     p = VehicleConfig().sample_params(2, seed=0, dtype=jnp.float64)
@@ -46,12 +33,16 @@ def _nav_off_case(**kw):
                    final_pos=jnp.stack(r.final_state.pos, -1), euler_end=r.series["euler"][:, -1])
 
 
-@pytest.mark.parametrize("nav", [None, NavigationConfig(enabled=False)])
-def test_navigation_disabled_reproduces_the_rollout_before_navigation(nav):
-    r, got = _nav_off_case(navigation=nav)
-    for k, v in BEFORE.items():
-        np.testing.assert_allclose(np.asarray(got[k]), v, rtol=1e-10, atol=1e-12, err_msg=k)
-    assert "est_pos" not in r.series
+def test_navigation_disabled_is_the_rollout_without_navigation():
+    """``enabled = false`` flies exactly the rollout without a navigation model (true state plus
+    the [sensors] white noise), and neither records an estimate."""
+    r0, a = _nav_off_case(navigation=None)
+    r1, b = _nav_off_case(navigation=NavigationConfig(enabled=False))
+    r2, c = _nav_off_case(navigation=NavigationConfig(enabled=True))
+    for k in a:
+        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
+    assert "est_pos" not in r0.series and "est_pos" not in r1.series and "est_pos" in r2.series
+    assert np.max(np.abs(np.asarray(c["final_pos"]) - np.asarray(a["final_pos"]))) > 1e-4   # it does act
 
 
 NAV_CFG = SimConfig(duration_s=4.0, dtype="float64", sensor_noise=False, turbulence=False,
@@ -94,6 +85,7 @@ def test_position_loop_flies_on_the_estimate():
         assert -true_end @ bias / nb ** 2 > 0.6
 
 
+@pytest.mark.slow
 def test_gradient_with_navigation_matches_finite_differences():
     cfg = SimConfig(duration_s=0.3, dtype="float64", turbulence=False)
     p = VehicleConfig().sample_params(1, seed=0, dtype=jnp.float64)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from sims.sensors import lowpass2p_coeffs, lowpass2p_step
+
 G = 9.80665
 
 
@@ -31,6 +33,7 @@ class NumpySim:
         self.ratio = int(round(att_rate / pos_rate))
         self.sub = substeps
         self.alpha = sensors.lowpass_alpha(self.dt)
+        self.gyro_c = lowpass2p_coeffs(att_rate, sensors.gyro_filter_hz)   # the IMU's gyro filter
         self.dtype = dtype
         B = self.p["mass"].shape[0]
         om = np.sqrt(self.p["mass"] * G / (4 * self.p["b"]))
@@ -39,6 +42,7 @@ class NumpySim:
         self.x = np.stack([z, z, z + 5, z, z, z, z + 1, z, z, z, z, z, z, om, om, om, om]).astype(dtype)
         self.dry = self.w["x0"].T.copy()
         self.filt = np.zeros((3, B), dtype)
+        self.gyro_d = (np.zeros((3, B), dtype), np.zeros((3, B), dtype))     # from rest (hover)
         self.pos_i = np.zeros((3, B), dtype)
         self.att_i = np.zeros((2, B), dtype)
         self.sp = (z, z, z, self.pc["mass"] * G + z)
@@ -158,6 +162,7 @@ class NumpySim:
         de = eu - self.filt
         de[2] = np.arctan2(np.sin(de[2]), np.cos(de[2]))
         self.filt = self.filt + self.alpha * de
+        rates, self.gyro_d = lowpass2p_step(rates, self.gyro_d, self.gyro_c)
         if pos_tick:
             self.pos_step(pos, vel, eu, ref_pos)
         cmd = self.att_step(eu, rates)
