@@ -1,55 +1,131 @@
 """ArduCopter 4.x attitude and position controllers "as shipped", as pure JAX controllers.
 
 Parameters live in a dict pytree keyed by ArduPilot names, in ArduPilot units (cdeg, cm, cm/s²,
-normalised motor units), every value a leaf; conversions to SI happen inside ``step``.
+normalised motor units), every value a leaf; conversions to SI happen inside ``step``. The
+firmware read is ArduPilot master (2025); file and function names below refer to it.
 
-Attitude (``ArduAttitudeController``, 400 Hz; AC_AttitudeControl_Multi):
-  input shaping   rate_ff = input_shaping_angle(sp - att_target, ATC_INPUT_TC, accel_max): the
-                  sqrt controller with P = 1/TC, then the change of the feed-forward rate limited
-                  to accel_max·dt (ATC_ACCEL_R/P_MAX cdeg/s² → rad/s²); yaw: the rate setpoint
-                  shaped by ATC_ACCEL_Y_MAX; the target attitude integrates the shaped rate.
-  angle loop      rate_target = sqrt_controller(att_target - att, ATC_ANG_*_P,
-                  clamp(accel_max/2, 40°/s², 720°/s²)) + rate_ff (Euler rates → body rates).
-  rate loop       AC_PID (P, I, D, IMAX, FLTT/FLTE/FLTD, FF) on body rates; output in
-                  normalised motor units [-1, 1].
-Modelling choices (documented simplifications):
-  * torque = rate-PID output × the frame's full-command torque (:mod:`.limits`): ArduPilot's
-    normalised roll/pitch/yaw demand times the max differential torque of the frame; clipped to
-    ±1 (the motor mixer's range); the PID ``limit`` flag is the previous tick's saturation.
-  * the attitude target and error are per-axis Euler angles (ArduPilot uses quaternions and a
-    thrust-vector/heading split; identical to first order), yaw error wrapped to ±π.
-  * yaw holds the heading: the setpoint is a yaw *rate* (0 in every scenario) as in
-    ``input_euler_angle_roll_pitch_euler_rate_yaw``.
-  * ATC_RATE_*_MAX (rate limits) are 0 (= off) by default and not modelled.
+Attitude (``ArduAttitudeController.step``, one call per 400 Hz fast-loop tick). The fast loop
+(ArduCopter/Copter.cpp ``scheduler_tasks``) runs ``run_rate_controller_main`` (the rate PIDs) and
+``motors_output_main`` *before* ``update_flight_mode`` (position controller, then the attitude /
+angle controller that writes the new body-rate target), so one ``step`` is, in this order:
+  rate loop       AC_AttitudeControl_Multi::rate_controller_run_dt: AC_PID (P, I, D, IMAX,
+                  FLTT/FLTE/FLTD, FF) on body rates with the body-rate target the angle loop
+                  produced on the *previous* tick (zero on the first tick, as the firmware's
+                  ``_ang_vel_body_rads`` starts); output in normalised motor units [-1, 1].
+  input shaping   AC_AttitudeControl::input_euler_angle_roll_pitch_euler_rate_yaw_rad. FF enabled
+                  (ATC_RATE_FF_ENAB = 1): rate_ff = input_shaping_angle(sp - att_target, ATC_INPUT_TC,
+                  accel_max) (the sqrt controller with P = 1/TC, then the change of the feed-forward
+                  rate limited to accel_max·dt, ATC_ACCEL_R/P_MAX cdeg/s² → rad/s²); yaw: the rate
+                  setpoint slewed by ATC_ACCEL_Y_MAX; the target attitude integrates the shaped rate
+                  (``update_attitude_target`` at the start of the next call). FF disabled: the
+                  roll/pitch target *is* the setpoint and the yaw target integrates the yaw-rate
+                  setpoint, both before the angle loop of the same call; no feed-forward.
+  angle loop      AC_AttitudeControl::update_ang_vel_target_from_att_error: rate_target =
+                  sqrt_controller(att_target - att, ATC_ANG_*_P, clamp(accel_max/2, 40°/s²,
+                  720°/s²) (yaw 10°/s², 120°/s²)), plain P when accel_max is 0; plus the shaped
+                  rate feed-forward (Euler rates → body rates). Stored for the next tick's rate loop.
+  output          torque = rate-PID output × the frame's full-command torque (:mod:`.limits`),
+                  clipped to ±1 (the motor mixer's range); the PID ``limit`` flag is the previous
+                  tick's saturation (the motors' ``limit.roll/pitch/yaw`` from the last output).
 
-Position (``ArduPositionController``, 100 Hz; AC_PosControl):
-  xy: vel_target = sqrt_controller(pos error, PSC_POSXY_P, WPNAV_ACCEL) (limited to WPNAV_SPEED)
-      + ref velocity; accel = PID_2D(vel_target - vel; PSC_VELXY_P/I/D, IMAX as vector length,
-      FLTE/FLTD 5 Hz) + ref acceleration, limited to g·tan(lean max); lean angles by the exact
-      inverse of the thrust direction for this simulator's frames (pitch tilts thrust to +x,
-      roll to -y): pitch = atan(a_fwd/g), roll = atan(-a_left·cos(pitch)/g), lean max ANGLE_MAX.
-  z:  vel_target = sqrt_controller(z error, PSC_POSZ_P, WPNAV_ACCEL_Z) + ref velocity, clipped
-      to [-WPNAV_SPEED_DN, WPNAV_SPEED_UP]; accel_target = PSC_VELZ_P·(vel error) + ref accel;
-      throttle = AC_PID_ACCZ(accel_target, accel) (cm/s² in, ×0.001 → throttle) + hover
-      throttle; angle boost 1/clamp(cosφcosθ, 0.5, 1); the motors' 2 Hz throttle low-pass
+Position (``ArduPositionController.step``; AC_PosControl::update_NE_controller then
+update_U_controller, the order of ModeAuto::wp_run):
+  xy: vel_target = AC_P_2D sqrt_controller(pos error, PSC_POSXY_P, WPNAV_ACCEL, dt = 0), its
+      length limited to WPNAV_SPEED (AC_P_2D error limit from set_correction_speed_accel_NE), plus
+      the reference velocity; accel = AC_PID_2D(vel_target, vel; PSC_VELXY_P/I/D/FF, IMAX as the
+      integrator vector's length, FLTE/FLTD 5 Hz) + reference acceleration. AC_PID_2D::update_i
+      gets the previous tick's limit vector (``_limit_vector_neu``: the unlimited acceleration
+      when it was limited, else 0): an integrator change pointing along it (ΔI·limit > 0) may turn
+      the integrator but not lengthen it. The acceleration is then limited by ``limit_accel_xy``
+      (AP_Math/control.cpp) along the *reference* (desired) velocity: the cross-track part is
+      kept up to the limit, the along-track part shortened to what remains (plain length limit
+      when the reference velocity is zero). Limit g·tan(lean max), lean max =
+      min(ANGLE_MAX, althold lean limit): AC_AttitudeControl_Multi::update_althold_lean_angle_max,
+      acos(throttle/0.8) low-passed with ATC_ANG_LIM_TC, floor 10°, from the previous tick's
+      throttle (seeded from the hover throttle). Lean angles by the exact inverse of the thrust
+      direction for this simulator's frames (pitch tilts thrust to +x, roll to -y):
+      pitch = atan(a_fwd/g), roll = atan(-a_left·cos(pitch)/g) (accel_NE_mss_to_lean_angles_rad).
+  z:  vel_target = AC_P_1D sqrt_controller(z error, PSC_POSZ_P, WPNAV_ACCEL_Z, dt = 0) clipped to
+      [-WPNAV_SPEED_DN, WPNAV_SPEED_UP] (the correction only: set_correction_speed_accel_U), plus
+      the reference velocity; accel_target = AC_PID_Basic(vel_target, vel; PSC_VELZ_P/I/D/FF/IMAX,
+      FLTE 5 Hz, FLTD 5 Hz; the integrator may not grow down while the throttle is at its lower
+      limit nor up at its upper limit) + reference acceleration; throttle = AC_PID(accel_target,
+      accel; PSC_ACCZ_*) (cm/s² in, ×0.001 → throttle; IMAX raised to hover throttle × 1000 when
+      smaller) + hover throttle; angle boost (AC_AttitudeControl_Multi::get_throttle_boosted)
+      1/clamp(cosφcosθ, 0.1, 1)·clamp(10·cosφcosθ, 0, 1); the motors' 2 Hz throttle low-pass
       (POSCONTROL_THROTTLE_CUTOFF_FREQ_HZ); thrust = throttle × 4·f_max.
       The vertical acceleration is ``Observation.acc[2]`` (the navigation model's bias-corrected
-      IMU acceleration, as AC_PosControl reads the AHRS's) when the observation carries one, else
-      the backward difference of the observed vertical velocity; the 20 Hz ACCZ error filter
-      smooths it.
+      IMU acceleration, as AC_PosControl::get_measured_accel_U_mss reads the AHRS's) when the
+      observation carries one, else the backward difference of the observed vertical velocity;
+      the 20 Hz ACCZ error filter smooths it.
   Hover throttle: the learned value m_nominal·g/(4·f_max) (MOT_HOVER_LEARN), not the 0.35 default.
+
+Handled outside this module:
+  * loop rates (sims/rollout.py): ArduCopter runs both controllers in the 400 Hz fast loop; the
+    rollout calls ``ArduAttitudeController.step`` every tick and ``ArduPositionController.step``
+    every tick for this stack, with ``dt`` the tick. The rate at which the navigation estimate
+    (position, velocity, acceleration in ``Observation``) is updated, and its errors, are the
+    rollout's navigation model.
+  * the IMU's gyro / accelerometer low-pass filters (INS_GYRO_FILTER / INS_ACCEL_FILTER, 20 Hz
+    two-pole, AP_InertialSensor) are the sensor model's (sims/sensors.py): ``Observation.rates``
+    and ``.acc`` arrive filtered.
+
+Remaining differences from the firmware (not modelled):
+  * Euler attitude instead of quaternions (AC_AttitudeControl): per-axis Euler target and errors
+    (wrapped yaw) instead of thrust_heading_rotation_angles' thrust-vector + heading split; the
+    feed-forward is not rotated target → body (attitude_controller_run_quat); the target
+    integrates Euler rates instead of update_attitude_target's quaternion step; identical to
+    first order in the attitude error.
+  * the position-controlled modes (ModeAuto::wp_run, ModeGuided) call
+    input_thrust_vector_heading (input shaping on the thrust-vector error in the target frame,
+    heading held by angle); this model uses input_euler_angle_roll_pitch_euler_rate_yaw with a
+    yaw-rate setpoint (the AltHold / PosHold / ZigZag path); the same to first order at small lean.
+  * euler_accel_limit (the body acceleration limits mapped onto Euler axes at the target
+    attitude; the identity at level) is not applied.
+  * ATC_RATE_R/P/Y_MAX (ang_vel_limit; 0 = off by default) are not modelled, nor ATC_SLEW_YAW
+    (the heading slew of the thrust-vector path); the yaw rate shaping time constant
+    (set_yaw_rate_tc) is 0; PSC_ANGLE_MAX is its default 0 (= ANGLE_MAX); the althold lean limit
+    takes the throttle thrust maximum (battery current limiting) as 1.
+  * the heading-error limit of thrust_heading_rotation_angles (inv_sqrt_controller of the yaw
+    rate P, ≤ 45°) and the yaw feed-forward fade above a 30° thrust error
+    (attitude_controller_run_quat) are not modelled.
+  * relax_attitude_controllers seeds the feed-forward with the gyro rate on mode entry; here the
+    first tick's feed-forward is zero (the same when starting at rest).
+  * AC_PID extras of the rate and ACCZ loops (SMAX slew limiting, PDMX, D_FF, notch filters),
+    throttle-gain boost (update_throttle_gain_boost), landed gain reduction, system-ID inputs.
+  * the mixer: AP_MotorsMatrix::output_armed_stabilizing (throttle/RPY priority, THR_MIX_*,
+    MOT_THST_EXPO, MOT_SPIN_*, battery compensation) is sims/'s own mixer; the motor limit flags
+    are approximated by |demand| ≥ 1 (rate loop) and the filtered throttle at 0 or 1 (z loop).
+  * throttle timing: update_flight_mode sets the throttle after motors_output_main, so the
+    firmware's motors see the position controller's throttle one fast-loop tick later (the
+    rate loop's torque is not delayed); the rollout applies the thrust in the same tick. The
+    motors' throttle filter (AP_MotorsMulticopter::update_throttle_filter) runs here at the
+    position controller's rate. The angle boost uses the current tilt, not the previous tick's
+    ``_thrust_angle_rad``.
+  * AC_P_1D / AC_P_2D also drag the position target to within the error limit of the vehicle
+    (``target = measurement + error``), i.e. they modify the desired path; here the reference is
+    not modified (only the correction is limited).
+  * controller initialisation (init_NE_controller / init_U_controller) seeds the integrators from
+    the current lean angles and throttle; here they start at zero (the same at a level hover).
+  * AC_PosControl's path shaping (input_pos_vel_accel, jerk limits PSC_JERK_*, overspeed gain,
+    terrain, EKF-reset handling, offsets, calculate_yaw_and_rate_yaw) is the reference generator's
+    (sims/scurve.py, sims/trajectory), not this module's; AHRS control scaling is 1.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 
-from sims.controllers.ac_pid import PIDGains, PIDState, pid_init, pid_step
+from sims.controllers.ac_pid import (PID2DGains, PID2DState, PIDBasicGains, PIDBasicState, PIDGains,
+                                     PIDState, pid2d_init, pid2d_step, pid_basic_init,
+                                     pid_basic_step, pid_init, pid_step)
 from sims.controllers.base import AttitudeSetpoint, Observation, Reference
-from sims.controllers.discrete import lowpass_alpha, match_dtypes, sqrt_controller
+from sims.controllers.discrete import (_norm, limit_accel_xy, limit_length, lowpass_alpha,
+                                       match_dtypes, sqrt_controller)
 from sims.controllers.limits import GRAVITY_MSS, RECON, authority
 from qftjax.errors import QFTInputError
 
@@ -57,27 +133,36 @@ CDEG = math.pi / 18000.0       # centi-degree → rad
 # AC_ATTITUDE_ACCEL_{RP,Y}_CONTROLLER_{MIN,MAX}_RADSS (40°/720° roll/pitch, 10°/120° yaw per s²)
 _ACC_CTRL_MIN = tuple(math.radians(v) for v in (40.0, 40.0, 10.0))
 _ACC_CTRL_MAX = tuple(math.radians(v) for v in (720.0, 720.0, 120.0))
+# AC_AttitudeControl.cpp: AC_ATTITUDE_CONTROL_ANGLE_LIMIT_MIN (10°, Copter) and
+# AC_ATTITUDE_CONTROL_ANGLE_LIMIT_THROTTLE_MAX (0.8) of update_althold_lean_angle_max
+_ALTHOLD_LEAN_MIN = math.radians(10.0)
+_ALTHOLD_THR_MAX = 0.8
 
 # ArduCopter 4.x library defaults (sims/configs/reconstruction.md, "[arducopter]").
 ARDUCOPTER_DEFAULT = {
     "ATC_INPUT_TC": 0.15, "ATC_RATE_FF_ENAB": 1.0,
     "ATC_ANG_RLL_P": 4.5, "ATC_ANG_PIT_P": 4.5, "ATC_ANG_YAW_P": 4.5,
     "ATC_ACCEL_R_MAX": 110000.0, "ATC_ACCEL_P_MAX": 110000.0, "ATC_ACCEL_Y_MAX": 27000.0,
+    "ATC_ANG_LIM_TC": 1.0,
     **{f"ATC_RAT_{ax}_{k}": v for ax in ("RLL", "PIT") for k, v in
        dict(P=0.135, I=0.135, D=0.0036, IMAX=0.5, FLTT=20.0, FLTE=0.0, FLTD=20.0, FF=0.0).items()},
     **{f"ATC_RAT_YAW_{k}": v for k, v in
        dict(P=0.18, I=0.018, D=0.0, IMAX=0.5, FLTT=20.0, FLTE=2.5, FLTD=0.0, FF=0.0).items()},
     "ANGLE_MAX": 3000.0,
     "PSC_POSXY_P": 1.0, "PSC_VELXY_P": 2.0, "PSC_VELXY_I": 1.0, "PSC_VELXY_D": 0.25,
+    "PSC_VELXY_FF": 0.0,
     "PSC_VELXY_IMAX": 1000.0, "PSC_VELXY_FLTE": 5.0, "PSC_VELXY_FLTD": 5.0,
-    "PSC_POSZ_P": 1.0, "PSC_VELZ_P": 5.0,
+    # AC_PosControl.cpp POSCONTROL_VEL_Z_*: AC_PID_Basic(P 5, I 0, D 0, FF 0, IMAX 1000 cm/s²,
+    # FLTE 5 Hz, FLTD 5 Hz)
+    "PSC_POSZ_P": 1.0, "PSC_VELZ_P": 5.0, "PSC_VELZ_I": 0.0, "PSC_VELZ_D": 0.0, "PSC_VELZ_FF": 0.0,
+    "PSC_VELZ_IMAX": 1000.0, "PSC_VELZ_FLTE": 5.0, "PSC_VELZ_FLTD": 5.0,
     "PSC_ACCZ_P": 0.5, "PSC_ACCZ_I": 1.0, "PSC_ACCZ_D": 0.0, "PSC_ACCZ_IMAX": 800.0,
     "PSC_ACCZ_FLTT": 0.0, "PSC_ACCZ_FLTE": 20.0, "PSC_ACCZ_FLTD": 0.0,
     "WPNAV_SPEED": 1000.0, "WPNAV_ACCEL": 250.0, "WPNAV_SPEED_UP": 250.0,
     "WPNAV_SPEED_DN": 150.0, "WPNAV_ACCEL_Z": 100.0,
 }
 # 3DR Iris+ frame-file values (sims/configs/reconstruction.md); everything else as the library
-# defaults.
+# defaults (the frame file's VEL_Z_P 5 is the default; its PSC_VELZ filters are 4.x defaults).
 IRIS_PLUS = {**ARDUCOPTER_DEFAULT,
              "ATC_ANG_RLL_P": 11.25, "ATC_ANG_PIT_P": 11.25,
              "ATC_RAT_RLL_P": 0.18225, "ATC_RAT_RLL_I": 0.18225, "ATC_RAT_RLL_D": 0.01125,
@@ -148,8 +233,9 @@ def _wrap_pi(a):
 class ArduAttitudeState:
     """State of :class:`ArduAttitudeController` (axes roll, pitch, yaw)."""
 
-    att_target: jax.Array   # (3,) shaped attitude target, rad
+    att_target: jax.Array   # (3,) attitude target for the next call (update_attitude_target done), rad
     rate_ff: jax.Array      # (3,) shaped Euler-rate feed-forward, rad/s
+    rate_target: jax.Array  # (3,) body-rate target of the last angle-loop run (next rate loop), rad/s
     started: jax.Array      # () bool: False until the first tick (target snaps to the attitude)
     pids: tuple             # three PIDState: rate PIDs roll, pitch, yaw
     sat: jax.Array          # (3,) bool: rate-PID output saturated on the last tick
@@ -158,17 +244,18 @@ class ArduAttitudeState:
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class ArduPositionState:
-    """State of :class:`ArduPositionController`."""
+    """State of :class:`ArduPositionController` (SI units: m/s, m/s²)."""
 
-    err: jax.Array          # (2,) filtered horizontal velocity error, m/s
-    deriv: jax.Array        # (2,) filtered derivative of err, m/s²
-    integ: jax.Array        # (2,) velocity integrator, m/s²
+    velxy: PID2DState       # horizontal velocity AC_PID_2D
+    limit_xy: jax.Array     # (2,) limit vector: last tick's unlimited accel target if limited, else 0
+    velz: PIDBasicState     # vertical velocity AC_PID_Basic
+    accz: PIDState          # vertical-acceleration AC_PID
     started: jax.Array      # () bool: False until the first tick (filter reset)
-    limited: jax.Array      # () bool: lean limit active on the last tick
     vz_prev: jax.Array      # () previous observed vertical velocity, m/s
-    accz: PIDState          # vertical-acceleration PID
-    thr_limit: jax.Array    # () bool: throttle at a limit on the last tick
+    thr_lower: jax.Array    # () bool: throttle at its lower limit on the last tick
+    thr_upper: jax.Array    # () bool: throttle at its upper limit on the last tick
     thr_f: jax.Array        # () low-passed throttle (motors' 2 Hz filter)
+    lean_max: jax.Array     # () althold lean-angle limit (filtered), rad
 
 
 @jax.tree_util.register_dataclass
@@ -187,12 +274,24 @@ class ArduAttitudeController:
 
     def init(self) -> ArduAttitudeState:
         z = jnp.zeros(3)
-        return ArduAttitudeState(att_target=z, rate_ff=z, started=jnp.zeros((), bool),
+        return ArduAttitudeState(att_target=z, rate_ff=z, rate_target=z,
+                                 started=jnp.zeros((), bool),
                                  pids=tuple(pid_init() for _ in range(3)), sat=jnp.zeros(3, bool))
 
     def step(self, state: ArduAttitudeState, obs: Observation, sp: AttitudeSetpoint, dt: float):
         P = self.params
         dtype = jnp.result_type(obs.euler)
+        # --- rate loop first (run_rate_controller_main precedes update_flight_mode): the PIDs act
+        # on the body-rate target of the previous tick's angle loop
+        outs, pids = [], []
+        for i, ax in enumerate(("ATC_RAT_RLL", "ATC_RAT_PIT", "ATC_RAT_YAW")):
+            o, s = pid_step(_pid(P, ax), state.pids[i], state.rate_target[i], obs.rates[i], dt,
+                            limit=state.sat[i])
+            outs.append(o)
+            pids.append(s)
+        out = jnp.stack(outs)
+        torques = jnp.clip(out, -1.0, 1.0) * self.torque_max_nm
+        # --- attitude controller (input_euler_angle_roll_pitch_euler_rate_yaw_rad)
         att = obs.euler
         started = state.started
         tgt = jnp.where(started, state.att_target, att)
@@ -200,35 +299,31 @@ class ArduAttitudeController:
         acc = jnp.stack([P["ATC_ACCEL_R_MAX"], P["ATC_ACCEL_P_MAX"], P["ATC_ACCEL_Y_MAX"]]) * CDEG
         tc = jnp.maximum(P["ATC_INPUT_TC"], 0.01)
         ff_on = P["ATC_RATE_FF_ENAB"] > 0.5
-        # input shaping (roll, pitch: angle; yaw: rate)
+        yaw_rate = jnp.asarray(sp.yaw_rate)[None]
+        # FF enabled: input shaping (roll, pitch: angle; yaw: rate) towards the setpoint
         sp_rp = jnp.stack([sp.roll, sp.pitch])
         want = sqrt_controller(_wrap_pi(sp_rp - tgt[:2]), 1.0 / tc, acc[:2], dt)
-        want = jnp.concatenate([want, jnp.asarray(sp.yaw_rate)[None]])
+        want = jnp.concatenate([want, yaw_rate])
         shaped = jnp.where(acc > 0, jnp.clip(want, rate_ff - acc * dt, rate_ff + acc * dt), want)
         new_ff = jnp.where(ff_on, shaped, 0.0)
-        # angle loop (on the target before this tick's update, as attitude_controller_run_quat):
-        # sqrt controller on the attitude error, plus the shaped rate feed-forward
+        # FF disabled: the target is the setpoint (yaw integrates the rate), before the angle loop
+        snap = jnp.concatenate([sp_rp, tgt[2:] + yaw_rate * dt])
+        tgt = jnp.where(ff_on, tgt, snap)
+        # angle loop (attitude_controller_run_quat): sqrt controller on the attitude error (plain P
+        # when the acceleration limit is 0), plus the shaped rate feed-forward
         angp = jnp.stack([P["ATC_ANG_RLL_P"], P["ATC_ANG_PIT_P"], P["ATC_ANG_YAW_P"]])
         lim = jnp.clip(acc / 2, jnp.asarray(_ACC_CTRL_MIN, acc.dtype),
                        jnp.asarray(_ACC_CTRL_MAX, acc.dtype))
-        lim = jnp.where(acc > 0, lim, 0.0)
         err = _wrap_pi(tgt - att)
-        rate_target = sqrt_controller(err, angp, lim, dt) + _euler_rates_to_body(tgt, new_ff)
-        # target update: integrate the shaped rate (FF disabled: roll/pitch target = setpoint)
-        snap_rp = jnp.concatenate([sp_rp, tgt[2:] + jnp.asarray(sp.yaw_rate)[None] * dt])
-        tgt = jnp.where(ff_on, tgt + new_ff * dt, snap_rp)
+        fb = jnp.where(acc > 0, sqrt_controller(err, angp, jnp.where(acc > 0, lim, 0.0), dt),
+                       angp * err)
+        rate_target = fb + _euler_rates_to_body(tgt, new_ff)
+        # the next call's update_attitude_target: integrate the shaped rate
+        tgt = tgt + new_ff * dt
         tgt = tgt.at[2].set(_wrap_pi(tgt[2]))
-        # rate loop
-        outs, pids = [], []
-        for i, ax in enumerate(("ATC_RAT_RLL", "ATC_RAT_PIT", "ATC_RAT_YAW")):
-            o, s = pid_step(_pid(P, ax), state.pids[i], rate_target[i], obs.rates[i], dt,
-                            limit=state.sat[i])
-            outs.append(o)
-            pids.append(s)
-        out = jnp.stack(outs)
-        torques = jnp.clip(out, -1.0, 1.0) * self.torque_max_nm
-        new = ArduAttitudeState(att_target=tgt, rate_ff=new_ff, started=jnp.ones((), bool), pids=tuple(pids),
-                   sat=jnp.abs(out) >= 1.0)
+        new = ArduAttitudeState(att_target=tgt, rate_ff=new_ff, rate_target=rate_target,
+                                started=jnp.ones((), bool), pids=tuple(pids),
+                                sat=jnp.abs(out) >= 1.0)
         return torques.astype(dtype), match_dtypes(new, state)
 
 
@@ -241,32 +336,50 @@ def _euler_rates_to_body(eu, de):
 
 
 def _sqrt_controller_vec(err, p, lim, dt):
-    """AC_P_2D-style sqrt controller on the error vector's length."""
-    n = jnp.sqrt(jnp.sum(err ** 2) + 1e-30)
-    return err / n * sqrt_controller(n, p, lim, dt)
+    """AP_Math ``sqrt_controller(Vector2f)``: the scalar sqrt controller on the error's length,
+    along the error (zero for a zero error)."""
+    n = _norm(err)
+    nz = n > 0
+    return err / jnp.where(nz, n, 1.0) * jnp.where(nz, sqrt_controller(n, p, lim, dt), 0.0)
+
+
+def _accel_xy_to_lean(a, yaw):
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    a_fwd = c * a[0] + s * a[1]
+    a_left = -s * a[0] + c * a[1]
+    pitch = jnp.arctan(a_fwd / GRAVITY_MSS)
+    roll = jnp.arctan(-a_left * jnp.cos(pitch) / GRAVITY_MSS)
+    return roll, pitch
 
 
 def accel_to_lean(a_world_xy, yaw, lean_max_rad):
     """Lean angles (roll, pitch) rad producing horizontal acceleration ``a`` (m/s²) at heading yaw.
 
     Exact for thrust along body z with ZYX Euler in this simulator's z-up frames: in the heading
-    frame a_fwd = g·tanθ, a_left = -g·tanφ/cosθ. The acceleration is first limited to g·tan(lean).
+    frame a_fwd = g·tanθ, a_left = -g·tanφ/cosθ. The acceleration is first length-limited to
+    g·tan(lean) (the controller uses :func:`limit_accel_xy` instead). Returns (roll, pitch,
+    limited).
     """
-    amax = GRAVITY_MSS * jnp.tan(lean_max_rad)
-    n = jnp.sqrt(jnp.sum(a_world_xy ** 2) + 1e-30)
-    a = a_world_xy * jnp.minimum(1.0, amax / n)
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    a_fwd = c * a[0] + s * a[1]
-    a_left = -s * a[0] + c * a[1]
-    pitch = jnp.arctan(a_fwd / GRAVITY_MSS)
-    roll = jnp.arctan(-a_left * jnp.cos(pitch) / GRAVITY_MSS)
-    return roll, pitch, n > amax
+    a, limited = limit_length(a_world_xy, GRAVITY_MSS * jnp.tan(lean_max_rad))
+    roll, pitch = _accel_xy_to_lean(a, yaw)
+    return roll, pitch, limited
+
+
+def _althold_lean_raw(thr_in):
+    """acos(throttle / 0.8) (update_althold_lean_angle_max, thrust max 1), safe at the ends."""
+    x = jnp.clip(thr_in / _ALTHOLD_THR_MAX, 0.0, 1.0)
+    inner = x < 1.0
+    return jnp.where(inner, jnp.arccos(jnp.where(inner, x, 0.5)), 0.0)
 
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class ArduPositionController:
     """ArduCopter AC_PosControl (xy and z). thr_hover, thrust_max_n from the vehicle (see module)."""
+
+    # AC_PosControl runs in update_flight_mode, a 400 Hz fast task: the rollout (sims/rollout.py)
+    # steps a position controller with this flag at every attitude tick
+    runs_every_attitude_tick: ClassVar[bool] = True
 
     params: dict
     thr_hover: jax.Array
@@ -282,55 +395,58 @@ class ArduPositionController:
                                       jnp.asarray(2.0))
 
     def init(self) -> ArduPositionState:
-        z2 = jnp.zeros(2)
-        return ArduPositionState(err=z2, deriv=z2, integ=z2, started=jnp.zeros((), bool),
-                                 limited=jnp.zeros((), bool), vz_prev=jnp.zeros(()), accz=pid_init(),
-                                 thr_limit=jnp.zeros((), bool), thr_f=jnp.zeros(()))
+        f = jnp.zeros((), bool)
+        return ArduPositionState(velxy=pid2d_init(), limit_xy=jnp.zeros(2), velz=pid_basic_init(),
+                                 accz=pid_init(), started=f, vz_prev=jnp.zeros(()), thr_lower=f,
+                                 thr_upper=f, thr_f=jnp.zeros(()), lean_max=jnp.zeros(()))
 
     def step(self, state: ArduPositionState, obs: Observation, ref: Reference, dt: float):
         P = self.params
         pos, vel = obs.pos, obs.vel
         rpos, rvel, racc = ref.pos, ref.vel, ref.acc
         started = state.started
-        # --- horizontal: P (sqrt) -> velocity PID_2D -> acceleration -> lean angles
+        # --- horizontal (update_NE_controller): AC_P_2D -> AC_PID_2D -> limit_accel_xy -> lean
         vcorr = _sqrt_controller_vec(rpos[:2] - pos[:2], P["PSC_POSXY_P"],
-                                     P["WPNAV_ACCEL"] / 100.0, dt)
-        vmax = P["WPNAV_SPEED"] / 100.0
-        vn = jnp.sqrt(jnp.sum(vcorr ** 2) + 1e-30)
-        vcorr = vcorr * jnp.minimum(1.0, vmax / vn)
-        verr_raw = vcorr + rvel[:2] - vel[:2]
-        a_e = lowpass_alpha(dt, P["PSC_VELXY_FLTE"])
-        a_d = lowpass_alpha(dt, P["PSC_VELXY_FLTD"])
-        err = jnp.where(started, state.err + a_e * (verr_raw - state.err), verr_raw)
-        deriv = jnp.where(started, state.deriv + a_d * ((err - state.err) / dt - state.deriv),
-                          jnp.zeros_like(state.deriv))
-        delta = err * P["PSC_VELXY_I"] * dt
-        integ_prev = state.integ
-        # integrator held when the lean limit is active and the step would grow the integrator
-        grow = jnp.sum(delta * integ_prev) > 0
-        integ = jnp.where(state.limited & grow, integ_prev, integ_prev + delta)
-        imax = P["PSC_VELXY_IMAX"] / 100.0
-        inorm = jnp.sqrt(jnp.sum(integ ** 2) + 1e-30)
-        integ = integ * jnp.minimum(1.0, imax / inorm)
-        acc_xy = P["PSC_VELXY_P"] * err + integ + P["PSC_VELXY_D"] * deriv + racc[:2]
-        roll, pitch, limited = accel_to_lean(acc_xy, obs.euler[2],
-                                             P["ANGLE_MAX"] * CDEG)
-        # --- vertical: P (sqrt) -> velocity P -> acceleration PID -> throttle
-        vz_t = sqrt_controller(rpos[2] - pos[2], P["PSC_POSZ_P"], P["WPNAV_ACCEL_Z"] / 100.0, dt)
-        vz_t = jnp.clip(vz_t + rvel[2], -P["WPNAV_SPEED_DN"] / 100.0, P["WPNAV_SPEED_UP"] / 100.0)
-        az_t = P["PSC_VELZ_P"] * (vz_t - vel[2]) + racc[2]
+                                     P["WPNAV_ACCEL"] / 100.0, None)
+        vcorr, _ = limit_length(vcorr, P["WPNAV_SPEED"] / 100.0)
+        # AC_PID_2D in cm/s -> cm/s² (×0.01): in m/s the gains are unchanged, IMAX ×0.01
+        gxy = PID2DGains(P["PSC_VELXY_P"], P["PSC_VELXY_I"], P["PSC_VELXY_D"], P["PSC_VELXY_FF"],
+                         P["PSC_VELXY_IMAX"] / 100.0, P["PSC_VELXY_FLTE"], P["PSC_VELXY_FLTD"])
+        acc_pid, velxy = pid2d_step(gxy, state.velxy, vcorr + rvel[:2], vel[:2], dt,
+                                    state.limit_xy)
+        acc_xy = acc_pid + racc[:2]
+        # lean limit: min(ANGLE_MAX, althold lean angle of the previous tick's throttle)
+        althold = jnp.where(started, state.lean_max, _althold_lean_raw(self.thr_hover))
+        lean_max = jnp.minimum(jnp.maximum(althold, _ALTHOLD_LEAN_MIN), P["ANGLE_MAX"] * CDEG)
+        acc_lim, limited = limit_accel_xy(rvel[:2], acc_xy, GRAVITY_MSS * jnp.tan(lean_max))
+        limit_xy = jnp.where(limited, acc_xy, jnp.zeros_like(acc_xy))
+        roll, pitch = _accel_xy_to_lean(acc_lim, obs.euler[2])
+        # --- vertical (update_U_controller): AC_P_1D -> AC_PID_Basic -> AC_PID (ACCZ) -> throttle
+        vz_c = sqrt_controller(rpos[2] - pos[2], P["PSC_POSZ_P"], P["WPNAV_ACCEL_Z"] / 100.0, None)
+        vz_c = jnp.clip(vz_c, -P["WPNAV_SPEED_DN"] / 100.0, P["WPNAV_SPEED_UP"] / 100.0)
+        gz = PIDBasicGains(P["PSC_VELZ_P"], P["PSC_VELZ_I"], P["PSC_VELZ_D"], P["PSC_VELZ_FF"],
+                           P["PSC_VELZ_IMAX"] / 100.0, P["PSC_VELZ_FLTE"], P["PSC_VELZ_FLTD"])
+        az_pid, velz = pid_basic_step(gz, state.velz, vz_c + rvel[2], vel[2], dt,
+                                      limit_neg=state.thr_lower, limit_pos=state.thr_upper)
+        az_t = az_pid + racc[2]
         if obs.acc is None:        # no accelerometer in the observation: differentiate velocity
             az_meas = jnp.where(started, (vel[2] - state.vz_prev) / dt, 0.0)
         else:                      # AC_PosControl: the AHRS (EKF) vertical acceleration
             az_meas = obs.acc[2]
-        # AC_PID_ACCZ works in cm/s² with output ×0.001: in m/s² the gains scale by 0.1
+        # AC_PID_ACCZ works in cm/s² with output ×0.001: in m/s² the gains scale by 0.1; IMAX is
+        # raised to the hover throttle (×1000) when smaller
+        imax = jnp.maximum(P["PSC_ACCZ_IMAX"], self.thr_hover * 1000.0) * 0.001
         g = PIDGains(P["PSC_ACCZ_P"] * 0.1, P["PSC_ACCZ_I"] * 0.1, P["PSC_ACCZ_D"] * 0.1,
-                     P["PSC_ACCZ_IMAX"] * 0.001, P["PSC_ACCZ_FLTT"], P["PSC_ACCZ_FLTE"],
+                     imax, P["PSC_ACCZ_FLTT"], P["PSC_ACCZ_FLTE"],
                      P["PSC_ACCZ_FLTD"], jnp.zeros_like(P["PSC_ACCZ_P"]))
-        thr_pid, accz = pid_step(g, state.accz, az_t, az_meas, dt, limit=state.thr_limit)
+        thr_pid, accz = pid_step(g, state.accz, az_t, az_meas, dt,
+                                 limit=state.thr_lower | state.thr_upper)
         thr = thr_pid + self.thr_hover
+        # set_throttle_out: althold lean limit, angle boost, then the motors' throttle filter
+        a_lim = dt / (dt + jnp.maximum(P["ATC_ANG_LIM_TC"], 0.0))
+        lean_next = althold + a_lim * (_althold_lean_raw(thr) - althold)
         cos_tilt = jnp.cos(obs.euler[0]) * jnp.cos(obs.euler[1])
-        boost = 1.0 / jnp.clip(cos_tilt, 0.5, 1.0) * jnp.clip(10.0 * cos_tilt, 0.0, 1.0)
+        boost = 1.0 / jnp.clip(cos_tilt, 0.1, 1.0) * jnp.clip(10.0 * cos_tilt, 0.0, 1.0)
         thr_b = thr * boost
         a_thr = lowpass_alpha(dt, self.throttle_cutoff_hz)     # motors' throttle filter
         thr_f = jnp.where(started, state.thr_f + a_thr * (thr_b - state.thr_f), thr_b)
@@ -339,9 +455,10 @@ class ArduPositionController:
         sp = AttitudeSetpoint(roll=roll.astype(dtype), pitch=pitch.astype(dtype),
                               yaw_rate=jnp.zeros((), dtype),
                               thrust=(thr_out * self.thrust_max_n).astype(dtype))
-        new = ArduPositionState(err=err, deriv=deriv, integ=integ, started=jnp.ones((), bool),
-                                limited=limited, vz_prev=vel[2], accz=accz,
-                                thr_limit=(thr_f >= 1.0) | (thr_f <= 0.0), thr_f=thr_f)
+        new = ArduPositionState(velxy=velxy, limit_xy=limit_xy, velz=velz, accz=accz,
+                                started=jnp.ones((), bool), vz_prev=vel[2],
+                                thr_lower=thr_f <= 0.0, thr_upper=thr_f >= 1.0, thr_f=thr_f,
+                                lean_max=lean_next)
         return sp, match_dtypes(new, state)
 
 

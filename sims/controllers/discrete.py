@@ -6,6 +6,8 @@ recurrences. (The Tustin map is :func:`qftjax.linear.kernels.tustin`, shared wit
 * :func:`lowpass_alpha` is ArduPilot's first-order low-pass coefficient
   ``alpha = dt / (dt + 1/(2π f_c))`` (alpha = 1, i.e. no filtering, for f_c ≤ 0).
 * :func:`sqrt_controller` is ArduPilot's AP_Math ``sqrt_controller``.
+* :func:`limit_length` and :func:`limit_accel_xy` are AP_Math's ``Vector2::limit_length`` and
+  ``limit_accel_xy`` (control.cpp).
 """
 from __future__ import annotations
 
@@ -59,3 +61,45 @@ def sqrt_controller(error, p, second_ord_lim, dt: float | None):
     if dt is not None and dt > 0:
         rate = jnp.clip(rate, -mag / dt, mag / dt)
     return rate
+
+
+def _norm(v):
+    """Euclidean length over the last axis, with a finite (zero) gradient at the zero vector."""
+    n2 = jnp.sum(v ** 2, axis=-1)
+    pos = n2 > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, n2, 1.0)), 0.0)
+
+
+def limit_length(v, max_length):
+    """AP_Math ``Vector2::limit_length``: scale ``v`` down to ``max_length`` when it is longer
+    (and non-zero). Returns (vector, limited)."""
+    v = _float(v)
+    n = _norm(v)
+    limited = (n > max_length) & (n > 0)
+    scale = jnp.where(limited, max_length / jnp.where(limited, n, 1.0), 1.0)
+    return v * scale[..., None], limited
+
+
+def limit_accel_xy(vel, accel, accel_max):
+    """AP_Math ``limit_accel_xy(vel, accel, accel_max)`` (control.cpp), on (2,) vectors.
+
+    When ``|accel| > accel_max > 0``: with ``vel`` exactly zero a plain length limit; otherwise the
+    cross-track part (perpendicular to ``vel``) is kept up to ``accel_max`` and the along-track part
+    is shortened to the remaining ``sqrt(accel_max² - |cross|²)`` (zero when the cross-track part
+    alone reaches the limit). Returns (accel, limited).
+    """
+    vel, accel, accel_max = _float(vel), _float(accel), _float(accel_max)
+    am_on = accel_max > 0
+    am = jnp.where(am_on, accel_max, 1.0)
+    over = am_on & (jnp.sum(accel ** 2, axis=-1) > am ** 2)
+    simple, _ = limit_length(accel, am)
+    vn = _norm(vel)
+    moving = vn > 0
+    u = vel / jnp.where(moving, vn, 1.0)[..., None]
+    a_dir = jnp.sum(u * accel, axis=-1)
+    cross, cross_lim = limit_length(accel - u * a_dir[..., None], am)
+    a_dir_max = _safe_sqrt(am ** 2 - jnp.sum(cross ** 2, axis=-1))
+    a_dir = jnp.where(cross_lim, 0.0, jnp.clip(a_dir, -a_dir_max, a_dir_max))
+    shaped = cross + u * a_dir[..., None]
+    out = jnp.where(over[..., None], jnp.where(moving[..., None], shaped, simple), accel)
+    return out, over
