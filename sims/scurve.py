@@ -1,29 +1,49 @@
-"""Jerk-limited S-curve waypoint planner in the spirit of ArduPilot's SCurve / AC_WPNav (AUTO mode).
+"""ArduPilot's SCurve / AC_WPNav (AUTO mode) waypoint reference: raised-cosine jerk S-curves.
 
-Each straight leg is a rest-to-rest 7-phase constant-jerk profile with limits ``speed`` (m/s),
-``accel`` (m/s²) and ``jerk`` (m/s³): jerk +J, 0, -J (accelerate), cruise, -J, 0, +J (brake).
-Short legs never reach ``accel`` (phases 2 and 6 vanish) or ``speed`` (phase 4 vanishes); the
-peak speed then solves ``L = v_p·T_a(v_p)`` in closed form (see :func:`leg_phases`).
+Each straight leg is SCurve's 23-segment path (SCurve::add_segments, ported in SI units, float64):
+segment 0 the start, 1–7 the acceleration S-curve, 8–14 the (empty) speed-change S-curve, 15 the
+cruise, 16–22 the deceleration S-curve. An S-curve is two *jerk pulses* around a constant-
+acceleration stretch: ``add_segments_jerk(tj, Jm, t2)`` (jerk rises as a raised cosine
+``Jm/2·(1 − cos(π τ/tj))`` over ``tj``, holds ``Jm`` for ``t2``, falls as
+``Jm/2·(1 + cos(π τ/tj))`` over ``tj``), constant acceleration for ``t4``, then
+``add_segments_jerk(tj, −Jm, t6)``. ``tj``, ``Jm``, ``t2``, ``t4``, ``t6`` come from
+SCurve::calculate_path (:func:`calculate_path`, a literal port): ``tj = π·Jm/(2·Sm)`` from the
+jerk limit ``Jm`` and snap limit ``Sm``, peak acceleration ``Am = Jm·(tj + t2)`` the smallest of
+the accel limit, the speed limit's (``Am·(tj + Am/Jm) = Vm``) and half the leg length's (a cubic);
+very small limits shorten ``tj`` instead. The acceleration S-curve takes ``4·tj + t2 + t4 + t6``
+and covers ``V·(4tj + t2 + t4 + t6)/2`` (V the speed reached); a leg that reaches ``Vm`` therefore lasts
+``L/Vm + 4tj + t2 + t4 + t6``. Within a segment p, v, a are SCurve's closed forms
+(calc_javp_for_segment_{const,incr,decr}_jerk); segment end states are add_segment_*'s.
 
-Corners (``corner="blend"``, ArduPilot's "fast waypoint"): the next leg, itself planned from
-rest to rest, is started while the current one is still braking and the two are *superposed*
+Limits as AC_WPNav passes them: ``speed``/``accel`` horizontal (WPNAV_SPEED/WPNAV_ACCEL), combined
+with the vertical ones by :func:`kinematic_limit`; ``jerk`` as given (AC_WPNav uses
+``min(WPNAV_JERK, ATC_RATE_R/P_MAX·g)``, the rate limits 0 = off by default: WPNAV_JERK); snap :func:`scurve_snap` (AC_WPNav::calc_scurve_jerk_and_snap:
+``0.5·min(J·π/(2·max(ATC_INPUT_TC, 0.1)), min(ATC_ACCEL_R_MAX, ATC_ACCEL_P_MAX)·g)``; with the
+ArduCopter defaults and J = 1 m/s³: 5.236 m/s⁴, i.e. ``tj = 2·ATC_INPUT_TC = 0.3 s``).
+
+Corners (``corner="blend"``, ArduPilot's "fast waypoint"): the next leg, itself planned from rest
+to rest, is started while the current one is still braking and the two are *superposed*
 (SCurve::advance_target_along_track adds prev_leg's remaining displacement to this leg's).
-The next leg starts at the first check tick at which (a) the current leg is braking, (b) its
-remaining time is at most the next leg's acceleration time, and (c) at the turn mid point
-(half the remaining time ahead) the position is within ``radius`` (WPNAV_RADIUS) of the
-waypoint, the speed is at most the smaller leg speed and the horizontal acceleration at most
-``accel_corner`` (WPNAV_ACCEL_C, 0 → 2·WPNAV_ACCEL). Conditions use ≤ (ArduPilot uses <, which
-only delays the start by one tick). Collinear legs with equal limits then blend into constant
-speed; a 90° corner with equal limits peaks at √2 times the leg's acceleration. ``"stop"``
+The next leg starts at the first check tick at which (a) the current leg is braking (its time
+≥ time_decel_start), (b) its remaining time is at most the next leg's time_accel_end, and (c) at
+the turn mid point (half the remaining time ahead) the position is within ``radius``
+(WPNAV_RADIUS) of the waypoint, the speed at most the smaller leg speed and the horizontal
+acceleration at most ``accel_corner`` (WPNAV_ACCEL_C, 0 → 2·WPNAV_ACCEL). The first tick is the
+first instant (a) and (b) hold, later ones ``check_dt`` apart; conditions use ≤ where ArduPilot
+uses < on its 400 Hz clock (the continuous-time limit: the firmware starts the next leg within
+one tick of this, and on collinear legs, where the mid-point speed is exactly the leg speed at
+the first instant, one tick later). Collinear legs with equal limits then blend into constant
+speed; a 90° corner with equal limits peaks at √2 times the leg's peak acceleration. ``"stop"``
 stops at every waypoint (the limits then hold exactly everywhere).
 
-Differences from ArduPilot (documented simplifications): constant-jerk phases instead of
-ArduPilot's raised-cosine (snap-limited) jerk pulses; no vertical/horizontal split of the limits
-beyond :func:`kinematic_limit`; no closed-loop time scaling (AC_WPNav's ``track_dt_scalar``
-slows the S-curve clock when the vehicle lags: the reference here is a pure function of t).
+Not modelled (documented simplifications): SCurve::set_speed_max / set_origin_speed_max (speed
+changes in flight, spline neighbours); SCurve's float32 arithmetic (this is float64); the
+closed-loop time scaling (AC_WPNav's ``_track_dt_scalar`` slows the S-curve clock when the
+vehicle lags, and ``vel_dt_scalar`` for pause/terrain): the reference here is a pure function of t.
 
 Planning is NumPy at build time (static); :meth:`SCurveTrajectory.at` is pure JAX (one
-``searchsorted`` and a cubic), jit/vmap friendly, and returns :class:`sims.controllers.base.Reference`.
+``searchsorted``, a cubic and K sine/cosine terms), jit/vmap friendly, and returns
+:class:`sims.controllers.base.Reference`.
 """
 from __future__ import annotations
 
@@ -37,39 +57,282 @@ import numpy as np
 from qftjax.errors import require
 from sims.controllers.base import Reference
 
-# ArduCopter 4.x library defaults (AC_WPNav) not carried in the ArduCopter params dict.
+# ArduCopter 4.x library defaults (AC_WPNav, AC_AttitudeControl) not carried in the params dict.
 WPNAV_JERK_M_S3 = 1.0        # WPNAV_JERK default, m/s³
 WPNAV_RADIUS_M = 2.0         # WPNAV_RADIUS default 200 cm
-_SIGNS = (1.0, 0.0, -1.0, 0.0, -1.0, 0.0, 1.0)   # jerk sign of the 7 phases
+ATC_INPUT_TC_S = 0.15        # ATC_INPUT_TC default, s
+ATC_ACCEL_RP_MAX_CDSS = 110000.0   # ATC_ACCEL_R_MAX / ATC_ACCEL_P_MAX default, cdeg/s²
+GRAVITY_MSS = 9.80665
+_FLT_EPS = 1.1920929e-07     # FLT_EPSILON: ArduPilot's is_zero / is_positive / is_negative
+
+# SCurve segment indices and types
+SEG_INIT, SEG_ACCEL_END, SEG_SPEED_CHANGE_END, SEG_CONST, SEG_DECEL_END = 0, 7, 14, 15, 22
+N_SEG = 23
+CONST, INCR, DECR = 0, 1, 2  # SegmentType::CONSTANT_JERK, POSITIVE_JERK, NEGATIVE_JERK
 
 
-def accel_time(v: float, a: float, j: float) -> float:
-    """Time (s) to go from rest to speed ``v`` with accel limit ``a`` and jerk limit ``j``."""
-    return 2.0 * math.sqrt(v / j) if v <= a * a / j else v / a + a / j
+# --- ArduPilot's scalar helpers (AP_Math) ------------------------------------------------------
+def _is_pos(x):
+    return x >= _FLT_EPS
 
 
-def leg_phases(length: float, speed: float, accel: float, jerk: float) -> np.ndarray:
-    """Durations (7,) s of the rest-to-rest constant-jerk profile over ``length`` m.
+def _is_neg(x):
+    return x <= -_FLT_EPS
 
-    Full-speed legs (``length ≥ v·T_a(v)``) cruise for ``(L - v·T_a)/v``; otherwise the peak
-    speed is ``(L·√J/2)^(2/3)`` when ``L ≤ 2A³/J²`` (accel never reached) and else
-    ``A·(√(A²/J² + 4L/A) - A/J)/2`` (root of ``v²/A + v·A/J = L``).
-    """
-    L, v, a, j = float(length), float(speed), float(accel), float(jerk)
-    if L <= 0.0:
-        return np.zeros(7)
-    if L >= v * accel_time(v, a, j):
-        vp = v
-        tc = (L - v * accel_time(v, a, j)) / v
+
+def _is_zero(x):
+    return abs(x) < _FLT_EPS
+
+
+def _MIN(a, b):
+    return a if a < b else b
+
+
+def _MAX(a, b):
+    return a if a > b else b
+
+
+def _safe_sqrt(v):
+    return math.sqrt(v) if v >= 0 else 0.0          # NaN → 0 as well
+
+
+def _powf(x, e):
+    """C powf for a non-integer exponent: NaN for a negative (or NaN) base."""
+    return x ** e if x >= 0 else math.nan
+
+
+def scurve_snap(jerk: float = WPNAV_JERK_M_S3, input_tc: float = ATC_INPUT_TC_S,
+                accel_rp_max_cdss: float = ATC_ACCEL_RP_MAX_CDSS) -> float:
+    """AC_WPNav::calc_scurve_jerk_and_snap's snap limit (m/s⁴) for the S-curve jerk ``jerk``
+    (m/s³): ``0.5·min(J·π/(2·max(ATC_INPUT_TC, 0.1)), min(ATC_ACCEL_R/P_MAX)·g)`` (the accel term
+    only when positive; ATC_ACCEL_*_MAX in cdeg/s²)."""
+    snap = jerk * math.pi / (2.0 * max(input_tc, 0.1))
+    acc = math.radians(accel_rp_max_cdss / 100.0) * GRAVITY_MSS
+    if _is_pos(acc):
+        snap = min(snap, acc)
+    return 0.5 * snap
+
+
+def _t4_formula(V0, Vm, Am, Jm, tj, L):
+    """calculate_path's constant-acceleration time (solutions 2 and 7): reach Vm, or use up L."""
+    q = _safe_sqrt(Am ** 4 * 0.25 + Jm * Jm * V0 * V0 + Am * Am * Jm * Jm * tj * tj * 0.25
+                          + Am * Jm * Jm * L * 2.0 - Am * Am * Jm * V0
+                          + Am ** 3 * Jm * tj * 0.5 - Am * Jm * Jm * V0 * tj)
+    base = -1.5 * Am * Am - Jm * V0 - 1.5 * Am * Jm * tj
+    return _MIN(-(V0 - Vm + Am * tj + Am * Am / Jm) / Am,
+                _MAX((base + q) / (Am * Jm), (base - q) / (Am * Jm)))
+
+
+def calculate_path(Sm: float, Jm: float, V0: float, Am: float, Vm: float, L: float):
+    """SCurve::calculate_path, line for line: (Jm, tj, t2, t4, t6) of the S-curve from speed V0 to
+    at most Vm over at most ``L`` (callers pass half the leg) with snap Sm, jerk Jm, accel Am."""
+    if not (_is_pos(Sm) and _is_pos(Jm) and _is_pos(Am) and _is_pos(Vm) and _is_pos(L)):
+        return 0.0, 0.0, 0.0, 0.0, 0.0
+    if V0 >= Vm:
+        return 0.0, 0.0, 0.0, 0.0, 0.0
+    tj = Jm * math.pi / (2.0 * Sm)
+    At = _MIN(_MIN(Am, (Vm - V0) / (2.0 * tj)), (L + 4.0 * V0 * tj) / (4.0 * tj * tj))
+    if abs(At) < Jm * tj:
+        if _is_zero(V0):
+            # we do not have a solution for non-zero initial velocity
+            tj = _MIN(_MIN(_MIN(tj, _powf((L * math.pi) / (8.0 * Sm), 1.0 / 4.0)),
+                           _powf((Vm * math.pi) / (4.0 * Sm), 1.0 / 3.0)),
+                      _safe_sqrt((Am * math.pi) / (2.0 * Sm)))
+            Jm = 2.0 * Sm * tj / math.pi
+            Am = Jm * tj
+        else:
+            # speed change: fixed tj, Jm adjusted for small changes
+            Am = At
+            Jm = Am / tj
+        if (Vm <= V0 + 2.0 * Am * tj) or (L <= 4.0 * V0 * tj + 4.0 * Am * tj * tj):
+            t2, t4, t6 = 0.0, 0.0, 0.0                       # solution 0: t6 t4 t2 = 0 0 0
+        else:
+            t2, t6 = 0.0, 0.0                                # solution 2: t6 t4 t2 = 0 1 0
+            t4 = _MAX(_t4_formula(V0, Vm, Am, Jm, tj, L), 0.0)
     else:
-        tc = 0.0
-        vp = (L * math.sqrt(j) / 2.0) ** (2.0 / 3.0) if L <= 2.0 * a ** 3 / j ** 2 else \
-            a * (math.sqrt(a * a / (j * j) + 4.0 * L / a) - a / j) / 2.0
-    if vp <= a * a / j:
-        tj, ta = math.sqrt(vp / j), 0.0
-    else:
-        tj, ta = a / j, vp / a - a / j
-    return np.array([tj, ta, tj, tc, tj, ta, tj])
+        if (Vm < V0 + Am * tj + (Am * Am) / Jm) or \
+                (L < 1.0 / (Jm * Jm) * (Am ** 3 + Am * Jm * (V0 * 2.0 + Am * tj * 2.0))
+                 + V0 * tj * 2.0 + Am * tj * tj):
+            # solution 5: t6 t4 t2 = 1 0 1; peak accel limited by the speed (quadratic) or the
+            # length (cubic, Cardano)
+            r = _safe_sqrt((V0 * -4.0 + Vm * 4.0 + Jm * tj * tj) / Jm)
+            a_v = _MAX(Jm * (tj + r) * -0.5, Jm * (tj - r) * -0.5)
+            D = (-(Jm * Jm) * L * 0.5 + Jm ** 3 * tj ** 3 * (8.0 / 27.0)
+                 - Jm * tj * (Jm * Jm * tj * tj + Jm * V0 * 2.0) / 3.0 + Jm * Jm * V0 * tj)
+            E = Jm * Jm * tj * tj / 9.0 - Jm * V0 * (2.0 / 3.0)
+            X = _powf(_safe_sqrt(D ** 2 - E ** 3) - D, 1.0 / 3.0)
+            a_l = Jm * tj * (-2.0 / 3.0) + E / X + X
+            Am = _MIN(_MIN(Am, a_v), a_l)
+            t2 = Am / Jm - tj
+            t4 = 0.0
+            t6 = t2
+        else:
+            t2 = Am / Jm - tj                                # solution 7: t6 t4 t2 = 1 1 1
+            t4 = _MAX(_t4_formula(V0, Vm, Am, Jm, tj, L), 0.0)
+            t6 = t2
+    out = (Jm, tj, t2, t4, t6)
+    if not all(math.isfinite(x) and not _is_neg(x) for x in out):
+        return 0.0, tj, 0.0, 0.0, 0.0    # ArduPilot: INTERNAL_ERROR, Jm = t2 = t4 = t6 = 0
+    return out
+
+
+# --- one leg: SCurve's segment table -------------------------------------------------------------
+class _Segments:
+    """SCurve's segment[] array (end_time, seg_type, jerk_ref, end_accel, end_vel, end_pos)."""
+
+    def __init__(self):
+        self.rows: list[list[float]] = [[0.0, CONST, 0.0, 0.0, 0.0, 0.0]]   # SCurve::init
+
+    def add(self, T, typ, J, A, V, P):
+        self.rows.append([T, typ, J, A, V, P])
+
+    def last(self):
+        return self.rows[-1]
+
+    def const_jerk(self, tj, J0):
+        T0, _, _, A0, V0, P0 = self.last()
+        if not _is_pos(tj):
+            return self.add(T0, CONST, J0, A0, V0, P0)
+        self.add(T0 + tj, CONST, J0, A0 + J0 * tj, V0 + A0 * tj + 0.5 * J0 * tj * tj,
+                 P0 + V0 * tj + 0.5 * A0 * tj * tj + J0 * tj ** 3 / 6.0)
+
+    @staticmethod
+    def _rise(tj, Jm):
+        """Acceleration, velocity and position gained over a raised-cosine jerk rise of length
+        ``tj`` to ``Jm`` from rest (SCurve::add_segment_incr_jerk's AT, VT, PT)."""
+        beta, alpha = math.pi / tj, Jm * 0.5
+        return (alpha * tj, alpha * (tj * tj * 0.5 - 2.0 / beta ** 2),
+                alpha * ((-1.0 / beta ** 2) * tj + tj ** 3 / 6.0))
+
+    def incr_jerk(self, tj, Jm):
+        T0, _, _, A0, V0, P0 = self.last()
+        if not _is_pos(tj):
+            return self.add(T0, CONST, 0.0, A0, V0, P0)
+        AT, VT, PT = self._rise(tj, Jm)
+        self.add(T0 + tj, INCR, Jm, A0 + AT, V0 + A0 * tj + VT,
+                 P0 + V0 * tj + 0.5 * A0 * tj * tj + PT)
+
+    def decr_jerk(self, tj, Jm):
+        T0, _, _, A0, V0, P0 = self.last()
+        if not _is_pos(tj):
+            return self.add(T0, CONST, 0.0, A0, V0, P0)
+        AT, VT, PT = self._rise(tj, Jm)
+        beta, alpha = math.pi / tj, Jm * 0.5
+        A2T, V2T = Jm * tj, Jm * tj * tj
+        P2T = alpha * ((-1.0 / beta ** 2) * 2.0 * tj + (4.0 / 3.0) * tj ** 3)
+        self.add(T0 + tj, DECR, Jm, (A0 - AT) + A2T, (V0 - VT) + (A0 - AT) * tj + V2T,
+                 (P0 - PT) + (V0 - VT) * tj + 0.5 * (A0 - AT) * tj * tj + P2T)
+
+    def jerk_pulse(self, tj, Jm, Tcj):
+        """SCurve::add_segments_jerk."""
+        self.incr_jerk(tj, Jm)
+        self.const_jerk(Tcj, Jm)
+        self.decr_jerk(tj, Jm)
+
+
+def leg_segments(length: float, speed: float, accel: float, jerk: float,
+                 snap: float | None = None) -> np.ndarray:
+    """SCurve::add_segments for a rest-to-rest leg of ``length`` m: the (23, 6) segment table,
+    columns end_time s, seg_type (0 const, 1 rising raised-cosine, 2 falling), jerk_ref m/s³,
+    end_accel, end_vel, end_pos (along the leg). ``snap`` None → :func:`scurve_snap` (jerk)."""
+    L = float(length)
+    Sm = scurve_snap(jerk) if snap is None else float(snap)
+    seg = _Segments()
+    if _is_zero(L):
+        seg.rows += [list(seg.rows[0]) for _ in range(N_SEG - 1)]
+        return np.asarray(seg.rows, float)
+    Jm, tj, t2, t4, t6 = calculate_path(Sm, jerk, 0.0, accel, speed, L * 0.5)
+    seg.jerk_pulse(tj, Jm, t2)
+    seg.const_jerk(t4, 0.0)
+    seg.jerk_pulse(tj, -Jm, t6)
+    seg.rows[SEG_ACCEL_END][3] = 0.0                       # remove numerical errors
+    for _ in range(7):                                     # empty speed-change segments
+        seg.const_jerk(0.0, 0.0)
+    _, _, _, _, V14, P14 = seg.rows[SEG_SPEED_CHANGE_END]
+    t15 = (L - 2.0 * P14) / V14 if V14 > 0 else math.nan
+    seg.const_jerk(_MAX(0.0, t15), 0.0)
+    seg.jerk_pulse(tj, -Jm, t6)
+    seg.const_jerk(t4, 0.0)
+    seg.jerk_pulse(tj, Jm, t2)
+    seg.rows[SEG_DECEL_END][3] = 0.0
+    seg.rows[SEG_DECEL_END][4] = 0.0
+    tab = np.asarray(seg.rows, float)
+    # SCurve::valid()
+    ok = (tab.shape[0] == N_SEG and np.all(np.isfinite(tab)) and np.all(tab[:, 4] > -_FLT_EPS)
+          and np.all(np.diff(tab[:, 0]) > -_FLT_EPS) and np.all(np.diff(tab[:, 5]) > -_FLT_EPS))
+    require(bool(ok), "scurve.leg", dict(length=L, speed=speed, accel=accel, jerk=jerk, snap=Sm),
+            "limits for which SCurve::calculate_path finds a valid path")
+    return tab
+
+
+def leg_phases(length: float, speed: float, accel: float, jerk: float,
+               snap: float | None = None) -> np.ndarray:
+    """Durations (7,) s of the leg's classical S-curve phases: jerk pulse up ``2tj + t2``,
+    constant accel ``t4``, jerk pulse down ``2tj + t6``, cruise ``t15``, and the mirror image.
+    Their sum is the leg time (see :func:`leg_segments`)."""
+    end = leg_segments(length, speed, accel, jerk, snap)[:, 0]
+    b = [0, 3, 4, 7, 15, 18, 19, 22]                      # phase boundaries (segment indices)
+    return np.diff(end[b])
+
+
+def _seg_eval(tab: np.ndarray, pnt, tau):
+    """(P, V, A, J) of a leg at times ``tau`` within segment ``pnt`` (arrays; 0 → before the start,
+    23 → after the end), SCurve::calc_javp_for_segment_*."""
+    pnt = np.asarray(pnt, int)
+    tau = np.asarray(tau, float)
+    prev = tab[np.clip(pnt - 1, 0, N_SEG - 1)]
+    inside = (pnt > 0) & (pnt < N_SEG)
+    cur = tab[np.clip(pnt, 0, N_SEG - 1)]
+    T0 = np.where(pnt == 0, tab[0, 0], prev[..., 0])
+    A0 = np.where(pnt == 0, tab[0, 3], prev[..., 3])
+    V0 = np.where(pnt == 0, tab[0, 4], prev[..., 4])
+    P0 = np.where(pnt == 0, tab[0, 5], prev[..., 5])
+    typ = np.where(inside, cur[..., 1], CONST)
+    Jm = np.where(inside, cur[..., 2], 0.0)
+    tj = np.where(inside, cur[..., 0] - prev[..., 0], 0.0)
+    t = tau - T0
+    # constant jerk
+    Jc, Ac = Jm, A0 + Jm * t
+    Vc = V0 + A0 * t + 0.5 * Jm * t * t
+    Pc = P0 + V0 * t + 0.5 * A0 * t * t + Jm * t ** 3 / 6.0
+    # raised cosine (incr: phase t, decr: phase t + tj, with the decr offsets AT, VT, PT)
+    ok = tj >= _FLT_EPS
+    tjs = np.where(ok, tj, 1.0)
+    alpha, beta = Jm * 0.5, math.pi / tjs
+    AT = alpha * tjs
+    VT = alpha * (tjs * tjs * 0.5 - 2.0 / beta ** 2)
+    PT = alpha * ((-1.0 / beta ** 2) * tjs + tjs ** 3 / 6.0)
+    Ji = alpha * (1.0 - np.cos(beta * t))
+    Ai = A0 + alpha * t - (alpha / beta) * np.sin(beta * t)
+    Vi = (V0 + A0 * t + alpha * 0.5 * t * t + (alpha / beta ** 2) * np.cos(beta * t)
+          - alpha / beta ** 2)
+    Pi = (P0 + V0 * t + 0.5 * A0 * t * t + (-alpha / beta ** 2) * t + alpha * t ** 3 / 6.0
+          + (alpha / beta ** 3) * np.sin(beta * t))
+    u = t + tjs
+    Jd = alpha * (1.0 - np.cos(beta * u))
+    Ad = (A0 - AT) + alpha * u - (alpha / beta) * np.sin(beta * u)
+    Vd = ((V0 - VT) + (A0 - AT) * t + 0.5 * alpha * u * u + (alpha / beta ** 2) * np.cos(beta * u)
+          - alpha / beta ** 2)
+    Pd = ((P0 - PT) + (V0 - VT) * t + 0.5 * (A0 - AT) * t * t + (-alpha / beta ** 2) * u
+          + (alpha / 6.0) * u ** 3 + (alpha / beta ** 3) * np.sin(beta * u))
+    out = []
+    for c, i, d, hold in ((Pc, Pi, Pd, P0), (Vc, Vi, Vd, V0), (Ac, Ai, Ad, A0), (Jc, Ji, Jd, 0.0)):
+        x = np.where(typ == INCR, i, np.where(typ == DECR, d, c))
+        out.append(np.where((typ != CONST) & ~ok, hold, x))
+    return tuple(out)
+
+
+def _find_seg(tab, tau):
+    """SCurve::get_jerk_accel_vel_pos_at_time's segment search: the first segment whose end time
+    exceeds ``tau`` (0 before the start, 23 after the end)."""
+    ends = tab[:, 0]
+    return np.where(np.asarray(tau) < ends[0], 0, np.searchsorted(ends, tau, side="right"))
+
+
+def leg_eval(tab: np.ndarray, tau):
+    """(P, V, A, J) along the leg at leg times ``tau`` (s, array), as SCurve evaluates them."""
+    P, V, A, J = _seg_eval(tab, _find_seg(tab, tau), tau)
+    return np.maximum(P, 0.0), V, A, J
 
 
 def kinematic_limit(direction, max_xy: float, max_up: float, max_down: float) -> float:
@@ -86,73 +349,55 @@ def kinematic_limit(direction, max_xy: float, max_up: float, max_down: float) ->
     return max_xy / xy if abs(d[2] / xy) < zlim / max_xy else abs(zlim / d[2])
 
 
-def _profile_knots(phases: np.ndarray, jerk: float):
-    """Start times, (p, v, a) at each phase start and the phase jerks of a 1-D profile."""
-    t = np.concatenate([[0.0], np.cumsum(phases)])
-    js = jerk * np.asarray(_SIGNS)
-    p, v, a = np.zeros(8), np.zeros(8), np.zeros(8)
-    for k in range(7):
-        h = phases[k]
-        a[k + 1] = a[k] + js[k] * h
-        v[k + 1] = v[k] + a[k] * h + js[k] * h * h / 2
-        p[k + 1] = p[k] + v[k] * h + a[k] * h * h / 2 + js[k] * h ** 3 / 6
-    return t, p, v, a, np.append(js, 0.0)
-
-
-def _profile_eval(knots, tau):
-    """(s, v, a, j) of a 1-D profile at times ``tau`` (array, s from the leg start; clipped)."""
-    t, p, v, a, js = knots
-    tau = np.clip(np.asarray(tau, float), 0.0, t[-1])
-    k = np.clip(np.searchsorted(t, tau, side="right") - 1, 0, 7)
-    h = tau - t[k]
-    j = np.where(tau >= t[-1], 0.0, js[k])
-    return (p[k] + v[k] * h + a[k] * h * h / 2 + j * h ** 3 / 6, v[k] + a[k] * h + j * h * h / 2,
-            a[k] + j * h, j)
-
-
 @dataclass(frozen=True)
 class _Leg:
     start: np.ndarray      # (3,) m
     delta: np.ndarray      # (3,) m
-    phases: np.ndarray     # (7,) s
-    jerk: float
+    seg: np.ndarray        # (23, 6) SCurve segment table
     speed: float           # planned speed limit along the leg (vel_max), m/s
     t0: float = 0.0        # start time, s
 
     @property
     def duration(self) -> float:
-        return float(np.sum(self.phases))
+        return float(self.seg[SEG_DECEL_END, 0])
 
     @property
     def accel_end(self) -> float:
-        return float(np.sum(self.phases[:3]))
+        """SCurve::time_accel_end."""
+        return float(self.seg[SEG_ACCEL_END, 0])
 
     @property
     def decel_start(self) -> float:
-        return float(np.sum(self.phases[:4]))
+        """SCurve::time_decel_start."""
+        return float(self.seg[SEG_CONST, 0])
 
-    def knots(self):
-        return _profile_knots(self.phases, self.jerk)
+    @property
+    def unit(self) -> np.ndarray:
+        return self.delta / np.linalg.norm(self.delta)
 
     def rel(self, tau):
-        """World-frame displacement, velocity, acceleration, jerk (…, 3) at leg time ``tau``."""
-        L = float(np.linalg.norm(self.delta))
-        u = self.delta / L
-        s, v, a, j = _profile_eval(self.knots(), tau)
-        return tuple(np.multiply.outer(x, u) for x in (s, v, a, j))
+        """World-frame displacement, velocity, acceleration, jerk (…, 3) at leg time ``tau``
+        (held at rest outside [0, duration])."""
+        tau = np.clip(np.asarray(tau, float), 0.0, self.duration)
+        return tuple(np.multiply.outer(x, self.unit) for x in leg_eval(self.seg, tau))
 
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class SCurveTrajectory:
-    """Piecewise-cubic reference: on [t0[k], t0[k+1]) position is the cubic with knot state
-    (pos, vel, acc)[k] and constant jerk[k]. Times s, SI units; world frame z up."""
+    """Piecewise reference: on [t0[k], t0[k+1]), with h = t − t0[k], the jerk is
+    ``jerk[k] + Σ_m (cos_c[k,m]·cos(beta[k,m]·h) + sin_c[k,m]·sin(beta[k,m]·h))`` (the legs'
+    raised-cosine pulses there, m < K, unused slots zero) and position, velocity, acceleration
+    its exact integrals from the knot state (pos, vel, acc)[k]. Times s, SI units; world z up."""
 
     t0: jax.Array          # (N,) knot times, strictly increasing, t0[0] = 0
     pos: jax.Array         # (N, 3)
     vel: jax.Array         # (N, 3)
     acc: jax.Array         # (N, 3)
-    jerk: jax.Array        # (N, 3)
+    jerk: jax.Array        # (N, 3) constant part of the jerk on each interval
+    cos_c: jax.Array       # (N, K, 3)
+    sin_c: jax.Array       # (N, K, 3)
+    beta: jax.Array        # (N, K) rad/s (π/tj; 1 in unused slots)
     yaw: jax.Array         # () rad
     arrival: jax.Array     # (W,) s: time each waypoint's leg ends (blend: the leg's own end)
     end: jax.Array         # () s total duration
@@ -167,7 +412,17 @@ class SCurveTrajectory:
         i = jnp.clip(jnp.searchsorted(self.t0, t, side="right") - 1, 0, self.t0.shape[0] - 1)
         h = jnp.maximum(t - self.t0[i], 0.0)
         p, v, a, j = self.pos[i], self.vel[i], self.acc[i], self.jerk[i]
-        return (p + h * (v + h * (a / 2 + h * j / 6)), v + h * (a + h * j / 2), a + h * j, j)
+        b = self.beta[i][:, None]                      # (K, 1)
+        C, S = self.cos_c[i], self.sin_c[i]            # (K, 3)
+        x = b * h
+        s, c = jnp.sin(x), jnp.cos(x)
+        omc = 2.0 * jnp.sin(x / 2) ** 2                # 1 − cos x without cancellation
+        jt = j + jnp.sum(C * c + S * s, axis=0)
+        at = a + h * j + jnp.sum((C * s + S * omc) / b, axis=0)
+        vt = v + h * (a + h * j / 2) + jnp.sum((C * omc + S * (x - s)) / b ** 2, axis=0)
+        pt = (p + h * (v + h * (a / 2 + h * j / 6))
+              + jnp.sum((C * (x - s) + S * (x * x / 2 - omc)) / b ** 3, axis=0))
+        return pt, vt, at, jt
 
     def at(self, t) -> Reference:
         p, v, a, _ = self.state_at(t)
@@ -186,16 +441,21 @@ def plan_waypoints(start, waypoints, speed: float, accel: float, jerk: float = W
                    accel_corner: float = 0.0, speed_up: float | None = None,
                    speed_down: float | None = None, accel_z: float | None = None,
                    start_hold_s: float = 0.0, end_hold_s: float = 0.0, yaw: float = 0.0,
-                   check_dt: float = 0.0025, dtype=jnp.float32) -> SCurveTrajectory:
+                   check_dt: float = 0.0025, dtype=jnp.float32,
+                   snap: float | None = None) -> SCurveTrajectory:
     """Plan ``start`` → each waypoint (m, z up) with the S-curve; see the module docstring.
 
     ``speed``/``accel`` are the horizontal limits (WPNAV_SPEED, WPNAV_ACCEL in SI); vertical
     limits ``speed_up``/``speed_down``/``accel_z`` default to the horizontal ones and combine by
     :func:`kinematic_limit`. ``accel_corner`` ≤ 0 means 2·``accel`` (WPNAV_ACCEL_C = 0).
     ``check_dt`` is the tick (s) at which the corner start condition is checked (400 Hz).
+    ``jerk`` is the S-curve jerk (m/s³), ``snap`` (m/s⁴) None → :func:`scurve_snap` (jerk) with
+    the ArduCopter defaults ATC_INPUT_TC 0.15 s, ATC_ACCEL_R/P_MAX 110000 cdeg/s².
     """
     for k, v in (("speed", speed), ("accel", accel), ("jerk", jerk), ("check_dt", check_dt)):
         _check_pos(k, v)
+    sm = scurve_snap(jerk) if snap is None else snap
+    _check_pos("snap", sm)
     require(corner in ("blend", "stop"), "scurve.corner", corner, '"blend" or "stop"')
     require(isinstance(radius, (int, float)) and math.isfinite(radius) and radius >= 0,
             "scurve.radius", radius, "a finite number >= 0 (m)")
@@ -221,7 +481,7 @@ def plan_waypoints(start, waypoints, speed: float, accel: float, jerk: float = W
         if L > 0.0:
             vm = kinematic_limit(d, speed, su, sd)
             am = kinematic_limit(d, accel, az, az)
-            legs.append(_Leg(pos.copy(), d, leg_phases(L, vm, am, jerk), jerk, vm))
+            legs.append(_Leg(pos.copy(), d, leg_segments(L, vm, am, jerk, sm), vm))
         pos = w
     require(len(legs) > 0 or start_hold_s + end_hold_s > 0, "scurve.waypoints", list(waypoints),
             "at least one waypoint away from the start, or a hold")
@@ -230,7 +490,7 @@ def plan_waypoints(start, waypoints, speed: float, accel: float, jerk: float = W
     for i, lg in enumerate(legs):
         if i > 0 and corner == "blend":
             t = _blend_start(timed[-1], lg, radius, ac, az, check_dt)
-        lg = _Leg(lg.start, lg.delta, lg.phases, lg.jerk, lg.speed, t)
+        lg = _Leg(lg.start, lg.delta, lg.seg, lg.speed, t)
         timed.append(lg)
         t = lg.t0 + lg.duration
     end = (timed[-1].t0 + timed[-1].duration if timed else start_hold_s) + end_hold_s
@@ -259,35 +519,55 @@ def _blend_start(prev: _Leg, nxt: _Leg, radius, accel_corner, accel_z, check_dt)
 
 
 def _tabulate(start, legs, end, yaw, dtype) -> SCurveTrajectory:
-    """Sum of the legs as one piecewise-cubic table (exact: sums of cubics are cubics)."""
+    """Sum of the legs as one table of knot states and per-interval jerk terms (exact)."""
     knots = {0.0, float(end)}
     for lg in legs:
-        knots.update((lg.t0 + np.concatenate([[0.0], np.cumsum(lg.phases)])).tolist())
+        knots.update((lg.t0 + lg.seg[:, 0]).tolist())
     tk = np.array(sorted(knots))
     tk = tk[np.concatenate([[True], np.diff(tk) > 1e-12])]
-    P = np.tile(start, (tk.size, 1))
-    V, A, J = (np.zeros((tk.size, 3)) for _ in range(3))
+    n = tk.size
+    mid = np.append((tk[:-1] + tk[1:]) / 2, tk[-1] + 1.0)
+    P = np.tile(start, (n, 1))
+    V, A, J = (np.zeros((n, 3)) for _ in range(3))
+    terms: list[list[tuple[float, np.ndarray, np.ndarray]]] = [[] for _ in range(n)]
     for lg in legs:
+        u = lg.unit
+        pnt = _find_seg(lg.seg, mid - lg.t0)         # the leg's segment on each interval
         tau = tk - lg.t0
-        s, v, a, _ = lg.rel(tau)
-        P += s
-        V += v
-        A += a
-        # the jerk on [tk[k], tk[k+1]) is the value just after the knot
-        mid = np.append((tk[:-1] + tk[1:]) / 2, tk[-1] + 1.0) - lg.t0
-        inside = (mid > 0) & (mid < lg.duration)
-        J += np.where(inside[:, None], lg.rel(mid)[3], 0.0)
+        s, v, a, j = _seg_eval(lg.seg, pnt, tau)     # state at the knot, within that segment
+        P += np.multiply.outer(s, u)
+        V += np.multiply.outer(v, u)
+        A += np.multiply.outer(a, u)
+        inside = (pnt > 0) & (pnt < N_SEG)
+        for k in np.flatnonzero(inside):
+            _, typ, Jm, *_ = lg.seg[pnt[k]]
+            tj = lg.seg[pnt[k], 0] - lg.seg[pnt[k] - 1, 0]
+            if typ == CONST or tj < _FLT_EPS:
+                J[k] += Jm * u
+                continue
+            alpha, beta = Jm / 2, math.pi / tj
+            phase = beta * (tau[k] - lg.seg[pnt[k] - 1, 0] + (tj if typ == DECR else 0.0))
+            J[k] += alpha * u
+            terms[k].append((beta, -alpha * math.cos(phase) * u, alpha * math.sin(phase) * u))
+    K = max(1, max(len(x) for x in terms))
+    B = np.ones((n, K))
+    Cc, Sc = np.zeros((n, K, 3)), np.zeros((n, K, 3))
+    for k, lst in enumerate(terms):
+        for m, (b, c, s_) in enumerate(lst):
+            B[k, m], Cc[k, m], Sc[k, m] = b, c, s_
     arrival = np.array([lg.t0 + lg.duration for lg in legs])
     f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
-    return SCurveTrajectory(f(tk), f(P), f(V), f(A), f(J), f(yaw), f(arrival), f(end))
+    return SCurveTrajectory(f(tk), f(P), f(V), f(A), f(J), f(Cc), f(Sc), f(B), f(yaw),
+                            f(arrival), f(end))
 
 
 def square_scurve_reference(settings: dict, jerk: float = WPNAV_JERK_M_S3,
                             radius: float = WPNAV_RADIUS_M, corner: str = "blend",
-                            dtype=jnp.float32) -> SCurveTrajectory:
+                            dtype=jnp.float32, snap: float | None = None) -> SCurveTrajectory:
     """The ``square`` scenario's path (sims.scenarios settings) planned as ArduPilot AUTO would."""
     from sims.trajectory import square_waypoints
     s = settings
     return plan_waypoints((0.0, 0.0, s["z_m"]), square_waypoints(s["side_m"], s["z_m"]),
                           s["speed_m_s"], s["accel_m_s2"], jerk, corner=corner, radius=radius,
-                          start_hold_s=s["start_hold_s"], end_hold_s=s["end_hold_s"], dtype=dtype)
+                          start_hold_s=s["start_hold_s"], end_hold_s=s["end_hold_s"], dtype=dtype,
+                          snap=snap)
