@@ -26,6 +26,7 @@ def run(args) -> int:
         print(shipped_config_text(args.name, STUDY_PRESETS), end="")
     else:
         st = load_study(args.path)
+        _check_tool_sections(st)
         cfg = st.problem
         plant = "derived from [vehicle], " + st.axis + " axis" if "plant" not in _tables(st.text) else "[plant]"
         print(f"{args.path}: OK ({cfg.name}: {len(cfg.specs)} specs, {len(cfg.frequencies_rad_s)} design "
@@ -38,3 +39,18 @@ def run(args) -> int:
 def _tables(text: str) -> set:
     import tomllib
     return set(tomllib.loads(text)) if text else set()
+
+
+def _check_tool_sections(st) -> None:
+    """What the commands read beyond the study loader, with their messages: ``[tuning]`` (as
+    ``qftjax tune`` parses it) and the certificate seed against the tuning's seeds."""
+    from qftjax.errors import QFTInputError
+    from optimize.joint.config import tuning_config
+    from sims.montecarlo.config import certify_seeds, check_fresh_seed
+    try:
+        tuning = tuning_config(st)
+        used = certify_seeds(st)
+        used.update({f"tuning.seeds.{k}": v for k, v in tuning.seeds.items()})
+        check_fresh_seed(st.certify.seed, used)
+    except QFTInputError as exc:
+        raise exc.in_file(st.source) from None
