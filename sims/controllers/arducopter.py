@@ -494,7 +494,7 @@ class ArduCopterConfig:
     @classmethod
     def from_dict(cls, d: dict | None, param_values: dict | None = None,
                   param_file_unknown=()) -> "ArduCopterConfig":
-        from qftjax.config.schema import check_keys, choice, number, table
+        from qftjax.config.schema import check_keys, choice, table
         d = check_keys({} if d is None else d, ("preset", "overrides", "param_file"), "arducopter")
         preset = choice(d.get("preset", "arducopter_default"), "arducopter.preset", sorted(PRESETS))
         ov = table(d.get("overrides", {}), "arducopter.overrides")

@@ -14,7 +14,6 @@ from functools import lru_cache
 import jax
 import numpy as np
 
-from qftjax.errors import QFTInputError
 from sims.montecarlo import requirements as R
 from sims.montecarlo.config import certify_seeds, check_fresh_seed, excluded_seeds  # noqa: F401 (public here too)
 
