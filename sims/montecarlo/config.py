@@ -102,8 +102,9 @@ class CertifyConfig:
 
 
 def certify_seeds(study) -> dict:
-    """Seeds that fixed the design or its tuning, or whose outcomes informed a design choice
-    (``[certify] development_seeds``), which a certificate must not reuse."""
+    """Seeds that fixed the design, or whose outcomes informed a design choice (``[certify]
+    development_seeds``), which a certificate must not reuse. The ``[tuning]`` seeds are added
+    by the commands that read that section (its parser is in ``optimize``)."""
     p = study.problem
     used = {"template.seed": p.template.seed, "verification.seed": p.verification.seed}
     if p.tune is not None:
@@ -112,10 +113,6 @@ def certify_seeds(study) -> dict:
             used["design.tune.seed"] = t["seed"]
     for name, s in study.scenarios:
         used[f"scenarios.{name}.seed"] = s["seed"]
-    tuning = getattr(study, "tuning", None)
-    for k in ("train_seed", "validation_seed", "test_seed"):
-        if tuning is not None and hasattr(tuning, k):
-            used[f"tuning.{k}"] = getattr(tuning, k)
     dev = getattr(getattr(study, "certify", None), "development_seeds", ())
     if dev:
         used["certify.development_seeds"] = list(dev)
