@@ -593,7 +593,7 @@ def _save_round_checkpoint(path, key: str, next_round: int, st: _TuneState, sear
     tmp.write_bytes(pickle.dumps({"key": key, "next_round": next_round, "state": state, "searched": searched}))
     os.replace(tmp, path)
     from qftjax.testhooks import pause_after_checkpoint
-    pause_after_checkpoint()
+    pause_after_checkpoint("tuner")
 
 
 def _load_round_checkpoint(path, key: str):

@@ -1,9 +1,10 @@
 """Hooks for the project's own tests; each does nothing unless its environment variable is set.
 
-``QFTJAX_TEST_PAUSE_AFTER_CHECKPOINT=S``: the first checkpoint a process writes (the tuner's
-round state, a certificate's sample chunk, a sweep's finished variant) is followed by a pause
-of up to S seconds (at most 60), so an interruption test can signal the command at a known
-point, when it cannot have finished yet.
+``QFTJAX_TEST_PAUSE_AFTER_CHECKPOINT=S`` (or ``S:KIND``): the first checkpoint a process writes
+(of that kind: ``tuner``, the QFT tuner's round state; ``chunk``, a certificate's sample chunk;
+``sweep``, a sweep's finished variant; ``joint``, the joint tuning's step state) is followed by a
+pause of up to S seconds (at most 60), so an interruption test can signal the command at a
+known point, when it cannot have finished yet.
 """
 from __future__ import annotations
 
@@ -15,15 +16,19 @@ MAX_PAUSE_S = 60.0
 _paused = False
 
 
-def pause_after_checkpoint() -> None:
-    """Test hook: after the process's first checkpoint, sleep up to $QFTJAX_TEST_PAUSE_AFTER_CHECKPOINT s."""
+def pause_after_checkpoint(kind: str) -> None:
+    """Test hook: after the process's first checkpoint (of the kind the variable names, if it
+    names one), sleep up to $QFTJAX_TEST_PAUSE_AFTER_CHECKPOINT s."""
     global _paused
     value = os.environ.get(PAUSE_AFTER_CHECKPOINT)
     if not value or _paused:
         return
+    seconds_text, _, want = value.partition(":")
+    if want and want != kind:
+        return
     _paused = True
     try:
-        seconds = min(max(float(value), 0.0), MAX_PAUSE_S)
+        seconds = min(max(float(seconds_text), 0.0), MAX_PAUSE_S)
     except ValueError:
         return
     end = time.monotonic() + seconds

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import pickle
-import re
 import signal
 import subprocess
 import sys
@@ -15,29 +14,17 @@ import jax
 import numpy as np
 import pytest
 
-TUNING = """
-[tuning]
-steps = 3
-train_plants = 1
-train_wind = 1
-train_duration_s = 0.5
-train_scenarios = ["square", "disturbance_hover"]
-validation_every = 2
-checkpoint_every = 1
-validation_plants = 1
-validation_wind = 1
-test_plants = 1
-test_wind = 1
-qft_start = "config"
-n_sobol = 0
-"""
+TUNING = {"steps": 3, "train_plants": 1, "train_wind": 1, "train_duration_s": 0.5,
+          "train_scenarios": ["square", "disturbance_hover"], "validation_every": 2,
+          "checkpoint_every": 1, "validation_plants": 1, "validation_wind": 1, "test_plants": 1,
+          "test_wind": 1, "qft_start": "config", "n_sobol": 0}
 
 
 def _config(tmp: Path) -> Path:
-    text = (Path(__file__).parents[1] / "sims" / "configs" / "paper.toml").read_text()
-    text = re.sub(r"(?m)^side_m = 20\.0.*$", "side_m = 1.0", text)
+    from _configs import config_text
     p = tmp / "tiny.toml"
-    p.write_text(text + TUNING)
+    p.write_text(config_text("paper", {"scenarios.square.side_m": 1.0,
+                                       **{f"tuning.{k}": v for k, v in TUNING.items()}}))
     return p
 
 
@@ -60,17 +47,20 @@ def test_resume_after_interrupt_matches_uninterrupted(tmp_path):
     r = subprocess.run(_cmd(cfg, a, cache), env=env, capture_output=True, text=True, timeout=3000)
     assert (a / "tuning.json").is_file(), r.stderr[-3000:]
     b = tmp_path / "b"
-    p = subprocess.Popen(_cmd(cfg, b, cache), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    # the test hook holds the run after its first joint-tuning checkpoint, so the signal lands
+    # there (qftjax.testhooks)
+    paused = dict(env, QFTJAX_TEST_PAUSE_AFTER_CHECKPOINT="60:joint")
+    p = subprocess.Popen(_cmd(cfg, b, cache), env=paused, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     t0 = time.time()
-    while time.time() - t0 < 3000:
-        if (b / "checkpoint.pkl").is_file() and _theta(b)["step"] >= 1:
-            break
-        assert p.poll() is None, "run ended before its first checkpoint"
+    while not (b / "checkpoint.pkl").is_file():
+        assert p.poll() is None, "run ended before its first checkpoint: " + p.stderr.read().decode()[-2000:]
+        assert time.time() - t0 < 3000, "no checkpoint within 3000 s"
         time.sleep(0.2)
+    first = _theta(b)["step"]
     p.send_signal(signal.SIGTERM)
-    p.wait(timeout=600)
+    assert p.wait(timeout=600) == 143
     st = _theta(b)
-    assert st["step"] < 3 and not (b / "tuning.json").exists()
+    assert st["step"] == first < 3 and not (b / "tuning.json").exists()
     r = subprocess.run(_cmd(cfg, b, cache, "--resume"), env=env, capture_output=True, text=True, timeout=3000)
     assert (b / "tuning.json").is_file(), r.stderr[-3000:]
     sa, sb = _theta(a), _theta(b)

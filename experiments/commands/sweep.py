@@ -184,7 +184,7 @@ def run(args) -> int:
         ckpt.mkdir(parents=True, exist_ok=True)
         write_json(ckpt / f"variant_{i:05d}.json", {"key": variants[i][2], "row": row, "detail": detail})
         done[i] = _checkpointed(ckpt, i, variants[i][2])   # the same JSON round trip as a resumed variant
-        pause_after_checkpoint()
+        pause_after_checkpoint("sweep")
 
     if todo:
         import qftjax

@@ -209,6 +209,8 @@ def save_checkpoint(path: Path, state: dict) -> None:
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
+    from qftjax.testhooks import pause_after_checkpoint
+    pause_after_checkpoint("joint")
 
 
 def load_checkpoint(path: Path) -> dict | None:

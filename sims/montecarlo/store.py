@@ -87,7 +87,7 @@ class ChunkStore:
         tmp = path.with_suffix(".parquet.tmp")
         pq.write_table(table, tmp)
         os.replace(tmp, path)
-        pause_after_checkpoint()
+        pause_after_checkpoint("chunk")
         return path
 
     def read(self, n: int | None = None) -> dict:
