@@ -79,12 +79,17 @@ def test_stability_margin_sign():
 
 
 @pytest.mark.slow
-def test_paper_problem_verified_below_hand_design(paper):
-    from optimize.qft_tuner import TuneOptions, tune
-    plant, specs = paper
-    opts = TuneOptions(discrete=SampledLoop(), prefilter=Structure(0, 1, 2, kind="prefilter"))
-    res = tune(plant, specs, W, PAPER_CONTROLLER, opts, progress=False)
-    assert res.passed and res.verification["passed"] and res.verification["discrete"]["passed"]
+def test_paper_problem_verified_below_hand_design():
+    """The shipped paper study (its [design.tune]: the 400 Hz loop, biproper prefilter, zeros
+    above 0.5 rad/s, the verifier's 400-point grid) is tuned, verified in the continuous and the
+    sampled loop, and needs less HF gain than the hand design 0.38 (s+1)^2/s."""
+    from optimize.qft_tuner import options_from_config, tune
+    from sims.study import load_study
+    cfg = load_study("paper").problem
+    structure, opts = options_from_config(cfg, cfg.tune)
+    res = tune(cfg.plant, list(cfg.specs), cfg.frequencies_rad_s, structure, opts, progress=False,
+               reference=(cfg.controller, cfg.prefilter))
+    assert res.passed and res.verification["passed"] and res.verification["discrete"]["passed"], res.diagnosis
     assert res.hf_gain < 0.38
     assert len(res.best_per_start) == opts.n_starts
 
