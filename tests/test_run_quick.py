@@ -116,11 +116,14 @@ def test_rerun_resumes_every_stage(quick_run):
 def test_run_killed_in_tune_then_rerun_equals_uninterrupted(quick_run, tmp_path):
     ref_out, _ = quick_run
     out = tmp_path / "run"
+    # held after its first joint-tuning checkpoint by the test hook (qftjax.testhooks), so the
+    # signal lands inside the tune stage
     p = subprocess.Popen([sys.executable, "-m", "experiments.cli", "run", "--quick", "--out", str(out), "--no-progress"],
-                         cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                         cwd=ROOT, env=dict(ENV, QFTJAX_TEST_PAUSE_AFTER_CHECKPOINT="60:joint"),
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.time() + 2400
     while time.time() < deadline and not list(out.glob(".work/tune-*/checkpoint.pkl")):
-        time.sleep(2)
+        time.sleep(0.2)
         assert p.poll() is None
     p.send_signal(signal.SIGTERM)
     assert p.wait(timeout=600) == 143
