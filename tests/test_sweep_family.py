@@ -147,12 +147,30 @@ def test_sweep_ray_equals_local(tmp_path):
         ray.shutdown()
     dl, rl = _rows(tmp_path / "local")
     dr, rr = _rows(tmp_path / "ray")
-    assert rl == rr
+    # a Ray worker is another process with its own XLA thread pool: reductions may round
+    # differently (measured 5e-12 relative), so numbers agree to 1e-9 and every verdict exactly
+    _same_up_to_rounding(rl, rr)
     assert [r["mode"] for r in dr["rows"]] == ["vectorised", "vectorised", "sequential"]
     assert dr["mode"]["executor"] == "ray" and dl["mode"]["executor"] == "local"
     for a, b in zip(dl["variants"], dr["variants"]):
-        assert a["result"]["controller"] == b["result"]["controller"]
+        _same_up_to_rounding(a["result"]["controller"], b["result"]["controller"])
         assert a["result"]["verification"]["passed"] == b["result"]["verification"]["passed"]
+
+
+def _same_up_to_rounding(a, b, rtol=1e-9):
+    """Equal structure, strings, booleans and None; numbers within ``rtol``."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), (a, b)
+        for k in a:
+            _same_up_to_rounding(a[k], b[k], rtol)
+    elif isinstance(a, (list, tuple)):
+        assert isinstance(b, (list, tuple)) and len(a) == len(b), (a, b)
+        for x, y in zip(a, b):
+            _same_up_to_rounding(x, y, rtol)
+    elif isinstance(a, float) and not isinstance(a, bool):
+        assert isinstance(b, (int, float)) and b == pytest.approx(a, rel=rtol, abs=1e-12), (a, b)
+    else:
+        assert a == b, (a, b)
 
 
 @pytest.mark.slow
