@@ -70,6 +70,7 @@ def test_resume_continues_from_chunks(tmp_path):
         np.testing.assert_array_equal(full[k], got[k])
 
 
+@pytest.mark.slow          # 130 s; the Ray chunk store is also checked in test_mc_store.py
 def test_ray_executor_equals_local(tmp_path):
     pytest.importorskip("ray")
     import ray
