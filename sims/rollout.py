@@ -315,8 +315,9 @@ class _SampleRun:
 
     @property
     def senses_acc(self) -> bool:
-        """The controllers get an accelerometer reading (only from a navigation model)."""
-        return self.nav is not None
+        """The position controller reads an accelerometer (``reads_acceleration``) and a
+        navigation model supplies it; otherwise the 400 Hz accelerometer path is not traced."""
+        return self.nav is not None and bool(getattr(type(self.ctrl.position), "reads_acceleration", False))
 
     def init_carry(self, x0: PlantState) -> RolloutCarry:
         dtype = self.dtype

@@ -380,6 +380,7 @@ class ArduPositionController:
     # AC_PosControl runs in update_flight_mode, a 400 Hz fast task: the rollout (sims/rollout.py)
     # steps a position controller with this flag at every attitude tick
     runs_every_attitude_tick: ClassVar[bool] = True
+    reads_acceleration: ClassVar[bool] = True      # Observation.acc (the ACCZ loop)
 
     params: dict
     thr_hover: jax.Array
