@@ -191,6 +191,22 @@ def reference_table(reference, cfg: SimConfig) -> Reference:
         tab)
 
 
+def reference_at(tab: Reference, tau) -> Reference:
+    """The reference table read at a fractional row ``tau`` (attitude ticks; clipped to the
+    table): linear between rows for floats, the lower row for flags. Exact at integer ``tau``."""
+    n = tab.pos.shape[0]
+    tau = jnp.clip(tau, 0, n - 1)
+    i0 = jnp.floor(tau).astype(jnp.int32)
+    i1 = jnp.minimum(i0 + 1, n - 1)
+    w = tau - i0.astype(tau.dtype)
+
+    def row(a):
+        if jnp.issubdtype(a.dtype, jnp.floating):
+            return a[i0] + w.astype(a.dtype) * (a[i1] - a[i0])
+        return a[i0]
+    return jax.tree_util.tree_map(row, tab)
+
+
 def _select(ok, new, old):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
 
@@ -248,6 +264,8 @@ class RolloutCarry:
     imu: object = None      # ImuCarry: the IMU's two-pole filter states
     nav: object = None      # NavCarry with a navigation model, else None (empty pytree)
     held_pv: tuple = ()     # (pos (3,), vel (3,)) the position loop read on the last position tick
+    path_t: object = ()     # () the reference's clock in attitude ticks (a position controller
+                            # that ``advances_path_clock``), else ()
 
 
 @_pytree
@@ -292,6 +310,7 @@ class _SampleRun:
     kw: tuple               # key words of this sample's counter-based noise
     dir_cs: tuple           # (cos, sin) of the mean wind direction
     nav: object = None      # sims.navigation.NavigationModel or None (white-noise pos/vel)
+    ref_tab: object = None  # the whole Reference table, when the path clock runs (path_clock)
 
     @property
     def dtype(self):
@@ -314,6 +333,25 @@ class _SampleRun:
         return bool(getattr(type(self.ctrl.position), "runs_every_attitude_tick", False))
 
     @property
+    def path_clock(self) -> bool:
+        """The position controller sets the reference's clock (``advances_path_clock``:
+        ArduCopter's track_dt_scalar); it must run every attitude tick."""
+        on = bool(getattr(type(self.ctrl.position), "advances_path_clock", False))
+        if on and not self.position_every_tick:
+            raise ValueError(f"{type(self.ctrl.position).__name__}: advances_path_clock needs "
+                             "runs_every_attitude_tick")
+        return on
+
+    def advance_path(self, c: RolloutCarry, obs: Observation):
+        """Advance the reference's clock by the position controller's rate (ticks of dt_att)
+        and read the reference there (linear between table rows). Frozen after a failure."""
+        rate, pos_s = self.ctrl.position.path_clock_rate(c.pos_s, obs, self.cfg.dt_att)
+        live = c.status == 0
+        tau = jnp.where(live, c.path_t + rate, c.path_t)
+        return replace(c, path_t=tau, pos_s=_select(live, pos_s, c.pos_s)), \
+            reference_at(self.ref_tab, tau)
+
+    @property
     def senses_acc(self) -> bool:
         """The position controller reads an accelerometer (``reads_acceleration``) and a
         navigation model supplies it; otherwise the 400 Hz accelerometer path is not traced."""
@@ -332,7 +370,9 @@ class _SampleRun:
                              pos_s=self.ctrl.position.init(), sp=sp0,
                              status=jnp.zeros((), jnp.int32), fail_t=jnp.asarray(jnp.inf, dtype),
                              m=MetricSums.zeros(zero), imu=imu, nav=self.init_nav(x0),
-                             held_pv=(jnp.stack(x0.pos), jnp.stack(x0.vel)) if self.position_every_tick else ())
+                             held_pv=(jnp.stack(x0.pos), jnp.stack(x0.vel)) if self.position_every_tick else (),
+                             # one tick before the first: the first tick reads row 0 at rate 1
+                             path_t=-jnp.ones((), dtype) if self.path_clock else ())
         return jax.tree_util.tree_map(
             lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a,
             carry)
@@ -451,8 +491,10 @@ class _SampleRun:
                 pe, ve = self.predicted_estimate(c, j)
             else:
                 pe, ve = c.held_pv
-            c = self.position_step(c, replace(obs, pos=pe.astype(self.dtype), vel=ve.astype(self.dtype)),
-                                   ref, self.cfg.dt_att)
+            obs_p = replace(obs, pos=pe.astype(self.dtype), vel=ve.astype(self.dtype))
+            if self.path_clock:
+                c, ref = self.advance_path(c, obs_p)
+            c = self.position_step(c, obs_p, ref, self.cfg.dt_att)
         return self.att_tick(c, k, ref, obs, filt)
 
     def position_step(self, c: RolloutCarry, obs: Observation, ref: Reference, dt) -> RolloutCarry:
@@ -473,6 +515,8 @@ class _SampleRun:
         every = self.position_every_tick
         if every:
             c = replace(c, held_pv=(obs.pos, obs.vel))
+        if self.path_clock:
+            c, ref = self.advance_path(c, obs)
         c = self.position_step(c, obs, ref, cfg.dt_att if every else cfg.dt_att * cfg.ratio)
         c, sp_out = self.att_tick(c, k0, ref, obs, filt)
 
@@ -485,16 +529,19 @@ class _SampleRun:
             else:
                 c, sps = jax.lax.scan(inner, c, jnp.arange(1, cfg.ratio))
                 sp_out = jax.tree_util.tree_map(lambda a: a[-1], sps)
-        return c, (self.record(c, sp_out, refs) if cfg.record_every else None)
+        if not cfg.record_every:
+            return c, None
+        ref_pos = reference_at(self.ref_tab, c.path_t).pos if self.path_clock else refs.pos[-1]
+        return c, self.record(c, sp_out, ref_pos)
 
     @staticmethod
-    def record(c: RolloutCarry, sp: AttitudeSetpoint, refs: Reference) -> dict:
+    def record(c: RolloutCarry, sp: AttitudeSetpoint, ref_pos) -> dict:
         """One row of ``RolloutResult.series`` (before thinning to ``record_every``); with a
         navigation model also ``est_pos`` (the position estimate after this tick's update)."""
         x = c.x
         out = dict(pos=jnp.stack(x.pos), vel=jnp.stack(x.vel), euler=jnp.stack(c.eu),
                    rates=jnp.stack(x.omega), rotor=jnp.stack(x.rotor),
-                   sp=jnp.stack([sp.roll, sp.pitch, sp.yaw_rate, sp.thrust]), ref_pos=refs.pos[-1])
+                   sp=jnp.stack([sp.roll, sp.pitch, sp.yaw_rate, sp.thrust]), ref_pos=ref_pos)
         if c.nav is not None:
             out["est_pos"] = c.nav.s.x[:, 0]
         return out
@@ -541,6 +588,8 @@ def _single(cfg: SimConfig, scfg: SensorConfig, p: VehicleParams, wc: WindCases,
     nav = navigation.build(cfg.jdtype) if navigation is not None and navigation.enabled else None
     run = _SampleRun(cfg, scfg, p, wc, ctrl, dist, key_words(key),
                      (jnp.cos(wc.mean_dir), jnp.sin(wc.mean_dir)), nav)
+    if run.path_clock:
+        run = replace(run, ref_tab=ref_tab)
     carry, rec = run.scan(run.init_carry(x0), ref_tab)
     if rec is not None:
         rec = run.series(rec)

@@ -37,9 +37,11 @@ speed; a 90° corner with equal limits peaks at √2 times the leg's peak accele
 stops at every waypoint (the limits then hold exactly everywhere).
 
 Not modelled (documented simplifications): SCurve::set_speed_max / set_origin_speed_max (speed
-changes in flight, spline neighbours); SCurve's float32 arithmetic (this is float64); the
-closed-loop time scaling (AC_WPNav's ``_track_dt_scalar`` slows the S-curve clock when the
-vehicle lags, and ``vel_dt_scalar`` for pause/terrain): the reference here is a pure function of t.
+changes in flight, spline neighbours); SCurve's float32 arithmetic (this is float64);
+``vel_dt_scalar`` (pause/terrain; 1 in a plain AUTO flight). The reference here is a pure function
+of its clock; AC_WPNav's closed-loop time scaling (``_track_dt_scalar``: the clock slows when the
+vehicle lags) is the flying stack's: the rollout reads the table at the clock that
+``ArduPositionController.path_clock_rate`` advances (sims/rollout.py ``advance_path``).
 
 Planning is NumPy at build time (static); :meth:`SCurveTrajectory.at` is pure JAX (one
 ``searchsorted``, a cubic and K sine/cosine terms), jit/vmap friendly, and returns

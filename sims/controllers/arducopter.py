@@ -66,6 +66,12 @@ Handled outside this module:
     every tick for this stack, with ``dt`` the tick. The rate at which the navigation estimate
     (position, velocity, acceleration in ``Observation``) is updated, and its errors, are the
     rollout's navigation model.
+  * the S-curve clock (AC_WPNav::advance_wp_target_along_track's ``_track_dt_scalar``): this
+    module computes the rate (``path_clock_rate``, from the last tick's limited position error and
+    reference velocity); the rollout advances the reference's clock by it and reads the reference
+    table there, so the position error and the metrics are against the target the firmware would
+    log (PSC target), which runs behind the planned S-curve when the vehicle lags. ``vel_dt_scalar``
+    (pause, terrain following) is 1, as in a plain AUTO mission.
   * the IMU's gyro / accelerometer low-pass filters (INS_GYRO_FILTER / INS_ACCEL_FILTER, 20 Hz
     two-pole, AP_InertialSensor) are the sensor model's (sims/sensors.py): ``Observation.rates``
     and ``.acc`` arrive filtered.
@@ -114,7 +120,7 @@ Remaining differences from the firmware (not modelled):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import ClassVar
 
 import jax
@@ -124,8 +130,8 @@ from sims.controllers.ac_pid import (PID2DGains, PID2DState, PIDBasicGains, PIDB
                                      PIDState, pid2d_init, pid2d_step, pid_basic_init,
                                      pid_basic_step, pid_init, pid_step)
 from sims.controllers.base import AttitudeSetpoint, Observation, Reference
-from sims.controllers.discrete import (_norm, limit_accel_xy, limit_length, lowpass_alpha,
-                                       match_dtypes, sqrt_controller)
+from sims.controllers.discrete import (_norm, inv_sqrt_controller, limit_accel_xy, limit_length,
+                                       lowpass_alpha, match_dtypes, sqrt_controller)
 from sims.controllers.limits import GRAVITY_MSS, RECON, authority
 from qftjax.errors import QFTInputError
 
@@ -160,6 +166,9 @@ ARDUCOPTER_DEFAULT = {
     "PSC_ACCZ_FLTT": 0.0, "PSC_ACCZ_FLTE": 20.0, "PSC_ACCZ_FLTD": 0.0,
     "WPNAV_SPEED": 1000.0, "WPNAV_ACCEL": 250.0, "WPNAV_SPEED_UP": 250.0,
     "WPNAV_SPEED_DN": 150.0, "WPNAV_ACCEL_Z": 100.0,
+    # m/s³ (AC_WPNav: sets the time constant of the S-curve clock's track_dt_scalar, and the
+    # S-curve's jerk, which the square scenario's jerk_m_s3 plans with)
+    "WPNAV_JERK": 1.0,
 }
 # 3DR Iris+ frame-file values (sims/configs/reconstruction.md); everything else as the library
 # defaults (the frame file's VEL_Z_P 5 is the default; its PSC_VELZ filters are 4.x defaults).
@@ -256,6 +265,10 @@ class ArduPositionState:
     thr_upper: jax.Array    # () bool: throttle at its upper limit on the last tick
     thr_f: jax.Array        # () low-passed throttle (motors' 2 Hz filter)
     lean_max: jax.Array     # () althold lean-angle limit (filtered), rad
+    track_err: jax.Array    # (3,) position error of the last tick, limited as AC_P_2D/AC_P_1D
+                            # limit it (get_pos_error_NEU), m
+    vel_desired: jax.Array  # (3,) reference velocity of the last tick (get_vel_desired_NEU), m/s
+    track_scalar: jax.Array  # () AC_WPNav::_track_dt_scalar: the S-curve clock's rate (1 = real time)
 
 
 @jax.tree_util.register_dataclass
@@ -381,6 +394,8 @@ class ArduPositionController:
     # steps a position controller with this flag at every attitude tick
     runs_every_attitude_tick: ClassVar[bool] = True
     reads_acceleration: ClassVar[bool] = True      # Observation.acc (the ACCZ loop)
+    # AC_WPNav's track_dt_scalar: the rollout advances the reference's clock by path_clock_rate
+    advances_path_clock: ClassVar[bool] = True
 
     params: dict
     thr_hover: jax.Array
@@ -399,7 +414,32 @@ class ArduPositionController:
         f = jnp.zeros((), bool)
         return ArduPositionState(velxy=pid2d_init(), limit_xy=jnp.zeros(2), velz=pid_basic_init(),
                                  accz=pid_init(), started=f, vz_prev=jnp.zeros(()), thr_lower=f,
-                                 thr_upper=f, thr_f=jnp.zeros(()), lean_max=jnp.zeros(()))
+                                 thr_upper=f, thr_f=jnp.zeros(()), lean_max=jnp.zeros(()),
+                                 track_err=jnp.zeros(3), vel_desired=jnp.zeros(3),
+                                 track_scalar=jnp.ones(()))
+
+    def path_clock_rate(self, state: ArduPositionState, obs: Observation, dt: float):
+        """AC_WPNav::advance_wp_target_along_track: the rate (0-1) at which the S-curve's clock
+        advances this tick, and the new state. Along the last reference velocity's direction d,
+        raw = clamp(0.05 + (v·d - PSC_POSXY_P·e·d) / |v_ref|, 0, 1) (1 while the reference is at
+        rest), with e the last tick's limited position error and v this tick's velocity estimate;
+        the rate follows raw with the time constant WPNAV_ACCEL/WPNAV_JERK (1 s when the jerk is
+        0). The rollout (sims/rollout.py) reads the reference at the clock it advances by
+        rate·dt; as in the firmware the reference velocity and acceleration are not scaled."""
+        P = self.params
+        vt = state.vel_desired
+        n = _norm(vt)
+        moving = n > 0
+        n_s = jnp.where(moving, n, 1.0)
+        d = vt / n_s
+        e = jnp.sum(state.track_err * d)
+        v = jnp.sum(obs.vel * d)
+        raw = jnp.where(moving, jnp.clip(0.05 + (v - P["PSC_POSXY_P"] * e) / n_s, 0.0, 1.0), 1.0)
+        jerk = P["WPNAV_JERK"]
+        tc = jnp.where(jerk > 0, P["WPNAV_ACCEL"] / 100.0 / jnp.where(jerk > 0, jerk, 1.0), 1.0)
+        rate = state.track_scalar + (raw - state.track_scalar) * (dt / tc)
+        new = replace(state, track_scalar=rate)
+        return rate.astype(jnp.result_type(obs.vel)), match_dtypes(new, state)
 
     def step(self, state: ArduPositionState, obs: Observation, ref: Reference, dt: float):
         P = self.params
@@ -407,8 +447,11 @@ class ArduPositionController:
         rpos, rvel, racc = ref.pos, ref.vel, ref.acc
         started = state.started
         # --- horizontal (update_NE_controller): AC_P_2D -> AC_PID_2D -> limit_accel_xy -> lean
-        vcorr = _sqrt_controller_vec(rpos[:2] - pos[:2], P["PSC_POSXY_P"],
-                                     P["WPNAV_ACCEL"] / 100.0, None)
+        # AC_P_2D limits the error to inv_sqrt_controller(speed, P, accel) (set_limits), which
+        # limits the correction's length to WPNAV_SPEED
+        err_xy, _ = limit_length(rpos[:2] - pos[:2], inv_sqrt_controller(
+            P["WPNAV_SPEED"] / 100.0, P["PSC_POSXY_P"], P["WPNAV_ACCEL"] / 100.0))
+        vcorr = _sqrt_controller_vec(err_xy, P["PSC_POSXY_P"], P["WPNAV_ACCEL"] / 100.0, None)
         vcorr, _ = limit_length(vcorr, P["WPNAV_SPEED"] / 100.0)
         # AC_PID_2D in cm/s -> cm/s² (×0.01): in m/s the gains are unchanged, IMAX ×0.01
         gxy = PID2DGains(P["PSC_VELXY_P"], P["PSC_VELXY_I"], P["PSC_VELXY_D"], P["PSC_VELXY_FF"],
@@ -423,7 +466,13 @@ class ArduPositionController:
         limit_xy = jnp.where(limited, acc_xy, jnp.zeros_like(acc_xy))
         roll, pitch = _accel_xy_to_lean(acc_lim, obs.euler[2])
         # --- vertical (update_U_controller): AC_P_1D -> AC_PID_Basic -> AC_PID (ACCZ) -> throttle
-        vz_c = sqrt_controller(rpos[2] - pos[2], P["PSC_POSZ_P"], P["WPNAV_ACCEL_Z"] / 100.0, None)
+        # AC_P_1D: error within [inv_sqrt(-speed down), inv_sqrt(speed up)] (set_limits)
+        err_z = jnp.clip(rpos[2] - pos[2],
+                         inv_sqrt_controller(-P["WPNAV_SPEED_DN"] / 100.0, P["PSC_POSZ_P"],
+                                             P["WPNAV_ACCEL_Z"] / 100.0),
+                         inv_sqrt_controller(P["WPNAV_SPEED_UP"] / 100.0, P["PSC_POSZ_P"],
+                                             P["WPNAV_ACCEL_Z"] / 100.0))
+        vz_c = sqrt_controller(err_z, P["PSC_POSZ_P"], P["WPNAV_ACCEL_Z"] / 100.0, None)
         vz_c = jnp.clip(vz_c, -P["WPNAV_SPEED_DN"] / 100.0, P["WPNAV_SPEED_UP"] / 100.0)
         gz = PIDBasicGains(P["PSC_VELZ_P"], P["PSC_VELZ_I"], P["PSC_VELZ_D"], P["PSC_VELZ_FF"],
                            P["PSC_VELZ_IMAX"] / 100.0, P["PSC_VELZ_FLTE"], P["PSC_VELZ_FLTD"])
@@ -459,7 +508,8 @@ class ArduPositionController:
         new = ArduPositionState(velxy=velxy, limit_xy=limit_xy, velz=velz, accz=accz,
                                 started=jnp.ones((), bool), vz_prev=vel[2],
                                 thr_lower=thr_f <= 0.0, thr_upper=thr_f >= 1.0, thr_f=thr_f,
-                                lean_max=lean_next)
+                                lean_max=lean_next, track_err=jnp.concatenate([err_xy, err_z[None]]),
+                                vel_desired=rvel, track_scalar=state.track_scalar)
         return sp, match_dtypes(new, state)
 
 

@@ -63,6 +63,21 @@ def sqrt_controller(error, p, second_ord_lim, dt: float | None):
     return rate
 
 
+def inv_sqrt_controller(output, p, d_max):
+    """ArduPilot ``inv_sqrt_controller(output, p, D_max)`` (AP_Math/control.cpp): the error at
+    which :func:`sqrt_controller` (same ``p`` and limit) returns ``output``. Branches: p = 0 ->
+    output²/(2·D_max); D_max <= 0 -> output/p (0 when p is 0 too); |output| < D_max/p -> output/p;
+    else sign(output)·(D_max/(2p²) + output²/(2·D_max))."""
+    output, p, d_max = _float(output), _float(p), _float(d_max)
+    d_on, p_on = d_max > 0, p != 0
+    d_s, p_s = jnp.where(d_on, d_max, 1.0), jnp.where(p_on, p, 1.0)
+    linear = output / p_s
+    stopping = jnp.sign(output) * (0.5 * d_s / p_s ** 2 + output ** 2 / (2.0 * d_s))
+    both = jnp.where(jnp.abs(output) < d_s / p_s, linear, stopping)
+    return jnp.where(d_on, jnp.where(p_on, both, output ** 2 / (2.0 * d_s)),
+                     jnp.where(p_on, linear, 0.0))
+
+
 def _norm(v):
     """Euclidean length over the last axis, with a finite (zero) gradient at the zero vector."""
     n2 = jnp.sum(v ** 2, axis=-1)

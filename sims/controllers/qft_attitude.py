@@ -35,7 +35,12 @@ increment would push it further) plus a clamp ``|I| ≤ integrator_max_nm``; out
 ``torque_max_nm``. The prefilter IPF (order ≤ 2, Tustin, direct form II transposed) shapes the
 roll/pitch setpoint; it starts at steady state on the first tick, so a non-zero initial setpoint
 gives no step. The error uses ``obs.euler`` (the controller owns its 20 Hz filter; the sensor's
-``euler_filt`` is not used, to avoid filtering twice).
+``euler_filt`` is not used, to avoid filtering twice). ``obs.euler`` is the attitude estimate,
+which ArduPilot's EKF3 integrates from the IMU's delta angles: those accumulate the *raw* gyro
+samples (AP_InertialSensor_Backend::_notify_new_gyro_raw_sample; NavEKF3_core::readIMUData reads
+get_delta_angle), not the INS_GYRO_FILTER output, so the IMU's 20 Hz two-pole filter is not in
+this roll/pitch loop and the verifier's ``[loop]`` (without it) is the flown loop. The yaw-rate PID
+below reads ``obs.rates``, the filtered gyro, as ArduCopter's rate loops do.
 
 Yaw: ArduCopter-like AC_PID on the body yaw rate r with setpoint ``sp.yaw_rate`` (0 in the paper):
 P 0.18, I 0.018, D 0, IMAX 0.5, error filter 2.5 Hz, target filter 20 Hz; its normalised output
