@@ -13,7 +13,11 @@ A position controller whose class sets ``runs_every_attitude_tick = True`` (Ardu
 AC_PosControl: ``update_flight_mode`` is a 400 Hz fast task) is stepped at every attitude tick
 with ``dt`` = 1/att_rate_hz; between estimator updates it reads the navigation estimate
 propagated by the bias-corrected IMU acceleration (the EKF's output predictor), or the last
-measured position and velocity without a navigation model.
+measured position and velocity without a navigation model. One that also sets
+``advances_path_clock = True`` (ArduCopter: AC_WPNav's ``track_dt_scalar``) owns the reference's
+clock: each tick its ``path_clock_rate(state, obs, dt)`` (0-1) advances the clock, and the tick
+reads the reference table there (:func:`reference_at`), for the controller, the metrics and the
+recorded ``ref_pos``; other stacks read the table at the tick's time.
 Per tick: sensors -> (every pos tick) position controller -> setpoint; if
 ``Reference.use_attitude_ref`` the setpoint is (ref.euler roll, pitch, yaw_rate 0, thrust = m g of
 the true plant) instead -> attitude controller -> torques -> mixer (+ clipping) -> rotor commands,
