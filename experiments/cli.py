@@ -6,6 +6,12 @@ module defines ``NAME`` (the sub-command), ``HELP`` (one line), ``add_arguments(
 one line on stderr (the last: open progress bars are closed first) naming the file, the key,
 the value and what is allowed. Ctrl-C (exit 130) and SIGTERM (exit 143) raise KeyboardInterrupt
 in the command, which stops after its current chunk or stage, keeping what is complete.
+
+A command with an ``--out`` holds that directory for its whole run (:mod:`experiments.out_lock`;
+``LOCK_OUT = False`` in a command module opts out): a second process on it, or an unwritable
+location, is refused at once (exit 2). A disk that fills up, or turns read-only, during the run
+exits 4 with one line naming the path (:func:`experiments.output.storage_message`); atomic
+outputs are discarded, so nothing incomplete looks finished.
 """
 from __future__ import annotations
 
@@ -19,6 +25,8 @@ import sys
 from qftjax.errors import NumericalError, QFTInputError
 
 import experiments.commands as _commands
+
+STORAGE_EXIT = 4        # the output could not be written (disk full, read-only, no permission)
 
 
 def _command_modules():
@@ -41,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     for mod in _command_modules():
         p = sub.add_parser(mod.NAME, help=mod.HELP, description=mod.HELP)
         mod.add_arguments(p)
-        p.set_defaults(_run=mod.run)
+        p.set_defaults(_run=mod.run, _lock_out=getattr(mod, "LOCK_OUT", True))
     return parser
 
 
@@ -97,12 +105,21 @@ def _final(message: str) -> None:
     sys.stderr.flush()
 
 
+def _output_held(args):
+    """The lock of the command's ``--out`` (none for a command without one, or opted out)."""
+    out = getattr(args, "out", None)
+    if not (out and getattr(args, "_lock_out", False)):
+        return contextlib.nullcontext()
+    from experiments.out_lock import hold
+    return hold(out)
+
+
 def main(argv: list[str] | None = None) -> int:
     _configure_runtime()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        with interrupt_signals():
+        with interrupt_signals(), _output_held(args):
             return int(args._run(args) or 0)
     except QFTInputError as exc:
         _final(f"qftjax {args.command}: error: {exc.one_line()}")
@@ -115,6 +132,12 @@ def main(argv: list[str] | None = None) -> int:
         _final(f"qftjax {args.command}: stopped ({name}); completed work is kept and a re-run "
                "(with --resume where the command has it) continues")
         return 128 + int(_Stop.signum)
+    except OSError as exc:
+        from experiments.output import is_storage_error, storage_message
+        if not is_storage_error(exc):
+            raise
+        _final(f"qftjax {args.command}: error: {storage_message(exc, getattr(args, 'out', None))}")
+        return STORAGE_EXIT
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ platform)."""
 from __future__ import annotations
 
 import contextlib
+import errno
 import functools
 import json
 import os
@@ -53,8 +54,33 @@ def write_json(path: str | os.PathLike, data) -> None:
     text = json.dumps(json_ready(data), indent=2)
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text + "\n")
+    try:
+        tmp.write_text(text + "\n")
+    except BaseException:           # e.g. a full disk: no half-written temporary file is left
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
     os.replace(tmp, path)           # a reader sees the old file or the new one, never half of one
+
+
+# errors of the storage, not of the program: the CLI reports them in one line (exit 4)
+STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG})
+
+
+def is_storage_error(exc: BaseException) -> bool:
+    """True for an OSError of the disk (full, quota, read-only, no permission, file too large)."""
+    return isinstance(exc, OSError) and (exc.errno in STORAGE_ERRNOS or "No space left on device" in str(exc))
+
+
+def storage_message(exc: OSError, out=None) -> str:
+    """One line naming the path that could not be written (the output directory when the OS
+    error names none: a failed write() does not) and what is left of the output."""
+    reason = exc.strerror or " ".join(str(exc).split())
+    if out is None:
+        return f"cannot write {exc.filename or 'the output'}: {reason}"
+    where, it = (exc.filename, f"--out {out}") if exc.filename else (f"--out {out}", "it")
+    return (f"cannot write {where}: {reason}; {it} was not completed (partial files are discarded, finished "
+            "stages and chunks kept): free space or choose another --out, then re-run")
 
 
 @contextlib.contextmanager

@@ -6,7 +6,8 @@ Layering: :mod:`qftjax.config` parses the QFT sections (``[plant]``, ``[template
 ``[wind]``, ``[sensors]``, ``[sim]``, ``[attitude]``, ``[fuzzy]``, ``[arducopter]`` and
 ``[scenarios.*]``. The vehicle is described once: without ``[plant]`` the attitude-axis QFT
 plant set is derived from ``[vehicle]`` (:func:`sims.vehicle.axis_model.attitude_plant`,
-``[design] axis = "pitch"`` or ``"roll"``); a file with both is refused. The flown loop is
+``[design] axis = "pitch"`` or ``"roll"``); a file with both, or with neither, is refused (an
+empty ``[vehicle]`` table states the built-in quadrotor). The flown loop is
 ``[loop]`` (``qftjax.loop.SampledLoop``): the verifier, the tuner, the flown QFT controller and
 the simulator's attitude tick all read that one object.
 """
@@ -98,6 +99,11 @@ def parse_study(raw: dict, text: str = "", source: str = "") -> StudyConfig:
     check_keys(raw, tuple(_qft_names()) + SIM_SECTIONS + TOOL_SECTIONS, "")
     design = dict(table(raw.get("design", {}), "design"))
     axis = choice(design.pop("axis", "pitch"), "design.axis", sorted(AXIS_INERTIA))
+    if "plant" not in raw and "vehicle" not in raw:
+        raise QFTInputError("plant", None, "a [plant] section (num, den, [plant.parameters]) for a QFT "
+                            "problem, or a [vehicle] section for the quadrotor study (its attitude plant set "
+                            "is derived from it; an empty [vehicle] flies the built-in [RECON] quadrotor); "
+                            "the file has neither")
     if "plant" in raw and "vehicle" in raw:
         raise QFTInputError("plant", "[plant] and [vehicle]", "describe the vehicle once: drop [plant] "
                             "(the attitude-axis plant set is derived from [vehicle]: I (iyy or ixx) and "

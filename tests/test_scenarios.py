@@ -185,7 +185,8 @@ def test_shipped_config_sections_equal_code_defaults():
     for name in SCENARIOS:
         assert st.scenario(name).to_dict() == DEFAULTS[name]
     stacks, _ = build_stacks(st)
-    minimal = tomllib.loads("[design]\n" + BASE.split("[design]\n")[1])   # no [plant], no [vehicle]
+    # no [plant]; an empty [vehicle] (the built-in quadrotor: a study must state its vehicle)
+    minimal = tomllib.loads("[vehicle]\n[design]\n" + BASE.split("[design]\n")[1])
     default, _ = build_stacks(parse_study(minimal))
     for st_name in ("qft_fuzzy", "arducopter"):
         a = jax.tree_util.tree_leaves(stacks[st_name])

@@ -13,6 +13,9 @@ from experiments.output import write_json
 
 NAME = "bench"
 HELP = "run benchmarks (each against a baseline measured in the same run) and write JSON"
+# --out is a shared folder of one <name>.json per benchmark (each written atomically): two bench
+# processes may write different benchmarks to it at once, so it is not locked
+LOCK_OUT = False
 
 
 def available() -> dict:

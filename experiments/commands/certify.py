@@ -92,13 +92,18 @@ def _flat_seeds(seeds: dict, prefix="recorded") -> dict:
 
 def run(args) -> int:
     from sims.montecarlo.certify import check_fresh_seed, certify_seeds
+    from optimize.joint.config import tuning_config
     study = _overrides(load_study(args.config), args)     # every input checked before any work
     cfg = study.certify
     used = certify_seeds(study)
+    used.update({f"tuning.seeds.{k}": v for k, v in tuning_config(study).seeds.items()})   # as config check
     given = _design_from(args.design, study)
     if given is not None:
         used.update(_flat_seeds(given[2]))
-    check_fresh_seed(cfg.seed, used)
+    try:
+        check_fresh_seed(cfg.seed, used)
+    except QFTInputError as exc:
+        raise exc.in_file(study.source) from None
     if cfg.executor == "ray":
         from qftjax.optional import require_installed
         require_installed("ray", "--executor ray (the certificate's chunks as Ray tasks)")

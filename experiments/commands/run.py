@@ -19,7 +19,7 @@ from pathlib import Path
 
 from qftjax.errors import QFTInputError
 
-from experiments.output import atomic_output_dir, provenance, write_json
+from experiments.output import atomic_output_dir, is_storage_error, provenance, write_json
 from experiments.report.failures import failure_headline, fix_hint
 
 NAME = "run"
@@ -315,6 +315,8 @@ def run(args) -> int:
             write_json(out / "summary.json", {**summary, "interrupted_in": name})
             raise
         except Exception as exc:          # a stage failure is reported, the finished stages kept
+            if is_storage_error(exc):     # the disk, not the stage: every later write fails too
+                raise
             failed = name
             summary["stage_status"][name] = {"status": "failed", "error": f"{type(exc).__name__}: {exc}",
                                              "fix": fix_hint(exc, name),
@@ -348,7 +350,10 @@ def _check_certificate_seed(study) -> None:
     from sims.montecarlo.certify import certify_seeds, check_fresh_seed
     used = certify_seeds(study)
     used.update({f"tuning.seeds.{k}": v for k, v in tuning_config(study).seeds.items()})
-    check_fresh_seed(study.certify.seed, used)
+    try:
+        check_fresh_seed(study.certify.seed, used)
+    except QFTInputError as exc:
+        raise exc.in_file(study.source) from None
 
 
 def _passed(name: str, r: dict) -> bool:

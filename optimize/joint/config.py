@@ -128,7 +128,55 @@ class TuningConfig:
 
 def tuning_config(study) -> TuningConfig:
     """The typed ``[tuning]`` of a study (its raw TOML text is parsed again; the section is
-    optional)."""
+    optional), its flight batches checked against the memory budget; an error names the file."""
     from qftjax.config import parse_toml
+    from qftjax.errors import QFTInputError
     raw = parse_toml(study.text, study.source) if study.text else {}
-    return TuningConfig.from_dict(raw.get("tuning"))
+    try:
+        cfg = TuningConfig.from_dict(raw.get("tuning"))
+        check_tuning_budget(cfg, study)
+    except QFTInputError as exc:
+        raise (exc.in_file(study.source) if study.source else exc) from None
+    return cfg
+
+
+# Memory of one simulated flight per position tick in a batch (float32; float64 doubles it): the
+# carry the per-tick checkpointed gradient keeps, plus the recorded time series. XLA's memory
+# analysis of the hover gradient (paper study, batches of 8 and 32 flights, 2 s) gives 363 B per
+# flight and tick; rounded up. Validation and test flights (forward only) are counted the same.
+FLIGHT_TICK_BYTES = 512
+
+
+def check_tuning_budget(cfg: TuningConfig, study) -> None:
+    """Refuse (at load, before anything is compiled) a [tuning] whose largest simulator batch
+    would not fit in the memory budget (``qftjax.config.budget``), naming the key that makes it
+    large: each training case flies ``train_plants × train_wind`` flights of
+    ``train_duration_s``; validation and test fly ``*_plants × *_wind`` flights of the longest
+    evaluation case (cases run one after another, so the largest one sets the peak)."""
+    import math
+
+    from qftjax.config.budget import require_product_fits
+    from optimize.joint.flights import CASES, EVAL_CASES
+    from sims import scenarios as sc
+    default = TuningConfig()
+    rate = study.sim.pos_rate_hz
+    per_tick = FLIGHT_TICK_BYTES * (2 if study.sim.dtype == "float64" else 1)
+    ticks = math.ceil(cfg.train_duration_s * rate - 1e-9)
+    n = cfg.train_plants * cfg.train_wind
+    require_product_fits([("tuning.train_plants", cfg.train_plants, cfg.train_plants / default.train_plants),
+                          ("tuning.train_wind", cfg.train_wind, cfg.train_wind / default.train_wind),
+                          ("tuning.train_duration_s", cfg.train_duration_s,
+                           cfg.train_duration_s / default.train_duration_s)],
+                         f"a training batch of {n:.3g} flights × {ticks:.3g} position ticks",
+                         float(n) * ticks * per_tick)
+    durations = []
+    for name in EVAL_CASES:
+        scen, case = CASES[name]
+        durations += [c[5] for c in sc._cases(scen, study.scenario(scen).to_dict()) if c[0] == case]
+    ticks = math.ceil(max(durations) * rate - 1e-9)
+    for split in ("validation", "test"):
+        P, W = getattr(cfg, f"{split}_plants"), getattr(cfg, f"{split}_wind")
+        require_product_fits([(f"tuning.{split}_plants", P, P / getattr(default, f"{split}_plants")),
+                              (f"tuning.{split}_wind", W, W / getattr(default, f"{split}_wind"))],
+                             f"a {split} batch of {P * W:.3g} flights × {ticks:.3g} position ticks "
+                             f"(the longest {split} case, {max(durations):.3g} s)", float(P * W) * ticks * per_tick)

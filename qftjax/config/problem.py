@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from qftjax.config.budget import check_problem_budget
+from qftjax.config.budget import DEFAULT_STARTS, check_problem_budget
 from qftjax.config.files import QFT_PRESETS, parse_toml, read_config_text, text_sha256
 from qftjax.config.schema import (boolean, check_keys, choice, integer, number, number_list,
                                   numeric_leaves, table)
@@ -208,10 +208,26 @@ def _parse_tune(tune, loop: SampledLoop | None) -> dict:
             check_keys(v, TUNE_STRUCTURE_KEYS, f)
             for kk, vv in v.items():
                 boolean(vv, f"{f}.{kk}") if kk == "proper" else integer(vv, f"{f}.{kk}", lo=0, hi=8)
+            _check_prefilter_structure(v, f)
     if tune.get("discrete") and loop is None:
         raise QFTInputError("design.tune.discrete", True, "tuning the sampled loop needs a [loop] section "
                             "(rate_hz, derivative_filter_hz, ...); or set discrete = false")
     return dict(tune)
+
+
+def _check_prefilter_structure(v: dict, field: str) -> None:
+    """A tuned prefilter (``[design.tune.prefilter]``, the counts of optimize.structures with its
+    prefilter defaults: no integrator, one real pole) is proper: zeros <= poles."""
+    n = lambda key, default=0: int(v.get(key, default))  # noqa: E731
+    if n("integrators"):
+        raise QFTInputError(f"{field}.integrators", v["integrators"], "0: a prefilter has no integrators "
+                            "(it is DC-gain normalised, F(0) = 1)")
+    zeros = n("real_zeros") + 2 * n("complex_zeros") + n("lead_lag") + 2 * n("notch")
+    poles = n("real_poles", 1) + 2 * n("complex_poles") + n("lead_lag") + 2 * n("notch")
+    if zeros > poles:
+        raise QFTInputError(field, f"{zeros} zeros > {poles} poles", "a proper prefilter: real_zeros + "
+                            "2 complex_zeros <= real_poles (default 1) + 2 complex_poles (lead_lag and "
+                            "notch add as many poles as zeros)")
 
 
 def _check_spec_models(s: Spec, sd: dict, field: str) -> None:
@@ -354,7 +370,7 @@ def parse_config(raw: dict, *, plant: UncertainPlant | None = None, extra_sectio
     check_problem_budget(template_method=tcfg.method, template_n=tcfg.n, n_uncertain=len(plant.box.uncertain),
                          n_design_freqs=freqs.size, phase_step_deg=step, n_verify_random=vcfg.n_random,
                          n_verify_freqs=vcfg.n_frequencies,
-                         n_starts=None if tune is None else int(tune.get("n_starts", 64)))
+                         n_starts=None if tune is None else int(tune.get("n_starts", DEFAULT_STARTS)))
     return ProblemConfig(str(raw.get("name", "unnamed")), plant, specs, freqs, step, ctrl, pre, tune,
                          tcfg, vcfg, loop, source, text_sha256(text) if text else "", text,
                          "[RECON]" in text)
