@@ -129,6 +129,9 @@ class _NoClock(ac.ArduPositionController):
     advances_path_clock: ClassVar[bool] = False
 
 
+FLIGHT_S = 4.0     # one flight length for both closed-loop tests: two compiled programs in all
+
+
 def _fly(pos_ctrl, att_ctrl, ref, duration):
     cfg = SimConfig(duration_s=duration, dtype="float64", record_every=4, sensor_noise=False,
                     turbulence=False)
@@ -148,7 +151,7 @@ def test_constant_reference_flies_exactly_as_without_the_clock():
     is the same table row and the flight the same to rounding (two XLA programs: 1e-12 relative)."""
     pc, att = ac.from_config()
     ref = constant_reference((0.0, 0.0, 5.0), dtype=jnp.float64)
-    a, b = _fly(pc, att, ref, 1.0), _fly(_no_clock(pc), att, ref, 1.0)
+    a, b = _fly(pc, att, ref, FLIGHT_S), _fly(_no_clock(pc), att, ref, FLIGHT_S)
     np.testing.assert_array_equal(np.asarray(a.series["ref_pos"]), np.asarray(b.series["ref_pos"]))
     for k in ("pos", "euler"):
         np.testing.assert_allclose(np.asarray(a.series[k]), np.asarray(b.series[k]), rtol=1e-12,
@@ -158,12 +161,12 @@ def test_constant_reference_flies_exactly_as_without_the_clock():
 
 
 def test_lagging_vehicle_slows_the_clock():
-    """A 20 m leg at 10 m/s from rest: the vehicle lags the S-curve, so the firmware's reference
+    """A 20 m leg at 10 m/s from rest (the first 4 s): the vehicle lags the S-curve, so the firmware's reference
     runs behind the planned one: the recorded reference is the plan at an earlier time, never
     ahead, and moves forward monotonically."""
     pc, att = ac.from_config()
     tr = plan_waypoints((0.0, 0.0, 5.0), [(20.0, 0.0, 5.0)], 10.0, 2.5, dtype=jnp.float64)
-    a, b = _fly(pc, att, tr, 6.0), _fly(_no_clock(pc), att, tr, 6.0)
+    a, b = _fly(pc, att, tr, FLIGHT_S), _fly(_no_clock(pc), att, tr, FLIGHT_S)
     ra, rb = np.asarray(a.series["ref_pos"])[..., 0], np.asarray(b.series["ref_pos"])[..., 0]
     assert np.all(ra <= rb + 1e-12)
     assert np.max(rb - ra) > 0.05
