@@ -2,7 +2,9 @@
 
 Sub-commands live in :mod:`experiments.commands`, one module each, discovered at start-up. A
 module defines ``NAME`` (the sub-command), ``HELP`` (one line), ``add_arguments(parser)`` and
-``run(args) -> int``. Bad input (:class:`qftjax.errors.QFTInputError`) exits with code 2 and
+``run(args) -> int``, and imports nothing heavy (JAX, the simulator) at module level: its
+``run`` does. An optional ``light(args) -> bool`` marks invocations that compute nothing (no
+64-bit JAX or plotting set-up). Bad input (:class:`qftjax.errors.QFTInputError`) exits with code 2 and
 one line on stderr (the last: open progress bars are closed first) naming the file, the key,
 the value and what is allowed. Ctrl-C (exit 130) and SIGTERM (exit 143) raise KeyboardInterrupt
 in the command, which stops after its current chunk or stage, keeping what is complete.
@@ -49,12 +51,16 @@ def build_parser() -> argparse.ArgumentParser:
     for mod in _command_modules():
         p = sub.add_parser(mod.NAME, help=mod.HELP, description=mod.HELP)
         mod.add_arguments(p)
-        p.set_defaults(_run=mod.run, _lock_out=getattr(mod, "LOCK_OUT", True))
+        p.set_defaults(_run=mod.run, _lock_out=getattr(mod, "LOCK_OUT", True),
+                       _light=getattr(mod, "light", None))
     return parser
 
 
 def _configure_runtime() -> None:
-    """The command's global choices (the library makes none): 64-bit JAX, headless plots."""
+    """The command's global choices (the library makes none): 64-bit JAX, headless plots. Made
+    after parsing and before the command runs (command modules import no JAX at module level, so
+    ``--help`` and the light commands start fast); skipped for a command whose ``light(args)``
+    says it computes nothing (``config list``/``show``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -115,9 +121,11 @@ def _output_held(args):
 
 
 def main(argv: list[str] | None = None) -> int:
-    _configure_runtime()
     parser = build_parser()
     args = parser.parse_args(argv)
+    light = getattr(args, "_light", None)
+    if not (light is not None and light(args)):
+        _configure_runtime()
     try:
         with interrupt_signals(), _output_held(args):
             return int(args._run(args) or 0)

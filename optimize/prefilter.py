@@ -44,62 +44,6 @@ def prefilter_bands(plant, structure: Structure, theta, specs, samples: dict, de
     return out
 
 
-def _seeds(structure: Structure, bands, n: int, seed: int):
-    w_all = np.concatenate([b["w"][b["hi_db"] < -3.0] for b in bands]) if bands else np.array([1.0])
-    w_bw = float(np.min(w_all)) if w_all.size else 1.0
-    rng = np.random.default_rng(seed)
-    grid = w_bw * np.logspace(-1.0, 1.0, n)
-    out = []
-    for i, wb in enumerate(grid):
-        th = structure.from_roots(None, [wb * 2.0] * structure.n_real_zeros,
-                                  [wb * (1.0 + 0.7 * j) for j in range(structure.n_real_poles)],
-                                  [(wb * 2.0, 0.7)] * structure.n_complex_zeros,
-                                  [(wb, 0.7)] * structure.n_complex_poles)
-        out.append(th + (0.1 * rng.standard_normal(th.shape) if i % 2 else 0.0))
-    return np.asarray(out)
-
-
-def tune_prefilter(structure: Structure, bands: list[dict], n_starts: int = 32, steps: int = 400,
-                   seed: int = 0, tau_db: float = 0.1):
-    """Returns (theta (n,), worst band margin dB, per-start margins). Margin >= 0 means every
-    plant's |F·T| lies inside [TL, TU] on the checked grid."""
-    if not bands:
-        th = _seeds(structure, bands, 1, seed)[0]
-        return th, float("inf"), np.array([np.inf])
-    ws = [jnp.asarray(b["w_eval"]) for b in bands]
-    los = [jnp.asarray(b["lo_db"]) for b in bands]
-    his = [jnp.asarray(b["hi_db"]) for b in bands]
-
-    def margins(th):
-        ms = []
-        for w, lo, hi in zip(ws, los, his):
-            f = 20 * jnp.log10(jnp.abs(structure.freqresp(th, w)))
-            ms.append(jnp.minimum(f - lo, hi - f))
-        return jnp.concatenate(ms)
-
-    def loss(th):
-        return tau_db * jax.nn.logsumexp(-margins(th) / tau_db)
-
-    opt = optax.adam(0.05)
-
-    @jax.jit
-    def run(th0):
-        def one(th):
-            def body(c, _):
-                t, s = c
-                g = jax.grad(loss)(t)
-                upd, s = opt.update(jnp.where(jnp.isfinite(g), g, 0.0), s, t)
-                return (jnp.clip(optax.apply_updates(t, upd), -12, 12), s), None
-            (t, _), _ = jax.lax.scan(body, (th, opt.init(th)), None, length=steps)
-            return t, jnp.min(margins(t))
-        return jax.vmap(one)(th0)
-
-    th, m = run(jnp.asarray(_seeds(structure, bands, n_starts, seed)))
-    th, m = np.asarray(th), np.asarray(m)
-    i = int(np.argmax(m))
-    return th[i], float(m[i]), m
-
-
 def prefilter_tf(structure: Structure, theta) -> TransferFunction:
     return controller_tf(structure, theta)
 

@@ -11,7 +11,7 @@
    and the reference; then the ``n_polish`` best points are polished by SLSQP on the exact
    margins (:mod:`optimize.polish`);
 3. the prefilter fit (:mod:`optimize.prefilter`);
-4. the worst-case plant search over the box (:mod:`optimize.worst_case`) and the classical
+4. the worst-case plant search over the box (:mod:`optimize.worst_plant_search`) and the classical
    verifier ``qftjax.verify.verify``; violating plants are added to the template and the
    round repeats.
 
@@ -28,6 +28,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from qftjax.config import VerificationConfig
+from qftjax.config.budget import DEFAULT_STARTS
 from qftjax.verify import _bucket, verify
 from qftjax.errors import QFTInputError
 from qftjax.linear.tf import TransferFunction
@@ -39,7 +40,7 @@ from optimize.prefilter import prefilter_bands, prefilter_tf, refine_prefilter, 
 from optimize.seeding import classical_seeds
 from optimize.solver import SolverOptions, make_solver
 from optimize.structures import DEFAULT_PREFILTER, Structure, jitted, search_box
-from optimize.worst_case import make_margin_fn, worst_case_search
+from optimize.worst_plant_search import make_margin_fn, worst_case_search
 
 _OPTION_KEYS = {"n_starts", "seed", "margin_db", "max_rounds", "n_sobol", "n_dense", "discrete", "rate_hz",
                 "derivative_filter_hz", "delay_samples", "n_outer", "n_inner", "lbfgs_steps", "learning_rate",
@@ -49,7 +50,7 @@ _OPTION_KEYS = {"n_starts", "seed", "margin_db", "max_rounds", "n_sobol", "n_den
 
 @dataclass(frozen=True)
 class TuneOptions:
-    n_starts: int = 16
+    n_starts: int = DEFAULT_STARTS          # one definition: the memory budget sizes this default
     seed: int = 0
     max_rounds: int = 4
     n_sobol: int = 8                        # template: nominal + vertices + n_sobol Sobol points
@@ -243,7 +244,7 @@ class _TuneState:
     ver: dict | None = None             # last verifier report
     t_verify: float = 0.0
     init_theta: np.ndarray | None = None
-    margin_fn: object = None            # optimize.worst_case.MarginFn of the worst-case search, built once
+    margin_fn: object = None            # optimize.worst_plant_search.MarginFn of the worst-case search, built once
 
 
 def _setup(plant, specs, design_omegas, structure: Structure, options: TuneOptions, reference
@@ -467,12 +468,6 @@ def _augment(S: _TuneSetup, st: _TuneState, bad: dict):
     st.theta0 = np.concatenate([st.theta[order[: n // 2]], S.seeds[: n - n // 2]])
 
 
-def _round(S: _TuneSetup, st: _TuneState, r: int, bar, verify_result: bool) -> bool:
-    """One round (search, prefilter, worst case, verification, augmentation); True = stop."""
-    problem, n_cap, rec, times = _search(S, st, r, bar)
-    return _finish_round(S, st, r, problem, n_cap, rec, times, verify_result)
-
-
 def _finish_round(S: _TuneSetup, st: _TuneState, r: int, problem, n_cap: int, rec: dict, times,
                   verify_result: bool) -> bool:
     """The stages of round r after its search (prefilter, worst case, verification,
@@ -582,30 +577,34 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
 
 def _save_round_checkpoint(path, key: str, next_round: int, st: _TuneState, searched: dict | None = None) -> None:
     """The state after a completed round, or (``searched``: that round's search record) after the
-    search of round ``next_round``, the costly stage; the compiled margin function is rebuilt."""
-    import os
+    search of round ``next_round``, the costly stage; the compiled margin function is rebuilt.
+    Stored as a checked record (:mod:`qftjax.integrity`: checksum, version, the key's hash)."""
     import pickle
-    from pathlib import Path
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+
+    from qftjax import integrity
     state = {k: v for k, v in vars(st).items() if k != "margin_fn"}
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_bytes(pickle.dumps({"key": key, "next_round": next_round, "state": state, "searched": searched}))
-    os.replace(tmp, path)
+    payload = pickle.dumps({"key": key, "next_round": next_round, "state": state, "searched": searched})
+    integrity.write_record(path, payload, kind="tuner", config_hash=integrity.config_digest(key))
     from qftjax.testhooks import pause_after_checkpoint
     pause_after_checkpoint("tuner")
 
 
 def _load_round_checkpoint(path, key: str):
-    """(round, state, that round's search record or None) of a checkpoint with the same key, else None."""
+    """(round, state, that round's search record or None) of a checkpoint with the same key, else
+    None; a checkpoint failing its check (corrupt, older version, other key) is reported in one
+    line and moved aside, and the tuning starts over."""
     import pickle
-    from pathlib import Path
-    path = Path(path)
-    if not path.is_file():
+
+    from qftjax import integrity
+    payload = integrity.load_valid(path, kind="tuner", config_hash=integrity.config_digest(key),
+                                   what="tuner checkpoint", action="tuning from the first round")
+    if payload is None:
         return None
     try:
-        d = pickle.loads(path.read_bytes())
-    except (pickle.UnpicklingError, EOFError, AttributeError, ValueError):
+        d = pickle.loads(payload)
+    except Exception as exc:   # intact bytes this code cannot load (e.g. a class that moved)
+        integrity.discard(integrity.InvalidRecord(path, "unparsable", f"unloadable pickle ({exc!r})"),
+                          "tuner checkpoint", "tuning from the first round")
         return None
     if d.get("key") != key:
         return None

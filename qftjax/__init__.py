@@ -10,8 +10,6 @@ Public API (``import qftjax``): the names in ``__all__``; sub-modules for the re
 """
 from __future__ import annotations
 
-import jax
-
 from qftjax.errors import QFTInputError
 
 __version__ = "0.1.0"
@@ -19,11 +17,15 @@ __version__ = "0.1.0"
 
 def enable_x64() -> None:
     """Switch JAX to 64-bit mode (needed by templates, bounds and verification)."""
+    import jax
+
     jax.config.update("jax_enable_x64", True)
 
 
 def require_x64(what: str) -> None:
     """Raise a clear error when 64-bit mode is off (frequency-domain work would lose precision)."""
+    import jax
+
     if not jax.config.jax_enable_x64:
         raise QFTInputError(what, "jax_enable_x64 = False",
                             "64-bit mode: call qftjax.enable_x64() (or "

@@ -627,10 +627,6 @@ def _normalise(lo, hi, blo, bhi):
     return lo, hi, blo, bhi
 
 
-def _np_db(x):
-    return 20.0 * np.log10(x)
-
-
 # ------------------------------------------------------------------- distance for tuners
 def _interp_phase(arr, phases_deg, phi_deg):
     """Linear interpolation along the last (phase) axis, periodic with 360 deg."""

@@ -9,7 +9,6 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import qmc
 
 from qftjax.errors import QFTInputError
 
@@ -154,6 +153,7 @@ class ParameterBox:
         elif method == "uniform":
             unit = np.random.default_rng(seed).random((n, d))
         else:
+            from scipy.stats import qmc        # lazy: scipy.stats takes ~0.4 s to import
             unit = qmc.Sobol(d, scramble=True, seed=seed).random(n)
         full = np.repeat(self.nominal[None], unit.shape[0], axis=0)
         for j, i in enumerate(unc):

@@ -22,8 +22,6 @@ import jax.numpy as jnp
 from sims.controllers.base import Observation
 from qftjax.errors import require
 
-N_NOISE = 12  # euler 3, rates 3, pos 3, vel 3
-
 
 @dataclass(frozen=True)
 class SensorConfig:

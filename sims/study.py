@@ -15,10 +15,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-from qftjax.config import ProblemConfig, parse_config, parse_toml, read_config_text, shipped_configs
+from qftjax.config import ProblemConfig, parse_config, parse_toml, read_config_text
 from qftjax.config.schema import check_keys, choice, table
 from qftjax.errors import QFTInputError
 from qftjax.loop import SampledLoop
+from sims.configs import STUDY_PRESETS, shipped_studies   # the presets (light; re-exported here)
 from sims.controllers.arducopter import ArduCopterConfig
 from sims.controllers.fuzzy_position import FuzzyPositionConfig
 from sims.controllers.qft_attitude import AttitudeConfig
@@ -35,7 +36,6 @@ SIM_SECTIONS = ("vehicle", "wind", "sensors", "sim", "attitude", "fuzzy", "arduc
                 "certify", "navigation")
 # sections read by a tool of their own (optimize.joint.config parses [tuning]); accepted here
 TOOL_SECTIONS = ("tuning",)
-STUDY_PRESETS = ("sims.configs", "qftjax.configs")   # quadrotor studies, then QFT textbook problems
 
 
 @dataclass(frozen=True)
@@ -79,10 +79,6 @@ class StudyConfig:
         p = replace(self.problem, controller=controller,
                     prefilter=self.problem.prefilter if prefilter is None else prefilter)
         return replace(self, problem=p)
-
-
-def shipped_studies() -> list[str]:
-    return shipped_configs(STUDY_PRESETS)
 
 
 def load_study(path_or_name: str = "paper") -> StudyConfig:

@@ -3,7 +3,6 @@ ends at the same θ, bit for bit, as an uninterrupted run with the same seeds (t
 from __future__ import annotations
 
 import os
-import pickle
 import signal
 import subprocess
 import sys
@@ -34,9 +33,8 @@ def _cmd(cfg, out, cache, *extra):
 
 
 def _theta(out: Path):
-    with open(out / "checkpoint.pkl", "rb") as fh:
-        st = pickle.load(fh)
-    return st
+    from optimize.joint.train import load_checkpoint
+    return load_checkpoint(out / "checkpoint.pkl", config_hash=None)   # a checked record (qftjax.integrity)
 
 
 @pytest.mark.slow

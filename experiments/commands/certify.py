@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 
 from qftjax.errors import QFTInputError
-from sims.study import load_study
 
 from experiments.output import atomic_output_dir, write_json
 
@@ -93,6 +92,7 @@ def _flat_seeds(seeds: dict, prefix="recorded") -> dict:
 def run(args) -> int:
     from sims.montecarlo.certify import check_fresh_seed, certify_seeds
     from optimize.joint.config import tuning_config
+    from sims.study import load_study
     study = _overrides(load_study(args.config), args)     # every input checked before any work
     cfg = study.certify
     used = certify_seeds(study)

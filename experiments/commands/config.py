@@ -1,8 +1,8 @@
 """``qftjax config``: list and print the shipped configurations."""
 from __future__ import annotations
 
-from qftjax.config import shipped_config_text
-from sims.study import STUDY_PRESETS, load_study, shipped_studies
+from qftjax.config.files import shipped_config_text
+from sims.configs import STUDY_PRESETS, shipped_studies
 
 NAME = "config"
 HELP = "list, show or check configurations (shipped presets or your own TOML)"
@@ -18,6 +18,12 @@ def add_arguments(p):
     c.add_argument("path")
 
 
+def light(args) -> bool:
+    """``list`` and ``show`` only read files: the CLI skips its JAX set-up (``check`` parses and
+    validates the study, which builds JAX transfer functions in 64-bit mode)."""
+    return args.action in ("list", "show")
+
+
 def run(args) -> int:
     if args.action == "list":
         for n in shipped_studies():
@@ -25,6 +31,7 @@ def run(args) -> int:
     elif args.action == "show":
         print(shipped_config_text(args.name, STUDY_PRESETS), end="")
     else:
+        from sims.study import load_study
         st = load_study(args.path)
         _check_tool_sections(st)
         cfg = st.problem

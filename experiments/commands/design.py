@@ -4,8 +4,6 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from sims.study import load_study
-
 from experiments.output import atomic_output_dir
 
 NAME = "design"
@@ -28,6 +26,7 @@ def run(args) -> int:
     from optimize.compile_cache import enable
     enable(args.compile_cache)
     from experiments.design_study import run_design
+    from sims.study import load_study
 
     cfg = load_study(args.config).problem       # the whole file is validated first
     out = Path(args.out)

@@ -12,13 +12,11 @@ import dataclasses
 import math
 from pathlib import Path
 
-import jax
 import numpy as np
 
 import qftjax
 from experiments.output import atomic_output_dir, write_json
 from qftjax.errors import QFTInputError
-from qftjax.fuzzy import LABELS, mf_vertices, universe
 
 NAME = "fuzzy-surface"
 HELP = "Export the fuzzy position controllers: membership functions, rule tables, control surfaces."
@@ -72,6 +70,7 @@ def _load(path):
 
 def _variable(bp, gain, offset, unit, scale, lo=None, hi=None):
     """JSON description of one variable; physical value = (offset + gain·normalised)·scale."""
+    from qftjax.fuzzy import LABELS, mf_vertices
     bp_n = np.asarray(bp, float)
     phys = lambda v: (offset + gain * v) * scale  # noqa: E731
     mfs = {}
@@ -84,6 +83,7 @@ def _variable(bp, gain, offset, unit, scale, lo=None, hi=None):
 
 
 def describe(axis, ctrl, range_e, range_r):
+    from qftjax.fuzzy import LABELS, universe
     command, unit, scale, relation = _AXES[axis]
     out_lo, out_hi = (float(v) for v in universe(ctrl.out_bp, *ctrl.out_range))
     g_out, off = float(ctrl.out_gain), float(ctrl.out_offset)
@@ -109,6 +109,7 @@ def describe(axis, ctrl, range_e, range_r):
 
 
 def surface(ctrl, range_e, range_r, n):
+    import jax
     e = np.linspace(-range_e, range_e, n)
     r = np.linspace(-range_r, range_r, n)
     E, R = np.meshgrid(e, r, indexing="ij")

@@ -31,7 +31,9 @@ computation as the local run. Writes ``sweep.csv``, ``sweep.json`` and one plot 
 Interruption: each finished variant is checkpointed (``.<out>.sweep-checkpoint/``; locally as
 soon as it finishes, with Ray when its chunk returns); after Ctrl-C or SIGTERM, ``--resume``
 reuses the finished variants (same variant config, same options) and tunes the rest, giving
-the same final result as an uninterrupted run.
+the same final result as an uninterrupted run. Each ``variant_<i>.json`` has a header
+``variant_<i>.json.meta`` (:mod:`qftjax.integrity`: checksum, version, the variant config's
+hash); one that fails its check is reported, moved aside and tuned again.
 """
 from __future__ import annotations
 
@@ -49,7 +51,7 @@ import numpy as np
 from qftjax.errors import QFTInputError
 from qftjax.testhooks import pause_after_checkpoint
 
-from experiments.output import atomic_output_dir, provenance, write_json
+from experiments.output import atomic_output_dir, json_ready, provenance, write_json
 
 NAME = "sweep"
 HELP = "tune a family of QFT problems (--vary KEY=START:STOP:COUNT) and tabulate HF gain, crossover, margins, verdict"
@@ -181,8 +183,10 @@ def run(args) -> int:
     ranges = [(a, min(a + chunk, n)) for a in range(0, n, chunk) if any(a <= i < a + chunk for i, _, _ in todo)]
 
     def finish(i: int, row: dict, detail: dict):
-        ckpt.mkdir(parents=True, exist_ok=True)
-        write_json(ckpt / f"variant_{i:05d}.json", {"key": variants[i][2], "row": row, "detail": detail})
+        from qftjax import integrity
+        text = json.dumps(json_ready({"key": variants[i][2], "row": row, "detail": detail}), indent=2) + "\n"
+        integrity.write_record(ckpt / f"variant_{i:05d}.json", text.encode(), kind="sweep",
+                               config_hash=variants[i][2], sidecar=True)
         done[i] = _checkpointed(ckpt, i, variants[i][2])   # the same JSON round trip as a resumed variant
         pause_after_checkpoint("sweep")
 
@@ -300,14 +304,19 @@ class SweepTask:
 
 def _checkpointed(ckpt: Path, i: int, key: str) -> dict | None:
     """The finished variant ``i`` of an interrupted run, if its config (``key``) is the same."""
-    f = ckpt / f"variant_{i:05d}.json"
-    if not f.is_file():
+    from qftjax import integrity
+    payload = integrity.load_valid(ckpt / f"variant_{i:05d}.json", kind="sweep", config_hash=key, sidecar=True,
+                                   what="sweep variant", action="tuning it again")
+    if payload is None:
         return None
     try:
-        data = json.loads(f.read_text())
-    except (OSError, ValueError):
+        data = json.loads(payload)
+        return {"row": data["row"], "detail": data["detail"]} if data.get("key") == key else None
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
+        integrity.discard(integrity.InvalidRecord(ckpt / f"variant_{i:05d}.json", "unparsable",
+                                                  f"unreadable variant ({exc!r})"), "sweep variant",
+                          "tuning it again")
         return None
-    return {"row": data["row"], "detail": data["detail"]} if data.get("key") == key else None
 
 
 def _plots(out: Path, rows: list, keys: list, values: list | None = None):

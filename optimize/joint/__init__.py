@@ -9,6 +9,9 @@ writes ``tuning.json``, ``tuned.toml`` and plots to ``out_dir``; modules: :mod:`
 """
 from __future__ import annotations
 
-from optimize.joint.run import tune_study
+from qftjax.lazy import lazy_exports
 
 __all__ = ["tune_study"]
+
+# lazy: ``optimize.joint.config`` (parsing ``[tuning]``) must not load the tuner and JAX
+__getattr__, __dir__ = lazy_exports(__name__, {"tune_study": "optimize.joint.run"}, __all__)

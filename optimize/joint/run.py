@@ -99,9 +99,10 @@ def tune_study(study, out_dir, progress: bool = True, resume: bool = False, step
     """Run the study's ``[tuning]`` (``tuning`` overrides it; ``steps`` overrides its step count);
     write ``tuning.json``, ``tuned.toml`` and plots to ``out_dir``; returns the tuning.json dict.
     ``resume`` continues from ``out_dir/checkpoint.pkl`` (same config required). ``stop_after``
-    stops after that many steps with the checkpoint written (tests)."""
+    stops after that many steps with the checkpoint written (tests). Needs JAX's 64-bit mode,
+    which the caller switches on (``qftjax.enable_x64()``; the ``qftjax`` command does)."""
     import qftjax
-    qftjax.enable_x64()
+    qftjax.require_x64("optimize.joint.tune_study")
     t0 = time.perf_counter()
     tcfg = tuning or tuning_config(study)
     if steps is not None:
@@ -109,7 +110,16 @@ def tune_study(study, out_dir, progress: bool = True, resume: bool = False, step
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / tr.CHECKPOINT
-    prev = tr.load_checkpoint(ckpt) if resume else None
+    from qftjax import integrity
+    chash = integrity.config_digest(f"{study.sha256}|{tcfg!r}")
+    try:
+        prev = tr.load_checkpoint(ckpt, chash) if resume else None
+    except integrity.InvalidRecord as err:
+        if err.code == "config":          # intact, of another config: refused, never overwritten
+            raise QFTInputError("--resume", str(ckpt), "a checkpoint of the same config and [tuning] "
+                                                       "(this one differs)") from None
+        integrity.discard(err, "joint-tuning checkpoint", "tuning from step 0")   # corrupt, older version
+        prev = None
     if prev is not None and (prev.get("config_sha256") != study.sha256 or prev.get("tuning") != repr(tcfg)):
         raise QFTInputError("--resume", str(ckpt), "a checkpoint of the same config and [tuning] (this one differs)")
     P = tr.build_problem(study, tcfg, _start_from(prev), progress=progress)
@@ -120,7 +130,8 @@ def tune_study(study, out_dir, progress: bool = True, resume: bool = False, step
     else:
         start = prev["start"]
     extra = {"start": start, "config_sha256": study.sha256, "tuning": repr(tcfg)}
-    st = tr.run(P, ckpt, resume=prev is not None, progress=progress, stop_after=stop_after, extra=extra)
+    st = tr.run(P, ckpt, resume=prev is not None, progress=progress, stop_after=stop_after, extra=extra,
+                config_hash=chash)
     if stop_after is not None and st["step"] < tcfg.steps:
         return {"interrupted_at_step": st["step"]}
     return _finish(P, st, out, t0, plots)

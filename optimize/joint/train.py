@@ -7,7 +7,6 @@ counter: a resumed run replays exactly what the uninterrupted run would have don
 """
 from __future__ import annotations
 
-import os
 import pickle
 import time
 from dataclasses import dataclass, replace
@@ -200,24 +199,40 @@ def train_step(P: Problem, theta, lam, step: int):
 
 
 # ----------------------------------------------------------------------------- checkpoints
-def save_checkpoint(path: Path, state: dict) -> None:
-    """Atomic: written to a temporary file, fsynced, then renamed over ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".tmp-{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        pickle.dump(jax.tree_util.tree_map(np.asarray, state), fh, protocol=4)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+def save_checkpoint(path: Path, state: dict, config_hash: str = "") -> None:
+    """Atomic (a temporary file, fsynced, renamed over ``path``) and checked: a
+    :mod:`qftjax.integrity` record carrying the pickle's sha256, the version and ``config_hash``."""
+    from qftjax import integrity
+    payload = pickle.dumps(jax.tree_util.tree_map(np.asarray, state), protocol=4)
+    integrity.write_record(path, payload, kind="joint", config_hash=config_hash)
     from qftjax.testhooks import pause_after_checkpoint
     pause_after_checkpoint("joint")
 
 
-def load_checkpoint(path: Path) -> dict | None:
+def load_checkpoint(path: Path, config_hash: str | None = "") -> dict | None:
+    """The checkpoint's state; None when there is none. Raises
+    :class:`qftjax.integrity.InvalidRecord` when it fails its check (``config_hash=None``: any
+    config, for inspection)."""
+    from qftjax import integrity
+    path = Path(path)
     if not path.is_file():
         return None
-    with open(path, "rb") as fh:
-        return pickle.load(fh)
+    payload = integrity.read_record(path, kind="joint", config_hash=config_hash)
+    try:
+        return pickle.loads(payload)
+    except Exception as exc:   # intact bytes this code cannot load (e.g. a class that moved)
+        raise integrity.InvalidRecord(path, "unparsable", f"unloadable pickle ({exc!r})") from None
+
+
+def load_valid_checkpoint(path: Path, config_hash: str) -> dict | None:
+    """:func:`load_checkpoint`, with a checkpoint that fails its check reported in one line and
+    moved aside (None: the tuning starts over)."""
+    from qftjax import integrity
+    try:
+        return load_checkpoint(path, config_hash)
+    except integrity.InvalidRecord as err:
+        integrity.discard(err, "joint-tuning checkpoint", "tuning from step 0")
+        return None
 
 
 def _np_tree(t):
@@ -238,12 +253,13 @@ def validate(P: Problem, theta, sets) -> dict:
 
 
 def run(P: Problem, ckpt_path: Path, resume: bool, progress: bool = True, stop_after: int | None = None,
-        extra: dict | None = None) -> dict:
-    """Optimise from θ0 (or the checkpoint); returns the state at the end (see keys)."""
+        extra: dict | None = None, config_hash: str = "") -> dict:
+    """Optimise from θ0 (or the checkpoint, checked against ``config_hash``); returns the state
+    at the end (see keys)."""
     from tqdm.auto import tqdm
     t = P.tcfg
     opt = _optimizer(t)
-    st = load_checkpoint(ckpt_path) if resume else None
+    st = load_valid_checkpoint(ckpt_path, config_hash) if resume else None
     if st is None:
         theta = P.theta0
         st = {"step": 0, "theta": _np_tree(theta), "opt_state": _np_tree(opt.init(theta)),
@@ -281,13 +297,13 @@ def run(P: Problem, ckpt_path: Path, resume: bool, progress: bool = True, stop_a
         bar.set_postfix(loss=f"{loss:.4g}", qft_margin=f"{gmin:+.2f}dB",
                         val=f"{st['validation'][-1]['loss']:.4g}" if st["validation"] else "-")
         if st["step"] % t.checkpoint_every == 0 or st["step"] == t.steps:
-            save_checkpoint(ckpt_path, st)
+            save_checkpoint(ckpt_path, st, config_hash)
         if stop_after is not None and st["step"] >= stop_after:
             bar.close()
             return st
     if not any(h["step"] == t.steps for h in st["validation"]):
         do_validation(t.steps)
         st["elapsed_s"] = time.perf_counter() - t_start
-        save_checkpoint(ckpt_path, st)
+        save_checkpoint(ckpt_path, st, config_hash)
     bar.close()
     return st

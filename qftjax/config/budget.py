@@ -19,7 +19,9 @@ COMPLEX_BYTES = 16          # complex128 frequency-response point
 TEMPLATE_ARRAYS = 8
 TUNE_ARRAYS = 8
 VERIFY_ARRAYS = 8
-DEFAULT_STARTS = 64       # [design.tune] n_starts when unset (qftjax.config.problem)
+# [design.tune] n_starts when unset: the tuner's default (optimize.qft_tuner.TuneOptions reads it),
+# so the budget sizes what the tuner runs
+DEFAULT_STARTS = 16
 
 
 def memory_budget_bytes() -> float:

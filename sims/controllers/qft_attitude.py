@@ -133,8 +133,7 @@ class QFTAttitudeController:
             raise QFTInputError("attitude.torque_max_nm", torque_max_nm, "three positive numbers")
         imax = 0.5 * float(min(tau[0], tau[1])) if integrator_max_nm is None else integrator_max_nm
         _positive("attitude.integrator_max_nm", imax)
-        yaw = PIDGains.make(0.18, 0.018, 0.0, 0.5, fltt_hz=20.0, flte_hz=2.5, fltd_hz=0.0) \
-            if yaw is None else yaw
+        yaw = AttitudeConfig().yaw_gains() if yaw is None else yaw     # the [attitude] defaults
         ytq = tau[2] if yaw_torque_nm is None else yaw_torque_nm
         f = lambda v: jnp.asarray(v, dtype=float)
         return QFTAttitudeController(f(kp), f(ki), f(kd), f(pf_num), f(pf_den), f(filter_hz),
@@ -233,8 +232,7 @@ class QFTAttitudeController:
         if loop.derivative_filter_hz is None:
             raise QFTInputError("loop.derivative_filter_hz", None, "the flown QFT attitude controller "
                                 "realises its derivative through a low-pass: give a cutoff in Hz")
-        yaw = PIDGains.make(att.yaw_rate_p, att.yaw_rate_i, att.yaw_rate_d, att.yaw_rate_imax,
-                            att.yaw_rate_fltt_hz, att.yaw_rate_flte_hz, att.yaw_rate_fltd_hz)
+        yaw = att.yaw_gains()
         return QFTAttitudeController.from_design(
             _num_den(controller, DEFAULT_IC), _num_den(prefilter, DEFAULT_IPF),
             filter_hz=float(loop.derivative_filter_hz), filter_mode=loop.filter_mode,
@@ -268,25 +266,6 @@ def _check_prefilter(num, den):
                             "a stable proper transfer function of order 1 or 2")
     num = np.concatenate([np.zeros(den.shape[0] - num.shape[0]), num])
     return num, den
-
-
-def _tf_from(val, default, field_name):
-    if val is None:
-        return default
-    if not isinstance(val, dict) or set(val) - {"num", "den"} or not {"num", "den"} <= set(val):
-        raise QFTInputError(field_name, val, "a table {num=[...], den=[...]}")
-    try:
-        return (np.asarray(val["num"], dtype=float), np.asarray(val["den"], dtype=float))
-    except (TypeError, ValueError):
-        raise QFTInputError(field_name, val, "numeric coefficient lists") from None
-
-
-def _is_numberlike(v):
-    try:
-        arr = np.asarray(v, dtype=float)
-    except (TypeError, ValueError):
-        return False
-    return bool(np.all(np.isfinite(arr)))
 
 
 def _positive(name, v):
@@ -326,8 +305,6 @@ def _num_den(tf, default):
     return (np.asarray(tf.num, dtype=float), np.asarray(tf.den, dtype=float))
 
 
-_YAW_DEFAULTS = dict(yaw_rate_p=0.18, yaw_rate_i=0.018, yaw_rate_d=0.0, yaw_rate_imax=0.5,
-                     yaw_rate_fltt_hz=20.0, yaw_rate_flte_hz=2.5, yaw_rate_fltd_hz=0.0)
 _MOVED_TO_LOOP = {"filter_hz": "[loop] derivative_filter_hz", "filter_mode": "[loop] filter_mode",
                   "prewarp_rad_s": "[loop] prewarp_rad_s (omit it for plain Tustin)"}
 
@@ -341,6 +318,7 @@ class AttitudeConfig:
 
     torque_max_nm: tuple | None = None
     integrator_max_nm: float | None = None
+    # the yaw-rate AC_PID defaults (the one definition; from_design's yaw=None uses them too)
     yaw_rate_p: float = 0.18
     yaw_rate_i: float = 0.018
     yaw_rate_d: float = 0.0
@@ -364,6 +342,11 @@ class AttitudeConfig:
             else:
                 kw[k] = number(v, f, lo=0.0)
         return cls(**kw)
+
+    def yaw_gains(self) -> PIDGains:
+        """The yaw-rate AC_PID gains of this section."""
+        return PIDGains.make(self.yaw_rate_p, self.yaw_rate_i, self.yaw_rate_d, self.yaw_rate_imax,
+                             self.yaw_rate_fltt_hz, self.yaw_rate_flte_hz, self.yaw_rate_fltd_hz)
 
     def with_torque_limits(self, torque_max_nm) -> "AttitudeConfig":
         """Copy with ``torque_max_nm`` filled in when the config left it out."""

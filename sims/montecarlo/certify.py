@@ -193,19 +193,25 @@ def run_certificate(study, n: int, seed: int, store, executor: str = "local", ad
     F = None if p.prefilter is None else (tuple(np.asarray(p.prefilter.num, float).tolist()),
                                           tuple(np.asarray(p.prefilter.den, float).tolist()))
     task = CertifyTask(study.text, study.source, C, F, n, seed)
-    ranges = store.missing(n, study.certify.chunk_size)
-    done = n - sum(b - a for a, b in ranges)
-    fails = int(np.sum(~np.asarray(store.read().get("passed", np.zeros(0, bool)), bool))) if done else 0
-    if progress is not None:
-        progress(done, n, fails)
     import qftjax
-    for a, b, cols in run_tasks(task, ranges, executor, address, num_cpus, setup=qftjax.enable_x64):
-        store.write(a, b, cols)
-        done += b - a
-        fails += int(np.sum(~np.asarray(cols["passed"], bool)))
+    from sims.montecarlo.store import IncompleteStore
+    for attempt in range(3):   # a chunk failing its check when read back is recomputed (twice at most)
+        ranges = store.missing(n, study.certify.chunk_size)   # invalid chunks: reported, missing
+        done = n - sum(b - a for a, b in ranges)
+        fails = int(np.sum(~np.asarray(store.read().get("passed", np.zeros(0, bool)), bool))) if done else 0
         if progress is not None:
             progress(done, n, fails)
-    return store.read(n)
+        for a, b, cols in run_tasks(task, ranges, executor, address, num_cpus, setup=qftjax.enable_x64):
+            store.write(a, b, cols)
+            done += b - a
+            fails += int(np.sum(~np.asarray(cols["passed"], bool)))
+            if progress is not None:
+                progress(done, n, fails)
+        try:
+            return store.read(n)
+        except IncompleteStore:
+            if attempt == 2:
+                raise
 
 
 def failures_by_requirement(cols: dict, classes) -> dict:

@@ -4,16 +4,22 @@ A chunk is a dict of equal-length 1-D (or 2-D: stored as fixed-size list columns
 keyed by column name, covering global sample indices [start, stop). A run directory holds
 ``chunk_<start>_<stop>.parquet`` files and a ``manifest.json`` naming the run's hash; a resumed
 run reuses every chunk already written for the same hash, whatever chunk size wrote it.
+
+Each chunk carries a header, ``chunk_<start>_<stop>.parquet.meta`` (:mod:`qftjax.integrity`:
+sha256 and size of the Parquet bytes, the qftjax version, the run hash, the record format),
+written before the chunk. A chunk that fails its check (corrupt, truncated, no header, another
+version or run) is reported in one warning line, moved aside to ``*.invalid`` and counted as
+missing, so it is recomputed and never read.
 """
 from __future__ import annotations
 
 import json
-import os
 import re
 from pathlib import Path
 
 import numpy as np
 
+from qftjax import integrity
 from qftjax.errors import QFTInputError
 from qftjax.testhooks import pause_after_checkpoint
 
@@ -33,9 +39,17 @@ class ChunkStore:
         self.root = Path(root)
         self.run_hash = run_hash
         self.root.mkdir(parents=True, exist_ok=True)
+        self._checked: dict[str, tuple] = {}     # chunk name -> (size, mtime) of a file verified here
         man = self.root / "manifest.json"
+        old = None
         if man.exists():
-            old = json.loads(man.read_text()).get("run_hash")
+            try:
+                old = json.loads(man.read_text()).get("run_hash")
+            except (OSError, ValueError, AttributeError):   # each chunk still names its run
+                integrity.log.warning("warning: chunk store manifest %s is unreadable: rewritten "
+                                      "(every chunk is still checked against run %s)", man, run_hash)
+                man.unlink()
+        if man.exists():
             if old != run_hash:
                 raise QFTInputError("store", str(self.root),
                                     f"a directory of the same run (it holds run {old!r}, this is "
@@ -44,13 +58,35 @@ class ChunkStore:
             _atomic_write_text(man, json.dumps({"run_hash": run_hash}))
 
     def chunks(self) -> list[tuple[int, int]]:
-        """(start, stop) of every complete chunk on disk, sorted."""
+        """(start, stop) of every complete chunk on disk that passes its check, sorted (one that
+        fails is reported and moved aside, see the module docstring)."""
         out = []
-        for p in self.root.iterdir():
+        for p in sorted(self.root.iterdir()):
             m = _NAME.match(p.name)
-            if m:
+            if m and self._valid(p):
                 out.append((int(m.group(1)), int(m.group(2))))
         return sorted(out)
+
+    def _stat(self, path: Path):
+        s = path.stat()
+        return s.st_size, s.st_mtime_ns
+
+    def _valid(self, path: Path) -> bool:
+        if self._checked.get(path.name) == self._stat(path):
+            return True
+        try:
+            self._payload(path)
+        except integrity.InvalidRecord as err:
+            integrity.discard(err, "chunk", "recomputing it")
+            return False
+        return True
+
+    def _payload(self, path: Path) -> bytes:
+        """The chunk's verified Parquet bytes (raises :class:`qftjax.integrity.InvalidRecord`)."""
+        st = self._stat(path)
+        data = integrity.read_record(path, kind="chunk", config_hash=self.run_hash, sidecar=True)
+        self._checked[path.name] = st
+        return data
 
     def missing(self, n: int, chunk_size: int) -> list[tuple[int, int]]:
         """Ranges of [0, n) not yet covered, cut into pieces of at most ``chunk_size``."""
@@ -84,18 +120,28 @@ class ChunkStore:
             names.append(k)
         table = pa.Table.from_arrays(arrays, names=names)
         path = self.root / f"chunk_{start:09d}_{stop:09d}.parquet"
-        tmp = path.with_suffix(".parquet.tmp")
-        pq.write_table(table, tmp)
-        os.replace(tmp, path)
+        sink = pa.BufferOutputStream()
+        pq.write_table(table, sink)
+        integrity.write_record(path, sink.getvalue().to_pybytes(), kind="chunk", config_hash=self.run_hash,
+                               sidecar=True)
+        self._checked[path.name] = self._stat(path)
         pause_after_checkpoint("chunk")
         return path
 
     def read(self, n: int | None = None) -> dict:
-        """Every chunk concatenated in sample order (rows [0, n) when n is given)."""
+        """Every valid chunk concatenated in sample order (rows [0, n) when n is given; a chunk
+        found invalid here is reported, moved aside and missing, so ``n`` rows raise
+        :class:`IncompleteStore`). Each chunk is verified on the bytes it is parsed from."""
         pa, pq = _pa()
         parts = []
         for a, b in self.chunks():
-            t = pq.read_table(self.root / f"chunk_{a:09d}_{b:09d}.parquet")
+            path = self.root / f"chunk_{a:09d}_{b:09d}.parquet"
+            try:
+                data = self._payload(path)
+            except integrity.InvalidRecord as err:
+                integrity.discard(err, "chunk", "recomputing it")
+                continue
+            t = pq.read_table(pa.BufferReader(data))
             cols = {}
             for name in t.column_names:
                 col = t.column(name).combine_chunks()
@@ -105,17 +151,21 @@ class ChunkStore:
                     cols[name] = col.to_numpy(zero_copy_only=False)
             parts.append((a, b, cols))
         if not parts:
+            if n:
+                raise IncompleteStore(f"store {self.root} does not cover samples 0..{n - 1}")
             return {}
         idx = np.concatenate([np.arange(a, b) for a, b, _ in parts])
         order = np.argsort(idx, kind="stable")
         if n is not None:
             if not np.array_equal(idx[order][:n], np.arange(n)):
-                raise ValueError(f"store {self.root} does not cover samples 0..{n - 1}")
+                raise IncompleteStore(f"store {self.root} does not cover samples 0..{n - 1}")
             order = order[:n]
         return {k: np.concatenate([c[k] for _, _, c in parts])[order] for k in parts[0][2]}
 
 
+class IncompleteStore(ValueError):
+    """The store does not cover the samples asked for (e.g. a chunk failed its check on reading)."""
+
+
 def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    integrity.atomic_write_bytes(path, text.encode())

@@ -7,7 +7,7 @@ from qftjax.linear.tf import TransferFunction as TF
 from qftjax.plants import UncertainPlant
 from qftjax.specs import Spec, Weight
 from qftjax.uncertainty import ParameterBox
-from optimize import worst_case as wc
+from optimize import worst_plant_search as wc
 from optimize.structures import PAPER_CONTROLLER
 
 W = [0.5, 1, 2, 5, 10, 20]
