@@ -294,7 +294,7 @@ def test_square_reference_is_the_scurve_and_navigation_section_is_typed():
     st = load_study("paper")
     assert st.navigation.enabled and st.navigation.gps_rate_hz == 5.0
     import tomllib
-    raw = tomllib.loads("[design]\n" + BASE.split("[design]\n")[1])
+    raw = {**tomllib.loads("[design]\n" + BASE.split("[design]\n")[1]), "vehicle": {}}
     assert not parse_study(raw).navigation.enabled                  # code default: off
     for nav, field in ((dict(gps_h_nois=1.0), "navigation.gps_h_nois"),
                        (dict(enabled=True, rate_hz=50.0, gps_rate_hz=5.0, baro_rate_hz=10.0),
