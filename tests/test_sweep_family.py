@@ -3,6 +3,7 @@ the family solve gives the one-by-one tuner's verified designs; variants with ot
 back to one by one; a local Ray run equals the local run."""
 import copy
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -177,23 +178,24 @@ def _same_up_to_rounding(a, b, rtol=1e-9):
 def test_vectorised_sweep_interrupted_then_resumed(tmp_path, monkeypatch):
     """Interrupted right after the first variant's checkpoint: --resume tunes the rest (their
     modes planned with the whole chunk) to the uninterrupted table."""
-    import experiments.commands.sweep as sweep
     from experiments.cli import main
+    from qftjax import integrity
     argv = ["sweep", "--config", "textbook_integrator", "--vary", "plant.parameters.k.range.1=8:10:3",
             "--n-starts", "2", "--no-progress", "--mode", "vectorised"]
     assert main(argv + ["--out", str(tmp_path / "full")]) == 0
-    real = sweep.write_json
+    real = integrity.write_record           # the sweep's checked variant checkpoints
 
-    def stop_after_first(path, obj):
-        real(path, obj)
-        if path.name.startswith("variant_"):
+    def stop_after_first(path, *a, **kw):
+        out = real(path, *a, **kw)
+        if Path(path).name.startswith("variant_"):
             raise KeyboardInterrupt
-    monkeypatch.setattr(sweep, "write_json", stop_after_first)
+        return out
+    monkeypatch.setattr(integrity, "write_record", stop_after_first)
     out = tmp_path / "res"
     assert main(argv + ["--out", str(out)]) != 0
     ckpt = tmp_path / ".res.sweep-checkpoint"
     assert not out.exists() and len(list(ckpt.glob("variant_*.json"))) == 1
-    monkeypatch.setattr(sweep, "write_json", real)
+    monkeypatch.setattr(integrity, "write_record", real)
     assert main(argv + ["--out", str(out), "--resume"]) == 0
     a, b = _rows(tmp_path / "full")[0], _rows(out)[0]
     assert [r["mode"] for r in b["rows"]] == ["vectorised"] * 3
