@@ -14,6 +14,7 @@ import sys
 import time
 
 import pytest
+from _procs import wait_for
 
 ENV = {**os.environ, "JAX_PLATFORMS": "cpu"}
 PAUSED = {**ENV, "QFTJAX_TEST_PAUSE_AFTER_CHECKPOINT": "60"}     # test hook, see the module docstring
@@ -24,20 +25,11 @@ def _start(argv, cwd, env=ENV):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _wait_for(cond, timeout_s: float) -> bool:
-    t0 = time.time()
-    while time.time() - t0 < timeout_s:
-        if cond():
-            return True
-        time.sleep(0.2)
-    return False
-
-
 def _sigterm_at_first_checkpoint(argv, cwd, checkpointed, timeout_s: float = 600) -> tuple[int, str]:
     """Run the command paused after its first checkpoint (the test hook), wait until
     ``checkpointed()``, send SIGTERM there: (exit status, stderr)."""
     p = _start(argv, cwd, env=PAUSED)
-    _wait_for(lambda: checkpointed() or p.poll() is not None, timeout_s)
+    wait_for(lambda: checkpointed() or p.poll() is not None, timeout_s)
     if p.poll() is not None or not checkpointed():
         p.kill()
         _, err = p.communicate()
@@ -75,7 +67,7 @@ def test_atomic_output_dir_leaves_nothing_on_interrupt(tmp_path):
 def test_sigterm_during_design_exits_143_without_output(tmp_path):
     out = tmp_path / "design_out"
     p = _start(["design", "--config", "paper", "--out", str(out)], tmp_path)
-    started = _wait_for(lambda: any(tmp_path.glob(".design_out.tmp-*")) or p.poll() is not None, 240)
+    started = wait_for(lambda: any(tmp_path.glob(".design_out.tmp-*")) or p.poll() is not None, 240)
     assert started and p.poll() is None, "design ended before it could be interrupted"
     time.sleep(1.0)
     p.send_signal(signal.SIGTERM)

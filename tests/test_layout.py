@@ -51,24 +51,28 @@ def test_import_changes_no_global_state():
     assert r.returncode == 0, r.stderr[-2000:]
 
 
-def test_frequency_domain_work_refuses_32_bit_mode():
-    code = ("import numpy as np, qftjax\nfrom qftjax.config import load_config\n"
-            "from qftjax.templates import compute_template\ncfg = load_config('textbook_integrator')\n"
-            "try:\n    compute_template(cfg.plant, cfg.template_samples(), cfg.frequencies_rad_s)\n"
-            "except qftjax.QFTInputError as e:\n    print('refused:', e)\n")
+def _refused_in_32_bit_mode(code: str) -> str:
+    """Run ``code`` in a fresh 32-bit process; it must print a refusal naming enable_x64."""
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
                        env={"PATH": "/usr/bin:/bin", "JAX_PLATFORMS": "cpu"})
     assert "refused:" in r.stdout and "enable_x64" in r.stdout, r.stdout + r.stderr[-2000:]
+    return r.stdout
+
+
+def test_frequency_domain_work_refuses_32_bit_mode():
+    _refused_in_32_bit_mode(
+        "import numpy as np, qftjax\nfrom qftjax.config import load_config\n"
+        "from qftjax.templates import compute_template\ncfg = load_config('textbook_integrator')\n"
+        "try:\n    compute_template(cfg.plant, cfg.template_samples(), cfg.frequencies_rad_s)\n"
+        "except qftjax.QFTInputError as e:\n    print('refused:', e)\n")
 
 
 def test_joint_tuning_leaves_x64_to_the_caller():
     """``optimize.joint.tune_study`` switches no global state: in 32-bit mode it refuses at once,
     naming the switch (the ``qftjax`` command turns 64-bit mode on before it runs)."""
-    code = ("import jax, qftjax\nfrom optimize.joint import tune_study\n"
-            "try:\n    tune_study(None, '/nonexistent/out')\n"
-            "except qftjax.QFTInputError as e:\n    print('refused:', e)\n"
-            "print('x64', jax.config.jax_enable_x64)\n")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
-                       env={"PATH": "/usr/bin:/bin", "JAX_PLATFORMS": "cpu"})
-    assert "refused:" in r.stdout and "enable_x64" in r.stdout, r.stdout + r.stderr[-2000:]
-    assert "x64 False" in r.stdout, r.stdout
+    out = _refused_in_32_bit_mode(
+        "import jax, qftjax\nfrom optimize.joint import tune_study\n"
+        "try:\n    tune_study(None, '/nonexistent/out')\n"
+        "except qftjax.QFTInputError as e:\n    print('refused:', e)\n"
+        "print('x64', jax.config.jax_enable_x64)\n")
+    assert "x64 False" in out, out

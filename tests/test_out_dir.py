@@ -25,6 +25,7 @@ import pytest
 from experiments.cli import build_parser, main
 from experiments.out_lock import hold, lock_path
 from qftjax.errors import QFTInputError
+from _procs import wait_for
 
 ENV = {**os.environ, "JAX_PLATFORMS": "cpu"}
 CLI = [sys.executable, "-m", "experiments.cli"]
@@ -36,15 +37,6 @@ def _last_line(err: str) -> str:
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert lines, "no message"
     return lines[-1]
-
-
-def _wait_for(cond, timeout_s: float) -> bool:
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout_s:
-        if cond():
-            return True
-        time.sleep(0.1)
-    return False
 
 
 def _leftovers(parent: Path) -> list[str]:
@@ -60,7 +52,7 @@ def test_second_process_refused_while_the_first_holds_out_then_accepted_after_si
     first = subprocess.Popen([*CLI, *SURFACE, str(out)], env={**ENV, "QFTJAX_TEST_PAUSE_HOLDING_OUT": "60"},
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        held = _wait_for(lambda: lock.is_file() and lock.read_text().strip() == str(first.pid)
+        held = wait_for(lambda: lock.is_file() and lock.read_text().strip() == str(first.pid)
                          or first.poll() is not None, 120)
         assert held and first.poll() is None, "the first process did not take the lock"
         t0 = time.monotonic()
