@@ -41,12 +41,12 @@ def _theta(out: Path):
 def test_resume_after_interrupt_matches_uninterrupted(tmp_path):
     cfg, cache = _config(tmp_path), tmp_path / "cache"
     env = dict(os.environ, PYTHONWARNINGS="ignore")
-    a = tmp_path / "a"
-    r = subprocess.run(_cmd(cfg, a, cache), env=env, capture_output=True, text=True, timeout=3000)
-    assert (a / "tuning.json").is_file(), r.stderr[-3000:]
-    b = tmp_path / "b"
-    # the test hook holds the run after its first joint-tuning checkpoint, so the signal lands
-    # there (qftjax.testhooks)
+    a, b = tmp_path / "a", tmp_path / "b"
+    # the uninterrupted run (a) and the one to interrupt (b) start together: two processes
+    # compiling on two cores. The test hook holds b after its first joint-tuning checkpoint, so
+    # the signal lands there (qftjax.testhooks).
+    a_err = (tmp_path / "a.stderr").open("w+")
+    pa = subprocess.Popen(_cmd(cfg, a, cache), env=env, stdout=subprocess.DEVNULL, stderr=a_err)
     paused = dict(env, QFTJAX_TEST_PAUSE_AFTER_CHECKPOINT="60:joint")
     p = subprocess.Popen(_cmd(cfg, b, cache), env=paused, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     t0 = time.time()
@@ -57,6 +57,9 @@ def test_resume_after_interrupt_matches_uninterrupted(tmp_path):
     first = _theta(b)["step"]
     p.send_signal(signal.SIGTERM)
     assert p.wait(timeout=600) == 143
+    pa.wait(timeout=3000)
+    a_err.seek(0)
+    assert (a / "tuning.json").is_file(), a_err.read()[-3000:]
     st = _theta(b)
     assert st["step"] == first < 3 and not (b / "tuning.json").exists()
     r = subprocess.run(_cmd(cfg, b, cache, "--resume"), env=env, capture_output=True, text=True, timeout=3000)
