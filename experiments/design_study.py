@@ -154,7 +154,8 @@ def write_exports(cfg: ProblemConfig, G, F, out: Path, vj: dict, prov: dict) -> 
 def write_plots(cfg, template, bounds, G, F, G_initial, samples, out: Path, svg: bool, recon: bool) -> list[str]:
     files = []
     wloop = np.logspace(np.log10(cfg.frequencies_rad_s.min()) - 1, np.log10(cfg.frequencies_rad_s.max()) + 1, 600)
-    from qftjax.verify import _closed, _series, freqresp_np, plant_coeffs_np
+    from qftjax.linear.freqresp import freqresp_np, series, unity_feedback
+    from qftjax.verify import plant_coeffs_np
     P = plant_coeffs_np(cfg.plant, samples)
     P0w = freqresp_np(P, wloop)[0]          # samples[0] is the nominal plant
     loops = {}
@@ -181,7 +182,7 @@ def write_plots(cfg, template, bounds, G, F, G_initial, samples, out: Path, svg:
     if F is not None and tracking:
         horizon = cfg.verification.step_time_s or 3.0
         from qftjax.linear.margins import as_np
-        t, y = step_response(_series(as_np(F), _closed(_series(as_np(G), P))), horizon, 601)
+        t, y = step_response(series(as_np(F), unity_feedback(series(as_np(G), P))), horizon, 601)
         _, yu = step_response(tracking[0].upper, horizon, 601)
         _, yl = step_response(tracking[0].lower, horizon, 601)
         fig = nichols.step_envelope(t, y, yu, yl, f"{cfg.name}: step responses (template plants)", recon=recon)

@@ -19,11 +19,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qftjax.verify import _weight_db, dense_grid, freqresp_np, plant_coeffs_np
+from qftjax.verify import dense_grid, plant_coeffs_np
 from qftjax.bounds import compute_bounds, phase_grid
 from qftjax.templates import Template
 from qftjax.linear import closed_loop, kernels as K
+from qftjax.linear.freqresp import freqresp_np
 from qftjax.loop import SampledLoop
+from qftjax.specs import weight_db
 from optimize.loop import closed_loop_poly, effective_plant, realised_freqresp, stability_margin
 from optimize.structures import Structure
 
@@ -104,7 +106,7 @@ class Problem:
 
     def constraint_fn(self):
         """``fn(theta, data) -> margins (M,)``; the same callable for every round (jit cache)."""
-        return _constraint_fn(self.structure, self.prefilter)
+        return constraint_fn(self.structure, self.prefilter)
 
     def constraints(self, theta):
         return self.constraint_fn()(theta, self.data)
@@ -113,7 +115,7 @@ class Problem:
 _FN_CACHE: dict = {}
 
 
-def _constraint_fn(structure, prefilter=None):
+def constraint_fn(structure, prefilter=None):
     key = (structure, prefilter)
     if key not in _FN_CACHE:
         _FN_CACHE[key] = lambda theta, data: jnp.concatenate([loop_constraints(structure, theta, lp, prefilter)
@@ -124,7 +126,7 @@ def _constraint_fn(structure, prefilter=None):
 def bound_margins_db(arrays, phases_deg: np.ndarray, L0):
     """Signed distance (dB, > 0 inside) of L0 (K,) from each spec's bound (S, K): the exact
     (unsmoothed) form of ``qftjax.bounds.loop_margins_db``, with a static phase grid so it jits."""
-    m = _db(L0)
+    m = gain_db(L0)
     LO, HI, BLO, BHI = bounds_at_phase(arrays, phases_deg, L0)
     band = jnp.maximum(BLO - m, m - BHI)
     return jnp.minimum(jnp.minimum(m - LO, HI - m), band)
@@ -147,7 +149,7 @@ def bounds_at_phase(arrays, phases_deg: tuple, L0):
     return tuple(a[:, k, i] * (1 - t) + a[:, k, i + 1] * t for a in (lo, hi, blo, bhi))
 
 
-def _db(x):
+def gain_db(x):
     return 10.0 * jnp.log10(jnp.abs(x) ** 2 + 1e-300)
 
 
@@ -186,7 +188,7 @@ def build_problem(structure: Structure, plant, specs, samples: dict, design_omeg
                 # near DC TU and TL meet: a point can only be inside the band by a fraction of it
                 req += list(np.minimum(r0, np.maximum(up - lo - 2 * dm, 0.0) / 8.0))
             else:
-                wdbs.append(jnp.asarray(_weight_db(spec, w_dense)))
+                wdbs.append(jnp.asarray(weight_db(spec, w_dense)))
                 req += [r0] * len(w_dense)
             labels += [(tag, "dense", spec.name, float(w)) for w in w_dense]
         nom = plant_coeffs_np(plant, {k: np.asarray(v)[:1] for k, v in samples.items()})

@@ -44,8 +44,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from qftjax.errors import QFTInputError
-from optimize.constraints import _constraint_fn
-from optimize.solver import SolverOptions, SolverStats, _best_feasible, _compile, _f64, _keep
+from optimize.constraints import constraint_fn
+from optimize.solver import SolverOptions, SolverStats, as_f64, best_feasible, compile_kernels, keep_best
 
 __all__ = ["BATCHINGS", "FamilyMember", "make_family_solver", "plan_modes", "tune_family"]
 
@@ -54,7 +54,7 @@ __all__ = ["BATCHINGS", "FamilyMember", "make_family_solver", "plan_modes", "tun
 
 @dataclass(frozen=True)
 class _FamilyKernels:
-    """The per-problem solver kernels (:func:`optimize.solver._compile`) vmapped over a leading
+    """The per-problem solver kernels (:func:`optimize.solver.compile_kernels`) vmapped over a leading
     family axis: every argument carries it (data, box and required margins included)."""
 
     opts: SolverOptions
@@ -110,10 +110,10 @@ def make_family_solver(objective, constraints, opts: SolverOptions, batching: st
     ``evaluate(theta (V,B,n), data, required (V,M)) -> (f, min_margin)``: member v's result is
     :func:`optimize.solver.make_solver`'s ``solve(theta0[v], data[v], bounds=(lo[v], hi[v]),
     required=required[v])`` (the same kernels, iterations and early stops)."""
-    K = _compile(objective, constraints, opts)
+    K = compile_kernels(objective, constraints, opts)
     over = lambda fn: jax.jit(_over_members(fn, _batching(batching)))   # noqa: E731
     FK = _FamilyKernels(opts, constraints, over(K.vg), jax.vmap(jax.vmap(K.adam.init)),
-                        jax.vmap(jax.vmap(K.lbfgs.init)), over(K.adam_step), over(K.lbfgs_step), over(_keep),
+                        jax.vmap(jax.vmap(K.lbfgs.init)), over(K.adam_step), over(K.lbfgs_step), over(keep_best),
                         jax.jit(_select))
 
     def solve(theta0, data, lo, hi, required, progress=None, feasibility=None, short=None):
@@ -133,11 +133,11 @@ def _n_constraints(FK: _FamilyKernels, theta, data) -> int:
 
 
 def _evaluate_family(FK: _FamilyKernels, theta, data, required):
-    theta = _f64(theta)
+    theta = as_f64(theta)
     V, B = theta.shape[:2]
     M = _n_constraints(FK, theta, data)
-    _, (f, c) = FK.vg(theta, _f64(np.zeros((V, B, M))), _f64(np.ones((V, B))), data)[0]
-    return np.asarray(f), np.asarray(jnp.min(c - _f64(required)[:, None, :], -1))
+    _, (f, c) = FK.vg(theta, as_f64(np.zeros((V, B, M))), as_f64(np.ones((V, B))), data)[0]
+    return np.asarray(f), np.asarray(jnp.min(c - as_f64(required)[:, None, :], -1))
 
 
 def _adam_loop(FK, P, theta, best, lam, rho, n: int):
@@ -163,15 +163,15 @@ def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=N
     member's state is frozen). ``feasibility`` / ``short`` (V,) bool: the solver's flags per member
     (default True / False)."""
     opts = FK.opts
-    theta = _f64(theta0)
+    theta = as_f64(theta0)
     V, B, n = theta.shape
-    lo, hi = _f64(lo), _f64(hi)
+    lo, hi = as_f64(lo), as_f64(hi)
     theta = jnp.clip(theta, lo[:, None], hi[:, None])
     M = _n_constraints(FK, theta, data)
-    P = {"data": data, "lo": lo, "hi": hi, "req": _f64(required)}
-    lam = _f64(np.zeros((V, B, M)))
-    rho = _f64(np.full((V, B), opts.rho0))
-    best = (theta, _f64(np.full((V, B), np.inf)), _f64(np.full((V, B), -np.inf)))
+    P = {"data": data, "lo": lo, "hi": hi, "req": as_f64(required)}
+    lam = as_f64(np.zeros((V, B, M)))
+    rho = as_f64(np.full((V, B), opts.rho0))
+    best = (theta, as_f64(np.full((V, B), np.inf)), as_f64(np.full((V, B), -np.inf)))
     n_adam = np.zeros(V, int)
     feas = np.ones(V, bool) if feasibility is None else np.asarray(feasibility, bool)
     short = np.zeros(V, bool) if short is None else np.asarray(short, bool)
@@ -180,14 +180,14 @@ def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=N
         ids1 = _batch_ids(np.flatnonzero(feas), V, min_batch)
         P1 = {key: _take(v, ids1) for key, v in P.items()}
         th1, best1 = _adam_loop(FK, P1, _take(theta, ids1), _take(best, ids1), _take(lam, ids1),
-                                _f64(np.full((len(ids1), B), opts.rho_max)), opts.n_feasibility)
+                                as_f64(np.full((len(ids1), B), opts.rho_max)), opts.n_feasibility)
         th1 = jnp.where((best1[2] >= 0)[..., None], best1[0], th1)
         theta, best = _scatter((theta, best), ids1, (th1, best1))
         n_adam[feas] += opts.n_feasibility
     # augmented-Lagrangian outer loop, stationary stop per member; once the running members fit a
     # smaller batch (a power of two, at least V / 8: a few compiled sizes) they move to it, the
     # others keep their final state
-    prev = _f64(np.full((V, B), -np.inf))
+    prev = as_f64(np.full((V, B), -np.inf))
     hist = [[] for _ in range(V)]
     active = np.ones(V, bool)
     state = (theta, best, lam, rho, prev)       # of every member (rows of the batch ``ids`` are current)
@@ -204,7 +204,7 @@ def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=N
         bf, bc = np.asarray(cur[1][1]), np.asarray(cur[1][2])
         for row, v in _active_rows(ids, active):
             h = hist[v]
-            h.append(_best_feasible(bf[row], bc[row]))
+            h.append(best_feasible(bf[row], bc[row]))
             n_adam[v] += opts.n_inner
             if short[v] or (k + 1 >= opts.min_outer and np.isfinite(h[-1]) and len(h) >= 2
                             and abs(h[-1] - h[-2]) < opts.stop_tol_db):
@@ -257,12 +257,12 @@ _FAMILY_SOLVERS: dict = {}
 
 def family_solver(structure, pf, opts: SolverOptions, batching: str | None = None):
     """The (cached) family solver of a structure (+ prefilter): objective 20·log10 k_hf and the
-    tuner's constraint function, as :func:`optimize.qft_tuner._setup` builds them."""
+    tuner's constraint function, as :func:`optimize.qft_tuner.setup_tuning` builds them."""
     key = (structure, pf, opts, _batching(batching))
     if key not in _FAMILY_SOLVERS:
         nC = structure.n_params
         objective = lambda th: 20.0 * jnp.log10(structure.hf_gain(th[:nC]))  # noqa: E731
-        _FAMILY_SOLVERS[key] = make_family_solver(objective, _constraint_fn(structure, pf), opts, key[-1])
+        _FAMILY_SOLVERS[key] = make_family_solver(objective, constraint_fn(structure, pf), opts, key[-1])
     return _FAMILY_SOLVERS[key]
 
 
@@ -334,8 +334,8 @@ def plan_modes(members, min_group: int = 2) -> list:
     for m in members:
         o = m.options
         samples = m.initial_samples if m.initial_samples is not None else qt.template_samples(m.plant, o.n_sobol, o.seed)
-        S = qt._setup(m.plant, m.specs, m.design_omegas, m.structure, o, m.reference)
-        sigs.append(_signature(S, qt._round_problem(S, qt._TuneState(samples, S.seeds))[0]))
+        S = qt.setup_tuning(m.plant, m.specs, m.design_omegas, m.structure, o, m.reference)
+        sigs.append(_signature(S, qt.round_problem(S, qt.TuneState(samples, S.seeds))[0]))
     return ["vectorised" if sum(t == s for t in sigs) >= min_group else "sequential" for s in sigs]
 
 
@@ -358,9 +358,9 @@ def tune_family(members, progress: bool = True, verify_result: bool = True, on_d
     for m in members:
         o = m.options
         samples = m.initial_samples if m.initial_samples is not None else qt.template_samples(m.plant, o.n_sobol, o.seed)
-        S = qt._setup(m.plant, m.specs, m.design_omegas, m.structure, o, m.reference)
+        S = qt.setup_tuning(m.plant, m.specs, m.design_omegas, m.structure, o, m.reference)
         Ss.append(S)
-        sts.append(qt._TuneState(samples, S.seeds))
+        sts.append(qt.TuneState(samples, S.seeds))
     total = sum(S.options.max_rounds * (S.options.solver.n_outer * S.options.solver.n_inner
                                         + S.options.solver.lbfgs_steps) for S in Ss)
     bar = tqdm(total=total, desc=f"tuning a family of {len(members)}", unit="it", disable=not progress, leave=False)
@@ -369,7 +369,7 @@ def tune_family(members, progress: bool = True, verify_result: bool = True, on_d
     r = 0
     while running:
         tr0 = time.perf_counter()
-        problems = {i: qt._round_problem(Ss[i], sts[i]) for i in running}
+        problems = {i: qt.round_problem(Ss[i], sts[i]) for i in running}
         groups: dict = {}
         for i in running:
             groups.setdefault(_signature(Ss[i], problems[i][0]), []).append(i)
@@ -383,7 +383,7 @@ def tune_family(members, progress: bool = True, verify_result: bool = True, on_d
             seq = [i for i in g if members[i].mode == "sequential"]
             vec = [i for i in g if members[i].mode != "sequential"]
             for i in seq:           # exactly tune()'s search
-                _, _, rec, tm = qt._search(Ss[i], sts[i], r, bar, built=problems[i])
+                _, _, rec, tm = qt.search_round(Ss[i], sts[i], r, bar, built=problems[i])
                 recs[i], times[i] = rec, (tr0, tm[1], tm[2])
             if vec:
                 tb, ts = _family_search(Ss, sts, problems, vec, r, bar, recs, batching)
@@ -393,10 +393,10 @@ def tune_family(members, progress: bool = True, verify_result: bool = True, on_d
         for i in running:
             problem, n_cap = problems[i]
             shift = time.perf_counter() - times[i][2]     # this member's stages time from now on
-            stop = qt._finish_round(Ss[i], sts[i], r, problem, n_cap, recs[i],
-                                    tuple(t + shift for t in times[i]), verify_result)
+            stop = qt.finish_round(Ss[i], sts[i], r, problem, n_cap, recs[i],
+                                   tuple(t + shift for t in times[i]), verify_result)
             if stop or r + 1 >= Ss[i].options.max_rounds:
-                results[i] = qt._result(Ss[i], sts[i], t0)
+                results[i] = qt.tune_result(Ss[i], sts[i], t0)
                 results[i].family_mode = members[i].mode
                 if on_done is not None:
                     on_done(i, results[i])
@@ -433,16 +433,16 @@ def _family_search(Ss, sts, problems, idx, r: int, bar, recs, batching=None):
         f0, c0 = evaluate(np.stack([Ss[i].seeds for i in pad]), data, req)
         for v, i in enumerate(idx):
             if sts[i].init_theta is None:
-                qt._set_initial(Ss[i], sts[i], f0[v], c0[v])
+                qt.set_initial(Ss[i], sts[i], f0[v], c0[v])
                 if Ss[i].options.n_screen and Ss[i].options.n_starts >= 2:   # as the one-by-one tuner
-                    sts[i].theta0, screened[i] = qt._screened_starts(Ss[i], problems[i][0])
+                    sts[i].theta0, screened[i] = qt.screened_starts(Ss[i], problems[i][0])
 
     def cb(n, f, c):
         bar.update(n * len(idx))
         bar.set_postfix(round=r + 1, members=len(idx))
     tb = time.perf_counter()
     th0 = np.stack([sts[i].theta0 for i in pad])
-    # the one-by-one tuner's flags (optimize.qft_tuner._search): feasible starts skip phase 1 and,
+    # the one-by-one tuner's flags (optimize.qft_tuner.search_round): feasible starts skip phase 1 and,
     # with the SLSQP polish to follow, get a short solve
     _, c0 = evaluate(th0, data, req)
     n_ok = np.sum(np.asarray(c0) >= 0, -1)
@@ -451,8 +451,8 @@ def _family_search(Ss, sts, problems, idx, r: int, bar, recs, batching=None):
     for v, i in enumerate(idx):
         th, fv, cv, polished = theta[v], f[v], c[v], None
         if Ss[i].options.n_polish:     # SLSQP polish of the member's best points, as the one-by-one tuner
-            th, fv, cv, polished = qt._polish(Ss[i], problems[i][0], th, fv, cv)
-        recs[i] = qt._search_record(Ss[i], sts[i], r, th, fv, cv, stats[v])
+            th, fv, cv, polished = qt.polish_best(Ss[i], problems[i][0], th, fv, cv)
+        recs[i] = qt.search_record(Ss[i], sts[i], r, th, fv, cv, stats[v])
         recs[i]["n_feasible_at_start"] = int(n_ok[v])
         if i in screened:
             recs[i]["screening"] = screened[i]

@@ -27,7 +27,8 @@ def plant_coeffs(plant, samples):
 def effective_plant(plant, samples, w, disc: SampledLoop | None) -> np.ndarray:
     """(N, F) complex responses of the plant as the controller sees it (NumPy: plant
     coefficients from :func:`qftjax.verify.plant_coeffs_np`, batched NumPy ZOH)."""
-    from qftjax.verify import freqresp_np, plant_coeffs_np
+    from qftjax.linear.freqresp import freqresp_np
+    from qftjax.verify import plant_coeffs_np
     from qftjax.linear.margins import NpTF
     w = np.asarray(w, float)
     t = plant_coeffs_np(plant, samples)
@@ -43,7 +44,7 @@ def effective_plant(plant, samples, w, disc: SampledLoop | None) -> np.ndarray:
 def realised_freqresp_np(structure: Structure, controller: TransferFunction, theta, w, disc: SampledLoop | None):
     """NumPy response (F,) of the controller as flown (concrete theta): the structure's TF, or the
     verifier's discrete controller (:func:`qftjax.linear.realisation.sampled_controller`)."""
-    from qftjax.verify import freqresp_np
+    from qftjax.linear.freqresp import freqresp_np
     from qftjax.linear.realisation import sampled_controller
     w = np.asarray(w, float)
     if disc is None:

@@ -16,7 +16,7 @@ from qftjax.verify import dense_grid
 from qftjax.linear import closed_loop
 from qftjax.linear.kernels import bilinear, tustin_constant
 from qftjax.linear.tf import TransferFunction
-from qftjax.verify import freqresp_np
+from qftjax.linear.freqresp import freqresp_np
 from optimize.loop import controller_tf, effective_plant, realised_freqresp_np
 from optimize.structures import Structure
 
@@ -67,20 +67,21 @@ def step_data(plant, controller: TransferFunction, specs, samples: dict, disc, n
     """Unfiltered closed-loop steps y_T (plants × time) and the TU/TL step envelope, per loop,
     as the verifier computes them (continuous: exact ZOH-sampled steps; sampled loop: the
     discrete loop's own steps)."""
-    from qftjax.verify import _closed, _series, _settle_horizon, plant_coeffs_np
+    from qftjax.linear.freqresp import series, unity_feedback
     from qftjax.linear.margins import NpTF, as_np
     from qftjax.linear.realisation import sampled_loop_parts
-    from qftjax.linear.timeresp import loop_step_response, step_response
+    from qftjax.linear.timeresp import loop_step_response, settle_horizon, step_response
+    from qftjax.verify import plant_coeffs_np
     tr = [s for s in specs if s.kind == "tracking"]
     if not tr:
         return []
     tr = tr[0]
-    horizon = _settle_horizon(tr.lower)
+    horizon = settle_horizon(tr.lower)
     P = plant_coeffs_np(plant, samples)
     out = []
     t, yu = step_response(tr.upper, horizon, n_step)
     _, yl = step_response(tr.lower, horizon, n_step)
-    _, y = step_response(_closed(_series(as_np(controller), P)), horizon, n_step)
+    _, y = step_response(unity_feedback(series(as_np(controller), P)), horizon, n_step)
     dt = float(t[1] - t[0])
     out.append({"dt": dt, "c": 2.0 / dt, "yT": np.asarray(y), "yu": np.asarray(yu), "yl": np.asarray(yl), "disc": None})
     if disc is not None:

@@ -29,11 +29,11 @@ from tqdm.auto import tqdm
 
 from qftjax.config import VerificationConfig
 from qftjax.config.budget import DEFAULT_STARTS
-from qftjax.verify import _bucket, verify
+from qftjax.verify import verify
 from qftjax.errors import QFTInputError
 from qftjax.linear.tf import TransferFunction
-from qftjax.uncertainty import concat_samples, n_samples
-from optimize.constraints import _constraint_fn, build_problem, describe_violation
+from qftjax.uncertainty import bucket_size, concat_samples, n_samples, pad_samples
+from optimize.constraints import build_problem, constraint_fn, describe_violation
 from qftjax.loop import SampledLoop
 from optimize.loop import controller_tf
 from optimize.prefilter import prefilter_bands, prefilter_tf, refine_prefilter, step_data
@@ -82,11 +82,11 @@ class TuneOptions:
     @classmethod
     def from_dict(cls, d: dict, field: str = "design.tune") -> "TuneOptions":
         """Options part of the ``[design.tune]`` table (structure keys are ignored here)."""
-        from optimize.structures import _KEYS
-        unknown = set(d) - _OPTION_KEYS - set(_KEYS)
+        from optimize.structures import STRUCTURE_KEYS
+        unknown = set(d) - _OPTION_KEYS - set(STRUCTURE_KEYS)
         if unknown:
             k = sorted(unknown)[0]
-            raise QFTInputError(f"{field}.{k}", d[k], f"allowed keys: {sorted(_OPTION_KEYS | set(_KEYS))}")
+            raise QFTInputError(f"{field}.{k}", d[k], f"allowed keys: {sorted(_OPTION_KEYS | set(STRUCTURE_KEYS))}")
         kw, sk = {}, {}
         for k in ("n_starts", "seed", "max_rounds", "n_sobol", "n_dense", "n_verify_random", "worst_case_random",
                   "prefilter_plants", "n_screen", "n_polish"):
@@ -202,8 +202,11 @@ def reference_theta(structure: Structure, pf: Structure | None, controller, pref
     return np.concatenate([th, thF])
 
 
+# ----------------------------------------------------------------------------- the round steps
+# :func:`tune` runs them for one problem; :func:`optimize.family.tune_family` runs the same steps
+# for many problems, with one vectorised solve per round in place of :func:`search_round`.
 @dataclass(frozen=True)
-class _TuneSetup:
+class TuneSetup:
     """What a tuning run fixes before its first round."""
 
     plant: object
@@ -230,7 +233,7 @@ class _TuneSetup:
 
 
 @dataclass
-class _TuneState:
+class TuneState:
     """What one round hands to the next (and the last one to the result)."""
 
     samples: dict                   # template plants
@@ -247,14 +250,14 @@ class _TuneState:
     margin_fn: object = None            # optimize.worst_plant_search.MarginFn of the worst-case search, built once
 
 
-def _setup(plant, specs, design_omegas, structure: Structure, options: TuneOptions, reference
-           ) -> _TuneSetup:
+def setup_tuning(plant, specs, design_omegas, structure: Structure, options: TuneOptions, reference
+                 ) -> TuneSetup:
     """Objective, constraints, the (cached) compiled solver, starts and box of a tuning run."""
     has_tracking = any(s.kind == "tracking" for s in specs)
     pf = options.prefilter if has_tracking else None
     nC = structure.n_params
     objective = lambda th: 20.0 * jnp.log10(structure.hf_gain(th[:nC]))  # noqa: E731
-    cfn = _constraint_fn(structure, pf)
+    cfn = constraint_fn(structure, pf)
     key = (structure, pf, options.solver)
     if key not in _SOLVERS:  # one compiled solver per structure: sweeps and rounds reuse it
         _SOLVERS[key] = make_solver(objective, cfn, options.solver)
@@ -274,16 +277,16 @@ def _setup(plant, specs, design_omegas, structure: Structure, options: TuneOptio
         seeds[-1] = np.clip(ref_theta, bounds[0], bounds[1])
     disc = options.discrete
     loops = [None] if disc is None else [None, disc]
-    return _TuneSetup(plant, specs, design_omegas, structure, options, pf, cfn, solve, evaluate,
-                      seeds, ref_theta, bounds, loops)
+    return TuneSetup(plant, specs, design_omegas, structure, options, pf, cfn, solve, evaluate,
+                     seeds, ref_theta, bounds, loops)
 
 
-def _search(S: _TuneSetup, st: _TuneState, r: int, bar, built=None):
+def search_round(S: TuneSetup, st: TuneState, r: int, bar, built=None):
     """Round r's template problem and batched solve; sets ``st.theta/f/c/best``. Returns
     (problem, padded template size, round record, (t_start, t_solve_start, t_solve_end)).
-    ``built``: the round's (problem, padded size) when already built (:func:`_round_problem`)."""
+    ``built``: the round's (problem, padded size) when already built (:func:`round_problem`)."""
     tr0 = time.perf_counter()
-    problem, n_cap = _round_problem(S, st) if built is None else built
+    problem, n_cap = round_problem(S, st) if built is None else built
 
     def cb(n, f, c):
         bar.update(n)
@@ -292,9 +295,9 @@ def _search(S: _TuneSetup, st: _TuneState, r: int, bar, built=None):
                         best_khf=f"{10 ** (np.min(f[ok]) / 20):.4g}" if ok.any() else "-")
     screened = None
     if st.init_theta is None:
-        _set_initial(S, st, *S.evaluate(S.seeds, problem.data, problem.required))
+        set_initial(S, st, *S.evaluate(S.seeds, problem.data, problem.required))
         if S.options.n_screen and S.options.n_starts >= 2:
-            st.theta0, screened = _screened_starts(S, problem)
+            st.theta0, screened = screened_starts(S, problem)
     tb = time.perf_counter()
     # feasible starts (jointly, prefilter included) skip the solver's feasibility-first phase and
     # get a short augmented-Lagrangian phase when the SLSQP polish follows (solve_flags)
@@ -304,9 +307,9 @@ def _search(S: _TuneSetup, st: _TuneState, r: int, bar, built=None):
                                  feasibility=feasibility, short=short)
     polished = None
     if S.options.n_polish:
-        theta, f, c, polished = _polish(S, problem, theta, f, c)
+        theta, f, c, polished = polish_best(S, problem, theta, f, c)
     ts = time.perf_counter()
-    rec = _search_record(S, st, r, theta, f, c, stats)
+    rec = search_record(S, st, r, theta, f, c, stats)
     rec["n_feasible_at_start"] = n_ok
     if screened is not None:
         rec["screening"] = screened
@@ -325,7 +328,7 @@ def solve_flags(options: TuneOptions, n_feasible_starts: int) -> tuple[bool, boo
     return n_feasible_starts < max(1, options.n_starts // 2), False
 
 
-def _polish(S: _TuneSetup, problem, theta, f, c):
+def polish_best(S: TuneSetup, problem, theta, f, c):
     """SLSQP polish (optimize.polish) of the ``n_polish`` best points of a solve (feasible by
     objective, then the least violating); returns the updated (theta, f, c) and a record."""
     from optimize.polish import polish
@@ -343,7 +346,7 @@ def _polish(S: _TuneSetup, problem, theta, f, c):
 SPAN_SEEDS = 64     # classical seeds whose span (± screen_pad) is the screening box, whatever n_starts
 
 
-def _seed_span(S: _TuneSetup) -> np.ndarray:
+def _seed_span(S: TuneSetup) -> np.ndarray:
     """``SPAN_SEEDS`` classical seeds (controller, then prefilter entries): the prior box of the screen."""
     seeds = classical_seeds(S.structure, S.plant.nominal(), S.design_omegas, SPAN_SEEDS, S.options.seed)
     if S.pf is not None:
@@ -351,7 +354,7 @@ def _seed_span(S: _TuneSetup) -> np.ndarray:
     return seeds
 
 
-def _screened_starts(S: _TuneSetup, problem):
+def screened_starts(S: TuneSetup, problem):
     """Round 1's starts: the best points of a Sobol screen of the controller (optimize.screening),
     each with its best prefilter start, then the leading classical seeds and the reference
     (a quarter of the starts, at least one each). Returns (starts, screening record)."""
@@ -363,7 +366,7 @@ def _screened_starts(S: _TuneSetup, problem):
     objective = lambda th: 20.0 * jnp.log10(S.structure.hf_gain(th))  # noqa: E731
     span = _seed_span(S)
     box = scr.screening_box(span[:, :nC], (S.bounds[0][:nC], S.bounds[1][:nC]), o.screen_pad)
-    res = scr.screen(S.structure, objective, _constraint_fn(S.structure, None), (S.structure, "controller"),
+    res = scr.screen(S.structure, objective, constraint_fn(S.structure, None), (S.structure, "controller"),
                      problem.data, problem.required, box, o.n_screen, o.seed + 101, keep, o.solver.margin_db)
     th = res.pop("theta")
     f, c = res.pop("f"), res.pop("c")
@@ -381,24 +384,24 @@ def _screened_starts(S: _TuneSetup, problem):
     return starts, res
 
 
-def _round_problem(S: _TuneSetup, st: _TuneState):
+def round_problem(S: TuneSetup, st: TuneState):
     """The round's template problem (templates, bounds, dense responses) and padded template size."""
     o = S.options
     # template plants padded to a bucket (16, 32, 64, ...): one compiled solver serves every
     # round (and every problem of a sweep) with the same bucket; a round that adds plants past
     # the bucket compiles once more
-    n_cap = _bucket(n_samples(st.samples))
-    problem = build_problem(S.structure, S.plant, S.specs, _pad(st.samples, n_cap), S.design_omegas, S.disc,
+    n_cap = bucket_size(n_samples(st.samples))
+    problem = build_problem(S.structure, S.plant, S.specs, pad_samples(st.samples, n_cap), S.design_omegas, S.disc,
                             o.n_dense, prefilter=S.pf, tracking_margin_db=o.tracking_margin_db)
     return problem, n_cap
 
 
-def _set_initial(S: _TuneSetup, st: _TuneState, f0, c0):
+def set_initial(S: TuneSetup, st: TuneState, f0, c0):
     """The initial controller (reported beside the result): the best feasible seed, else the least violating."""
     st.init_theta = S.seeds[int(np.argmax(c0))] if not np.any(c0 >= 0) else S.seeds[int(np.argmin(np.where(c0 >= 0, f0, np.inf)))]
 
 
-def _search_record(S: _TuneSetup, st: _TuneState, r: int, theta, f, c, stats) -> dict:
+def search_record(S: TuneSetup, st: TuneState, r: int, theta, f, c, stats) -> dict:
     """Takes one solve's result (every start's point, objective, min margin): sets
     ``st.theta/f/c/best``, returns the round record."""
     st.theta, st.f, st.c = theta, f, c
@@ -412,7 +415,7 @@ def _search_record(S: _TuneSetup, st: _TuneState, r: int, theta, f, c, stats) ->
                                                                  "hf_gain": float(10 ** (f[-1] / 20))}}
 
 
-def _fit_prefilter(S: _TuneSetup, st: _TuneState, r: int, n_cap: int, C, rec: dict):
+def _fit_prefilter(S: TuneSetup, st: TuneState, r: int, n_cap: int, C, rec: dict):
     """Prefilter: band + step envelope on a fresh plant draw; sets ``st.F_theta`` and ``st.best``."""
     o, nC = S.options, S.nC
     thC = st.best[:nC]
@@ -427,7 +430,7 @@ def _fit_prefilter(S: _TuneSetup, st: _TuneState, r: int, n_cap: int, C, rec: di
     rec.update({"prefilter_band_margin_db": bm, "prefilter_step_margin": sm})
 
 
-def _worst_case(S: _TuneSetup, st: _TuneState, r: int, thC):
+def _worst_case(S: TuneSetup, st: TuneState, r: int, thC):
     """Worst-case plant search over the box for the round's design: (violating plants, worst
     margin dB)."""
     o = S.options
@@ -442,7 +445,7 @@ def _worst_case(S: _TuneSetup, st: _TuneState, r: int, thC):
     return bad, worst
 
 
-def _verify_design(S: _TuneSetup, st: _TuneState, C, bad: dict, rec: dict) -> dict:
+def _verify_design(S: TuneSetup, st: TuneState, C, bad: dict, rec: dict) -> dict:
     """Classical verification of the round's design (sets ``st.ver``); returns the violating
     plants with the verifier's worst plants added."""
     o = S.options
@@ -459,7 +462,7 @@ def _verify_design(S: _TuneSetup, st: _TuneState, C, bad: dict, rec: dict) -> di
     return concat_samples(bad, vb) if (n_samples(bad) and vb) else (bad if n_samples(bad) else vb)
 
 
-def _augment(S: _TuneSetup, st: _TuneState, bad: dict):
+def _augment(S: TuneSetup, st: TuneState, bad: dict):
     """Next round: the violating plants join the template; starts = the best half of this
     round's points plus the leading classical seeds."""
     n = S.options.n_starts
@@ -468,8 +471,8 @@ def _augment(S: _TuneSetup, st: _TuneState, bad: dict):
     st.theta0 = np.concatenate([st.theta[order[: n // 2]], S.seeds[: n - n // 2]])
 
 
-def _finish_round(S: _TuneSetup, st: _TuneState, r: int, problem, n_cap: int, rec: dict, times,
-                  verify_result: bool) -> bool:
+def finish_round(S: TuneSetup, st: TuneState, r: int, problem, n_cap: int, rec: dict, times,
+                 verify_result: bool) -> bool:
     """The stages of round r after its search (prefilter, worst case, verification,
     augmentation); True = stop."""
     o = S.options
@@ -502,7 +505,7 @@ def _finish_round(S: _TuneSetup, st: _TuneState, r: int, problem, n_cap: int, re
     return False
 
 
-def _result(S: _TuneSetup, st: _TuneState, t0: float) -> TuneResult:
+def tune_result(S: TuneSetup, st: TuneState, t0: float) -> TuneResult:
     """The TuneResult of the last round (status, diagnosis, timings)."""
     structure, pf, nC, best, F_theta, ver = S.structure, S.pf, S.nC, st.best, st.F_theta, st.ver
     rounds = st.rounds
@@ -536,8 +539,8 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
     """Tune ``structure`` for ``plant`` against ``specs`` at ``design_omegas`` (rad/s).
     ``reference = (controller, prefilter)`` (a given design, e.g. the config's hand design or the
     vehicle's current tuning in a retuning script) becomes one extra start when it fits the
-    structure. Stages: :func:`_setup`, then per round :func:`_search` (solve), :func:`_fit_prefilter`,
-    :func:`_worst_case`, :func:`_verify_design`, :func:`_augment`; :func:`_result`.
+    structure. Stages: :func:`setup_tuning`, then per round :func:`search_round` (solve), :func:`_fit_prefilter`,
+    :func:`_worst_case`, :func:`_verify_design`, :func:`_augment`; :func:`tune_result`.
     ``checkpoint`` (a file path): the state after every completed round is saved there, and a
     run finding a checkpoint with the same ``checkpoint_key`` continues after its last round, to
     the same result as an uninterrupted run (every round is deterministic given its state)."""
@@ -545,8 +548,8 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
     if structure.kind != "controller":
         raise QFTInputError("structure.kind", structure.kind, "tune a controller structure")
     samples = initial_samples if initial_samples is not None else template_samples(plant, options.n_sobol, options.seed)
-    S = _setup(plant, specs, design_omegas, structure, options, reference)
-    st = _TuneState(samples, S.seeds)
+    S = setup_tuning(plant, specs, design_omegas, structure, options, reference)
+    st = TuneState(samples, S.seeds)
     first, searched = 0, None
     if checkpoint is not None:
         saved = _load_round_checkpoint(checkpoint, checkpoint_key)
@@ -559,23 +562,23 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
     for r in range(first, options.max_rounds):
         if searched is not None and r == first:      # resumed after this round's search
             now = time.perf_counter()
-            problem, n_cap = _round_problem(S, st)
+            problem, n_cap = round_problem(S, st)
             rec, times = searched, (now, now, now)
         else:
-            problem, n_cap, rec, times = _search(S, st, r, bar)
+            problem, n_cap, rec, times = search_round(S, st, r, bar)
             if checkpoint is not None:
                 _save_round_checkpoint(checkpoint, checkpoint_key, r, st, searched=rec)
-        if _finish_round(S, st, r, problem, n_cap, rec, times, verify_result):
+        if finish_round(S, st, r, problem, n_cap, rec, times, verify_result):
             break
         if checkpoint is not None:
             _save_round_checkpoint(checkpoint, checkpoint_key, r + 1, st)
     bar.close()
-    res = _result(S, st, t0)
+    res = tune_result(S, st, t0)
     res.resumed_from = resumed
     return res
 
 
-def _save_round_checkpoint(path, key: str, next_round: int, st: _TuneState, searched: dict | None = None) -> None:
+def _save_round_checkpoint(path, key: str, next_round: int, st: TuneState, searched: dict | None = None) -> None:
     """The state after a completed round, or (``searched``: that round's search record) after the
     search of round ``next_round``, the costly stage; the compiled margin function is rebuilt.
     Stored as a checked record (:mod:`qftjax.integrity`: checksum, version, the key's hash)."""
@@ -608,7 +611,7 @@ def _load_round_checkpoint(path, key: str):
         return None
     if d.get("key") != key:
         return None
-    return d["next_round"], _TuneState(**d["state"]), d.get("searched")
+    return d["next_round"], TuneState(**d["state"]), d.get("searched")
 
 
 def _advice(status: str, diag: list, proof: list) -> str | None:
@@ -681,12 +684,6 @@ def _verifier_failures(ver: dict) -> list:
     return out
 
 
-def _pad(s: dict, n: int) -> dict:
-    """Repeat the nominal (first) sample up to ``n`` samples: fixed shapes, one compilation."""
-    k = n - n_samples(s)
-    return s if k <= 0 else {name: np.concatenate([np.asarray(v), np.repeat(np.asarray(v)[:1], k)]) for name, v in s.items()}
-
-
 def _dedupe(s: dict, n: int) -> dict:
     keys = list(s)
     arr = np.stack([np.asarray(s[k], float) for k in keys], -1)
@@ -702,14 +699,14 @@ def options_from_config(cfg, tune_table: dict | None = None) -> tuple[Structure,
     default of ``n_verify_random``), so the tuner's verdict is the final verifier's."""
     from dataclasses import replace
 
-    from optimize.structures import _KEYS
+    from optimize.structures import STRUCTURE_KEYS
     t = dict(cfg.tune if tune_table is None else tune_table)
-    structure = Structure.from_dict({k: v for k, v in t.items() if k in _KEYS}, "design.tune")
+    structure = Structure.from_dict({k: v for k, v in t.items() if k in STRUCTURE_KEYS}, "design.tune")
     want = t.pop("discrete", cfg.loop is not None)
     if want and cfg.loop is None:
         raise QFTInputError("design.tune.discrete", True, "tuning the sampled loop needs a [loop] section")
     t.setdefault("n_verify_random", cfg.verification.n_random)
-    opts = TuneOptions.from_dict({k: v for k, v in t.items() if k not in _KEYS})
+    opts = TuneOptions.from_dict({k: v for k, v in t.items() if k not in STRUCTURE_KEYS})
     return structure, replace(opts, discrete=cfg.loop if want else None, verification=cfg.verification)
 
 

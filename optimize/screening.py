@@ -44,7 +44,7 @@ def min_bound_gain_db(structure, data, margin_db: float, n_intervals: int = 4):
     m outside (BLO, BHI), with m = x + 20·log10|L1|; the admissible gains are a union of intervals
     and the left ends of the lowest ``n_intervals`` are tried in order (a gain that passes below
     the stability bound's U-contour meets every bound but can leave the loop unstable)."""
-    from optimize.constraints import _db, bounds_at_phase
+    from optimize.constraints import bounds_at_phase, gain_db
     from optimize.loop import closed_loop_poly, realised_freqresp, stability_margin
 
     def fn(theta, data):
@@ -52,7 +52,7 @@ def min_bound_gain_db(structure, data, margin_db: float, n_intervals: int = 4):
         lows, highs, blo, bhi = [], [], [], []
         for lp in data:
             L1 = realised_freqresp(structure, th0, lp.w_design, lp.disc) * lp.Pe0_design
-            g = _db(L1)[None]
+            g = gain_db(L1)[None]
             LO, HI, BLO, BHI = bounds_at_phase(lp.bounds, lp.phase_span, L1)
             lows.append(jnp.max(LO - g))
             highs.append(jnp.min(HI - g))

@@ -59,11 +59,12 @@ def _al_term(c, lam, rho):
     return jnp.sum(jnp.where(active, -lam * c + 0.5 * rho * c * c, -0.5 * lam * lam / rho))
 
 
-def _f64(x):
+def as_f64(x):
+    """``x`` as a float64 JAX array (no weak type: one compilation per shape)."""
     return jnp.asarray(np.asarray(x, dtype=np.float64))
 
 
-def _keep(best, theta, f, c, req):
+def keep_best(best, theta, f, c, req):
     """Best point per start so far: feasible (every margin >= its required value) with the
     lowest objective, else least violating."""
     best_th, best_f, best_c = best
@@ -87,7 +88,10 @@ class _Kernels:
     lbfgs_step: object
 
 
-def _compile(objective, constraints, opts: SolverOptions) -> _Kernels:
+def compile_kernels(objective, constraints, opts: SolverOptions) -> _Kernels:
+    """The jitted pieces of one solver (:class:`_Kernels`): the vmapped Lagrangian
+    value-and-grad and the projected Adam and L-BFGS steps (also vmapped over a family by
+    :mod:`optimize.family`)."""
     m = opts.margin_db
 
     def lagr(theta, lam, rho, data):
@@ -101,14 +105,14 @@ def _compile(objective, constraints, opts: SolverOptions) -> _Kernels:
 
     @jax.jit
     def adam_step(theta, g, st, f, c, best, lo, hi, req):
-        best = _keep(best, theta, f, c, req)
+        best = keep_best(best, theta, f, c, req)
         g = jnp.where(jnp.isfinite(g), g, 0.0)
         upd, st = jax.vmap(adam.update)(g, st, theta)
         return jnp.clip(theta + upd, lo, hi), st, best
 
     @jax.jit
     def lbfgs_step(theta, g, st, f, c, best, lo, hi, req):
-        best = _keep(best, theta, f, c, req)
+        best = keep_best(best, theta, f, c, req)
         g = jnp.where(jnp.isfinite(g), g, 0.0)
         upd, st = jax.vmap(lbfgs.update)(g, st, theta)
         th = jnp.clip(theta + upd, lo, hi)
@@ -133,15 +137,16 @@ def _n_constraints(K: _Kernels, theta, data) -> int:
 
 def _evaluate(K: _Kernels, theta, data, required=None):
     """(objective, min over constraints of margin - required) per row of theta."""
-    theta = _f64(theta)
+    theta = as_f64(theta)
     B = theta.shape[0]
     M = _n_constraints(K, theta, data)
-    _, (f, c) = K.vg(theta, _f64(np.zeros((B, M))), _f64(np.ones(B)), data)[0]
-    rq = _f64(np.zeros(M) if required is None else required)
+    _, (f, c) = K.vg(theta, as_f64(np.zeros((B, M))), as_f64(np.ones(B)), data)[0]
+    rq = as_f64(np.zeros(M) if required is None else required)
     return np.asarray(f), np.asarray(jnp.min(c - rq, -1))
 
 
-def _best_feasible(f, cmin) -> float:
+def best_feasible(f, cmin) -> float:
+    """The lowest objective among the feasible starts (cmin >= 0); inf when none is."""
     return float(np.min(np.where(cmin >= 0, f, np.inf)))
 
 
@@ -158,7 +163,7 @@ def _feasibility_phase(K: _Kernels, P: _Problem, theta, best, lam):
     """Phase 1 (feasibility first): the quadratic penalty with rho_max and no multipliers, i.e.
     least-squares on the violations with the objective a 1/rho_max tie-breaker; each start
     continues from its best point when that is feasible."""
-    rf = _f64(np.full(theta.shape[0], K.opts.rho_max))
+    rf = as_f64(np.full(theta.shape[0], K.opts.rho_max))
     theta, best = _adam_loop(K, P, theta, best, lam, rf, K.opts.n_feasibility)
     return jnp.where((best[2] >= 0)[:, None], best[0], theta), best
 
@@ -179,13 +184,13 @@ def _outer_phase(K: _Kernels, P: _Problem, theta, best, lam, rho, progress, n_ou
     stops early once the best feasible objective is stationary. Returns (theta, best, lam, rho,
     best feasible objective per outer step)."""
     opts = K.opts
-    prev = _f64(np.full(theta.shape[0], -np.inf))
+    prev = as_f64(np.full(theta.shape[0], -np.inf))
     hist = []
     for k in range(opts.n_outer if n_outer is None else n_outer):
         theta, best = _adam_loop(K, P, theta, best, lam, rho, opts.n_inner)
         lam, rho, prev = _multiplier_update(K, P, theta, lam, rho, prev)
         bf, bc = np.asarray(best[1]), np.asarray(best[2])
-        hist.append(_best_feasible(bf, bc))
+        hist.append(best_feasible(bf, bc))
         if progress is not None:
             progress(opts.n_inner, bf, bc)
         if (k + 1 >= opts.min_outer and np.isfinite(hist[-1]) and len(hist) >= 2
@@ -221,17 +226,17 @@ def _solve(K: _Kernels, theta0, data, progress=None, bounds=None, required=None,
            short: bool = False):
     """See :func:`make_solver`; returns (theta, f, min_margin, SolverStats)."""
     opts = K.opts
-    theta = _f64(theta0)
+    theta = as_f64(theta0)
     B, n = theta.shape
     lo, hi = (np.full(n, -THETA_CLIP), np.full(n, THETA_CLIP)) if bounds is None else bounds
-    lo, hi = _f64(lo), _f64(hi)
+    lo, hi = as_f64(lo), as_f64(hi)
     theta = jnp.clip(theta, lo, hi)
     M = _n_constraints(K, theta, data)
-    P = _Problem(data, lo, hi, _f64(np.zeros(M) if required is None else required))
-    lam = _f64(np.zeros((B, M)))
-    rho = _f64(np.full(B, opts.rho0))
+    P = _Problem(data, lo, hi, as_f64(np.zeros(M) if required is None else required))
+    lam = as_f64(np.zeros((B, M)))
+    rho = as_f64(np.full(B, opts.rho0))
     # every evaluated iterate is a candidate (Adam and L-BFGS phases alike)
-    best = (theta, _f64(np.full(B, np.inf)), _f64(np.full(B, -np.inf)))
+    best = (theta, as_f64(np.full(B, np.inf)), as_f64(np.full(B, -np.inf)))
     n_adam = 0
     if opts.n_feasibility and feasibility:
         theta, best = _feasibility_phase(K, P, theta, best, lam)
@@ -241,7 +246,7 @@ def _solve(K: _Kernels, theta0, data, progress=None, bounds=None, required=None,
     n_adam += opts.n_inner * len(hist)
     theta, best, n_lb = (theta, best, 0) if short else _polish(K, P, best, lam, rho)
     (_, (f, c)), _ = K.vg(theta, lam, rho, P.data)
-    best = _keep(best, theta, f, c, P.required)
+    best = keep_best(best, theta, f, c, P.required)
     best_th, best_f, best_c = (np.asarray(x) for x in best)
     if progress is not None:
         progress(opts.lbfgs_steps, best_f, best_c)
@@ -258,7 +263,7 @@ def make_solver(objective, constraints, opts: SolverOptions):
     -> (f, min_margin)``. ``bounds = (lo, hi)`` per theta entry (projected steps; default
     ±THETA_CLIP); ``required`` (M,): margins a point must have to count as feasible (default 0).
     """
-    K = _compile(objective, constraints, opts)
+    K = compile_kernels(objective, constraints, opts)
 
     def solve(theta0, data, progress=None, bounds=None, required=None, feasibility=True, short=False):
         return _solve(K, theta0, data, progress, bounds, required, feasibility, short)

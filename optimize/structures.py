@@ -27,9 +27,10 @@ from qftjax.linear.kernels import polymul as _polymul
 from qftjax.linear.tf import TransferFunction
 
 ZETA_MIN, ZETA_MAX = 0.02, 1.0
-_KEYS = {"integrators": "n_integrators", "real_zeros": "n_real_zeros", "real_poles": "n_real_poles",
-         "complex_zeros": "n_complex_zeros", "complex_poles": "n_complex_poles", "lead_lag": "n_lead_lag",
-         "notch": "n_notch", "proper": "proper"}
+# the structure keys of a ``[design.tune]`` / prefilter table and the Structure field each sets
+STRUCTURE_KEYS = {"integrators": "n_integrators", "real_zeros": "n_real_zeros", "real_poles": "n_real_poles",
+                  "complex_zeros": "n_complex_zeros", "complex_poles": "n_complex_poles", "lead_lag": "n_lead_lag",
+                  "notch": "n_notch", "proper": "proper"}
 
 
 @dataclass(frozen=True)
@@ -283,15 +284,15 @@ class Structure:
 
     # ------------------------------------------------------------------ config
     def to_dict(self) -> dict:
-        return {k: getattr(self, v) for k, v in _KEYS.items() if not (self.kind == "prefilter" and k == "integrators")}
+        return {k: getattr(self, v) for k, v in STRUCTURE_KEYS.items() if not (self.kind == "prefilter" and k == "integrators")}
 
     @classmethod
     def from_dict(cls, d: dict, field: str = "design.tune", kind: str = "controller") -> "Structure":
         if not isinstance(d, dict):
             raise QFTInputError(field, d, "a table of structure counts")
-        unknown = set(d) - set(_KEYS)
+        unknown = set(d) - set(STRUCTURE_KEYS)
         if unknown:
-            raise QFTInputError(f"{field}.{sorted(unknown)[0]}", d[sorted(unknown)[0]], f"allowed keys: {sorted(_KEYS)}")
+            raise QFTInputError(f"{field}.{sorted(unknown)[0]}", d[sorted(unknown)[0]], f"allowed keys: {sorted(STRUCTURE_KEYS)}")
         kw = {}
         for k, v in d.items():
             if k == "proper":
@@ -301,7 +302,7 @@ class Structure:
             else:
                 if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 8:
                     raise QFTInputError(f"{field}.{k}", v, "an integer from 0 to 8")
-                kw[_KEYS[k]] = v
+                kw[STRUCTURE_KEYS[k]] = v
         if kind == "prefilter":
             kw.setdefault("n_integrators", 0)
             kw.setdefault("n_real_zeros", 0)

@@ -15,10 +15,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from qftjax.verify import _weight_db, dense_grid, freqresp_np
+from qftjax.verify import dense_grid
 from qftjax.linear import closed_loop
 from qftjax.linear.kernels import zoh_freqresp
+from qftjax.linear.freqresp import freqresp_np
 from qftjax.loop import SampledLoop
+from qftjax.specs import weight_db
 from optimize.loop import realised_freqresp
 from optimize.structures import Structure
 
@@ -74,7 +76,7 @@ def make_margin_fn(plant, structure: Structure, specs, design_omegas, disc, n_de
                 lo = 20 * np.log10(np.abs(freqresp_np(s.lower, w)))
                 rows.append((jnp.asarray(m), jnp.asarray(up), jnp.asarray(lo)))
             else:
-                rows.append((jnp.asarray(m), jnp.asarray(_weight_db(s, w)), None))
+                rows.append((jnp.asarray(m), jnp.asarray(weight_db(s, w)), None))
         layout.append((d, tuple(kinds)))
         data.append((jnp.asarray(w), tuple(rows)))
     key = (plant.evaluation_key(), structure, tuple(layout))

@@ -233,7 +233,7 @@ def _point_kernel(cph, sph, bc, bs, ac, ia, cr, pos, applies):
             jnp.where(ap, BLO, -BIG_DB), jnp.where(ap, BHI, -BIG_DB))
 
 
-def _unique_padded(keep, multiple: int = 32):
+def unique_padded(keep, multiple: int = 32):
     """Per row of ``keep`` (K, n) its distinct indices, each row padded to a common width (a
     multiple of ``multiple``, at most n rounded up) by repeating its own indices. A repeated
     template point changes no bound (min/max/union over the points), so this is exact."""
@@ -246,7 +246,7 @@ def _unique_padded(keep, multiple: int = 32):
 def _point_specs(kinds, W, applies, rho, theta, pim, keep, phases_rad):
     """Bounds (4 × (S, K, P), dB) of the per-point specs ``kinds`` (weights W (S, K), applies
     (S, K)) on the template points ``keep`` (K, n) (duplicates removed first: exact)."""
-    keep = _unique_padded(keep)
+    keep = unique_padded(keep)
     take = lambda a: np.take_along_axis(a, keep, 1)
     pre = _point_prep(kinds, W, take(rho), take(theta), take(pim))
     return _point_kernel(jnp.asarray(np.cos(phases_rad)), jnp.asarray(np.sin(phases_rad)),
@@ -438,7 +438,7 @@ def _hull_candidates(w) -> np.ndarray:
     return np.flatnonzero(keep)
 
 
-def _tracking_pairs(r, theta, d2, multiple: int = 8):
+def tracking_pairs(r, theta, d2, multiple: int = 8):
     """Host-side pair set of the exact reduced tracking computation (see :func:`tracking_bounds`).
 
     r, theta: (K, R) relative magnitudes and phases of the (outline) points; d2 (K,) > 1.
@@ -535,7 +535,7 @@ def _tracking(r, theta, delta_db, applies, phases_rad):
     d2 = np.power(10.0, np.asarray(delta_db, float) / 10.0)
     feasible = d2 > 1.0
     d2 = np.where(feasible, d2, 2.0)
-    pre = _tracking_pairs(np.asarray(r, float), np.asarray(theta, float), d2)
+    pre = tracking_pairs(np.asarray(r, float), np.asarray(theta, float), d2)
     return _tracking_kernel(*(jnp.asarray(x) for x in pre), jnp.asarray(1.0 / (d2 - 1.0)), jnp.asarray(feasible),
                             jnp.asarray(applies), jnp.asarray(np.cos(phases_rad)), jnp.asarray(np.sin(phases_rad)))
 
@@ -606,14 +606,14 @@ def compute_bounds(template: Template, specs: list[Spec], phases_deg=None, max_t
                         np.asarray(spec.applies(w)), ph_rad)
         parts[s] = [np.asarray(o) for o in out]
     lo, hi, blo, bhi = (np.stack([p[i] for p in parts]) for i in range(4))
-    lo, hi, blo, bhi = _normalise(lo, hi, blo, bhi)
+    lo, hi, blo, bhi = normalise_bands(lo, hi, blo, bhi)
     return Bounds(np.asarray(w), phases, tuple(s.name for s in specs), lo, hi, blo, bhi,
                   meta={"n_template_points": int(rel.shape[1]),
                         "n_points_used": {"per_point_specs": int(point_keep.shape[1]),
                                           "tracking": int(min(rel.shape[1], max_tracking_points))}})
 
 
-def _normalise(lo, hi, blo, bhi):
+def normalise_bands(lo, hi, blo, bhi):
     """Fold bands that reach the ends of the magnitude axis (or of the allowed interval) into the
     lower/upper bound, so a band only remains where the bound is genuinely two-piece."""
     has = bhi > blo

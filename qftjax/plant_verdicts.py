@@ -10,21 +10,21 @@ from __future__ import annotations
 import numpy as np
 
 from qftjax import require_x64
+from qftjax.linear.freqresp import freqresp_np, rational_loop, series
 from qftjax.linear.margins import as_np, member_blocks
 from qftjax.linear.realisation import sampled_controller, sampled_loop_parts
 from qftjax.loop import SampledLoop
-from qftjax.verify import (_concat_spec_margins, _rational_loop, _series, _SpecGrid, dense_grid, freqresp_np,
-                           loop_per_plant, plant_coeffs_np)
+from qftjax.verify import SpecGrid, concat_spec_margins, dense_grid, loop_per_plant, plant_coeffs_np
 
 TOL_DB = 1e-9
 
 
 def spec_margins_db(specs, w, L, P, G, F) -> dict:
     """Worst margin (dB) of each spec over ``w`` for each plant: {name: (n_plants,)}."""
-    grid = _SpecGrid(specs, w, G, F)
+    grid = SpecGrid(specs, w, G, F)
     n = L.shape[0]
     parts = [grid.margins(L[sl], P[sl]) for sl in member_blocks(n, w.size)] or [grid.margins(L, P)]
-    return _margins_by_name(grid, _concat_spec_margins(parts), n)
+    return _margins_by_name(grid, concat_spec_margins(parts), n)
 
 
 def _margins_by_name(grid, per_spec, n) -> dict:
@@ -54,15 +54,15 @@ def plant_verdicts(plant, controller, prefilter, specs, samples: dict, design_om
     w = dense_grid(design_omegas, n_freq)
     Gw = freqresp_np(G, w)
     Fw = None if F is None else freqresp_np(F, w)
-    out = {"continuous": _loop_verdicts(specs, w, P, Gw, Fw, _series(G, P), nyquist_cross_check)}
+    out = {"continuous": _loop_verdicts(specs, w, P, Gw, Fw, series(G, P), nyquist_cross_check)}
     if loop is not None:
         Gd, Pd, dly = sampled_loop_parts(G, P, loop)
         wd = dense_grid(design_omegas, n_freq, w_max=0.999 * loop.nyquist_rad_s)
         Gdw = freqresp_np(Gd, wd)
         Fd = None if F is None else sampled_controller(G, loop, F)[1]
         Fdw = None if Fd is None else freqresp_np(Fd, wd)
-        Pl = _series(Pd, dly)
-        out["sampled"] = _loop_verdicts(specs, wd, Pl, Gdw, Fdw, _rational_loop(Gd, Pl), nyquist_cross_check)
+        Pl = series(Pd, dly)
+        out["sampled"] = _loop_verdicts(specs, wd, Pl, Gdw, Fdw, rational_loop(Gd, Pl), nyquist_cross_check)
     return out
 
 

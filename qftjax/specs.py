@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from qftjax.errors import QFTInputError
+from qftjax.linear.freqresp import freqresp_np
 from qftjax.linear.tf import TransferFunction
 
 SPEC_KINDS = ("stability", "output_disturbance", "input_disturbance", "control_effort", "tracking")
@@ -161,3 +162,11 @@ class Spec:
         else:
             out["weight"] = self.weight.to_json()
         return out
+
+
+def weight_db(spec: Spec, w) -> np.ndarray:
+    """20·log10 |W(jω)| of a non-tracking spec at ``w`` rad/s (NumPy)."""
+    v = spec.weight.value
+    if isinstance(v, TransferFunction):
+        return 20 * np.log10(np.abs(freqresp_np(v, w)))
+    return np.full(np.shape(w), 20 * np.log10(float(v)))

@@ -170,3 +170,14 @@ def n_samples(samples: dict[str, np.ndarray]) -> int:
 def concat_samples(*parts: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     keys = parts[0].keys()
     return {k: np.concatenate([np.asarray(p[k]).reshape(-1) for p in parts]) for k in keys}
+
+
+def bucket_size(n: int) -> int:
+    """Batch sizes are padded to 16, 32, 64, ... so one compiled plant evaluation serves many calls."""
+    return max(16, 1 << int(np.ceil(np.log2(max(n, 1)))))
+
+
+def pad_samples(s: dict, n: int) -> dict:
+    """Repeat the nominal (first) sample up to ``n`` samples: fixed shapes, one compilation."""
+    k = n - n_samples(s)
+    return s if k <= 0 else {name: np.concatenate([np.asarray(v), np.repeat(np.asarray(v)[:1], k)]) for name, v in s.items()}

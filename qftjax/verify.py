@@ -11,7 +11,8 @@ can.
 
 The loop checked is described by a :class:`qftjax.loop.SampledLoop` (the flown loop, every
 field honoured). Everything after the plant coefficients is NumPy/SciPy, through the shared
-kernels of :mod:`qftjax.linear.kernels` run with ``xp=numpy``: a verifier built from eager JAX
+kernels of :mod:`qftjax.linear.kernels` run with ``xp=numpy`` and the frequency responses of
+:mod:`qftjax.linear.freqresp`: a verifier built from eager JAX
 operations paid one XLA compilation per operation and shape, seconds per call in a fresh process. The plant coefficients come from one jitted evaluation of the plant's expressions
 per batch-size bucket (:func:`plant_coeffs_np`).
 """
@@ -23,25 +24,21 @@ import numpy as np
 
 from qftjax import require_x64
 from qftjax.errors import QFTInputError
-from qftjax.linear.kernels import polyadd, polymul, powers_of, roots, trim
+from qftjax.linear.freqresp import freqresp_np, rational_loop, series, unity_feedback
+from qftjax.linear.kernels import powers_of, roots, trim
 from qftjax.linear.tf import TransferFunction
 from qftjax.linear.margins import (MarginAccumulator, NpTF, as_np, eval_on_grid, grid_points, margins,
                                    member_blocks, nyquist_unstable_count, stable_by_poles, take_members)
 from qftjax.linear.realisation import sampled_controller, sampled_loop_parts
 from qftjax.loop import SampledLoop
 from qftjax.plants import UncertainPlant
-from qftjax.specs import Spec
-from qftjax.linear.timeresp import loop_step_response, step_response
-from qftjax.uncertainty import concat_samples, n_samples
+from qftjax.specs import Spec, weight_db
+from qftjax.linear.timeresp import loop_step_response, settle_horizon, step_response
+from qftjax.uncertainty import bucket_size, concat_samples, n_samples
 
 
 # ----------------------------------------------------------------------------- NumPy kernels
 _PLANT_FNS: dict = {}
-
-
-def _bucket(n: int) -> int:
-    """Batch sizes are padded to 16, 32, 64, ... so one compiled plant evaluation serves many calls."""
-    return max(16, 1 << int(np.ceil(np.log2(max(n, 1)))))
 
 
 def plant_coeffs_np(plant: UncertainPlant, samples: dict) -> NpTF:
@@ -52,7 +49,7 @@ def plant_coeffs_np(plant: UncertainPlant, samples: dict) -> NpTF:
 
     names = list(samples)
     n = n_samples(samples)
-    nb = _bucket(n)
+    nb = bucket_size(n)
     key = (plant.evaluation_key(), tuple(names))
     if key not in _PLANT_FNS:
         def fn(p):
@@ -65,29 +62,6 @@ def plant_coeffs_np(plant: UncertainPlant, samples: dict) -> NpTF:
     num, den, delay = (np.asarray(a)[:n] for a in fn(padded))
     return NpTF(trim(num, np), trim(den, np), delay, None)
 
-
-def freqresp_np(sys, w, dt: float | None = None) -> np.ndarray:
-    """Frequency response (batch + (F,)) of a (batched) TF at ``w`` rad/s, NumPy."""
-    t = as_np(sys)
-    dt = t.dt if dt is None else dt
-    return eval_on_grid(NpTF(t.num, t.den, t.delay, dt), grid_points(w, dt))
-
-
-def _weight_db(spec: Spec, w) -> np.ndarray:
-    """20·log10 |W(jω)| of a non-tracking spec (NumPy)."""
-    v = spec.weight.value
-    if isinstance(v, TransferFunction):
-        return 20 * np.log10(np.abs(freqresp_np(v, w)))
-    return np.full(np.shape(w), 20 * np.log10(float(v)))
-
-
-def _series(a: NpTF, b: NpTF) -> NpTF:
-    return NpTF(polymul(a.num, b.num, np), polymul(a.den, b.den, np), np.asarray(a.delay) + np.asarray(b.delay), a.dt)
-
-
-def _closed(a: NpTF) -> NpTF:
-    """a/(1+a) (rational, no delay)."""
-    return NpTF(a.num, polyadd(a.den, a.num, np), np.zeros(np.shape(a.delay)), a.dt)
 
 STEP_TOL = 1e-3  # envelope tolerance, fraction of the final value
 
@@ -157,7 +131,7 @@ def _cdb(z) -> np.ndarray:
     return _db(z.real, z.imag)
 
 
-class _SpecGrid:
+class SpecGrid:
     """The plant-independent part of every spec's check on a grid ``w``: the frequencies it
     applies to (a slice where contiguous) and its bound in dB there; :meth:`margins` then gives
     each plant's worst margin (and where) from a block of loop responses."""
@@ -178,9 +152,9 @@ class _SpecGrid:
                     continue
                 bound = (_cdb(freqresp_np(spec.upper, ww)), _cdb(freqresp_np(spec.lower, ww)), _cdb(Fw[sel]))
             elif spec.kind == "control_effort":
-                bound = (_weight_db(spec, ww), _cdb(Gw[sel]))
+                bound = (weight_db(spec, ww), _cdb(Gw[sel]))
             else:
-                bound = (_weight_db(spec, ww),)
+                bound = (weight_db(spec, ww),)
             self.rows.append((spec, sel, bound))
         self.need_l = any(s.kind in ("stability", "tracking") for s, sel, _ in self.rows if sel is not None)
         self.need_p = any(s.kind == "input_disturbance" for s, sel, _ in self.rows if sel is not None)
@@ -219,9 +193,9 @@ class _SpecGrid:
         return out
 
 
-def _spec_summary(grid: _SpecGrid, w, per_plant: list, samples) -> list[dict]:
+def _spec_summary(grid: SpecGrid, w, per_plant: list, samples) -> list[dict]:
     """The verifier's report of every spec from the per-plant worst margins ``per_plant``
-    (:meth:`_SpecGrid.margins` over all plants): the worst plant and frequency, and how many
+    (:meth:`SpecGrid.margins` over all plants): the worst plant and frequency, and how many
     plants violate it."""
     out = []
     names = list(samples)
@@ -247,8 +221,8 @@ def _spec_summary(grid: _SpecGrid, w, per_plant: list, samples) -> list[dict]:
     return out
 
 
-def _concat_spec_margins(parts: list) -> list:
-    """Join the per-block results of :meth:`_SpecGrid.margins` (a list per block) over plants."""
+def concat_spec_margins(parts: list) -> list:
+    """Join the per-block results of :meth:`SpecGrid.margins` (a list per block) over plants."""
     out = []
     for rows in zip(*parts):
         if rows[0] is None or isinstance(rows[0], str):
@@ -260,26 +234,10 @@ def _concat_spec_margins(parts: list) -> list:
 
 def check_specs(specs, w, L, P, G, F, samples) -> list[dict]:
     """Margins (dB, positive = met) of every spec on grid ``w`` for responses (n_plants, n_w)."""
-    grid = _SpecGrid(specs, w, G, F)
+    grid = SpecGrid(specs, w, G, F)
     n = L.shape[0]
     parts = [grid.margins(L[sl], P[sl]) for sl in member_blocks(n, w.size)] or [grid.margins(L, P)]
-    return _spec_summary(grid, w, _concat_spec_margins(parts), samples)
-
-
-def _rational_loop(G, P) -> NpTF:
-    """L = G·P as a batched rational TF; delays kept in ``delay`` (continuous) or turned into
-    poles at the origin (discrete, integer samples)."""
-    L = _series(as_np(G), as_np(P))
-    if L.dt is not None:
-        d = np.round(np.asarray(L.delay) / L.dt).astype(int)
-        if np.any(d > 0):
-            dmax = int(d.max())
-            if np.any(d != dmax):
-                raise QFTInputError("plant.delay", "varies across plants", "discrete check needs one delay in samples")
-            zpow = np.zeros(dmax + 1)
-            zpow[0] = 1.0
-            L = NpTF(L.num, polymul(L.den, zpow, np), np.zeros(np.shape(L.delay)), L.dt)
-    return L
+    return _spec_summary(grid, w, concat_spec_margins(parts), samples)
 
 
 STABILITY_METHODS = {
@@ -358,13 +316,13 @@ def loop_per_plant(specs, w: np.ndarray, P, Gw: np.ndarray, Fw, L, *, nyquist_cr
     the loop (its delays included; evaluated on ``w``), ``Gw``/``Fw`` the controller's and
     prefilter's responses on ``w``, ``L`` the loop G·P as a batched TF (stability, margins).
     The plants x frequencies work runs in blocks of plants (each block's L(jω) = G·P computed
-    once, used by every spec and the margins). Returns {"grid": _SpecGrid, "specs": per spec
+    once, used by every spec and the margins). Returns {"grid": SpecGrid, "specs": per spec
     (worst margin, index) arrays, "stability": :func:`stability_per_plant`, "margins":
     :func:`margins` arrays}."""
     P = as_np(P)
     L = as_np(L)
     n = int(np.prod(P.batch_shape)) if P.batch_shape else 1
-    grid = _SpecGrid(specs, w, Gw, Fw)
+    grid = SpecGrid(specs, w, Gw, Fw)
     x = grid_points(w, P.dt)
     V = powers_of(x, max(np.shape(P.num)[-1], np.shape(P.den)[-1]))
     parts = []
@@ -376,7 +334,7 @@ def loop_per_plant(specs, w: np.ndarray, P, Gw: np.ndarray, Fw, L, *, nyquist_cr
         Lw = Pw * Gw[None]
         parts.append(grid.margins(Lw, Pw))
         mg.add(sl, Lw)
-    return {"grid": grid, "specs": _concat_spec_margins(parts),
+    return {"grid": grid, "specs": concat_spec_margins(parts),
             "stability": stability_per_plant(L, w, nyquist_cross_check=nyquist_cross_check),
             "margins": {k: np.atleast_1d(v) for k, v in mg.result().items()}}
 
@@ -420,7 +378,7 @@ def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: Trans
     w = dense_grid(design_omegas, n_freq)
     Gw = freqresp_np(controller, w)
     Fw = None if prefilter is None else freqresp_np(prefilter, w)
-    L = _series(controller, P)
+    L = series(controller, P)
     pp = loop_per_plant(specs, w, P, Gw, Fw, L, nyquist_cross_check=nyquist_cross_check)
     spec_res = _spec_summary(pp["grid"], w, pp["specs"], samples)
     stab = _stability_summary(pp["stability"], pp["margins"], samples, nyquist_cross_check)
@@ -429,7 +387,7 @@ def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: Trans
     if tracking and prefilter is not None and step_envelope:
         tr = tracking[0]
         if step_time_s is None:
-            step_time_s = _settle_horizon(tr.lower)
+            step_time_s = settle_horizon(tr.lower)
         t, yu = step_response(tr.upper, step_time_s, n_step)
         _, yl = step_response(tr.lower, step_time_s, n_step)
         if np.any(np.asarray(P.delay) != 0):
@@ -441,7 +399,7 @@ def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: Trans
             _, yy, _ = loop_step_response(Fd, Gd, Pd, 8 * (n_step - 1) + 1)
             y = yy[:, ::8]
         else:
-            _, y = step_response(_series(prefilter, _closed(L)), step_time_s, n_step)
+            _, y = step_response(series(prefilter, unity_feedback(L)), step_time_s, n_step)
         step = check_step(t, y, yu, yl, samples) if stab["all_stable"] else {
             "name": "step_envelope", "passed": False, "note": "skipped: closed loop unstable for some plant"}
     passed = all(r["passed"] for r in spec_res) and stab["all_stable"] and (step is None or step["passed"])
@@ -493,15 +451,15 @@ def verify_sampled(plant, controller, prefilter, specs, samples, design_omegas, 
     Gw = freqresp_np(Gd, w)
     Fd = None if prefilter is None else sampled_controller(controller, loop, prefilter)[1]
     Fw = None if Fd is None else freqresp_np(Fd, w)
-    Pl = _series(Pd, dly)
-    pp = loop_per_plant(specs, w, Pl, Gw, Fw, _rational_loop(Gd, Pl), nyquist_cross_check=nyquist_cross_check)
+    Pl = series(Pd, dly)
+    pp = loop_per_plant(specs, w, Pl, Gw, Fw, rational_loop(Gd, Pl), nyquist_cross_check=nyquist_cross_check)
     spec_res = _spec_summary(pp["grid"], w, pp["specs"], samples)
     stab = _stability_summary(pp["stability"], pp["margins"], samples, nyquist_cross_check)
     step = None
     tracking = [s for s in specs if s.kind == "tracking"]
     if tracking and Fd is not None and step_envelope:
         tr = tracking[0]
-        horizon = step_time_s or _settle_horizon(tr.lower)
+        horizon = step_time_s or settle_horizon(tr.lower)
         n = int(round(horizon * rate)) + 1
         t, yu = step_response(tr.upper, (n - 1) / rate, n)
         _, yl = step_response(tr.lower, (n - 1) / rate, n)
@@ -512,10 +470,3 @@ def verify_sampled(plant, controller, prefilter, specs, samples, design_omegas, 
     return VerificationResult(bool(passed), spec_res, stab, step, n_samples(samples), int(w.size),
                               (float(w.min()), float(w.max())), loop=f"sampled {rate:g} Hz",
                               extra=loop.to_json())
-
-
-def _settle_horizon(T) -> float:
-    """About five times the slowest time constant of T (s)."""
-    p = roots(np.asarray(T.den, float), np)
-    slow = np.min(np.abs(p.real[p.real < 0])) if np.any(p.real < 0) else 1.0
-    return float(5.0 / slow)

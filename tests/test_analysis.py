@@ -209,7 +209,7 @@ def test_sampled_loop_parts_match_scipy():
     """The flown loop's parts (qftjax.linear.realisation) against scipy: ZOH plant
     (cont2discrete), Tustin (bilinear, prewarped) of the filtered controller in both modes."""
     import scipy.signal
-    from qftjax.verify import freqresp_np
+    from qftjax.linear.freqresp import freqresp_np
     from qftjax.linear.margins import NpTF
     from qftjax.linear.realisation import sampled_controller, sampled_loop_parts
     G, F = tf([0.38, 0.76, 0.38], [1.0, 0.0]), tf([3.0], [1.0, 3.0])
@@ -262,7 +262,8 @@ def test_nyquist_count_ignores_the_numerical_spread_of_a_triple_pole_at_z_1():
     import qftjax
     from qftjax.linear.margins import as_np
     from qftjax.linear.realisation import sampled_loop_parts
-    from qftjax.verify import _rational_loop, _series, plant_coeffs_np
+    from qftjax.linear.freqresp import rational_loop, series
+    from qftjax.verify import plant_coeffs_np
     from sims.study import load_study
     qftjax.enable_x64()
     cfg = load_study("paper").problem
@@ -270,7 +271,7 @@ def test_nyquist_count_ignores_the_numerical_spread_of_a_triple_pole_at_z_1():
                "tau_m": np.array([0.03425738739779177, 0.03, 0.02, 0.04])}   # the first: a false "unstable" before
     P = plant_coeffs_np(cfg.plant, samples)
     Gd, Pd, dly = sampled_loop_parts(as_np(cfg.controller), P, cfg.loop)
-    L = _rational_loop(Gd, _series(Pd, dly))
+    L = rational_loop(Gd, series(Pd, dly))
     assert np.all(stable_by_poles(L))
     assert np.all(nyquist_unstable_count(L, 10 * cfg.loop.nyquist_rad_s) == 0)
 

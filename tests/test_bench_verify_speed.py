@@ -18,7 +18,7 @@ def test_reference_controller_realisation_matches_qftjax():
         problem,
     )
     from qftjax.linear.realisation import sampled_controller, with_derivative_filter
-    from qftjax.verify import freqresp_np
+    from qftjax.linear.freqresp import freqresp_np
     cfg, _, _, _ = problem(200)
     w = np.logspace(-2, 3, 40)
     c = _filtered_controller(ct, cfg.controller.num, cfg.controller.den, cfg.loop)

@@ -342,9 +342,9 @@ from qftjax.bounds import (  # noqa: E402
     _extremes,
     _extremes_rows,
     _hull_candidates,
-    _normalise,
     _point_coeffs,
     _quadratic_allowed,
+    normalise_bands,
     reduce_template,
     tracking_bounds,
     tracking_bounds_dense,
@@ -394,7 +394,7 @@ def test_fused_point_specs_match_unfused_reference(seed):
     for s, spec in enumerate(specs):
         ref = _reference_point_spec(spec.kind, np.abs(rel), np.angle(rel), np.abs(T.points), spec.weight_at(OMEGAS),
                                     np.radians(phases))
-        ref = _normalise(*(r[None] for r in ref))
+        ref = normalise_bands(*(r[None] for r in ref))
         for a, b in zip((B.lo_db[s], B.hi_db[s], B.band_lo_db[s], B.band_hi_db[s]), ref):
             d, same = _finite_diff_db(a, b[0])
             assert same and d <= 1e-9, (spec.kind, d)

@@ -76,3 +76,126 @@ def test_joint_tuning_leaves_x64_to_the_caller():
         "except qftjax.QFTInputError as e:\n    print('refused:', e)\n"
         "print('x64', jax.config.jax_enable_x64)\n")
     assert "x64 False" in out, out
+
+
+# ------------------------------------------------------------ private names stay in their module
+# Cross-module uses of an underscore name (``from a.b import _x`` or ``a.b._x`` through an
+# imported module) of the project's own modules, as "importer -> module.name". This list names
+# each one left and must only shrink: a new one fails, and so does an entry that no longer occurs
+# (delete it). A name another module needs is made public where it belongs instead.
+PRIVATE_IMPORTS_ALLOWED = frozenset({
+    "experiments.benchmarks.joint_tuning -> optimize.joint.train._case_args",
+    "experiments.benchmarks.joint_tuning -> optimize.joint.train._optimizer",
+    "experiments.commands.retune -> experiments.commands.certify._certify",
+    "experiments.commands.retune -> experiments.commands.certify._flat_seeds",
+    "experiments.commands.retune -> experiments.commands.certify._overrides",
+    "experiments.commands.run -> experiments.commands.certify._certify",
+    "experiments.run_config -> sims.scenarios._cases",
+    "optimize.joint.config -> sims.scenarios._cases",
+    "optimize.joint.flights -> sims.scenarios._cases",
+    "optimize.joint.run -> optimize.joint.train._jnp_tree",
+    "sims.controllers.ac_pid -> sims.controllers.discrete._norm",
+    "sims.controllers.arducopter -> sims.controllers.discrete._norm",
+    "sims.montecarlo.certify -> sims.scenarios._cases",
+    "sims.montecarlo.worst_case -> sims.scenarios._cases",
+})
+
+
+def _private(name: str) -> bool:
+    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def _module_of(path: pathlib.Path, root: pathlib.Path) -> str:
+    parts = path.relative_to(root).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _is_module(dotted: str, root: pathlib.Path) -> bool:
+    p = root.joinpath(*dotted.split("."))
+    return p.with_suffix(".py").is_file() or (p / "__init__.py").is_file()
+
+
+def _dotted_name(node):
+    """``a.b.c`` of a chain of attributes on a name, else None."""
+    names = []
+    while isinstance(node, ast.Attribute):
+        names.append(node.attr)
+        node = node.value
+    return ".".join([node.id, *reversed(names)]) if isinstance(node, ast.Name) else None
+
+
+def private_imports(path: pathlib.Path, root: pathlib.Path = ROOT) -> set:
+    """Every "importer -> module.name" of ``path``: an underscore name (dunders aside) of another
+    project module, imported (``from m import _x``, ``import m._x``) or read as an attribute of a
+    module bound by an import (``import m as a; a._x``, ``from p import m; m._x``)."""
+    me = _module_of(path, root)
+    package = me if path.name == "__init__.py" else me.rpartition(".")[0]
+    tree = ast.parse(path.read_text(), str(path))
+    modules, found = {}, set()          # local name -> the project module it is bound to
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.split(".")[0] not in LAYERS:
+                    continue
+                parts = a.name.split(".")
+                for i, part in enumerate(parts[1:], 1):
+                    if _private(part):
+                        found.add(f"{me} -> {'.'.join(parts[:i])}.{part}")
+                        break
+                if a.asname:
+                    modules[a.asname] = a.name
+                else:
+                    modules[parts[0]] = parts[0]
+        elif isinstance(node, ast.ImportFrom):
+            base = package.split(".")[: len(package.split(".")) - node.level + 1] if node.level else []
+            mod = ".".join(base + ([node.module] if node.module else []))
+            if mod.split(".")[0] not in LAYERS:
+                continue
+            for a in node.names:
+                if _private(a.name) and mod != me:
+                    found.add(f"{me} -> {mod}.{a.name}")
+                if _is_module(f"{mod}.{a.name}", root):
+                    modules[a.asname or a.name] = f"{mod}.{a.name}"
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and _private(node.attr):
+            dotted = _dotted_name(node.value)
+            if dotted is None:
+                continue
+            head, _, rest = dotted.partition(".")
+            if head not in modules:
+                continue
+            mod = modules[head] + ("." + rest if rest else "")
+            if mod != me and _is_module(mod, root):
+                found.add(f"{me} -> {mod}.{node.attr}")
+    return found
+
+
+def cross_module_private_imports(root: pathlib.Path = ROOT) -> set:
+    return {hit for layer in LAYERS for path in sorted((root / layer).rglob("*.py"))
+            for hit in private_imports(path, root)}
+
+
+def test_no_new_cross_module_private_imports():
+    found = cross_module_private_imports()
+    new, gone = sorted(found - PRIVATE_IMPORTS_ALLOWED), sorted(PRIVATE_IMPORTS_ALLOWED - found)
+    assert not new, ("underscore names used across modules (make the name public where it "
+                     "belongs):\n" + "\n".join(new))
+    assert not gone, ("no longer used across modules, delete from PRIVATE_IMPORTS_ALLOWED:\n"
+                      + "\n".join(gone))
+
+
+def test_private_import_scanner_sees_every_form(tmp_path):
+    for rel in ("qftjax/__init__.py", "qftjax/a.py", "qftjax/sub/__init__.py", "qftjax/sub/b.py",
+                "sims/__init__.py"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text("")
+    (tmp_path / "sims" / "c.py").write_text(
+        "import numpy as np\nimport qftjax.sub.b\nimport qftjax.a as qa\nfrom qftjax import sub\n"
+        "from qftjax.sub import b as bb\nfrom qftjax.a import _one, public, __version__\n"
+        "def f(x):\n    from qftjax.sub.b import _two\n    return (qa._three, qftjax.sub.b._four, sub._five,\n"
+        "            bb._six, x._not_a_module, np._numpy, qa.__name__)\n")
+    (tmp_path / "qftjax" / "sub" / "b.py").write_text("from .b import _own\nfrom ..a import _rel\n")
+    assert cross_module_private_imports(tmp_path) == {
+        "sims.c -> qftjax.a._one", "sims.c -> qftjax.sub.b._two", "sims.c -> qftjax.a._three",
+        "sims.c -> qftjax.sub.b._four", "sims.c -> qftjax.sub._five", "sims.c -> qftjax.sub.b._six",
+        "qftjax.sub.b -> qftjax.a._rel"}

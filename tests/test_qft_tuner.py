@@ -40,7 +40,7 @@ def test_realised_discrete_controller_matches_tustin_of_filtered(mode):
     Gd = TF(num, den).c2d(d.dt, "tustin")
     np.testing.assert_allclose(np.asarray(realised_freqresp(PAPER_CONTROLLER, th, w, d)), np.asarray(Gd.freqresp(w)), rtol=1e-8)
     # the verifier's realisation of the same loop (both modes)
-    from qftjax.verify import freqresp_np
+    from qftjax.linear.freqresp import freqresp_np
     G = PAPER_CONTROLLER.to_tf(th)
     P = TF([35.0], [0.03, 1, 0, 0])
     Gd_ref, _, _ = sampled_loop_parts(TF(np.asarray(G.num), np.asarray(G.den)), P, d)
@@ -161,17 +161,17 @@ def test_numpy_effective_plant_matches_jax_zoh_response(paper):
 def test_solver_compiles_once_across_calls(paper):
     """JAX contract: the solver's value-and-grad compiles once; a second solve on new data of the
     same shapes (another round / sweep variant) does not recompile."""
-    from optimize.constraints import _constraint_fn, build_problem
-    from optimize.qft_tuner import _pad
+    from optimize.constraints import build_problem, constraint_fn
     from optimize.seeding import classical_seeds
     from optimize.solver import SolverOptions, make_solver
+    from qftjax.uncertainty import pad_samples
     plant, specs = paper
     S = PAPER_CONTROLLER
     opts = SolverOptions(n_outer=1, n_inner=3, lbfgs_steps=2, n_feasibility=2)
-    solve, evaluate = make_solver(lambda th: 20 * jnp.log10(S.hf_gain(th)), _constraint_fn(S, None), opts)
+    solve, evaluate = make_solver(lambda th: 20 * jnp.log10(S.hf_gain(th)), constraint_fn(S, None), opts)
     seeds = classical_seeds(S, plant.nominal(), W, 8, 0)
     for k, n in enumerate((3, 4)):
-        samples = _pad(plant.box.sample(n, "grid", include_nominal=True), 32)
+        samples = pad_samples(plant.box.sample(n, "grid", include_nominal=True), 32)
         prob = build_problem(S, plant, specs[:2], samples, W, None, 30)
         with jax.log_compiles():
             import logging

@@ -229,7 +229,7 @@ def test_blocking_does_not_change_results(monkeypatch, unstable_plant):
 
 def test_margins_from_a_given_response_equal_margins_evaluated():
     """margins(L, w, Lw) with Lw = L(jw) computed by the caller equals margins(L, w)."""
-    from qftjax.verify import freqresp_np
+    from qftjax.linear.freqresp import freqresp_np
     w = np.logspace(-3, 4, 2000)
     L = tf(np.array([[5.0], [40.0], [2.0]]), np.array([[1.0, 3.0, 3.0, 1.0]] * 3))
     a, b = margins(L, w), margins(L, w, freqresp_np(L, w))
@@ -245,13 +245,13 @@ def test_nyquist_counts_a_slow_open_loop_unstable_pole():
     or 1e-2 of the unit circle, for such spread, and counted these loops stable)."""
     from qftjax.linear.margins import NpTF
     from qftjax.linear.realisation import sampled_loop_parts
-    from qftjax.verify import _rational_loop, _series
+    from qftjax.linear.freqresp import rational_loop, series
     k = np.array([0.6, 0.9, 1.1, 2.0])
     # G = 2(s + 10)/(s + 20), P = k/(s - 1): one closed-loop pole in Re s > 0 iff k < 1
     L = tf((2.0 * k)[:, None] * np.array([1.0, 10.0]), np.tile([1.0, 19.0, -20.0], (4, 1)))
     np.testing.assert_array_equal(nyquist_unstable_count(L, 1e4), (k < 1).astype(float))
     P = NpTF(k[:, None], np.tile([1.0, -1.0], (4, 1)), np.zeros(4), None)
     Gd, Pd, dly = sampled_loop_parts(tf([2.0, 20.0], [1.0, 20.0]), P, SampledLoop(400.0, None, "derivative", 1))
-    Ld = _rational_loop(Gd, _series(Pd, dly))
+    Ld = rational_loop(Gd, series(Pd, dly))
     np.testing.assert_array_equal(nyquist_unstable_count(Ld, 1e4) == 0, stable_by_poles(Ld))
     np.testing.assert_array_equal(stable_by_poles(Ld), k > 1)

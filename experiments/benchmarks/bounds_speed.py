@@ -85,14 +85,14 @@ def _np_point_spec(kind, rho, theta, pim, W, phases):
 def _np_tracking(r, th, delta, phases, chunk=16):
     """Exact pair algorithm of :func:`qftjax.bounds.tracking_bounds` in NumPy: the same reduced
     pair set (distinct points × hull candidates of the inverted template, built by the same
-    host code :func:`qftjax.bounds._tracking_pairs`), the same root formulas, lower-component
+    host code :func:`qftjax.bounds.tracking_pairs`), the same root formulas, lower-component
     growth and band hull; per frequency, phases in chunks, pairs vectorised."""
-    from qftjax.bounds import EDGE_REL, _tracking_pairs
+    from qftjax.bounds import EDGE_REL, tracking_pairs
     K, P = r.shape[0], phases.size
     d2 = 10 ** (delta / 10)
     feasible = d2 > 1
     d2 = np.where(feasible, d2, 2.0)
-    ai, bi, aj, bj, E = _tracking_pairs(r, th, d2)
+    ai, bi, aj, bj, E = tracking_pairs(r, th, d2)
     out = np.zeros((4, K, P))
     for k in range(K):
         if not feasible[k]:
@@ -134,10 +134,10 @@ def _np_tracking(r, th, delta, phases, chunk=16):
 def numpy_bounds(template, specs, phases_deg, max_tracking_points=128, max_points=512):
     """NumPy implementation of :func:`qftjax.bounds.compute_bounds` (before normalisation), same
     algorithm: outline reduction, repeated points dropped (exact), reduced tracking pair set."""
-    from qftjax.bounds import _unique_padded
+    from qftjax.bounds import unique_padded
     rel = template.relative
     rho, theta, pim = np.abs(rel), np.angle(rel), np.abs(template.points)
-    pk = _unique_padded(reduce_template(rel, max_points))
+    pk = unique_padded(reduce_template(rel, max_points))
     prho, ptheta, ppim = (np.take_along_axis(a, pk, 1) for a in (rho, theta, pim))
     ph = np.radians(phases_deg)
     res = []
@@ -248,7 +248,7 @@ def _unreduced_tracking_difference(template, specs, phases, ours):
     is the same."""
     import jax.numpy as jnp
 
-    from qftjax.bounds import _normalise, tracking_bounds_dense
+    from qftjax.bounds import normalise_bands, tracking_bounds_dense
     rel = template.relative
     out = {}
     for s, spec in enumerate(specs):
@@ -263,7 +263,7 @@ def _unreduced_tracking_difference(template, specs, phases, ours):
                                                                     jnp.asarray(spec.applies(template.omegas)),
                                                                     jnp.asarray(np.radians(phases)))]
         t_dense = time.perf_counter() - t0
-        dense = np.concatenate(_normalise(*dense))
+        dense = np.concatenate(normalise_bands(*dense))
         mine = np.stack([ours.lo_db[s], ours.hi_db[s], ours.band_lo_db[s], ours.band_hi_db[s]])
         fin = (np.abs(dense) < BIG_DB) | (np.abs(mine) < BIG_DB)
         out[spec.name] = {"max_abs_difference_db": float(np.max(np.abs(np.where(fin, mine - dense, 0.0)))),
@@ -292,8 +292,8 @@ def run(quick: bool = False) -> dict:
     t0 = time.perf_counter()
     ref = numpy_bounds(template, specs, phases)
     t_np = time.perf_counter() - t0
-    from qftjax.bounds import _normalise
-    ref_n = np.stack(_normalise(*ref))
+    from qftjax.bounds import normalise_bands
+    ref_n = np.stack(normalise_bands(*ref))
     ours_a = np.stack([ours.lo_db, ours.hi_db, ours.band_lo_db, ours.band_hi_db])
     finite = (np.abs(ref_n) < BIG_DB) | (np.abs(ours_a) < BIG_DB)
     max_diff = float(np.max(np.abs(np.where(finite, ours_a - ref_n, 0.0))))
@@ -319,7 +319,7 @@ def run(quick: bool = False) -> dict:
                                "possible min-|T| points), O(R*H) per phase instead of O(R^2)"),
         "note": ("The NumPy reference implements the same algorithm as qftjax: outline reduction, repeated points "
                  "dropped (exact), and the reduced tracking pair set built by the same host code "
-                 "(qftjax.bounds._tracking_pairs). tracking_vs_unreduced compares the reduced tracking bound "
+                 "(qftjax.bounds.tracking_pairs). tracking_vs_unreduced compares the reduced tracking bound "
                  "with the unreduced R^2-pair computation (qftjax.bounds.tracking_bounds_dense)."),
         "tracking_vs_unreduced": unreduced,
         "qftjax_s": t_ours, "qftjax_tracking_only_s": t_track,

@@ -79,17 +79,17 @@ def _round1(cfg, structure, opts, specs):
     import jax
     import jax.numpy as jnp
 
-    from qftjax.verify import _bucket
-    from optimize.constraints import _constraint_fn, build_problem
-    from optimize.qft_tuner import SPAN_SEEDS, _pad, prefilter_seeds, template_samples
+    from qftjax.uncertainty import bucket_size, pad_samples
+    from optimize.constraints import build_problem, constraint_fn
+    from optimize.qft_tuner import SPAN_SEEDS, prefilter_seeds, template_samples
     from optimize.seeding import classical_seeds
     pf = opts.prefilter if any(s.kind == "tracking" for s in specs) else None
     samples = template_samples(cfg.plant, opts.n_sobol, opts.seed)
-    problem = build_problem(structure, cfg.plant, specs, _pad(samples, _bucket(len(next(iter(samples.values()))))),
+    problem = build_problem(structure, cfg.plant, specs, pad_samples(samples, bucket_size(len(next(iter(samples.values()))))),
                             cfg.frequencies_rad_s, opts.discrete, opts.n_dense, prefilter=pf,
                             tracking_margin_db=opts.tracking_margin_db)
     nC = structure.n_params
-    cfn = _constraint_fn(structure, pf)
+    cfn = constraint_fn(structure, pf)
     seeds = classical_seeds(structure, cfg.plant.nominal(), cfg.frequencies_rad_s, SPAN_SEEDS, opts.seed)
     lo, hi = structure.bounds(None)
     if pf is not None:

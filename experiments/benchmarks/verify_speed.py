@@ -255,14 +255,15 @@ def qftjax_stability_parts(cfg, samples, n_freq) -> dict:
     float array}}."""
     from qftjax.linear.margins import as_np, nyquist_unstable_count, stable_by_poles
     from qftjax.linear.realisation import sampled_loop_parts
-    from qftjax.verify import _rational_loop, _series, dense_grid, plant_coeffs_np
+    from qftjax.linear.freqresp import rational_loop, series
+    from qftjax.verify import dense_grid, plant_coeffs_np
     P = plant_coeffs_np(cfg.plant, samples)
     G = as_np(cfg.controller)
     w = dense_grid(cfg.frequencies_rad_s, n_freq)
     wd = dense_grid(cfg.frequencies_rad_s, n_freq, w_max=0.999 * cfg.loop.nyquist_rad_s)
     Gd, Pd, dly = sampled_loop_parts(G, P, cfg.loop)
     out = {}
-    for key, L, ww in (("continuous", _series(G, P), w), ("sampled", _rational_loop(Gd, _series(Pd, dly)), wd)):
+    for key, L, ww in (("continuous", series(G, P), w), ("sampled", rational_loop(Gd, series(Pd, dly)), wd)):
         out[key] = {"poles": np.asarray(stable_by_poles(L), bool),
                     "nyquist_count": np.asarray(nyquist_unstable_count(L, float(ww.max()) * 10), float)}
     return out

@@ -163,7 +163,8 @@ def _nichols_before_after(run: Run, G_before, C_after: dict, out: Path) -> None:
     from qftjax.bounds import compute_bounds, phase_grid
     from qftjax.linear.tf import TransferFunction
     from qftjax.templates import compute_template
-    from qftjax.verify import freqresp_np, plant_coeffs_np
+    from qftjax.linear.freqresp import freqresp_np
+    from qftjax.verify import plant_coeffs_np
     cfg = run.study.problem
     samples = cfg.template_samples()
     template = compute_template(cfg.plant, samples, cfg.frequencies_rad_s)

@@ -279,9 +279,9 @@ def check_step_envelope(specs, vcfg: VerificationConfig) -> None:
     tr = [s for s in specs if s.kind == "tracking"]
     if not (vcfg.step_envelope and tr):
         return
-    from qftjax.linear.timeresp import step_response
-    from qftjax.verify import STEP_TOL, _settle_horizon
-    horizon = vcfg.step_time_s or _settle_horizon(tr[0].lower)
+    from qftjax.linear.timeresp import settle_horizon, step_response
+    from qftjax.verify import STEP_TOL
+    horizon = vcfg.step_time_s or settle_horizon(tr[0].lower)
     t, yu = step_response(tr[0].upper, horizon, 1201)
     _, yl = step_response(tr[0].lower, horizon, 1201)
     gap = np.asarray(yu) - np.asarray(yl)

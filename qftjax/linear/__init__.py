@@ -4,7 +4,8 @@ Public API: ``TransferFunction`` (``tf``, ``zpk``; ``.c2d`` / ``.d2c``), stabili
 (``margins``, ``closed_loop_poles``, ``stable_by_poles``), time responses (``step_response``,
 ``discrete_step``, ``loop_step_response``) and the sampled-controller realisation
 (``sampled_controller``). Sub-modules: :mod:`qftjax.linear.kernels` (polynomial, Tustin, ZOH and
-expm kernels), :mod:`qftjax.linear.closed_loop`.
+expm kernels), :mod:`qftjax.linear.closed_loop`, :mod:`qftjax.linear.freqresp` (NumPy frequency
+responses and loop algebra: ``freqresp_np``, ``series``, ``unity_feedback``, ``rational_loop``).
 """
 from __future__ import annotations
 

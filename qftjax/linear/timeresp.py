@@ -129,3 +129,10 @@ def loop_step_response(F: TransferFunction, G: TransferFunction, P: TransferFunc
         xp = mv(xp, ApT) + Bp * buf[:, d][:, None]
         Y[:, k], U[:, k] = y, u
     return np.arange(n_points) * dt, Y.reshape(batch + (n_points,)), U.reshape(batch + (n_points,))
+
+
+def settle_horizon(T) -> float:
+    """About five times the slowest time constant of T (s)."""
+    p = K.roots(np.asarray(T.den, float), np)
+    slow = np.min(np.abs(p.real[p.real < 0])) if np.any(p.real < 0) else 1.0
+    return float(5.0 / slow)
