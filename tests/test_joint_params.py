@@ -165,19 +165,23 @@ def test_zero_gradients_leave_adam_parameters_unchanged():
 
 
 def test_qft_modes_zero_exactly_the_kept_parts():
-    """tune: flight + penalty gradients; prefilter: controller zeroed; fixed: both zeroed."""
+    """tune: flight gradients; prefilter: controller zeroed; fixed: both zeroed; the projection's
+    free mask follows the same modes."""
     import jax.numpy as jnp
     from optimize.joint.config import TuningConfig
-    from optimize.joint.train import qft_gradients
+    from optimize.joint.train import qft_free_mask, qft_gradients
     flight = {"controller": jnp.array([1.0, 2.0, 3.0]), "prefilter": jnp.array([4.0, 5.0])}
-    dpen = jnp.array([0.5, 0.5, 0.5, -1.0, -1.0])
-    g = qft_gradients(flight, dpen, 3, "tune")
-    assert jnp.array_equal(g["controller"], jnp.array([1.5, 2.5, 3.5]))
-    assert jnp.array_equal(g["prefilter"], jnp.array([3.0, 4.0]))
-    g = qft_gradients(flight, dpen, 3, "prefilter")
-    assert not jnp.any(g["controller"]) and jnp.array_equal(g["prefilter"], jnp.array([3.0, 4.0]))
-    g = qft_gradients(flight, dpen, 3, "fixed")
+    g = qft_gradients(flight, "tune")
+    assert jnp.array_equal(g["controller"], flight["controller"])
+    assert jnp.array_equal(g["prefilter"], flight["prefilter"])
+    g = qft_gradients(flight, "prefilter")
+    assert not jnp.any(g["controller"]) and jnp.array_equal(g["prefilter"], flight["prefilter"])
+    g = qft_gradients(flight, "fixed")
     assert not jnp.any(g["controller"]) and not jnp.any(g["prefilter"])
+    th = {"qft": flight}
+    assert qft_free_mask(th, "tune").tolist() == [True] * 5
+    assert qft_free_mask(th, "prefilter").tolist() == [False] * 3 + [True] * 2
+    assert qft_free_mask(th, "fixed").tolist() == [False] * 5
     assert TuningConfig.from_dict({"qft": "prefilter"}).qft == "prefilter"
     assert TuningConfig.from_dict({"acceleration_feedforward": True}).acceleration_feedforward
 

@@ -18,7 +18,7 @@ from dataclasses import replace
 NAME = "joint_tuning"
 
 
-def _problem(duration_s: float, n_plants: int, n_wind: int):
+def _problem(duration_s: float, n_plants: int, n_wind: int, qft_start: str = "config"):
     import qftjax
     qftjax.enable_x64()
     from optimize.joint import train as tr
@@ -26,7 +26,7 @@ def _problem(duration_s: float, n_plants: int, n_wind: int):
     from sims.study import load_study
     study = load_study("paper")
     t = TuningConfig(train_scenarios=("square",), train_duration_s=duration_s, train_plants=n_plants,
-                     train_wind=n_wind, qft_start="config", n_sobol=0, fresh_batches=False,
+                     train_wind=n_wind, qft_start=qft_start, n_sobol=0, fresh_batches=False,
                      test_plants=n_plants, test_wind=n_wind)
     return tr, tr.build_problem(study, t)
 
@@ -64,7 +64,9 @@ def _compare(duration_s: float, n_plants: int, n_wind: int, budget_s: float) -> 
     import numpy as np
     import optax
     from optimize.joint import params as pm
-    tr, P = _problem(duration_s, n_plants, n_wind)
+    # a verified start (the QFT tuner's design, projected inside the bounds with the extra
+    # margin): both methods keep every iterate's QFT part inside the bounds by the same projection
+    tr, P = _problem(duration_s, n_plants, n_wind, qft_start="auto")
     fs = tr.train_batches(P, 0)[0]
     test = [tr.fl.draw(P.study, fs.geo, n_plants, n_wind, tr.fl.sub_seed(P.tcfg.seed_test, 0))]
     g = tr.grad_fn(P, fs.geo)
@@ -82,26 +84,28 @@ def _compare(duration_s: float, n_plants: int, n_wind: int, budget_s: float) -> 
     while time.perf_counter() - t0 < budget_s:
         (v, _), gr = g(th, *args)
         u, s = opt.update(gr, s, th)
-        th = optax.apply_updates(th, u)
+        th, _ = tr.projected_update(P, th, optax.apply_updates(th, u))
         n += 1
-    out["gradient"] = {"steps": n, "train_loss": train_loss(th), "test_loss": test_loss(th)}
+    out["gradient"] = {"steps": n, "train_loss": train_loss(th), "test_loss": test_loss(th),
+                       "min_qft_margin_db": P.constraint.min_margin_db(P.template.qft_theta(th))}
     x0 = pm.flat(th0)
     es = cma.CMAEvolutionStrategy(x0, 0.1, {"seed": 1, "verbose": -9})
     t0, n = time.perf_counter(), 0
-    best = (l0, x0)
+    best = (l0, th0)
     while time.perf_counter() - t0 < budget_s:
         xs = es.ask()
         fx = []
-        for x in xs:
-            fx.append(train_loss(pm.unflat(np.asarray(x), th0)))
+        for x in xs:          # each candidate flown at its projection inside the QFT bounds
+            thx, _ = tr.projected_update(P, th0, pm.unflat(np.asarray(x), th0))
+            fx.append(train_loss(thx))
             n += 1
+            if fx[-1] < best[0]:
+                best = (fx[-1], thx)
         es.tell(xs, fx)
-        i = int(np.argmin(fx))
-        if fx[i] < best[0]:
-            best = (fx[i], np.asarray(xs[i]))
-    thc = pm.unflat(best[1], th0)
+    thc = best[1]
     out["cma_es"] = {"evaluations": n, "generations": es.countiter, "popsize": es.popsize,
-                     "train_loss": best[0], "test_loss": test_loss(thc), "dimension": int(x0.size)}
+                     "train_loss": best[0], "test_loss": test_loss(thc), "dimension": int(x0.size),
+                     "min_qft_margin_db": P.constraint.min_margin_db(P.template.qft_theta(thc))}
     out["gradients_win"] = out["gradient"]["test_loss"] < out["cma_es"]["test_loss"]
     return out
 
@@ -124,7 +128,8 @@ def run(quick: bool = False) -> dict:
     return {"step": steps, "gradient_vs_cma_es": cmp_, "summary": summary,
             "note": "CPU only (2 shared cores); see load_avg. Peak RSS of a fresh process per size. "
                     "The CMA-ES comparison uses one fixed training set (square window) and test "
-                    "flights from the test seed, same loss, same wall budget, compile excluded."}
+                    "flights from the test seed, same loss, same wall budget, compile excluded; "
+                    "both keep every iterate inside the QFT bounds (the same projection)."}
 
 
 if __name__ == "__main__":

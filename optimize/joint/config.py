@@ -50,6 +50,9 @@ class TuningConfig:
     train_scenarios: tuple = TRAIN_SCENARIOS
     fresh_batches: bool = True         # False: one fixed training set
     validation_every: int = 4
+    patience: int = 0                  # stop after this many validations without a better verified one (0: off)
+    budget_s: float | None = None      # wall-time budget (s) of the optimisation loop: it stops (checkpointed)
+                                       # before a step that would overrun it, at the measured time per step
     validation_plants: int = 4
     validation_wind: int = 2
     test_plants: int = 8
@@ -62,11 +65,13 @@ class TuningConfig:
     worst_k: int = 4
     weights: Weights = field(default_factory=Weights)
     tilt_limit_deg: float = 30.0
+    position_measure: str = "estimate"  # position loss on |estimate − reference| (what the loop controls and a
+                                        # flight log records) or "true" |position − reference|
     position_integral: bool = False
     acceleration_feedforward: bool = False   # [RECON] tune a reference-acceleration feedforward too
     checkpoint_every: int = 4
-    constraint_margin_db: float = 0.05  # QFT margins must exceed the tuner's required margin plus this
-    penalty_mu: float = 5.0             # augmented Lagrangian penalty parameter (per dB²)
+    constraint_margin_db: float = 0.05  # every iterate's QFT margins exceed the tuner's requirement plus this
+                                        # (projection after each step; entries where the band leaves no room: the requirement)
     qft_start: str = "auto"             # "auto": [design] if it verifies, else the QFT tuner; "config"; "tune"
     n_sobol: int = 8                    # template plants of the QFT constraint (nominal + vertices + Sobol)
     qft: str = "tune"                   # "tune": QFT controller/prefilter tuned under the bounds; "fixed": the
@@ -89,9 +94,9 @@ class TuningConfig:
             if k in ("steps", "train_plants", "train_wind", "validation_plants", "validation_wind",
                      "test_plants", "test_wind", "worst_k", "validation_every", "checkpoint_every"):
                 kw[k] = integer(v, p, lo=1)
-            elif k in ("warmup_steps", "n_sobol"):
+            elif k in ("warmup_steps", "n_sobol", "patience"):
                 kw[k] = integer(v, p, lo=0)
-            elif k in ("learning_rate", "clip_norm", "train_duration_s", "tilt_limit_deg", "penalty_mu"):
+            elif k in ("learning_rate", "clip_norm", "train_duration_s", "tilt_limit_deg", "budget_s"):
                 kw[k] = number(v, p, lo=0.0, lo_open=True)
             elif k == "constraint_margin_db":
                 kw[k] = number(v, p, lo=0.0, hi=3.0, unit="dB")
@@ -105,6 +110,8 @@ class TuningConfig:
                 kw[k] = choice(v, p, ("auto", "config", "tune"))
             elif k == "qft":
                 kw[k] = choice(v, p, QFT_MODES)
+            elif k == "position_measure":
+                kw[k] = choice(v, p, ("estimate", "true"))
             elif k in ("position_integral", "acceleration_feedforward", "fresh_batches"):
                 kw[k] = boolean(v, p)
             elif k == "train_scenarios":

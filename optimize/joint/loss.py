@@ -3,7 +3,10 @@
 
 Per sample (series recorded every position tick):
 
-* ``position_aad``: mean Euclidean distance |pos − ref| (m), the scenarios' ``pos_aad_norm_m``;
+* ``position_aad``: mean Euclidean distance |est − ref| of the navigation estimate from the
+  reference (m; what the position loop controls and a flight log records), or with
+  ``position_measure = "true"`` (and without a navigation model) |pos − ref|, the scenarios'
+  ``pos_aad_norm_m``;
 * ``attitude_aad``: mean |roll, pitch − setpoint| over both axes (deg), ``att_aad_deg``;
 * disturbance cases: ``peak`` = max |attitude error| on the disturbed axis after the onset
   (deg) and ``recovery`` = its mean from 1 s after the onset on (deg): small when the
@@ -33,13 +36,14 @@ def _soft_excess(x, limit, width):
 
 
 def sample_terms(res, cfg, onset_s, is_disturbance, disturbed_axis: int, omega_max,
-                 tilt_limit_deg: float) -> dict:
+                 tilt_limit_deg: float, position_measure: str = "estimate") -> dict:
     """Per-sample loss terms (B,) of a RolloutResult with series. ``onset_s`` and
     ``is_disturbance`` (1.0/0.0) are arrays, so cases of one SimConfig share a trace."""
     ser = res.series
     t = ser["t"]
     att_err = (ser["euler"][..., :2] - ser["sp"][..., :2]) * DEG            # (B, T, 2)
-    pos_err = jnp.sqrt(jnp.sum((ser["pos"] - ser["ref_pos"]) ** 2, -1) + 1e-12)
+    pos = ser["est_pos"] if position_measure == "estimate" and "est_pos" in ser else ser["pos"]
+    pos_err = jnp.sqrt(jnp.sum((pos - ser["ref_pos"]) ** 2, -1) + 1e-12)
     n_ticks = cfg.n_pos * cfg.ratio
     out = {"position_aad": jnp.mean(pos_err, -1) if cfg.mode == "free" else jnp.zeros(pos_err.shape[:1]),
            "attitude_aad": jnp.mean(jnp.abs(att_err), (-1, -2)),

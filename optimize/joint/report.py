@@ -114,7 +114,6 @@ def plot_losses(path, history, validation):
     fig = Figure(figsize=(8, 4.5))
     ax = fig.add_subplot(1, 1, 1)
     ax.plot([h["step"] for h in history], [h["loss"] for h in history], label="training (flights)")
-    ax.plot([h["step"] for h in history], [h["qft_penalty"] for h in history], label="QFT penalty", alpha=0.7)
     ax.plot([v["step"] for v in validation], [v["loss"] for v in validation], "o-", label="validation")
     for v in validation:
         if not v["verified"]:
@@ -122,7 +121,13 @@ def plot_losses(path, history, validation):
     ax.set_xlabel("step")
     ax.set_ylabel("loss")
     ax.set_yscale("symlog", linthresh=1e-2)
-    ax.legend()
+    ax.legend(loc="upper left")
+    ax2 = ax.twinx()
+    ax2.plot([h["step"] for h in history], [h["min_qft_margin_db"] for h in history], "g:", alpha=0.8,
+             label="min QFT bound margin (dB, ≥ 0: inside)")
+    ax2.axhline(0.0, color="g", lw=0.5)
+    ax2.set_ylabel("min QFT bound margin (dB)")
+    ax2.legend(loc="upper right")
     ax.grid(alpha=0.3)
     ax.set_title("joint tuning (x: validation iterate rejected by the verifier)")
     fig.tight_layout()

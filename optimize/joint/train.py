@@ -1,6 +1,7 @@
 """The joint tuning loop: optax (clipped Adam with a warm-up + cosine schedule) on the flight
-losses plus the QFT augmented Lagrangian, validation with early stopping on held-out flights and
-the classical verifier, atomic checkpoints and bit-for-bit resume, test evaluation.
+losses, each update of the QFT design projected back inside the QFT bounds (so every iterate
+satisfies them), validation with early stopping on held-out flights and the classical verifier,
+atomic checkpoints and bit-for-bit resume, test evaluation.
 
 Batches are a pure function of (training seed, step, case), so the RNG position is the step
 counter: a resumed run replays exactly what the uninterrupted run would have done.
@@ -89,8 +90,13 @@ def build_problem(study, tcfg: TuningConfig, start=None, progress=False) -> Prob
                                   np.asarray(pos.ff) if tcfg.acceleration_feedforward else None)
     template = pm.JointTemplate(pos, q.attitude, PAPER_CONTROLLER, pf, study.fuzzy.mass_kg,
                                 tcfg.position_integral, tcfg.acceleration_feedforward)
-    con = qf.QFTConstraint.build(study, PAPER_CONTROLLER, pf, samples, tcfg.constraint_margin_db,
-                                 tcfg.penalty_mu)
+    con = qf.QFTConstraint.build(study, PAPER_CONTROLLER, pf, samples, tcfg.constraint_margin_db)
+    if tcfg.qft != "fixed":      # the start itself inside the bounds with the extra margin
+        thq = np.asarray(template.qft_theta(theta0))
+        thq, rec = con.project(thq, thq, qft_free_mask(theta0, tcfg.qft))
+        note = note + f"; projected inside the bounds ({rec['method']}, min margin {rec['min_margin_db']:+.3f} dB)" \
+            if rec["method"] != "none" else note
+        theta0 = with_qft_theta(theta0, thq)
     train = [fl.geometry(study, n, tcfg.train_duration_s) for n in tcfg.train_scenarios]
     evals = [fl.geometry(study, n) for n in fl.EVAL_CASES]
     om = float(study.vehicle.nominal_dict()["omega_max"])
@@ -105,7 +111,7 @@ _FN: dict = {}
 def _case_loss(P: Problem, stack, params, wind, ref_tab, dist, key, onset, is_dist, cfg, axis):
     res = fl.fly(stack, params, wind, ref_tab, dist, key, cfg, P.study.sensors, fl.navigation_of(P.study))
     om = jnp.broadcast_to(P.omega_max, (params.batch_size,))
-    terms = ls.sample_terms(res, cfg, onset, is_dist, axis, om, P.tcfg.tilt_limit_deg)
+    terms = ls.sample_terms(res, cfg, onset, is_dist, axis, om, P.tcfg.tilt_limit_deg, P.tcfg.position_measure)
     per = ls.sample_loss(terms, P.tcfg.weights)
     agg = ls.aggregate(per, P.tcfg.aggregation, P.tcfg.cvar_alpha, P.tcfg.worst_k)
     return agg, ({k: jnp.mean(v) for k, v in terms.items()}, res)
@@ -169,12 +175,25 @@ def evaluate(P: Problem, stack, sets) -> tuple[float, dict]:
     return total, out
 
 
-def qft_gradients(flight: dict, dpen, n_controller: int, mode: str) -> dict:
-    """QFT part of the total gradient: flight gradient plus the constraint penalty's, with the
-    parts ``mode`` keeps fixed zeroed (zero gradient: clipped Adam then leaves them exactly):
-    "tune" none, "prefilter" the controller, "fixed" controller and prefilter."""
-    dC = flight["controller"] + dpen[:n_controller]
-    dF = flight["prefilter"] + dpen[n_controller:]
+def qft_free_mask(theta, mode: str) -> np.ndarray:
+    """Which entries of θ_qft = [controller θ, prefilter θ] ``[tuning] qft`` tunes: "tune" all,
+    "prefilter" the prefilter's, "fixed" none."""
+    nC, nF = theta["qft"]["controller"].shape[0], theta["qft"]["prefilter"].shape[0]
+    return np.concatenate([np.full(nC, mode == "tune"), np.full(nF, mode in ("tune", "prefilter"))])
+
+
+def with_qft_theta(theta, thq):
+    """θ with its QFT part replaced by the vector ``thq`` ([controller θ, prefilter θ])."""
+    nC = theta["qft"]["controller"].shape[0]
+    thq = jnp.asarray(thq, jnp.float64)
+    return {**theta, "qft": {"controller": thq[:nC], "prefilter": thq[nC:]}}
+
+
+def qft_gradients(flight: dict, mode: str) -> dict:
+    """QFT part of the flight gradient with the parts ``mode`` keeps fixed zeroed (zero gradient:
+    clipped Adam then leaves them exactly): "tune" none, "prefilter" the controller, "fixed"
+    controller and prefilter."""
+    dC, dF = flight["controller"], flight["prefilter"]
     if mode in ("fixed", "prefilter"):
         dC = jnp.zeros_like(dC)
     if mode == "fixed":
@@ -182,20 +201,26 @@ def qft_gradients(flight: dict, dpen, n_controller: int, mode: str) -> dict:
     return {"controller": dC, "prefilter": dF}
 
 
-def train_step(P: Problem, theta, lam, step: int):
-    """Loss, term means, total gradient (flights + QFT penalty) and new multipliers at θ."""
+def train_step(P: Problem, theta, step: int):
+    """Training loss, term means and flight gradient at θ."""
     grads, loss, terms = None, 0.0, {}
     for fs in train_batches(P, step):
         (agg, tm), g = grad_fn(P, fs.geo)(theta, *_case_args(fs))
         loss += float(agg)
         terms[fs.geo.name] = {k: float(v) for k, v in tm.items()}
         grads = g if grads is None else jax.tree_util.tree_map(jnp.add, grads, g)
-    thq = P.template.qft_theta(theta)
-    pen, dpen, margins = qf.penalty_and_grad(P.constraint)(thq, jnp.asarray(lam))
-    nC = theta["qft"]["controller"].shape[0]
-    grads = {**grads, "qft": qft_gradients(grads["qft"], dpen, nC, P.tcfg.qft)}
-    new_lam = np.maximum(0.0, np.asarray(lam) - P.constraint.mu * np.asarray(margins))
-    return loss, float(pen), float(np.min(np.asarray(margins))), terms, grads, new_lam
+    grads = {**grads, "qft": qft_gradients(grads["qft"], P.tcfg.qft)}
+    return loss, terms, grads
+
+
+def projected_update(P: Problem, theta, theta_new):
+    """θ_new with its QFT part projected inside the bounds (the nearest point of the feasible
+    set; ``theta``, the current iterate, is feasible). Returns (θ, projection record)."""
+    if P.tcfg.qft == "fixed":
+        return theta_new, {"method": "none"}
+    thq, rec = P.constraint.project(np.asarray(P.template.qft_theta(theta_new)),
+                                    np.asarray(P.template.qft_theta(theta)), qft_free_mask(theta, P.tcfg.qft))
+    return with_qft_theta(theta_new, thq), rec
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -252,6 +277,23 @@ def validate(P: Problem, theta, sets) -> dict:
     return {"loss": v, "verified": ver["passed"], "metrics": metrics}
 
 
+def stop_reason(t: TuningConfig, st: dict, elapsed_s: float) -> str | None:
+    """Why the loop stops after this step (None: it goes on): ``patience`` validations in a row
+    without a better verified validation loss (early stopping), or ``budget_s`` that the next
+    step (at the mean time per step so far, validations included) would overrun."""
+    if t.patience:
+        val = [v for v in st["validation"]]
+        b = st["best"]
+        since = [v for v in val if b is None or v["step"] > b["step"]]
+        if len(since) >= t.patience:
+            return f"early stopping: {len(since)} validations without a better verified one"
+    if t.budget_s is not None and st["step"] > 0:
+        per = elapsed_s / st["step"]
+        if elapsed_s + per > t.budget_s:
+            return f"wall-time budget: {elapsed_s:.0f} s of {t.budget_s:g} s used, {per:.1f} s per step"
+    return None
+
+
 def run(P: Problem, ckpt_path: Path, resume: bool, progress: bool = True, stop_after: int | None = None,
         extra: dict | None = None, config_hash: str = "") -> dict:
     """Optimise from θ0 (or the checkpoint, checked against ``config_hash``); returns the state
@@ -263,12 +305,11 @@ def run(P: Problem, ckpt_path: Path, resume: bool, progress: bool = True, stop_a
     if st is None:
         theta = P.theta0
         st = {"step": 0, "theta": _np_tree(theta), "opt_state": _np_tree(opt.init(theta)),
-              "lam": np.zeros(P.constraint.required.shape[0]), "history": [], "validation": [],
+              "history": [], "validation": [],
               "best": None, "elapsed_s": 0.0, "seeds": t.seeds}
     st.update(extra or {})
     theta = _jnp_tree(st["theta"])
     opt_state = _jnp_tree(st["opt_state"])
-    lam = np.asarray(st["lam"])
     val_sets = eval_sets(P, "validation")
     t_start = time.perf_counter() - float(st["elapsed_s"])
     bar = tqdm(total=t.steps, initial=st["step"], desc="joint tuning", disable=not progress, leave=False)
@@ -280,29 +321,32 @@ def run(P: Problem, ckpt_path: Path, resume: bool, progress: bool = True, stop_a
         b = st["best"]
         if v["verified"] and (b is None or v["loss"] < b["loss"]):
             st["best"] = {"step": step, "loss": v["loss"], "theta": _np_tree(theta)}
-    while st["step"] < t.steps:
+    st.setdefault("stopped", None)
+    while st["step"] < t.steps and st["stopped"] is None:
         step = st["step"]
         if step % t.validation_every == 0 and not any(h["step"] == step for h in st["validation"]):
             do_validation(step)
-        loss, pen, gmin, terms, grads, lam = train_step(P, theta, lam, step)
+        gmin = P.constraint.min_margin_db(P.template.qft_theta(theta))
+        loss, terms, grads = train_step(P, theta, step)
         updates, opt_state = opt.update(grads, opt_state, theta)
-        theta = optax.apply_updates(theta, updates)
+        theta, proj = projected_update(P, theta, optax.apply_updates(theta, updates))
         gnorm = float(optax.global_norm(grads))
-        st["history"].append({"step": step, "loss": loss, "qft_penalty": pen, "min_qft_margin_db": gmin,
-                              "grad_norm": gnorm, "terms": terms})
+        st["history"].append({"step": step, "loss": loss, "min_qft_margin_db": gmin, "grad_norm": gnorm,
+                              "projection": proj, "terms": terms})
         st["step"] = step + 1
-        st.update(theta=_np_tree(theta), opt_state=_np_tree(opt_state), lam=np.asarray(lam),
+        st.update(theta=_np_tree(theta), opt_state=_np_tree(opt_state),
                   elapsed_s=time.perf_counter() - t_start)
         bar.update(1)
         bar.set_postfix(loss=f"{loss:.4g}", qft_margin=f"{gmin:+.2f}dB",
                         val=f"{st['validation'][-1]['loss']:.4g}" if st["validation"] else "-")
-        if st["step"] % t.checkpoint_every == 0 or st["step"] == t.steps:
+        st["stopped"] = stop_reason(t, st, time.perf_counter() - t_start)
+        if st["step"] % t.checkpoint_every == 0 or st["step"] == t.steps or st["stopped"]:
             save_checkpoint(ckpt_path, st, config_hash)
         if stop_after is not None and st["step"] >= stop_after:
             bar.close()
             return st
-    if not any(h["step"] == t.steps for h in st["validation"]):
-        do_validation(t.steps)
+    if not any(h["step"] == st["step"] for h in st["validation"]):
+        do_validation(st["step"])
         st["elapsed_s"] = time.perf_counter() - t_start
         save_checkpoint(ckpt_path, st, config_hash)
     bar.close()
