@@ -71,9 +71,9 @@ def fixed_budget(monkeypatch):
 def no_work(monkeypatch):
     """Every command's first costly step replaced by a stub that fails the test: a refusal must
     come before any of it."""
-    import experiments.commands.certify as certify
-    import experiments.commands.run as run
     import experiments.design_study as design_study
+    import experiments.pipeline.certify as certify
+    import experiments.pipeline.run as run
     import optimize.joint as joint
 
     def stub(name):
@@ -82,7 +82,7 @@ def no_work(monkeypatch):
         return started
     monkeypatch.setattr(design_study, "run_design", stub("run_design"))
     monkeypatch.setattr(joint, "tune_study", stub("tune_study"))
-    monkeypatch.setattr(certify, "_certify", stub("certify"))
+    monkeypatch.setattr(certify, "write_certificate", stub("certify"))
     monkeypatch.setattr(certify, "_tuned", stub("certify's design stage"))
     monkeypatch.setattr(run, "stages", stub("run's stages"))
 

@@ -86,10 +86,6 @@ def test_joint_tuning_leaves_x64_to_the_caller():
 PRIVATE_IMPORTS_ALLOWED = frozenset({
     "experiments.benchmarks.joint_tuning -> optimize.joint.train._case_args",
     "experiments.benchmarks.joint_tuning -> optimize.joint.train._optimizer",
-    "experiments.commands.retune -> experiments.commands.certify._certify",
-    "experiments.commands.retune -> experiments.commands.certify._flat_seeds",
-    "experiments.commands.retune -> experiments.commands.certify._overrides",
-    "experiments.commands.run -> experiments.commands.certify._certify",
     "experiments.run_config -> sims.scenarios._cases",
     "optimize.joint.config -> sims.scenarios._cases",
     "optimize.joint.flights -> sims.scenarios._cases",
@@ -199,3 +195,53 @@ def test_private_import_scanner_sees_every_form(tmp_path):
         "sims.c -> qftjax.a._one", "sims.c -> qftjax.sub.b._two", "sims.c -> qftjax.a._three",
         "sims.c -> qftjax.sub.b._four", "sims.c -> qftjax.sub._five", "sims.c -> qftjax.sub.b._six",
         "qftjax.sub.b -> qftjax.a._rel"}
+
+
+# ------------------------------------------------------- commands are adapters over the pipeline
+# A module of experiments/commands parses its arguments and calls experiments.pipeline (or the
+# library); what two commands share lives there, never in another command module.
+COMMANDS = "experiments.commands"
+
+
+def command_imports(root: pathlib.Path = ROOT) -> set:
+    """Every "importer -> imported" where a module of experiments/commands imports another module
+    of experiments/commands (``import``, ``from ... import``, relative or absolute, the package's
+    ``__init__`` aside)."""
+    found = set()
+    for path in sorted((root / "experiments" / "commands").rglob("*.py")):
+        me = _module_of(path, root)
+        package = me if path.name == "__init__.py" else me.rpartition(".")[0]
+        targets = []
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                targets += [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = package.split(".")[: len(package.split(".")) - node.level + 1] if node.level else []
+                mod = ".".join(base + ([node.module] if node.module else []))
+                targets.append(mod)
+                targets += [f"{mod}.{a.name}" for a in node.names if _is_module(f"{mod}.{a.name}", root)]
+        for t in targets:
+            if t.startswith(COMMANDS + ".") and t.split(".")[:3] != me.split(".")[:3]:
+                found.add(f"{me} -> {'.'.join(t.split('.')[:3])}")
+    return found
+
+
+def test_no_command_module_imports_another_command_module():
+    found = sorted(command_imports())
+    assert not found, ("a command module imports another command module (move what they share to "
+                       "experiments.pipeline):\n" + "\n".join(found))
+
+
+def test_command_import_checker_sees_every_form(tmp_path):
+    cmds = tmp_path / "experiments" / "commands"
+    cmds.mkdir(parents=True)
+    for rel in ("experiments/__init__.py", "experiments/commands/__init__.py", "experiments/pipeline.py"):
+        (tmp_path / rel).write_text("")
+    (cmds / "a.py").write_text("from experiments.pipeline import x\nfrom . import a\n")
+    (cmds / "b.py").write_text("def f():\n    from experiments.commands.a import _y\n")
+    (cmds / "c.py").write_text("import experiments.commands.a as aa\nfrom experiments.commands import b\n")
+    (cmds / "d.py").write_text("from . import c\nfrom .b import f\n")
+    assert command_imports(tmp_path) == {
+        "experiments.commands.b -> experiments.commands.a", "experiments.commands.c -> experiments.commands.a",
+        "experiments.commands.c -> experiments.commands.b", "experiments.commands.d -> experiments.commands.c",
+        "experiments.commands.d -> experiments.commands.b"}

@@ -1,6 +1,5 @@
 """report.json from stage results, and report.html as a person sees it (headless Chromium): every
 image decodes, the page fetches nothing from the network."""
-import argparse
 import json
 from pathlib import Path
 
@@ -8,18 +7,19 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
+from experiments.pipeline.run import RunRequest
 from experiments.report import PAPER, build_report, write_html
 from experiments.report.html import render
 from tests import _browser
 
 
 class FakeRun:
-    """What build_report reads of a run: study, args, overrides, results, status, provenance."""
+    """What build_report reads of a run: study, request, overrides, results, status, provenance."""
 
     def __init__(self, results):
         from sims.study import load_study
         self.study = load_study("paper")
-        self.args = argparse.Namespace(quick=True)
+        self.request = RunRequest(quick=True)
         self.overrides = ["tuning.steps = 2"]
         self.results = results
         self.summary_status = {"design": {"status": "completed", "wall_time_s": 1.0},

@@ -100,7 +100,7 @@ def _no_out(tmp_path, name="out"):
 ])
 def test_bad_set_exits_2_and_writes_nothing(prev_run, tmp_path, capsys, monkeypatch, sets, field):
     if field is None:       # valid edits: stop right after validation (nothing computed here)
-        import experiments.commands.retune as cmd
+        import experiments.pipeline.retune as cmd
         monkeypatch.setattr(cmd, "_previous_on_new", lambda *a: (_ for _ in ()).throw(QFTInputError("stop", 0, "ok")))
     argv = ["retune", "--from", str(prev_run), "--out", str(tmp_path / "out"), "--no-progress"]
     for s in sets:

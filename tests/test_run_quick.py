@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.commands.run import STAGES
+from experiments.pipeline.run import STAGES
 from tests import _browser
 
 ENV = {**os.environ, "JAX_PLATFORMS": "cpu"}

@@ -4,7 +4,7 @@ import base64
 import json
 import re
 
-import experiments.commands.run as run_cmd
+import experiments.pipeline.run as run_cmd
 from _plots import assert_png_drawn
 from experiments.cli import main
 

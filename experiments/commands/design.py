@@ -1,10 +1,10 @@
-"""``qftjax design``: templates, bounds, (tuning), verification, plots for one config."""
+"""``qftjax design``: templates, bounds, (tuning), verification, plots for one config.
+
+The work is :func:`experiments.pipeline.design.design`; this module turns the arguments into its
+:class:`~experiments.pipeline.design.DesignRequest` and prints the verdict (exit 1 when the
+verifier fails the design).
+"""
 from __future__ import annotations
-
-import shutil
-from pathlib import Path
-
-from experiments.output import atomic_output_dir
 
 NAME = "design"
 HELP = "QFT design of a config: templates, bounds, tuning (if asked), classical verification, plots"
@@ -23,22 +23,8 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from optimize.compile_cache import enable
-    enable(args.compile_cache)
-    from experiments.design_study import run_design
-    from sims.study import load_study
-
-    cfg = load_study(args.config).problem       # the whole file is validated first
-    out = Path(args.out)
-    ckpt_dir = out.parent / f".{out.name}.design-checkpoint"
-    if not args.resume and ckpt_dir.exists():
-        shutil.rmtree(ckpt_dir)
-    elif args.resume and (ckpt_dir / "tuner.pkl").is_file():
-        print(f"resuming the tuning from {ckpt_dir / 'tuner.pkl'}")
-    with atomic_output_dir(out) as tmp:
-        design = run_design(cfg, tmp, svg=args.svg, progress=not args.no_progress,
-                            checkpoint=ckpt_dir / "tuner.pkl" if cfg.tune is not None else None)
-    shutil.rmtree(ckpt_dir, ignore_errors=True)
-    verdict = "PASSED" if design["passed"] else "FAILED"
-    print(f"{cfg.name}: verification {verdict}; results in {args.out}")
-    return 0 if design["passed"] else 1
+    from experiments.pipeline.design import DesignRequest, design
+    outcome = design(DesignRequest(out=args.out, config=args.config, svg=bool(args.svg), resume=bool(args.resume),
+                                   progress=not args.no_progress, compile_cache=args.compile_cache))
+    print(f"{outcome.name}: verification {'PASSED' if outcome.passed else 'FAILED'}; results in {outcome.out}")
+    return outcome.exit_code

@@ -3,24 +3,12 @@
     qftjax simulate --config FILE --scenario step|disturbance|square|hover --out DIR
                     [--n-plants N] [--n-wind W] [--seed S]
 
-Writes ``summary.json`` (metrics per stack and case, settings, config source and hash, versions),
-the per-axis tables in the paper's layout (``tables.json``, ``tables.csv`` with header
-``source,case,stack,metric,roll,pitch,yaw,x,y,z,mean``; the paper's flight numbers beside ours,
-each row marked with its source) and PNG plots per case: ``<case>_attitude.png`` (roll/pitch vs
-setpoint), ``<case>_position.png`` (x/y/z vs reference), ``<case>_trajectory_xy.png`` (from above,
-with the waypoints and, with navigation, the estimate), ``<case>_deviation.png`` (per-axis
-deviation over time), ``<case>_controls.png`` (rotor speeds and collective-thrust setpoint).
-Plots show sample 0 (first plant, first wind case). The square's Monte Carlo adds
-``monte_carlo_distributions.png`` and ``monte_carlo_flights.csv`` (per-flight AAD).
+The work, and the outputs it writes (``summary.json``, ``tables.json``/``tables.csv`` in the
+paper's layout, PNG plots per case, the square's Monte Carlo files), are
+:mod:`experiments.pipeline.scenarios`; this module turns the arguments into its
+:class:`~experiments.pipeline.scenarios.SimulateRequest` and prints the headline per case.
 """
 from __future__ import annotations
-
-import platform
-import time
-
-import numpy as np
-
-from experiments.output import atomic_output_dir, write_json
 
 NAME = "simulate"
 HELP = "fly a scenario (step, disturbance, square, hover) with the QFT-fuzzy and ArduCopter stacks"
@@ -36,197 +24,10 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from qftjax.errors import QFTInputError
-    from sims.scenarios import SCENARIOS
-    from sims.study import load_study
-
-    if args.scenario not in SCENARIOS:
-        raise QFTInputError("--scenario", args.scenario, f"one of {list(SCENARIOS)}")
-    for flag, v in (("--n-plants", args.n_plants), ("--n-wind", args.n_wind)):
-        if v is not None and v < 1:
-            raise QFTInputError(flag, v, "a positive integer")
-    if args.seed is not None and args.seed < 0:
-        raise QFTInputError("--seed", args.seed, "an integer >= 0")
-    cfg = load_study(args.config)                         # the whole file, validated once
-    cfg.scenario(args.scenario).with_overrides(n_plants=args.n_plants, n_wind=args.n_wind,
-                                               seed=args.seed)   # validate before any heavy work
-    with atomic_output_dir(args.out) as tmp:
-        summary = simulate_into(cfg, args.scenario, tmp, args.n_plants, args.n_wind, args.seed)
-    _print(summary)
+    from experiments.pipeline.scenarios import SimulateRequest, simulate, summary_lines
+    summary = simulate(SimulateRequest(scenario=args.scenario, out=args.out, config=args.config,
+                                       n_plants=args.n_plants, n_wind=args.n_wind, seed=args.seed))
+    for line in summary_lines(summary):
+        print(line)
     print(f"wrote {args.out}")
     return 0
-
-
-def simulate_into(cfg, scenario: str, out_dir, n_plants=None, n_wind=None, seed=None) -> dict:
-    """Fly ``scenario`` of study ``cfg`` (``sims.study.StudyConfig``; e.g. ``study.with_design(...)``
-    for a tuned controller) and write summary.json and plots into the (temporary) ``out_dir``."""
-    from sims.scenarios import run_scenario
-
-    t0 = time.time()
-    res = run_scenario(scenario, cfg, n_plants, n_wind, seed,
-                       progress=lambda m: print(f"  done {m} ({time.time() - t0:.1f} s)"))
-    summary = res["summary"]
-    import jax
-    summary["run"] = dict(config_source=cfg.source, config_sha256=cfg.sha256,
-                          wall_time_s=round(time.time() - t0, 2), jax=jax.__version__,
-                          numpy=np.__version__, python=platform.python_version())
-    from experiments.output import provenance
-    summary["provenance"] = provenance(cfg, **{f"--seed ({scenario})": seed})
-    if scenario == "square":
-        summary["position_deviation_measurable_in_flight"] = (
-            "the paper's flight logs (ArduPilot dataflash: GPS and the EKF position) record the "
-            "estimate, not the truth: their position deviation corresponds to pos_aad_est_m "
-            "(estimate vs target); pos_aad_m (truth vs target) is available only in simulation"
-            if summary.get("navigation", {}).get("enabled") else
-            "navigation disabled: the position loops read true state plus white noise; a flight "
-            "log would record an estimate (enable [navigation] for pos_aad_est_m)")
-    write_json(out_dir / "summary.json", summary)
-    write_tables(out_dir, summary["tables"])
-    for case in summary["cases"]:
-        _plots(out_dir, case, {st: ser[case] for st, ser in res["series"].items()},
-               summary.get("waypoints_m") if scenario == "square" else None)
-    if res.get("monte_carlo"):
-        _monte_carlo_outputs(out_dir, res["monte_carlo"])
-    return summary
-
-
-TABLE_COLUMNS = ("source", "case", "stack", "metric", "roll", "pitch", "yaw", "x", "y", "z", "mean")
-
-
-def write_tables(out_dir, rows):
-    """``tables.json`` and ``tables.csv`` (header TABLE_COLUMNS; empty cell = not applicable)."""
-    import csv
-    write_json(out_dir / "tables.json", dict(columns=list(TABLE_COLUMNS), rows=rows))
-    with open(out_dir / "tables.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(TABLE_COLUMNS)
-        for r in rows:
-            w.writerow(["" if r.get(c) is None else (f"{r[c]:.6g}" if isinstance(r[c], float)
-                                                      else r[c]) for c in TABLE_COLUMNS])
-
-
-def _monte_carlo_outputs(out_dir, mc):
-    import csv
-    from matplotlib.figure import Figure
-    fl = mc["flights"]
-    with open(out_dir / "monte_carlo_flights.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["stack", "flight", "ok", "roll_deg", "pitch_deg", "x_m", "y_m", "z_m"])
-        for st, d in fl.items():
-            for i in range(d["ok"].shape[0]):
-                w.writerow([st, i, int(d["ok"][i]), *(f"{v:.6g}" for v in d["att_aad_deg"][i]),
-                            *(f"{v:.6g}" for v in d["pos_aad_m"][i])])
-    colors = {"qft_fuzzy": "tab:blue", "arducopter": "tab:red"}
-    fig = Figure(figsize=(12, 6))
-    axs = fig.subplots(2, 3)
-    panels = [("att_aad_deg", 0, "roll AAD (deg)"), ("att_aad_deg", 1, "pitch AAD (deg)"),
-              (None, None, None), ("pos_aad_m", 0, "x AAD (m)"), ("pos_aad_m", 1, "y AAD (m)"),
-              ("pos_aad_m", 2, "z AAD (m)")]
-    for ax, (metric, i, lab) in zip(axs.flat, panels):
-        if metric is None:
-            ax.axis("off")
-            ax.text(0.0, 0.5, f"{mc['n_flights']} flights per stack\nvehicle box x [wind]\n"
-                    "(against the true position)", fontsize=9)
-            continue
-        for st, d in fl.items():
-            v = d[metric][d["ok"], i]
-            if v.size:
-                ax.hist(v, bins=40, alpha=0.5, color=colors.get(st), label=st)
-        ax.set_xlabel(lab)
-    axs[0, 0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out_dir / "monte_carlo_distributions.png", dpi=90)
-
-
-def _print(summary):
-    for case, out in summary["cases"].items():
-        for st, m in out.items():
-            if st == "comparison":
-                continue
-            att = m["att_aad_deg"]
-            pos = m["pos_aad_norm_m"]
-            print(f"{case:8s} {st:11s} ok {m['n_ok']}/{m['n_samples']}  att AAD "
-                  f"{'-' if att is None else np.round(att, 3)} deg  pos AAD "
-                  f"{'-' if pos is None else round(pos, 3)} m")
-
-
-def _plots(out_dir, case, series, waypoints=None):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    colors = {"qft_fuzzy": "tab:blue", "arducopter": "tab:red"}
-
-    def save(fig, name):
-        fig.tight_layout()
-        fig.savefig(out_dir / f"{case}_{name}.png", dpi=90)
-        plt.close(fig)
-
-    fig, axs = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
-    for st, s in series.items():
-        for i, lab in enumerate(("roll", "pitch")):
-            axs[i].plot(s["t"], np.degrees(s["euler"][:, i]), color=colors[st], label=f"{st}")
-            axs[i].plot(s["t"], np.degrees(s["sp"][:, i]), color=colors[st], ls="--", lw=0.8,
-                        label=f"{st} setpoint")
-            axs[i].set_ylabel(f"{lab} (deg)")
-    axs[0].legend(fontsize=7)
-    axs[1].set_xlabel("t (s)")
-    save(fig, "attitude")
-
-    fig, axs = plt.subplots(3, 1, figsize=(8, 6), sharex=True)
-    for st, s in series.items():
-        for i, lab in enumerate("xyz"):
-            axs[i].plot(s["t"], s["pos"][:, i], color=colors[st], label=st)
-            axs[i].plot(s["t"], s["ref_pos"][:, i], color="k", ls="--", lw=0.8)
-            axs[i].set_ylabel(f"{lab} (m)")
-    axs[0].legend(fontsize=7)
-    axs[2].set_xlabel("t (s)")
-    save(fig, "position")
-
-    fig, ax = plt.subplots(figsize=(5, 5))
-    for st, s in series.items():
-        ax.plot(s["pos"][:, 0], s["pos"][:, 1], color=colors[st], label=st)
-    s0 = next(iter(series.values()))
-    ax.plot(s0["ref_pos"][:, 0], s0["ref_pos"][:, 1], "k--", lw=0.8, label="reference")
-    for st, s in series.items():
-        if "est_pos" in s:
-            ax.plot(s["est_pos"][:, 0], s["est_pos"][:, 1], color=colors[st], lw=0.5, ls=":",
-                    label=f"{st} estimate")
-    if waypoints:
-        wp = np.asarray(waypoints)
-        ax.plot(wp[:, 0], wp[:, 1], "ks", ms=5, mfc="none", label="waypoints")
-    ax.set_xlabel("x (m)"), ax.set_ylabel("y (m)"), ax.set_aspect("equal", "datalim")
-    ax.legend(fontsize=7)
-    save(fig, "trajectory_xy")
-
-    fig, axs = plt.subplots(6, 1, figsize=(8, 10), sharex=True)
-    for st, s in series.items():
-        att = np.degrees(np.abs(s["euler"][:, :2] - s["sp"][:, :2]))
-        yaw = np.degrees(np.abs(np.mod(s["euler"][:, 2] + np.pi, 2 * np.pi) - np.pi))
-        pos = np.abs(s["pos"] - s["ref_pos"])
-        for i, v in enumerate((att[:, 0], att[:, 1], yaw)):
-            axs[i].plot(s["t"], v, color=colors[st], lw=0.7, label=st)
-        for i in range(3):
-            axs[3 + i].plot(s["t"], pos[:, i], color=colors[st], lw=0.7, label=f"{st} truth")
-            if "est_pos" in s:
-                axs[3 + i].plot(s["t"], np.abs(s["est_pos"][:, i] - s["ref_pos"][:, i]),
-                                color=colors[st], lw=0.5, ls=":", label=f"{st} estimate")
-    for ax, lab in zip(axs, ("|roll err| (deg)", "|pitch err| (deg)", "|yaw| (deg)", "|x err| (m)",
-                             "|y err| (m)", "|z err| (m)")):
-        ax.set_ylabel(lab, fontsize=8)
-    axs[0].legend(fontsize=7)
-    axs[3].legend(fontsize=7)
-    axs[-1].set_xlabel("t (s)")
-    save(fig, "deviation")
-
-    fig, axs = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
-    for st, s in series.items():
-        for j in range(4):
-            axs[0].plot(s["t"], s["rotor"][:, j], color=colors[st], lw=0.7,
-                        label=st if j == 0 else None)
-        axs[1].plot(s["t"], s["sp"][:, 3], color=colors[st], label=st)
-    axs[0].set_ylabel("rotor speed (rad/s)")
-    axs[1].set_ylabel("thrust setpoint (N)")
-    axs[1].set_xlabel("t (s)")
-    axs[0].legend(fontsize=7)
-    save(fig, "controls")

@@ -95,7 +95,7 @@ def disturbance_block(dist: dict | None) -> dict:
 
 
 def build_report(run) -> dict:
-    """report.json from a finished (or partly finished) :class:`experiments.commands.run.Run`."""
+    """report.json from a finished (or partly finished) :class:`experiments.pipeline.run.Run`."""
     res = run.results
     study = run.study
     pc = paper_comparison(res.get("simulate_square"))
@@ -113,7 +113,7 @@ def build_report(run) -> dict:
                    "note": ("this configuration is a reconstruction ([RECON] values: the paper's equations and "
                             "coefficients were lost); simulation results are not flight data"
                             if study.contains_recon else "no [RECON] values in the config"),
-                   "quick": bool(run.args.quick), "overrides": run.overrides},
+                   "quick": bool(run.request.quick), "overrides": run.overrides},
         "paper_comparison": pc,
         "position_reduction_percent": red,
         "attitude_reduction_percent": att_red,
