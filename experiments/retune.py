@@ -173,7 +173,7 @@ def resolve_param_file(raw: dict, base_dir: Path | None) -> None:
 
 def apply_param_file(raw: dict, path: str) -> dict:
     """``[arducopter] param_file`` = ``path`` (absolute); returns what the file changes."""
-    from sims.controllers.arducopter import ARDUCOPTER_DEFAULT, parse_param_text
+    from sims.controllers.ardu_params import ARDUCOPTER_DEFAULT, parse_param_text
     p = Path(path)
     if not p.is_file():
         raise QFTInputError("--param-file", path, "an existing ArduPilot .param file")
@@ -190,8 +190,8 @@ def apply_param_file(raw: dict, path: str) -> dict:
     vehicle_hints = sorted(n for n in unknown if n.startswith(("MOT_", "FRAME_", "INS_", "BATT_")))
     return {"path": str(p.resolve()), "previous_param_file": previous,
             "arducopter_parameters": {k: known[k] for k in sorted(known)},
-            "changed_from_defaults": {k: {"default": ARDUCOPTER_DEFAULT[k], "file": known[k]}
-                                      for k in sorted(known) if known[k] != ARDUCOPTER_DEFAULT[k]},
+            "changed_from_defaults": {k: {"default": getattr(ARDUCOPTER_DEFAULT, k), "file": known[k]}
+                                      for k in sorted(known) if known[k] != getattr(ARDUCOPTER_DEFAULT, k)},
             "unknown_ignored": unknown,
             "qft_problem": "none: every parameter this model reads from a .param file is an ArduCopter "
                            "controller gain or limit (ATC_*, PSC_*, WPNAV_*, ANGLE_MAX) of the baseline stack; "

@@ -59,7 +59,8 @@ import numpy as np
 from qftjax.errors import require
 from sims.controllers.base import Reference
 
-# ArduCopter 4.x library defaults (AC_WPNav, AC_AttitudeControl) not carried in the params dict.
+# ArduCopter 4.x library defaults (AC_WPNav, AC_AttitudeControl) as plain constants here (not read
+# from ArduCopterParams, sims/controllers/ardu_params.py).
 WPNAV_JERK_M_S3 = 1.0        # WPNAV_JERK default, m/s³
 WPNAV_RADIUS_M = 2.0         # WPNAV_RADIUS default 200 cm
 ATC_INPUT_TC_S = 0.15        # ATC_INPUT_TC default, s

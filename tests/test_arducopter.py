@@ -98,13 +98,13 @@ def test_ac_pid_matches_hand_reference():
 
 def test_presets_and_overrides():
     d = ac.make_params()
-    assert float(d["ATC_RAT_PIT_P"]) == 0.135 and float(d["ATC_ANG_PIT_P"]) == 4.5
-    assert float(d["ATC_ACCEL_Y_MAX"]) == 27000 and float(d["PSC_VELXY_D"]) == 0.25
+    assert float(d.ATC_RAT_PIT_P) == 0.135 and float(d.ATC_ANG_PIT_P) == 4.5
+    assert float(d.ATC_ACCEL_Y_MAX) == 27000 and float(d.PSC_VELXY_D) == 0.25
     i = ac.make_params("iris_plus")
-    assert float(i["ATC_RAT_RLL_D"]) == 0.01125 and float(i["ATC_RAT_PIT_P"]) == 0.126
-    assert float(i["PSC_VELXY_I"]) == 0.5 and float(i["ATC_ANG_RLL_P"]) == 11.25
+    assert float(i.ATC_RAT_RLL_D) == 0.01125 and float(i.ATC_RAT_PIT_P) == 0.126
+    assert float(i.PSC_VELXY_I) == 0.5 and float(i.ATC_ANG_RLL_P) == 11.25
     o = ac.make_params("iris_plus", {"ATC_RAT_PIT_P": 0.2})
-    assert float(o["ATC_RAT_PIT_P"]) == 0.2
+    assert float(o.ATC_RAT_PIT_P) == 0.2
     with pytest.raises(QFTInputError):
         ac.make_params("iris")
     with pytest.raises(QFTInputError):
@@ -127,7 +127,7 @@ SERIAL0_BAUD 115
     assert vals == {"ATC_RAT_PIT_P": 0.126, "ATC_RAT_PIT_I": 0.126, "ATC_RAT_PIT_D": 0.008325}
     assert unknown == ["FRAME_CLASS", "SERIAL0_BAUD"]
     pos, att = ac.from_config(ac.ArduCopterConfig.from_dict({"preset": "arducopter_default"}, vals))
-    assert float(att.params["ATC_RAT_PIT_D"]) == 0.008325
+    assert float(att.params.ATC_RAT_PIT_D) == 0.008325
     with pytest.raises(QFTInputError) as ei:
         ac.parse_param_text("ATC_RAT_PIT_P,abc\n")
     assert "ATC_RAT_PIT_P" in ei.value.field
@@ -188,7 +188,7 @@ def test_attitude_gradients_finite():
     sp = AttitudeSetpoint(jnp.asarray(0.1), jnp.asarray(-0.05), jnp.asarray(0.0), jnp.asarray(14.7))
 
     def loss(rat_p):
-        params = {**ac.make_params(), "ATC_RAT_RLL_P": rat_p}
+        params = ac.make_params().replace(ATC_RAT_RLL_P=rat_p)
         a = ac.ArduAttitudeController.make(params)
         def body(s, k):
             tq, s = a.step(s, _obs(rates=(0.01 * k, 0.0, 0.0)), sp, DT)
@@ -217,7 +217,7 @@ def test_gradient_through_simulator_matches_finite_difference():
     pos, att = ac.from_config(ac.ArduCopterConfig())
 
     def loss(g):
-        P = {**ac.make_params(), "ATC_RAT_PIT_P": g}
+        P = ac.make_params().replace(ATC_RAT_PIT_P=g)
         st = ControllerStack(dataclasses.replace(pos, params=P), dataclasses.replace(att, params=P))
         r = rollout(p, w, st, tab, Disturbance(), cfg, jax.random.key(0))
         return jnp.sum(r.metrics["pos_mse_m2"]) + jnp.sum(r.metrics["att_mse_rad2"])

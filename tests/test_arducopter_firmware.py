@@ -79,10 +79,10 @@ def _ref_roll_angle_loop(sp, att, ff_on, P):
     """Hand transcription of input_euler_angle_roll_pitch_euler_rate_yaw_rad +
     attitude_controller_run_quat for the roll axis (pitch and yaw targets 0): the body-rate
     target the angle loop writes on each tick."""
-    tc = P["ATC_INPUT_TC"]
-    acc = P["ATC_ACCEL_R_MAX"] * math.pi / 18000
+    tc = P.ATC_INPUT_TC
+    acc = P.ATC_ACCEL_R_MAX * math.pi / 18000
     lim = min(max(acc / 2, math.radians(40)), math.radians(720))
-    angp = P["ATC_ANG_RLL_P"]
+    angp = P.ATC_ANG_RLL_P
     tgt, ff, out = att[0], 0.0, []          # first call: the target starts at the attitude
     for k in range(len(sp)):
         if ff_on:
@@ -113,7 +113,7 @@ def test_rate_loop_runs_on_previous_ticks_rate_target(ff_on):
     """run_rate_controller_main precedes update_flight_mode in the fast loop: the rate PID at
     tick k acts on the angle loop's output of tick k-1 (0 on the first tick)."""
     P = ac.make_params(overrides={"ATC_RAT_RLL_FLTT": 0.0, "ATC_RATE_FF_ENAB": ff_on})
-    Pf = {k: float(v) for k, v in P.items()}
+    Pf = jax.tree_util.tree_map(float, P)          # the same parameters as host floats
     att_ctrl = ac.ArduAttitudeController.make(P)
     sp, att, p = _roll_inputs()
     torque, pid_target, _ = _run_att(att_ctrl, sp, att, p)
@@ -122,8 +122,8 @@ def test_rate_loop_runs_on_previous_ticks_rate_target(ff_on):
     np.testing.assert_allclose(pid_target, delayed, rtol=1e-12, atol=1e-14)
     assert np.max(np.abs(angle_out[STEP_AT:STEP_AT + 5])) > 0.01     # the step drives the loop
     # the torque is the rate PID on the delayed target (hand AC_PID), times the full torque
-    ref_out = _ref_ac_pid(Pf["ATC_RAT_RLL_P"], Pf["ATC_RAT_RLL_I"], Pf["ATC_RAT_RLL_D"],
-                          Pf["ATC_RAT_RLL_IMAX"], Pf["ATC_RAT_RLL_FLTE"], Pf["ATC_RAT_RLL_FLTD"],
+    ref_out = _ref_ac_pid(Pf.ATC_RAT_RLL_P, Pf.ATC_RAT_RLL_I, Pf.ATC_RAT_RLL_D,
+                          Pf.ATC_RAT_RLL_IMAX, Pf.ATC_RAT_RLL_FLTE, Pf.ATC_RAT_RLL_FLTD,
                           delayed, p, [False] * N_ATT)
     assert np.max(np.abs(ref_out)) < 1.0                  # no saturation: limit flags stay False
     np.testing.assert_allclose(torque, ref_out * float(att_ctrl.torque_max_nm[0]),
@@ -265,9 +265,9 @@ def test_velz_loop_filters_the_velocity_error():
     np.testing.assert_allclose(got, 5.0 * err, rtol=1e-12, atol=1e-14)
     # defaults of AC_PosControl.cpp POSCONTROL_VEL_Z_* (Copter)
     P = ac.make_params()
-    assert {k: float(P[f"PSC_VELZ_{k}"]) for k in ("P", "I", "D", "FF", "IMAX", "FLTE", "FLTD")} == \
+    assert {k: float(getattr(P, f"PSC_VELZ_{k}")) for k in ("P", "I", "D", "FF", "IMAX", "FLTE", "FLTD")} == \
         {"P": 5.0, "I": 0.0, "D": 0.0, "FF": 0.0, "IMAX": 1000.0, "FLTE": 5.0, "FLTD": 5.0}
-    assert float(ac.make_params("iris_plus")["PSC_VELZ_FLTE"]) == 5.0
+    assert float(ac.make_params("iris_plus").PSC_VELZ_FLTE) == 5.0
 
 
 def test_velz_integrator_respects_throttle_limits():
@@ -374,7 +374,7 @@ def test_position_controller_runs_every_fast_loop_tick():
     controller at every attitude tick; the flag is a class constant, not a pytree leaf."""
     pc = ac.ArduPositionController.make()
     assert ac.ArduPositionController.runs_every_attitude_tick is True
-    assert len(jax.tree_util.tree_leaves(pc)) == len(ac.make_params()) + 3
+    assert len(jax.tree_util.tree_leaves(pc)) == len(ac.ArduCopterParams.names()) + 3
 
 
 def test_althold_lean_limit_from_throttle():
@@ -439,7 +439,7 @@ def test_cascade_float32_matches_float64_and_vmaps():
     assert tq32.dtype == jnp.float32 and tq64.dtype == jnp.float64
     np.testing.assert_allclose(np.asarray(tq32), np.asarray(tq64), rtol=2e-3, atol=2e-5)
     # vmap over a gain
-    lv = jax.jit(jax.vmap(lambda g: _cascade_loss({**P, "PSC_VELZ_P": g}, jnp.float64)[0]))(
+    lv = jax.jit(jax.vmap(lambda g: _cascade_loss(P.replace(PSC_VELZ_P=g), jnp.float64)[0]))(
         jnp.asarray([4.0, 5.0]))
     assert float(lv[1]) == pytest.approx(float(l64), rel=1e-9) and float(lv[0]) != float(lv[1])
 
@@ -447,10 +447,10 @@ def test_cascade_float32_matches_float64_and_vmaps():
 @pytest.mark.parametrize("name", ["PSC_VELZ_P", "PSC_VELXY_I", "ATC_ANG_PIT_P", "ATC_RAT_RLL_P"])
 def test_cascade_gradient_matches_finite_difference(name):
     P = ac.make_params()
-    x0 = float(P[name])
+    x0 = float(getattr(P, name))
 
     def loss(x):
-        return _cascade_loss({**P, name: x}, jnp.float64)[0]
+        return _cascade_loss(P.replace(**{name: x}), jnp.float64)[0]
     g = jax.jit(jax.grad(loss))(x0)
     h = 1e-6 * max(1.0, abs(x0))
     f = jax.jit(loss)
@@ -465,5 +465,5 @@ def test_cascade_gradient_finite_with_every_limit_active():
     P = ac.make_params()
     _, tq = _cascade_loss(P, jnp.float64, ref=ref)
     g = jax.jit(jax.grad(lambda P: _cascade_loss(P, jnp.float64, ref=ref)[0]))(P)
-    assert all(np.isfinite(float(v)) for v in g.values())
+    assert all(np.isfinite(float(v)) for v in jax.tree_util.tree_leaves(g))
     assert float(jnp.max(jnp.abs(tq))) > 0.0

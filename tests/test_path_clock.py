@@ -64,7 +64,7 @@ def _obs(vel):
 
 def test_path_clock_rate_matches_the_firmware_formula():
     pc = ac.ArduPositionController.make()
-    P = {k: float(v) for k, v in pc.params.items()}
+    P = jax.tree_util.tree_map(float, pc.params)
     rng = np.random.default_rng(4)
     for _ in range(40):
         s0 = float(rng.uniform(0.0, 1.0))
@@ -75,7 +75,7 @@ def test_path_clock_rate_matches_the_firmware_formula():
         st = ac.ArduPositionState(**{**st.__dict__, "track_scalar": jnp.asarray(s0),
                                      "vel_desired": jnp.asarray(vd), "track_err": jnp.asarray(err)})
         rate, new = pc.path_clock_rate(st, _obs(ve), DT)
-        want = _ref_rate(s0, vd, err, ve, P["PSC_POSXY_P"], P["WPNAV_ACCEL"], P["WPNAV_JERK"])
+        want = _ref_rate(s0, vd, err, ve, P.PSC_POSXY_P, P.WPNAV_ACCEL, P.WPNAV_JERK)
         assert float(rate) == pytest.approx(want, rel=1e-12, abs=1e-14)
         assert float(new.track_scalar) == float(rate)
 

@@ -243,8 +243,8 @@ def test_param_file_in_config(tmp_path):
                                             "overrides": {"ATC_RAT_PIT_I": 0.3}}})
     stacks, notes = build_stacks(st)
     P = stacks["arducopter"].attitude.params
-    assert float(P["ATC_RAT_PIT_P"]) == 0.2 and float(P["ATC_RAT_PIT_I"]) == 0.3
-    assert float(P["ATC_RAT_RLL_P"]) == 0.18225
+    assert float(P.ATC_RAT_PIT_P) == 0.2 and float(P.ATC_RAT_PIT_I) == 0.3
+    assert float(P.ATC_RAT_RLL_P) == 0.18225
     assert notes["arducopter_param_file_unknown"] == ["SYSID_THISMAV"]
     with pytest.raises(QFTInputError):
         parse_study({**doc, "arducopter": {"param_file": str(tmp_path / "missing.param")}})

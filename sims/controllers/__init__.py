@@ -4,7 +4,8 @@ Interface (:mod:`sims.controllers.base`): ``Observation``, ``Reference``, ``Atti
 the ``PositionController`` / ``AttitudeController`` protocols (``init() -> state``,
 ``step(state, obs, ref_or_setpoint, dt) -> (output, state)``; every state is a frozen dataclass
 pytree). Controllers: the QFT attitude controller, the fuzzy position controller, ArduCopter's
-attitude and position controllers, a simple PID cascade, and ArduPilot's ``AC_PID``.
+attitude and position controllers (their parameters: ``ArduCopterParams``), a simple PID cascade,
+and ArduPilot's ``AC_PID``.
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ _TARGETS = {
     "ArduAttitudeState": "sims.controllers.arducopter",
     "ArduPositionController": "sims.controllers.arducopter",
     "ArduPositionState": "sims.controllers.arducopter",
+    "ArduCopterParams": "sims.controllers.ardu_params",
     "PIDPosition": "sims.controllers.simple_pid",
     "PIDPositionState": "sims.controllers.simple_pid",
     "PIDAttitude": "sims.controllers.simple_pid",
@@ -38,7 +40,8 @@ __all__ = ["Observation", "Reference", "AttitudeSetpoint", "PositionController",
            "AttitudeController", "QFTAttitudeController", "QFTAttitudeState",
            "FuzzyPositionController", "FuzzyPositionState", "FuzzyPositionConfig",
            "FuzzyAxisConfig", "ArduAttitudeController", "ArduAttitudeState",
-           "ArduPositionController", "ArduPositionState", "PIDPosition", "PIDPositionState",
-           "PIDAttitude", "PIDAttitudeState", "PIDGains", "PIDState", "pid_init", "pid_step"]
+           "ArduPositionController", "ArduPositionState", "ArduCopterParams", "PIDPosition",
+           "PIDPositionState", "PIDAttitude", "PIDAttitudeState", "PIDGains", "PIDState", "pid_init",
+           "pid_step"]
 
 __getattr__, __dir__ = lazy_exports(__name__, _TARGETS, __all__)

@@ -1,8 +1,9 @@
 """ArduCopter 4.x attitude and position controllers "as shipped", as pure JAX controllers.
 
-Parameters live in a dict pytree keyed by ArduPilot names, in ArduPilot units (cdeg, cm, cm/s²,
-normalised motor units), every value a leaf; conversions to SI happen inside ``step``. The
-firmware read is ArduPilot master (2025); file and function names below refer to it.
+Parameters are an :class:`~sims.controllers.ardu_params.ArduCopterParams` pytree (fields named
+as ArduPilot names them, in ArduPilot units: cdeg, cm, cm/s², normalised motor units), every value
+a leaf; conversions to SI happen inside ``step``. The firmware read is ArduPilot master (2025);
+file and function names below refer to it.
 
 Attitude (``ArduAttitudeController.step``, one call per 400 Hz fast-loop tick). The fast loop
 (ArduCopter/Copter.cpp ``scheduler_tasks``) runs ``run_rate_controller_main`` (the rate PIDs) and
@@ -129,6 +130,10 @@ import jax.numpy as jnp
 from sims.controllers.ac_pid import (PID2DGains, PID2DState, PIDBasicGains, PIDBasicState, PIDGains,
                                      PIDState, pid2d_init, pid2d_step, pid_basic_init,
                                      pid_basic_step, pid_init, pid_step)
+# the parameter type, its presets and the .param parser (re-exported here: see __all__)
+from sims.controllers.ardu_params import (ARDUCOPTER_DEFAULT, IRIS_PLUS, NAMES, PRESETS,
+                                          ArduCopterParams, make_params, param_value,
+                                          parse_param_text)
 from sims.controllers.base import AttitudeSetpoint, Observation, Reference
 from sims.controllers.discrete import (_norm, inv_sqrt_controller, limit_accel_xy, limit_length,
                                        lowpass_alpha, match_dtypes, sqrt_controller)
@@ -144,91 +149,8 @@ _ACC_CTRL_MAX = tuple(math.radians(v) for v in (720.0, 720.0, 120.0))
 _ALTHOLD_LEAN_MIN = math.radians(10.0)
 _ALTHOLD_THR_MAX = 0.8
 
-# ArduCopter 4.x library defaults (sims/configs/reconstruction.md, "[arducopter]").
-ARDUCOPTER_DEFAULT = {
-    "ATC_INPUT_TC": 0.15, "ATC_RATE_FF_ENAB": 1.0,
-    "ATC_ANG_RLL_P": 4.5, "ATC_ANG_PIT_P": 4.5, "ATC_ANG_YAW_P": 4.5,
-    "ATC_ACCEL_R_MAX": 110000.0, "ATC_ACCEL_P_MAX": 110000.0, "ATC_ACCEL_Y_MAX": 27000.0,
-    "ATC_ANG_LIM_TC": 1.0,
-    **{f"ATC_RAT_{ax}_{k}": v for ax in ("RLL", "PIT") for k, v in
-       dict(P=0.135, I=0.135, D=0.0036, IMAX=0.5, FLTT=20.0, FLTE=0.0, FLTD=20.0, FF=0.0).items()},
-    **{f"ATC_RAT_YAW_{k}": v for k, v in
-       dict(P=0.18, I=0.018, D=0.0, IMAX=0.5, FLTT=20.0, FLTE=2.5, FLTD=0.0, FF=0.0).items()},
-    "ANGLE_MAX": 3000.0,
-    "PSC_POSXY_P": 1.0, "PSC_VELXY_P": 2.0, "PSC_VELXY_I": 1.0, "PSC_VELXY_D": 0.25,
-    "PSC_VELXY_FF": 0.0,
-    "PSC_VELXY_IMAX": 1000.0, "PSC_VELXY_FLTE": 5.0, "PSC_VELXY_FLTD": 5.0,
-    # AC_PosControl.cpp POSCONTROL_VEL_Z_*: AC_PID_Basic(P 5, I 0, D 0, FF 0, IMAX 1000 cm/s²,
-    # FLTE 5 Hz, FLTD 5 Hz)
-    "PSC_POSZ_P": 1.0, "PSC_VELZ_P": 5.0, "PSC_VELZ_I": 0.0, "PSC_VELZ_D": 0.0, "PSC_VELZ_FF": 0.0,
-    "PSC_VELZ_IMAX": 1000.0, "PSC_VELZ_FLTE": 5.0, "PSC_VELZ_FLTD": 5.0,
-    "PSC_ACCZ_P": 0.5, "PSC_ACCZ_I": 1.0, "PSC_ACCZ_D": 0.0, "PSC_ACCZ_IMAX": 800.0,
-    "PSC_ACCZ_FLTT": 0.0, "PSC_ACCZ_FLTE": 20.0, "PSC_ACCZ_FLTD": 0.0,
-    "WPNAV_SPEED": 1000.0, "WPNAV_ACCEL": 250.0, "WPNAV_SPEED_UP": 250.0,
-    "WPNAV_SPEED_DN": 150.0, "WPNAV_ACCEL_Z": 100.0,
-    # m/s³ (AC_WPNav: sets the time constant of the S-curve clock's track_dt_scalar, and the
-    # S-curve's jerk, which the square scenario's jerk_m_s3 plans with)
-    "WPNAV_JERK": 1.0,
-}
-# 3DR Iris+ frame-file values (sims/configs/reconstruction.md); everything else as the library
-# defaults (the frame file's VEL_Z_P 5 is the default; its PSC_VELZ filters are 4.x defaults).
-IRIS_PLUS = {**ARDUCOPTER_DEFAULT,
-             "ATC_ANG_RLL_P": 11.25, "ATC_ANG_PIT_P": 11.25,
-             "ATC_RAT_RLL_P": 0.18225, "ATC_RAT_RLL_I": 0.18225, "ATC_RAT_RLL_D": 0.01125,
-             "ATC_RAT_PIT_P": 0.126, "ATC_RAT_PIT_I": 0.126, "ATC_RAT_PIT_D": 0.008325,
-             "PSC_VELXY_P": 1.0, "PSC_VELXY_I": 0.5}
-PRESETS = {"arducopter_default": ARDUCOPTER_DEFAULT, "iris_plus": IRIS_PLUS}
-
-
-def make_params(preset: str = "arducopter_default", overrides: dict | None = None) -> dict:
-    """Params pytree (dict of float leaves) from a preset and overrides (ArduPilot names)."""
-    if preset not in PRESETS:
-        raise QFTInputError("arducopter.preset", preset, f"one of {sorted(PRESETS)}")
-    out = dict(PRESETS[preset])
-    for k, v in (overrides or {}).items():
-        if k not in out:
-            raise QFTInputError(f"arducopter.overrides.{k}", v, "a known ArduPilot parameter "
-                                f"name ({len(out)} supported, e.g. ATC_RAT_PIT_P)")
-        try:
-            fv = float(v)
-        except (TypeError, ValueError):
-            raise QFTInputError(f"arducopter.overrides.{k}", v, "a number") from None
-        if not math.isfinite(fv):
-            raise QFTInputError(f"arducopter.overrides.{k}", v, "a finite number")
-        out[k] = fv
-    return {k: jnp.asarray(v, dtype=float) for k, v in out.items()}
-
-
-def parse_param_text(text: str, source: str = "param file") -> tuple[dict, list[str]]:
-    """Parse an ArduPilot ``.param`` file's text (``NAME,VALUE`` or ``NAME VALUE``, ``#`` comments).
-
-    Returns (known values, sorted unknown names). Malformed lines or non-numeric values raise
-    QFTInputError naming the line.
-    """
-    known, unknown = {}, set()
-    for i, raw in enumerate(text.splitlines(), 1):
-        line = raw.split("#", 1)[0].strip()
-        if not line:
-            continue
-        parts = [p for p in line.replace(",", " ").replace("\t", " ").split(" ") if p]
-        if len(parts) != 2:
-            raise QFTInputError(f"{source}:{i}", raw, "a line 'NAME,VALUE' or 'NAME VALUE'")
-        name, sval = parts
-        try:
-            val = float(sval)
-        except ValueError:
-            raise QFTInputError(f"{source}:{i}.{name}", sval, "a number") from None
-        if not math.isfinite(val):
-            raise QFTInputError(f"{source}:{i}.{name}", sval, "a finite number")
-        if name in ARDUCOPTER_DEFAULT:
-            known[name] = val
-        else:
-            unknown.add(name)
-    return known, sorted(unknown)
-
-
 def _pid(P, ax, scale=1.0, imax_scale=1.0):
-    g = lambda k: P[f"{ax}_{k}"]  # noqa: E731
+    g = lambda k: getattr(P, f"{ax}_{k}")  # noqa: E731
     return PIDGains(g("P") * scale, g("I") * scale, g("D") * scale, g("IMAX") * imax_scale,
                     g("FLTT"), g("FLTE"), g("FLTD"), g("FF") * scale)
 
@@ -274,13 +196,14 @@ class ArduPositionState:
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class ArduAttitudeController:
-    """ArduCopter attitude + rate controller. params: ArduPilot-named dict; torque_max_nm (3,)."""
+    """ArduCopter attitude + rate controller. params: ArduPilot parameters; torque_max_nm (3,)."""
 
-    params: dict
+    params: ArduCopterParams
     torque_max_nm: jax.Array
 
     @staticmethod
-    def make(params: dict | None = None, vehicle: dict | None = None) -> "ArduAttitudeController":
+    def make(params: ArduCopterParams | None = None,
+             vehicle: dict | None = None) -> "ArduAttitudeController":
         auth = authority(**{**RECON, **(vehicle or {})})
         return ArduAttitudeController(params if params is not None else make_params(),
                                       jnp.asarray(auth["torque_max_nm"], dtype=float))
@@ -309,9 +232,9 @@ class ArduAttitudeController:
         started = state.started
         tgt = jnp.where(started, state.att_target, att)
         rate_ff = jnp.where(started, state.rate_ff, jnp.zeros_like(state.rate_ff))
-        acc = jnp.stack([P["ATC_ACCEL_R_MAX"], P["ATC_ACCEL_P_MAX"], P["ATC_ACCEL_Y_MAX"]]) * CDEG
-        tc = jnp.maximum(P["ATC_INPUT_TC"], 0.01)
-        ff_on = P["ATC_RATE_FF_ENAB"] > 0.5
+        acc = jnp.stack([P.ATC_ACCEL_R_MAX, P.ATC_ACCEL_P_MAX, P.ATC_ACCEL_Y_MAX]) * CDEG
+        tc = jnp.maximum(P.ATC_INPUT_TC, 0.01)
+        ff_on = P.ATC_RATE_FF_ENAB > 0.5
         yaw_rate = jnp.asarray(sp.yaw_rate)[None]
         # FF enabled: input shaping (roll, pitch: angle; yaw: rate) towards the setpoint
         sp_rp = jnp.stack([sp.roll, sp.pitch])
@@ -324,7 +247,7 @@ class ArduAttitudeController:
         tgt = jnp.where(ff_on, tgt, snap)
         # angle loop (attitude_controller_run_quat): sqrt controller on the attitude error (plain P
         # when the acceleration limit is 0), plus the shaped rate feed-forward
-        angp = jnp.stack([P["ATC_ANG_RLL_P"], P["ATC_ANG_PIT_P"], P["ATC_ANG_YAW_P"]])
+        angp = jnp.stack([P.ATC_ANG_RLL_P, P.ATC_ANG_PIT_P, P.ATC_ANG_YAW_P])
         lim = jnp.clip(acc / 2, jnp.asarray(_ACC_CTRL_MIN, acc.dtype),
                        jnp.asarray(_ACC_CTRL_MAX, acc.dtype))
         err = _wrap_pi(tgt - att)
@@ -397,13 +320,14 @@ class ArduPositionController:
     # AC_WPNav's track_dt_scalar: the rollout advances the reference's clock by path_clock_rate
     advances_path_clock: ClassVar[bool] = True
 
-    params: dict
+    params: ArduCopterParams
     thr_hover: jax.Array
     thrust_max_n: jax.Array
     throttle_cutoff_hz: jax.Array    # POSCONTROL_THROTTLE_CUTOFF_FREQ_HZ (2 Hz, a firmware constant)
 
     @staticmethod
-    def make(params: dict | None = None, vehicle: dict | None = None) -> "ArduPositionController":
+    def make(params: ArduCopterParams | None = None,
+             vehicle: dict | None = None) -> "ArduPositionController":
         auth = authority(**{**RECON, **(vehicle or {})})
         return ArduPositionController(params if params is not None else make_params(),
                                       jnp.asarray(auth["thr_hover"], dtype=float),
@@ -434,9 +358,9 @@ class ArduPositionController:
         d = vt / n_s
         e = jnp.sum(state.track_err * d)
         v = jnp.sum(obs.vel * d)
-        raw = jnp.where(moving, jnp.clip(0.05 + (v - P["PSC_POSXY_P"] * e) / n_s, 0.0, 1.0), 1.0)
-        jerk = P["WPNAV_JERK"]
-        tc = jnp.where(jerk > 0, P["WPNAV_ACCEL"] / 100.0 / jnp.where(jerk > 0, jerk, 1.0), 1.0)
+        raw = jnp.where(moving, jnp.clip(0.05 + (v - P.PSC_POSXY_P * e) / n_s, 0.0, 1.0), 1.0)
+        jerk = P.WPNAV_JERK
+        tc = jnp.where(jerk > 0, P.WPNAV_ACCEL / 100.0 / jnp.where(jerk > 0, jerk, 1.0), 1.0)
         rate = state.track_scalar + (raw - state.track_scalar) * (dt / tc)
         new = replace(state, track_scalar=rate)
         return rate.astype(jnp.result_type(obs.vel)), match_dtypes(new, state)
@@ -450,32 +374,32 @@ class ArduPositionController:
         # AC_P_2D limits the error to inv_sqrt_controller(speed, P, accel) (set_limits), which
         # limits the correction's length to WPNAV_SPEED
         err_xy, _ = limit_length(rpos[:2] - pos[:2], inv_sqrt_controller(
-            P["WPNAV_SPEED"] / 100.0, P["PSC_POSXY_P"], P["WPNAV_ACCEL"] / 100.0))
-        vcorr = _sqrt_controller_vec(err_xy, P["PSC_POSXY_P"], P["WPNAV_ACCEL"] / 100.0, None)
-        vcorr, _ = limit_length(vcorr, P["WPNAV_SPEED"] / 100.0)
+            P.WPNAV_SPEED / 100.0, P.PSC_POSXY_P, P.WPNAV_ACCEL / 100.0))
+        vcorr = _sqrt_controller_vec(err_xy, P.PSC_POSXY_P, P.WPNAV_ACCEL / 100.0, None)
+        vcorr, _ = limit_length(vcorr, P.WPNAV_SPEED / 100.0)
         # AC_PID_2D in cm/s -> cm/s² (×0.01): in m/s the gains are unchanged, IMAX ×0.01
-        gxy = PID2DGains(P["PSC_VELXY_P"], P["PSC_VELXY_I"], P["PSC_VELXY_D"], P["PSC_VELXY_FF"],
-                         P["PSC_VELXY_IMAX"] / 100.0, P["PSC_VELXY_FLTE"], P["PSC_VELXY_FLTD"])
+        gxy = PID2DGains(P.PSC_VELXY_P, P.PSC_VELXY_I, P.PSC_VELXY_D, P.PSC_VELXY_FF,
+                         P.PSC_VELXY_IMAX / 100.0, P.PSC_VELXY_FLTE, P.PSC_VELXY_FLTD)
         acc_pid, velxy = pid2d_step(gxy, state.velxy, vcorr + rvel[:2], vel[:2], dt,
                                     state.limit_xy)
         acc_xy = acc_pid + racc[:2]
         # lean limit: min(ANGLE_MAX, althold lean angle of the previous tick's throttle)
         althold = jnp.where(started, state.lean_max, _althold_lean_raw(self.thr_hover))
-        lean_max = jnp.minimum(jnp.maximum(althold, _ALTHOLD_LEAN_MIN), P["ANGLE_MAX"] * CDEG)
+        lean_max = jnp.minimum(jnp.maximum(althold, _ALTHOLD_LEAN_MIN), P.ANGLE_MAX * CDEG)
         acc_lim, limited = limit_accel_xy(rvel[:2], acc_xy, GRAVITY_MSS * jnp.tan(lean_max))
         limit_xy = jnp.where(limited, acc_xy, jnp.zeros_like(acc_xy))
         roll, pitch = _accel_xy_to_lean(acc_lim, obs.euler[2])
         # --- vertical (update_U_controller): AC_P_1D -> AC_PID_Basic -> AC_PID (ACCZ) -> throttle
         # AC_P_1D: error within [inv_sqrt(-speed down), inv_sqrt(speed up)] (set_limits)
         err_z = jnp.clip(rpos[2] - pos[2],
-                         inv_sqrt_controller(-P["WPNAV_SPEED_DN"] / 100.0, P["PSC_POSZ_P"],
-                                             P["WPNAV_ACCEL_Z"] / 100.0),
-                         inv_sqrt_controller(P["WPNAV_SPEED_UP"] / 100.0, P["PSC_POSZ_P"],
-                                             P["WPNAV_ACCEL_Z"] / 100.0))
-        vz_c = sqrt_controller(err_z, P["PSC_POSZ_P"], P["WPNAV_ACCEL_Z"] / 100.0, None)
-        vz_c = jnp.clip(vz_c, -P["WPNAV_SPEED_DN"] / 100.0, P["WPNAV_SPEED_UP"] / 100.0)
-        gz = PIDBasicGains(P["PSC_VELZ_P"], P["PSC_VELZ_I"], P["PSC_VELZ_D"], P["PSC_VELZ_FF"],
-                           P["PSC_VELZ_IMAX"] / 100.0, P["PSC_VELZ_FLTE"], P["PSC_VELZ_FLTD"])
+                         inv_sqrt_controller(-P.WPNAV_SPEED_DN / 100.0, P.PSC_POSZ_P,
+                                             P.WPNAV_ACCEL_Z / 100.0),
+                         inv_sqrt_controller(P.WPNAV_SPEED_UP / 100.0, P.PSC_POSZ_P,
+                                             P.WPNAV_ACCEL_Z / 100.0))
+        vz_c = sqrt_controller(err_z, P.PSC_POSZ_P, P.WPNAV_ACCEL_Z / 100.0, None)
+        vz_c = jnp.clip(vz_c, -P.WPNAV_SPEED_DN / 100.0, P.WPNAV_SPEED_UP / 100.0)
+        gz = PIDBasicGains(P.PSC_VELZ_P, P.PSC_VELZ_I, P.PSC_VELZ_D, P.PSC_VELZ_FF,
+                           P.PSC_VELZ_IMAX / 100.0, P.PSC_VELZ_FLTE, P.PSC_VELZ_FLTD)
         az_pid, velz = pid_basic_step(gz, state.velz, vz_c + rvel[2], vel[2], dt,
                                       limit_neg=state.thr_lower, limit_pos=state.thr_upper)
         az_t = az_pid + racc[2]
@@ -485,15 +409,15 @@ class ArduPositionController:
             az_meas = obs.acc[2]
         # AC_PID_ACCZ works in cm/s² with output ×0.001: in m/s² the gains scale by 0.1; IMAX is
         # raised to the hover throttle (×1000) when smaller
-        imax = jnp.maximum(P["PSC_ACCZ_IMAX"], self.thr_hover * 1000.0) * 0.001
-        g = PIDGains(P["PSC_ACCZ_P"] * 0.1, P["PSC_ACCZ_I"] * 0.1, P["PSC_ACCZ_D"] * 0.1,
-                     imax, P["PSC_ACCZ_FLTT"], P["PSC_ACCZ_FLTE"],
-                     P["PSC_ACCZ_FLTD"], jnp.zeros_like(P["PSC_ACCZ_P"]))
+        imax = jnp.maximum(P.PSC_ACCZ_IMAX, self.thr_hover * 1000.0) * 0.001
+        g = PIDGains(P.PSC_ACCZ_P * 0.1, P.PSC_ACCZ_I * 0.1, P.PSC_ACCZ_D * 0.1,
+                     imax, P.PSC_ACCZ_FLTT, P.PSC_ACCZ_FLTE,
+                     P.PSC_ACCZ_FLTD, jnp.zeros_like(P.PSC_ACCZ_P))
         thr_pid, accz = pid_step(g, state.accz, az_t, az_meas, dt,
                                  limit=state.thr_lower | state.thr_upper)
         thr = thr_pid + self.thr_hover
         # set_throttle_out: althold lean limit, angle boost, then the motors' throttle filter
-        a_lim = dt / (dt + jnp.maximum(P["ATC_ANG_LIM_TC"], 0.0))
+        a_lim = dt / (dt + jnp.maximum(P.ATC_ANG_LIM_TC, 0.0))
         lean_next = althold + a_lim * (_althold_lean_raw(thr) - althold)
         cos_tilt = jnp.cos(obs.euler[0]) * jnp.cos(obs.euler[1])
         boost = 1.0 / jnp.clip(cos_tilt, 0.1, 1.0) * jnp.clip(10.0 * cos_tilt, 0.0, 1.0)
@@ -511,23 +435,6 @@ class ArduPositionController:
                                 lean_max=lean_next, track_err=jnp.concatenate([err_xy, err_z[None]]),
                                 vel_desired=rvel, track_scalar=state.track_scalar)
         return sp, match_dtypes(new, state)
-
-
-_POSITIVE_PARAMS = ("ANGLE_MAX", "WPNAV_SPEED", "WPNAV_ACCEL", "WPNAV_SPEED_UP", "WPNAV_SPEED_DN",
-                    "WPNAV_ACCEL_Z")
-
-
-def param_value(name: str, v, field: str) -> float:
-    """An ArduCopter parameter value: finite, >= 0 (gains, limits, filter cut-offs), > 0 for the
-    navigation speeds/accelerations and ANGLE_MAX (<= 8000 cdeg), ATC_RATE_FF_ENAB 0 or 1."""
-    from qftjax.config.schema import number
-    if name in _POSITIVE_PARAMS:
-        x = number(v, field, lo=0.0, lo_open=True, hi=8000.0 if name == "ANGLE_MAX" else None)
-    else:
-        x = number(v, field, lo=0.0)
-    if name == "ATC_RATE_FF_ENAB" and x not in (0.0, 1.0):
-        raise QFTInputError(field, v, "0 or 1")
-    return x
 
 
 @dataclass(frozen=True)
@@ -549,7 +456,7 @@ class ArduCopterConfig:
         d = check_keys({} if d is None else d, ("preset", "overrides", "param_file"), "arducopter")
         preset = choice(d.get("preset", "arducopter_default"), "arducopter.preset", sorted(PRESETS))
         ov = table(d.get("overrides", {}), "arducopter.overrides")
-        check_keys(ov, ARDUCOPTER_DEFAULT, "arducopter.overrides")
+        check_keys(ov, NAMES, "arducopter.overrides")
         overrides = tuple((k, param_value(k, v, f"arducopter.overrides.{k}")) for k, v in ov.items())
         pf = d.get("param_file")
         if pf is not None and not isinstance(pf, str):
@@ -558,7 +465,7 @@ class ArduCopterConfig:
             param_value(k, v, f"arducopter.param_file ({pf}): {k}")
         return cls(preset, overrides, pf, tuple((param_values or {}).items()), tuple(param_file_unknown))
 
-    def params(self) -> dict:
+    def params(self) -> ArduCopterParams:
         return make_params(self.preset, {**dict(self.param_values), **dict(self.overrides)})
 
 
@@ -566,3 +473,9 @@ def from_config(cfg: "ArduCopterConfig | None" = None, vehicle: dict | None = No
     """(position, attitude) controllers of a typed ``[arducopter]`` section."""
     params = (cfg or ArduCopterConfig()).params()
     return ArduPositionController.make(params, vehicle), ArduAttitudeController.make(params, vehicle)
+
+
+__all__ = ["ARDUCOPTER_DEFAULT", "CDEG", "IRIS_PLUS", "PRESETS", "ArduAttitudeController",
+           "ArduAttitudeState", "ArduCopterConfig", "ArduCopterParams", "ArduPositionController",
+           "ArduPositionState", "accel_to_lean", "from_config", "make_params", "param_value",
+           "parse_param_text"]
