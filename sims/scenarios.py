@@ -251,7 +251,7 @@ def _first_below_after_peak(t, err, band, t0):
 
 # [RECON] tracking envelope of sims/configs/reconstruction.md, used when the config has no
 # tracking spec
-_TU = ([25.0 / 6.0, 25.0], [1.0, 8.0, 25.0])
+_TU = ([20.0 / 3.0, 64.0], [1.0, 12.8, 64.0])
 _TL = ([100.0], [1.0, 17.0, 80.0, 100.0])
 
 

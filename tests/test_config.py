@@ -217,7 +217,7 @@ def test_attitude_controller_default_is_the_verified_loop():
 def test_tracking_envelope_from_typed_specs(paper):
     from sims.scenarios import tracking_envelope
     (tu_n, tu_d), (tl_n, tl_d) = tracking_envelope(paper.problem.specs)
-    np.testing.assert_allclose(tu_n, [25 / 6, 25.0]) and np.testing.assert_allclose(tl_d, [1, 17, 80, 100])
+    np.testing.assert_allclose(tu_n, [20 / 3, 64.0]) and np.testing.assert_allclose(tl_d, [1, 17, 80, 100])
     raw = paper_raw()
     raw["specs"][2]["upper"] = {"num": [5.0, 30.0], "den": [1, 9, 30]}
     np.testing.assert_allclose(tracking_envelope(parse_study(raw).problem.specs)[0][0], [5.0, 30.0])

@@ -152,8 +152,8 @@ def test_zero_gradients_leave_adam_parameters_unchanged():
     import jax.numpy as jnp
     import optax
     from optimize.joint.config import TuningConfig
-    from optimize.joint.train import _optimizer
-    opt = _optimizer(TuningConfig.from_dict({"steps": 5}))
+    from optimize.joint.train import optimizer
+    opt = optimizer(TuningConfig.from_dict({"steps": 5}))
     theta = {"fuzzy": jnp.array([0.3, -0.2]), "qft": jnp.array([1.0, 2.0, 3.0])}
     state = opt.init(theta)
     for k in range(5):
@@ -211,4 +211,35 @@ def test_requirements_compare_truth_and_estimate_against_arducopter():
     assert r["attitude_below_arducopter"] is True and r["navigation_error_m"] == 0.68
     r = requirements({"untuned": m(2.0, 0.4, None), "tuned": m(1.5, 0.5, None), "arducopter": m(0.7, 0.6, None)}, False)
     assert r["position_30pct_below_untuned"] is False and r["position_estimate_below_arducopter"] is None
-    assert r["verifier_passed"] is False
+    assert r["verifier_passed"] is False and r["recovery_le_1s"] is False
+    assert r["every_iterate_within_qft_bounds"] is None
+    r = requirements({"untuned": m(2.0, 0.4, 1.9), "tuned": m(0.75, 0.5, 0.12), "arducopter": m(0.7, 0.6, 0.13)}, True,
+                     [{"min_qft_margin_db": 0.0}, {"min_qft_margin_db": 0.3}])
+    assert r["every_iterate_within_qft_bounds"] is True
+    r = requirements({"untuned": m(2.0, 0.4, 1.9), "tuned": m(0.75, 0.5, 0.12), "arducopter": m(0.7, 0.6, 0.13)}, True,
+                     [{"min_qft_margin_db": 0.1}, {"min_qft_margin_db": -1e-3}])
+    assert r["every_iterate_within_qft_bounds"] is False
+
+
+def test_stop_reason_patience_and_budget():
+    """Early stopping counts validations after the best verified one; the budget stops before a
+    step that the mean step time says would overrun it."""
+    from optimize.joint.config import TuningConfig
+    from optimize.joint.train import stop_reason
+    t = TuningConfig.from_dict({"patience": 2, "budget_s": 100.0})
+    val = lambda *steps: [{"step": s} for s in steps]  # noqa: E731
+    st = {"step": 8, "validation": val(0, 4, 8), "best": {"step": 4}}
+    assert stop_reason(t, st, 10.0) is None                      # one validation after the best
+    st = {"step": 12, "validation": val(0, 4, 8, 12), "best": {"step": 4}}
+    assert "early stopping" in stop_reason(t, st, 10.0)
+    st = {"step": 2, "validation": val(0), "best": None}
+    assert stop_reason(t, st, 10.0) is None
+    st = {"step": 9, "validation": val(0, 4, 8), "best": {"step": 8}}
+    assert stop_reason(t, st, 89.0) is None and "budget" in stop_reason(t, st, 91.0)   # 10 s per step
+    assert stop_reason(TuningConfig.from_dict({}), st, 1e9) is None
+    import pytest
+    from qftjax.errors import QFTInputError
+    with pytest.raises(QFTInputError, match="tuning.budget_s"):
+        TuningConfig.from_dict({"budget_s": -1})
+    with pytest.raises(QFTInputError, match="tuning.patience"):
+        TuningConfig.from_dict({"patience": -1})

@@ -84,12 +84,9 @@ def test_joint_tuning_leaves_x64_to_the_caller():
 # each one left and must only shrink: a new one fails, and so does an entry that no longer occurs
 # (delete it). A name another module needs is made public where it belongs instead.
 PRIVATE_IMPORTS_ALLOWED = frozenset({
-    "experiments.benchmarks.joint_tuning -> optimize.joint.train._case_args",
-    "experiments.benchmarks.joint_tuning -> optimize.joint.train._optimizer",
     "experiments.run_config -> sims.scenarios._cases",
     "optimize.joint.config -> sims.scenarios._cases",
     "optimize.joint.flights -> sims.scenarios._cases",
-    "optimize.joint.run -> optimize.joint.train._jnp_tree",
     "sims.controllers.ac_pid -> sims.controllers.discrete._norm",
     "sims.controllers.arducopter -> sims.controllers.discrete._norm",
     "sims.montecarlo.certify -> sims.scenarios._cases",

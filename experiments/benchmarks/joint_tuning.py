@@ -37,7 +37,7 @@ def _worker(n_samples: int, duration_s: float) -> dict:
     fs = tr.train_batches(P, 0)[0]
     g = tr.grad_fn(P, fs.geo)
     f = tr.eval_fn(P, fs.geo)
-    args = tr._case_args(fs)
+    args = tr.case_args(fs)
     stack = P.template.stack(P.theta0)
     t0 = time.perf_counter()
     jax.block_until_ready(f(stack, *args))
@@ -71,14 +71,14 @@ def _compare(duration_s: float, n_plants: int, n_wind: int, budget_s: float) -> 
     test = [tr.fl.draw(P.study, fs.geo, n_plants, n_wind, tr.fl.sub_seed(P.tcfg.seed_test, 0))]
     g = tr.grad_fn(P, fs.geo)
     f = tr.eval_fn(P, fs.geo)
-    args = tr._case_args(fs)
-    test_loss = lambda th: float(f(P.template.stack(th), *tr._case_args(test[0]))[0])  # noqa: E731
+    args = tr.case_args(fs)
+    test_loss = lambda th: float(f(P.template.stack(th), *tr.case_args(test[0]))[0])  # noqa: E731
     train_loss = lambda th: float(f(P.template.stack(th), *args)[0])                    # noqa: E731
     th0 = P.theta0
     jax.block_until_ready(g(th0, *args))          # compile both outside the budget
     l0 = train_loss(th0)
     out = {"train_loss_start": l0, "test_loss_start": test_loss(th0), "budget_s": budget_s}
-    opt = tr._optimizer(replace(P.tcfg, steps=10_000))
+    opt = tr.optimizer(replace(P.tcfg, steps=10_000))
     th, s = th0, opt.init(th0)
     t0, n = time.perf_counter(), 0
     while time.perf_counter() - t0 < budget_s:

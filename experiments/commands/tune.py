@@ -39,8 +39,12 @@ def run(args) -> int:
     res = tune_study(study, args.out, progress=not args.no_progress, resume=args.resume, tuning=tcfg)
     t, req = res["test"], res["requirements"]
     fmt = lambda v: "n/a" if v is None else f"{v:.3g}"  # noqa: E731
-    print(f"{study.name}: test position AAD untuned {fmt(t['untuned']['position_aad_m'])} m -> tuned "
-          f"{fmt(t['tuned']['position_aad_m'])} m (ArduCopter {fmt(t['arducopter']['position_aad_m'])} m); "
+    est = "position_aad_est_m" if t["tuned"].get("position_aad_est_m") is not None else "position_aad_m"
+    what = "estimate-based position AAD" if est == "position_aad_est_m" else "position AAD"
+    print(f"{study.name}: test {what} untuned {fmt(t['untuned'][est])} m -> tuned "
+          f"{fmt(t['tuned'][est])} m (ArduCopter {fmt(t['arducopter'][est])} m; true position "
+          f"{fmt(t['tuned']['position_aad_m'])} vs {fmt(t['arducopter']['position_aad_m'])} m, navigation floor "
+          f"{fmt(t['tuned'].get('navigation_error_m'))} m); "
           f"attitude AAD {fmt(t['tuned']['attitude_aad_deg'])} deg (ArduCopter "
           f"{fmt(t['arducopter']['attitude_aad_deg'])}); verifier {'PASSED' if res['verification']['passed'] else 'FAILED'}; "
           f"results in {args.out}")

@@ -33,9 +33,12 @@ def _case(sim: dict | None, case: str | None = None) -> dict:
 
 def paper_comparison(square: dict | None) -> dict:
     """QFT-fuzzy vs ArduCopter on the square mission in wind (the stage's fixed flights), beside
-    the paper's flight data. Position AAD: mean over x, y, z of the per-axis mean |pos − ref|
-    (the paper lists it per direction); attitude AAD: mean over roll, pitch of mean
-    |angle − setpoint|."""
+    the paper's flight data. Position AAD (headline): mean over x, y, z of the per-axis mean
+    |navigation estimate − reference| — what the position loop controls and what the paper's
+    flight logs could record — with the true-position AAD (|pos − ref|) and the navigation floor
+    (|estimate − pos|, which a true-position AAD of a stack tracking its estimate cannot go far
+    below) beside it; without a navigation model the true position is the headline. Attitude AAD:
+    mean over roll, pitch of mean |angle − setpoint|."""
     c = _case(square)
     q, a = c.get("qft_fuzzy") or {}, c.get("arducopter") or {}
 
@@ -46,18 +49,26 @@ def paper_comparison(square: dict | None) -> dict:
                             for st, m in (("qft", q), ("arducopter", a))}}
         return out
     att = block("att_aad_deg", "attitude_aad_deg", ("roll", "pitch"))
-    pos = block("pos_aad_m", "position_aad_m", ("x", "y", "z"))
+    est = q.get("pos_aad_est_m") is not None
+    pos = block("pos_aad_est_m" if est else "pos_aad_m", "position_aad_m", ("x", "y", "z"))
+    pos["measure"] = "estimate" if est else "true"
+    true = block("pos_aad_m", "position_aad_m", ("x", "y", "z"))
+    pos["true_position"] = {"qft": true["qft"], "arducopter": true["arducopter"], "per_axis": true["per_axis"],
+                            "definition": "mean over x, y, z of mean |true position - reference| (m)"}
     pos["norm"] = {"qft": q.get("pos_aad_norm_m"), "arducopter": a.get("pos_aad_norm_m"),
-                   "definition": "mean Euclidean |pos - ref| (the tuning's position_aad_m)"}
-    if q.get("pos_aad_est_m") is not None:
-        pos["estimate_based"] = {"qft": _mean(q.get("pos_aad_est_m")), "arducopter": _mean(a.get("pos_aad_est_m")),
-                                 "definition": "per-axis AAD of the navigation estimate vs the target (what a "
-                                               "flight log records)"}
+                   "definition": "mean Euclidean |pos - ref| (true position)"}
+    if est:
+        pos["navigation_floor"] = {"qft": _mean(q.get("nav_err_aad_m")), "arducopter": _mean(a.get("nav_err_aad_m")),
+                                   "definition": "mean over x, y, z of mean |navigation estimate - true position| "
+                                                 "(m): the floor of the true-position AAD of a stack that tracks its "
+                                                 "estimate"}
     n = q.get("n_ok")
+    pos_def = ("mean over x, y, z of mean |navigation estimate - reference| (m; what a flight log records)" if est
+               else "mean over x, y, z of mean |position - reference| (m, true position)")
     return {"attitude_aad_deg": att, "position_aad_m": pos,
             "flights_per_stack": n,
             "definitions": {"attitude_aad_deg": "mean over roll and pitch of mean |angle - attitude setpoint| (deg)",
-                            "position_aad_m": "mean over x, y, z of mean |position - reference| (m, true position)"},
+                            "position_aad_m": pos_def},
             "source": {"ours": "computed in this run: simulate_square stage, QFT-fuzzy (flown design) and "
                                "ArduCopter stacks on the same S-curve reference, [RECON] configuration",
                        "paper": PAPER["source"]}}
@@ -156,8 +167,9 @@ def _step_block(step: dict | None) -> dict:
 def _headline(r: dict) -> str:
     pc = r["paper_comparison"]
     f = lambda v, d=2: "n/a" if v is None else f"{v:.{d}f}"  # noqa: E731
-    parts = [f"position AAD QFT-fuzzy {f(pc['position_aad_m']['qft'])} m vs ArduCopter "
-             f"{f(pc['position_aad_m']['arducopter'])} m (paper 0.66 vs 1.05)",
+    pm_ = pc["position_aad_m"]
+    what = "estimate-based position AAD" if pm_.get("measure") == "estimate" else "position AAD"
+    parts = [f"{what} QFT-fuzzy {f(pm_['qft'])} m vs ArduCopter {f(pm_['arducopter'])} m (paper 0.66 vs 1.05)",
              f"attitude AAD {f(pc['attitude_aad_deg']['qft'])} vs {f(pc['attitude_aad_deg']['arducopter'])} deg "
              f"(paper 0.51 vs 1.28)",
              f"hanging-mass peak {f(r['disturbance']['peak_deg'], 1)} deg, recovery {f(r['disturbance']['recovery_s'])} s",

@@ -126,10 +126,19 @@ def _comparison(rep: dict) -> str:
     if pc["position_aad_m"]["qft"] is None and pc["attitude_aad_deg"]["qft"] is None:
         return _missing("Against the paper", rep, "simulate_square")
     rows = []
-    for key, label in (("attitude_aad_deg", "attitude AAD (deg)"), ("position_aad_m", "position AAD (m)")):
+    est = pc["position_aad_m"].get("measure") == "estimate"
+    for key, label in (("attitude_aad_deg", "attitude AAD (deg)"),
+                       ("position_aad_m", "position AAD (m), navigation estimate vs target (flight-log measure)"
+                        if est else "position AAD (m)")):
         b = pc[key]
-        rows.append(f'<tr><td class="l">{label}</td><td>{_num(b["qft"])}</td><td>{_num(b["arducopter"])}</td>'
+        rows.append(f'<tr><td class="l">{_e(label)}</td><td>{_num(b["qft"])}</td><td>{_num(b["arducopter"])}</td>'
                     f'<td>{_num(b["paper_qft"])}</td><td>{_num(b["paper_arducopter"])}</td></tr>')
+    if est:
+        for sub, label in (("true_position", "position AAD (m), true position vs target"),
+                           ("navigation_floor", "navigation floor (m), |estimate - true position|")):
+            b = pc["position_aad_m"].get(sub) or {}
+            rows.append(f'<tr><td class="l">{_e(label)}</td><td>{_num(b.get("qft"))}</td>'
+                        f'<td>{_num(b.get("arducopter"))}</td><td>–</td><td>–</td></tr>')
     axes = []
     for key, unit in (("attitude_aad_deg", "deg"), ("position_aad_m", "m")):
         for st in ("qft", "arducopter"):
@@ -191,12 +200,17 @@ def _tuning(rep: dict) -> str:
     rows = []
     for name, m in t["test"].items():
         if isinstance(m, dict):
-            rows.append(f'<tr><td class="l">{_e(name)}</td><td>{_num(m.get("position_aad_m"))}</td>'
-                        f'<td>{_num(m.get("attitude_aad_deg"))}</td><td>{_num(m.get("hanging_mass_peak_deg"))}</td></tr>')
+            rows.append(f'<tr><td class="l">{_e(name)}</td><td>{_num(m.get("position_aad_est_m"))}</td>'
+                        f'<td>{_num(m.get("position_aad_m"))}</td><td>{_num(m.get("navigation_error_m"))}</td>'
+                        f'<td>{_num(m.get("attitude_aad_deg"))}</td><td>{_num(m.get("hanging_mass_peak_deg"))}</td>'
+                        f'<td>{_num(m.get("attenuation_time_s"))}</td></tr>')
     req = t.get("requirements") or {}
     reqs = "".join(f'<tr><td class="l">{_e(k)}</td><td class="l">{_num(v)}</td></tr>' for k, v in req.items())
-    return ("<h2>Joint tuning (held-out test flights)</h2><table><tr><th class=l>stack</th><th>position AAD (m)</th>"
-            "<th>attitude AAD (deg)</th><th>hanging-mass peak (deg)</th></tr>" + "".join(rows) + "</table>"
+    return ("<h2>Joint tuning (held-out test flights)</h2><table><tr><th class=l>stack</th>"
+            "<th>position AAD, estimate vs target (m; flight-log measure)</th><th>position AAD, true (m)</th>"
+            "<th>navigation floor |estimate − true| (m)</th>"
+            "<th>attitude AAD (deg)</th><th>hanging-mass peak (deg)</th><th>recovery (s)</th></tr>"
+            + "".join(rows) + "</table>"
             f"<p>seeds: {_e(json.dumps(t.get('seeds')))}</p><table>" + reqs + "</table>")
 
 

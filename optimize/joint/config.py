@@ -70,10 +70,10 @@ class TuningConfig:
     position_integral: bool = False
     acceleration_feedforward: bool = False   # [RECON] tune a reference-acceleration feedforward too
     checkpoint_every: int = 4
-    constraint_margin_db: float = 0.05  # every iterate's QFT margins exceed the tuner's requirement plus this
+    constraint_margin_db: float = 0.1   # every iterate's QFT margins exceed the tuner's requirement plus this
                                         # (projection after each step; entries where the band leaves no room: the requirement)
     qft_start: str = "auto"             # "auto": [design] if it verifies, else the QFT tuner; "config"; "tune"
-    n_sobol: int = 8                    # template plants of the QFT constraint (nominal + vertices + Sobol)
+    n_sobol: int = 32                   # template plants of the QFT constraint (nominal + vertices + Sobol)
     qft: str = "tune"                   # "tune": QFT controller/prefilter tuned under the bounds; "fixed": the
                                         # start design (verified) kept, only the fuzzy controllers tuned;
                                         # "prefilter": the start controller kept (its loop bounds hold),

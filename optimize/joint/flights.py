@@ -37,6 +37,10 @@ class CaseGeometry:
     windy: bool
     onset_s: float | None
     disturbed_axis: int          # 0 roll, 1 pitch (the hanging mass's axis)
+    window: bool = False         # a training window: every window flies one SimConfig and batch shape
+                                 # (calm cases with the turbulence filters on at zero intensity and
+                                 # as many calm wind cases as the windy ones), so one compiled
+                                 # gradient serves them all
 
 
 def geometry(study, name: str, duration_s: float | None = None) -> CaseGeometry:
@@ -48,11 +52,12 @@ def geometry(study, name: str, duration_s: float | None = None) -> CaseGeometry:
             continue
         d = dur if duration_s is None else duration_s
         d = math.ceil(d * study.sim.pos_rate_hz - 1e-9) / study.sim.pos_rate_hz
+        window = duration_s is not None
         cfg = replace(study.sim, duration_s=d, mode=mode, record_every=1,
-                      turbulence=study.sim.turbulence and windy, workers=1)
+                      turbulence=study.sim.turbulence and (windy or window), workers=1)
         axis = 1 if int(getattr(dist, "rotor", 3)) in (1, 3) else 0
         return CaseGeometry(name, cfg, reference_table(traj, cfg), dist, windy,
-                            ev.get("onset"), axis)
+                            ev.get("onset"), axis, window)
     raise KeyError(name)
 
 
@@ -75,7 +80,8 @@ def draw(study, geo: CaseGeometry, n_plants: int, n_wind: int, seed: int) -> Fli
     params = study.vehicle.sample_params(n_plants, seed=seed, method="uniform", dtype=cfg.jdtype)
     wc = study.wind if geo.windy else replace(study.wind, mean_speed_kmh=0.0, mean_speed_spread_kmh=0.0,
                                              turbulence="none", w20_m_s=None, sigma_m_s=None)
-    wind = make_wind_cases(wc, n_wind if geo.windy else 1, cfg.dt_att, seed=seed + 1, dtype=cfg.jdtype)
+    wind = make_wind_cases(wc, n_wind if geo.windy or geo.window else 1, cfg.dt_att, seed=seed + 1,
+                           dtype=cfg.jdtype)
     p, w = cross(params, wind)
     return FlightSet(geo, p, w, jax.random.key(seed), seed)
 

@@ -107,11 +107,15 @@ def prefilter_coefficients(structure: Structure, th, n_den: int):
     return pad(num), pad(den)
 
 
-def prefilter_structure_for(tf) -> Structure:
-    """The real-roots prefilter structure of a (num, den) prefilter: as many zeros and poles."""
-    num = np.trim_zeros(np.asarray(tf.num, float), "f")
-    den = np.trim_zeros(np.asarray(tf.den, float), "f")
-    return Structure(0, num.shape[0] - 1, den.shape[0] - 1, kind="prefilter", proper=True)
+def prefilter_structure_for(tf, tol: float = 1e-6) -> Structure:
+    """The prefilter structure of a (num, den) prefilter: its real roots and complex pairs, as
+    many zeros and poles (the classification of ``Structure.from_coefficients``)."""
+    def count(c):
+        r = np.roots(np.trim_zeros(np.asarray(c, float), "f"))
+        cplx = int(np.sum(r.imag > tol * np.maximum(1.0, np.abs(r))))
+        return r.size - 2 * cplx, cplx
+    (nz, cz), (npl, cp) = count(tf.num), count(tf.den)
+    return Structure(0, nz, npl, n_complex_zeros=cz, n_complex_poles=cp, kind="prefilter", proper=True)
 
 
 def initial_theta(position: FuzzyPositionController, controller: TransferFunction,

@@ -5,7 +5,7 @@ and the classical verifier's verdict."""
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import jax
 import jax.numpy as jnp
@@ -105,6 +105,18 @@ class QFTConstraint:
     def margins(self, th):
         """g(θ) = margins − requirement − extra (≥ 0: what the projection keeps)."""
         return self.raw_margins(th) - jnp.asarray(self.extra)
+
+    def kept_at(self, th) -> "QFTConstraint":
+        """This constraint with the extra margin lowered, entry by entry, to what θ has (never
+        below 0: the requirement itself stays), so that θ is feasible when it meets every
+        requirement. The start design gets this where it cannot reach the extra margin (e.g. a
+        loop bound of a controller that ``[tuning] qft = "prefilter"`` keeps): every iterate then
+        keeps at least the start's margin there."""
+        raw = np.asarray(_margin_fns(self)[0](jnp.asarray(th, jnp.float64))) + self.extra
+        extra = np.clip(np.minimum(self.extra, raw - 1e-7), 0.0, None)
+        if np.array_equal(extra, self.extra):
+            return self
+        return replace(self, extra=extra)
 
     def min_margin_db(self, th) -> float:
         """Smallest bound margin minus its requirement (dB; ≥ 0: every bound holds)."""

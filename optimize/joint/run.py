@@ -75,7 +75,11 @@ def structure_label(tcfg) -> str:
     return f"{base}; {qft}"
 
 
-def requirements(test: dict, passed: bool) -> dict:
+def requirements(test: dict, passed: bool, history: list | None = None) -> dict:
+    """The tuning's required results, each True/False (None: not measurable): estimate-based
+    position AAD (the headline) and attitude AAD below ArduCopter's on the test flights, the
+    hanging-mass peak ≤ 20° and recovery ≤ 1.0 s (to max(10 % of the peak, 1°)), the flown design
+    verified, and every iterate inside the QFT bounds (min_qft_margin_db ≥ 0 on every step)."""
     u, t, a = test["untuned"], test["tuned"], test["arducopter"]
     def lt(x, y):
         return None if x is None or y is None else bool(x < y)
@@ -90,8 +94,10 @@ def requirements(test: dict, passed: bool) -> dict:
             "navigation_error_m": t.get("navigation_error_m"),
             "attitude_below_arducopter": lt(t["attitude_aad_deg"], a["attitude_aad_deg"]),
             "hanging_mass_peak_le_20deg": None if t["hanging_mass_peak_deg"] is None else bool(t["hanging_mass_peak_deg"] <= 20.0),
-            "attenuation_about_1s": None if t["attenuation_time_s"] is None else bool(t["attenuation_time_s"] <= 1.5),
-            "verifier_passed": bool(passed)}
+            "recovery_le_1s": None if t["attenuation_time_s"] is None else bool(t["attenuation_time_s"] <= 1.0),
+            "verifier_passed": bool(passed),
+            "every_iterate_within_qft_bounds": None if not history else
+            bool(min(h["min_qft_margin_db"] for h in history) >= 0.0)}
 
 
 def tune_study(study, out_dir, progress: bool = True, resume: bool = False, steps: int | None = None,
@@ -143,7 +149,7 @@ def _finish(P, st, out: Path, t0: float, plots: bool) -> dict:
     from qftjax.config import parse_toml
     study, tcfg = P.study, P.tcfg
     best = st["best"]
-    theta = tr._jnp_tree(best["theta"]) if best is not None else P.theta0
+    theta = tr.jnp_tree(best["theta"]) if best is not None else P.theta0
     C, F = pm.design_values(theta, P.template)
     ver = qf.verify_design(study, C, F, P.samples)
     passed = bool(qf.summary(ver)["passed"])
@@ -155,9 +161,12 @@ def _finish(P, st, out: Path, t0: float, plots: bool) -> dict:
     _, m_a = tr.evaluate(P, P.arducopter, test_sets)
     test = {"untuned": _headline(m_u), "start": _headline(m_s), "tuned": _headline(m_t),
             "arducopter": _headline(m_a),
-            "definitions": "test-set means over samples with status ok: position_aad_m = mean |pos - ref| "
-                           "(Euclidean) and attitude_aad_deg = mean |roll, pitch - setpoint| on the full "
-                           "square mission in wind; hanging_mass_peak_deg = peak disturbed-axis attitude "
+            "definitions": "test-set means over samples with status ok, on the full square mission in wind: "
+                           "position_aad_est_m (the headline) = mean |navigation estimate - reference| "
+                           "(Euclidean; what the position loop controls and a flight log records), "
+                           "position_aad_m = mean |true position - reference|, navigation_error_m = mean "
+                           "|estimate - true position| (the floor of position_aad_m for a stack that tracks "
+                           "its estimate), attitude_aad_deg = mean |roll, pitch - setpoint|; hanging_mass_peak_deg = peak disturbed-axis attitude "
                            "error and attenuation_time_s = first time after the peak below max(10 % of "
                            "peak, 1 deg), hanging mass on the gimbal. untuned = the config's stack as "
                            "flown by simulate; start = the tuning's start (config fuzzy + start QFT design)"}
@@ -187,7 +196,8 @@ def _finish(P, st, out: Path, t0: float, plots: bool) -> dict:
                           if best is not None else "no verified iterate: NOT a result"},
         "history": st["history"], "validation": st["validation"],
         "test": test, "verification": {**qf.summary(ver), "passed": passed},
-        "requirements": requirements(test, passed),
+        "requirements": requirements(test, passed, st["history"]),
+        "stopped": st.get("stopped"),
         "wall_time_s": float(st["elapsed_s"]) + 0.0, "finish_wall_time_s": time.perf_counter() - t0,
         "budget_note": f"training: {len(P.train_geos)} free-flight windows of {tcfg.train_duration_s} s "
                        f"({', '.join(tcfg.train_scenarios)}), {tcfg.train_plants}x{tcfg.train_wind} samples each "

@@ -47,7 +47,9 @@ class Problem:
     omega_max: float
 
 
-def _optimizer(t: TuningConfig):
+def optimizer(t: TuningConfig):
+    """The optax optimiser of ``[tuning]``: global-norm clipping, then Adam on the warm-up +
+    cosine (or constant) learning-rate schedule over ``steps``."""
     if t.schedule == "cosine":
         sched = optax.warmup_cosine_decay_schedule(0.0 if t.warmup_steps else t.learning_rate, t.learning_rate,
                                                    max(t.warmup_steps, 1), max(t.steps, t.warmup_steps + 1),
@@ -97,6 +99,11 @@ def build_problem(study, tcfg: TuningConfig, start=None, progress=False) -> Prob
         note = note + f"; projected inside the bounds ({rec['method']}, min margin {rec['min_margin_db']:+.3f} dB)" \
             if rec["method"] != "none" else note
         theta0 = with_qft_theta(theta0, thq)
+        kept = con.kept_at(thq)
+        if kept is not con:
+            low = int(np.sum(kept.extra < con.extra))
+            note += f"; {low} bound entries keep the start's margin (below the extra {tcfg.constraint_margin_db:g} dB)"
+            con = kept
     train = [fl.geometry(study, n, tcfg.train_duration_s) for n in tcfg.train_scenarios]
     evals = [fl.geometry(study, n) for n in fl.EVAL_CASES]
     om = float(study.vehicle.nominal_dict()["omega_max"])
@@ -143,7 +150,8 @@ def eval_fn(P: Problem, geo):
     return _FN[key]
 
 
-def _case_args(fs: fl.FlightSet):
+def case_args(fs: fl.FlightSet):
+    """The flight arguments of :func:`grad_fn` / :func:`eval_fn` for a flight set."""
     g = fs.geo
     onset = jnp.asarray(1e9 if g.onset_s is None else g.onset_s, g.cfg.jdtype)
     is_dist = jnp.asarray(1.0 if g.name.startswith("disturbance") else 0.0, g.cfg.jdtype)
@@ -169,7 +177,7 @@ def evaluate(P: Problem, stack, sets) -> tuple[float, dict]:
     """(summed aggregate loss, exact metrics per case) of a stack on flight sets."""
     total, out = 0.0, {}
     for fs in sets:
-        agg, res = eval_fn(P, fs.geo)(stack, *_case_args(fs))
+        agg, res = eval_fn(P, fs.geo)(stack, *case_args(fs))
         total += float(agg)
         out[fs.geo.name] = dict(ls.flight_metrics(res, fs.geo), loss=float(agg), seed=fs.seed)
     return total, out
@@ -205,7 +213,7 @@ def train_step(P: Problem, theta, step: int):
     """Training loss, term means and flight gradient at θ."""
     grads, loss, terms = None, 0.0, {}
     for fs in train_batches(P, step):
-        (agg, tm), g = grad_fn(P, fs.geo)(theta, *_case_args(fs))
+        (agg, tm), g = grad_fn(P, fs.geo)(theta, *case_args(fs))
         loss += float(agg)
         terms[fs.geo.name] = {k: float(v) for k, v in tm.items()}
         grads = g if grads is None else jax.tree_util.tree_map(jnp.add, grads, g)
@@ -260,11 +268,13 @@ def load_valid_checkpoint(path: Path, config_hash: str) -> dict | None:
         return None
 
 
-def _np_tree(t):
+def np_tree(t):
+    """A pytree with numpy leaves (checkpoints)."""
     return jax.tree_util.tree_map(lambda a: np.array(a), t)
 
 
-def _jnp_tree(t):
+def jnp_tree(t):
+    """A pytree with JAX leaves (from a checkpoint)."""
     return jax.tree_util.tree_map(jnp.asarray, t)
 
 
@@ -300,16 +310,16 @@ def run(P: Problem, ckpt_path: Path, resume: bool, progress: bool = True, stop_a
     at the end (see keys)."""
     from tqdm.auto import tqdm
     t = P.tcfg
-    opt = _optimizer(t)
+    opt = optimizer(t)
     st = load_valid_checkpoint(ckpt_path, config_hash) if resume else None
     if st is None:
         theta = P.theta0
-        st = {"step": 0, "theta": _np_tree(theta), "opt_state": _np_tree(opt.init(theta)),
+        st = {"step": 0, "theta": np_tree(theta), "opt_state": np_tree(opt.init(theta)),
               "history": [], "validation": [],
               "best": None, "elapsed_s": 0.0, "seeds": t.seeds}
     st.update(extra or {})
-    theta = _jnp_tree(st["theta"])
-    opt_state = _jnp_tree(st["opt_state"])
+    theta = jnp_tree(st["theta"])
+    opt_state = jnp_tree(st["opt_state"])
     val_sets = eval_sets(P, "validation")
     t_start = time.perf_counter() - float(st["elapsed_s"])
     bar = tqdm(total=t.steps, initial=st["step"], desc="joint tuning", disable=not progress, leave=False)
@@ -320,7 +330,7 @@ def run(P: Problem, ckpt_path: Path, resume: bool, progress: bool = True, stop_a
                                  "metrics": v["metrics"]})
         b = st["best"]
         if v["verified"] and (b is None or v["loss"] < b["loss"]):
-            st["best"] = {"step": step, "loss": v["loss"], "theta": _np_tree(theta)}
+            st["best"] = {"step": step, "loss": v["loss"], "theta": np_tree(theta)}
     st.setdefault("stopped", None)
     while st["step"] < t.steps and st["stopped"] is None:
         step = st["step"]
@@ -334,7 +344,7 @@ def run(P: Problem, ckpt_path: Path, resume: bool, progress: bool = True, stop_a
         st["history"].append({"step": step, "loss": loss, "min_qft_margin_db": gmin, "grad_norm": gnorm,
                               "projection": proj, "terms": terms})
         st["step"] = step + 1
-        st.update(theta=_np_tree(theta), opt_state=_np_tree(opt_state),
+        st.update(theta=np_tree(theta), opt_state=np_tree(opt_state),
                   elapsed_s=time.perf_counter() - t_start)
         bar.update(1)
         bar.set_postfix(loss=f"{loss:.4g}", qft_margin=f"{gmin:+.2f}dB",
