@@ -86,10 +86,10 @@ def _case_durations(raw: dict, name: str) -> list[float]:
     scenario ``name`` with the settings of ``raw``."""
     import math
 
-    from sims.scenarios import _cases, scenario_settings
+    from sims.scenarios import scenario_cases, scenario_settings
     rate = float(_get(raw, ["sim", "pos_rate_hz"]) or 100.0)
     s = scenario_settings(name, _get(raw, ["scenarios", name])).to_dict()
-    return [math.ceil(c[5] * rate - 1e-9) / rate for c in _cases(name, s)]
+    return [math.ceil(c.duration_s * rate - 1e-9) / rate for c in scenario_cases(name, s)]
 
 
 def _align_quick_durations(raw: dict) -> list[str]:

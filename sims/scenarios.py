@@ -9,8 +9,11 @@ Scenarios (``SCENARIOS``): ``step`` (gimbal attitude steps, 5°/15°/25° by def
 ``run_scenario(name, study, n_plants=, n_wind=, seed=)`` (``study``: a ``sims.study.StudyConfig``)
 returns ``{"summary": JSON-able dict, "series": {stack: {case: numpy arrays of sample 0}}}``.
 Settings are the study's typed ``[scenarios.<name>]`` (:func:`scenario_settings`, defaults in
-``DEFAULTS``) on top of its ``vehicle``, ``wind``, ``sensors``, ``sim``, ``loop``, ``fuzzy``,
-``attitude``, ``arducopter`` sections and the design's controller, prefilter and tracking spec.
+``DEFAULTS``; one frozen :class:`ScenarioSettings` subclass per scenario) on top of its
+``vehicle``, ``wind``, ``sensors``, ``sim``, ``loop``, ``fuzzy``, ``attitude``, ``arducopter``
+sections and the design's controller, prefilter and tracking spec. :func:`scenario_cases` gives a
+scenario's cases (:class:`ScenarioCase`: trajectory, disturbance, wind, length, events), the one
+description every flier of a scenario uses (certificate, worst case, joint tuning).
 
 Metrics per stack and case (means over samples whose status is ok; peaks are maxima over them):
 ``att_aad_deg`` (roll, pitch) mean |angle − attitude setpoint|; ``pos_aad_m`` (x, y, z) mean
@@ -21,8 +24,10 @@ Metrics per stack and case (means over samples whose status is ok; peaks are max
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
+from typing import Any, ClassVar
 
 import jax
 import numpy as np
@@ -34,8 +39,8 @@ from qftjax.errors import QFTInputError, require
 from sims.vehicle.params import GRAVITY
 from sims.rollout import (STATUS_OK, ControllerStack, cross, n_workers, simulate, simulate_chunked,
                           status_counts)
-from sims.scurve import square_scurve_reference
-from sims.trajectory import TrajectoryBuilder, square_waypoints
+from sims.scurve import SCurveTrajectory, square_scurve_reference
+from sims.trajectory import Trajectory, TrajectoryBuilder, square_waypoints
 from sims.environment.wind import make_wind_cases
 
 STACKS = ("qft_fuzzy", "arducopter")
@@ -58,31 +63,103 @@ _NONNEG_KEYS = {"seed", "mc_flights", "radius_m"}   # may be 0
 
 @dataclass(frozen=True)
 class ScenarioSettings:
-    """Validated settings of one scenario (``[scenarios.<name>]`` over ``DEFAULTS[name]``);
-    read like a mapping (``s["n_plants"]``) or by attribute."""
+    """Validated settings of one scenario (``[scenarios.<name>]`` over ``DEFAULTS[name]``), as
+    returned by :func:`scenario_settings`: one frozen dataclass per scenario (:class:`StepSettings`,
+    :class:`DisturbanceSettings`, :class:`SquareSettings`, :class:`HoverSettings`) whose fields are
+    the keys of ``DEFAULTS[name]`` in that order (lists frozen to tuples). Read by attribute
+    (``s.n_plants``) or like a mapping (``s["n_plants"]``, ``s.get(k)``, ``k in s``); this base
+    holds the keys every scenario has."""
 
-    name: str
-    values: tuple          # ((key, value), ...) in DEFAULTS order
+    name: ClassVar[str]        # the scenario (a key of DEFAULTS), set by each subclass
+    n_plants: int
+    n_wind: int
+    seed: int
+    sampling: str
+    stacks: tuple[str, ...]
+
+    def keys(self) -> tuple[str, ...]:
+        """The settings' names, in ``DEFAULTS[name]`` order."""
+        return tuple(f.name for f in fields(self))
+
+    def __contains__(self, k) -> bool:
+        return k in self.keys()
 
     def __getitem__(self, k):
-        return dict(self.values)[k]
-
-    def __getattr__(self, k):
-        d = dict(object.__getattribute__(self, "values"))
-        if k in d:
-            return d[k]
-        raise AttributeError(k)
+        if k not in self.keys():
+            raise KeyError(k)
+        return getattr(self, k)
 
     def get(self, k, default=None):
-        return dict(self.values).get(k, default)
+        return getattr(self, k) if k in self.keys() else default
 
     def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.values}
+        return {k: (list(v) if isinstance(v, tuple) else v)
+                for k, v in ((k, getattr(self, k)) for k in self.keys())}
 
     def with_overrides(self, **override) -> "ScenarioSettings":
         """Copy with some keys replaced (``None`` = keep), validated again."""
         return scenario_settings(self.name, {**self.to_dict(), **{k: v for k, v in override.items()
                                                                    if v is not None}})
+
+
+@dataclass(frozen=True)
+class StepSettings(ScenarioSettings):
+    """``[scenarios.step]``: gimbal attitude steps."""
+
+    name = "step"
+    amplitudes_deg: tuple[float, ...]
+    axis: str                  # "roll" or "pitch"
+    step_s: float
+    lead_s: float
+    band: float                # settling band, a fraction of the step
+
+
+@dataclass(frozen=True)
+class DisturbanceSettings(ScenarioSettings):
+    """``[scenarios.disturbance]``: the hanging mass, on the gimbal and/or in free hover."""
+
+    name = "disturbance"
+    modes: tuple[str, ...]     # "gimbal" and/or "hover"
+    mass_kg: float
+    string_m: float
+    rotor: int                 # 1..4
+    release_s: float
+    hang_s: float
+    removal_s: float
+    duration_s: float
+    z_m: float
+    wind: bool
+
+
+@dataclass(frozen=True)
+class SquareSettings(ScenarioSettings):
+    """``[scenarios.square]``: the 8-waypoint square mission in wind (and its Monte Carlo)."""
+
+    name = "square"
+    side_m: float
+    z_m: float
+    speed_m_s: float
+    accel_m_s2: float
+    jerk_m_s3: float
+    corner: str                # "blend" or "stop"
+    radius_m: float
+    start_hold_s: float
+    end_hold_s: float
+    mc_flights: int
+
+
+@dataclass(frozen=True)
+class HoverSettings(ScenarioSettings):
+    """``[scenarios.hover]``: position hold in wind."""
+
+    name = "hover"
+    duration_s: float
+    z_m: float
+
+
+SETTINGS_TYPES: dict[str, type[ScenarioSettings]] = {
+    "step": StepSettings, "disturbance": DisturbanceSettings, "square": SquareSettings,
+    "hover": HoverSettings}
 
 
 def scenario_settings(name: str, table: dict | None = None, **override) -> ScenarioSettings:
@@ -137,8 +214,8 @@ def scenario_settings(name: str, table: dict | None = None, **override) -> Scena
         require(out["rotor"] in (1, 2, 3, 4), "scenarios.disturbance.rotor", out["rotor"], "1..4")
     require(out["sampling"] in ("uniform", "sobol", "grid", "vertices", "edges"),
             f"scenarios.{name}.sampling", out["sampling"], "uniform, sobol, grid, vertices or edges")
-    return ScenarioSettings(name, tuple((k, tuple(v) if isinstance(v, list) else v)
-                                        for k, v in out.items()))
+    return SETTINGS_TYPES[name](**{k: tuple(v) if isinstance(v, list) else v
+                                   for k, v in out.items()})
 
 
 def load_param_file(path) -> tuple[dict, list[str]]:
@@ -167,8 +244,25 @@ def build_stacks(study) -> tuple[dict, dict]:
             "arducopter": ControllerStack(pos, att_ac)}, notes
 
 
-def _cases(name: str, s: dict):
-    """[(case name, mode, trajectory, disturbance, wind on, duration, event dict)]."""
+@dataclass(frozen=True)
+class ScenarioCase:
+    """One case of a scenario, as every flier of it (scenarios, certificate, worst case, joint
+    tuning) flies it."""
+
+    name: str                  # the case: "gimbal", "hover" or "square"
+    mode: str                  # SimConfig.mode: "gimbal" or "free"
+    trajectory: Trajectory | SCurveTrajectory
+    disturbance: Disturbance
+    windy: bool                # flown in the [wind] cases (else calm)
+    duration_s: float          # flight length before rounding to the position rate
+    events: dict               # step: {"steps": [{"t", "amp_deg"}]}; disturbance, hover:
+                               # {"onset": s}; square: {"waypoints": [[x, y, z], ...]}
+
+
+def scenario_cases(name: str, settings: ScenarioSettings | Mapping[str, Any]) -> list[ScenarioCase]:
+    """The cases of scenario ``name`` with ``settings`` (its :class:`ScenarioSettings` or their
+    :meth:`~ScenarioSettings.to_dict`), in flying order."""
+    s = settings
     out = []
     if name == "step":
         tb = TrajectoryBuilder((0.0, 0.0, 1.0)).attitude(0.0, 0.0, s["lead_s"])
@@ -179,7 +273,8 @@ def _cases(name: str, s: dict):
             tb.attitude(roll, pitch, s["step_s"]).attitude(0.0, 0.0, s["step_s"])
             events.append(dict(t=t, amp_deg=a))
             t += 2 * s["step_s"]
-        out.append(("gimbal", "gimbal", tb.build(), Disturbance(), False, t, dict(steps=events)))
+        out.append(ScenarioCase("gimbal", "gimbal", tb.build(), Disturbance(), False, t,
+                                dict(steps=events)))
     elif name == "disturbance":
         dist = hanging_mass(s["mass_kg"], s["string_m"], s["rotor"], s["release_s"], s["hang_s"],
                             s["removal_s"])
@@ -188,17 +283,20 @@ def _cases(name: str, s: dict):
             z = 1.0 if m == "gimbal" else s["z_m"]
             tb = TrajectoryBuilder((0.0, 0.0, z))
             tb = tb.attitude(0.0, 0.0, s["duration_s"]) if m == "gimbal" else tb.hold(s["duration_s"])
-            out.append((m, "gimbal" if m == "gimbal" else "free", tb.build(), dist,
-                        bool(s["wind"]) and m == "hover", s["duration_s"], dict(onset=onset)))
+            out.append(ScenarioCase(m, "gimbal" if m == "gimbal" else "free", tb.build(), dist,
+                                    bool(s["wind"]) and m == "hover", s["duration_s"],
+                                    dict(onset=onset)))
     elif name == "square":
         # AUTO-mode reference (AC_WPNav S-curves, WPNAV_JERK/WPNAV_RADIUS blending) for both stacks
         tr = square_scurve_reference(s, jerk=s["jerk_m_s3"], radius=s["radius_m"], corner=s["corner"])
         wps = [[0.0, 0.0, s["z_m"]]] + [list(map(float, w))
                                         for w in square_waypoints(s["side_m"], s["z_m"])]
-        out.append(("square", "free", tr, Disturbance(), True, tr.duration, dict(waypoints=wps)))
+        out.append(ScenarioCase("square", "free", tr, Disturbance(), True, tr.duration,
+                                dict(waypoints=wps)))
     else:
         tr = TrajectoryBuilder((0.0, 0.0, s["z_m"])).hold(s["duration_s"]).build()
-        out.append(("hover", "free", tr, Disturbance(), True, s["duration_s"], dict(onset=0.0)))
+        out.append(ScenarioCase("hover", "free", tr, Disturbance(), True, s["duration_s"],
+                                dict(onset=0.0)))
     return out
 
 
@@ -324,8 +422,9 @@ def run_scenario(name: str, study, n_plants: int | None = None, n_wind: int | No
                               "reconstructions (sims/configs/reconstruction.md), not the paper's "
                               "numbers")
     series = {st: {} for st in s["stacks"]}
-    for case, mode, traj, dist, windy, dur, ev in _cases(name, s):
-        cfg = replace(base, duration_s=_round_duration(dur, base.pos_rate_hz), mode=mode,
+    for c in scenario_cases(name, s):
+        case, windy, ev = c.name, c.windy, c.events
+        cfg = replace(base, duration_s=_round_duration(c.duration_s, base.pos_rate_hz), mode=c.mode,
                       record_every=1, turbulence=base.turbulence and windy)
         wc = wind_cfg if windy else replace(wind_cfg, mean_speed_kmh=0.0, mean_speed_spread_kmh=0.0,
                                             turbulence="none", w20_m_s=None, sigma_m_s=None)
@@ -334,8 +433,8 @@ def run_scenario(name: str, study, n_plants: int | None = None, n_wind: int | No
         p, w = cross(params, wind)
         case_out = {}
         for st in s["stacks"]:
-            r = simulate(p, w, stacks[st], traj, dist, cfg, key=jax.random.key(s["seed"]),
-                         sensors=sensors, navigation=nav)
+            r = simulate(p, w, stacks[st], c.trajectory, c.disturbance, cfg,
+                         key=jax.random.key(s["seed"]), sensors=sensors, navigation=nav)
             r = jax.tree_util.tree_map(np.asarray, r)
             case_out[st] = _metrics(name, case, ev, s, r, env)
             ser = r.series
@@ -348,9 +447,9 @@ def run_scenario(name: str, study, n_plants: int | None = None, n_wind: int | No
             summary["waypoints_m"] = ev["waypoints"]
     mc = None
     if name == "square" and s["mc_flights"] > 0:
-        case, mode, traj, dist, windy, dur, ev = _cases(name, s)[0]
-        cfg = replace(base, duration_s=_round_duration(dur, base.pos_rate_hz), mode=mode)
-        mc = monte_carlo(s, study, stacks, traj, cfg, nav, progress)
+        c = scenario_cases(name, s)[0]
+        cfg = replace(base, duration_s=_round_duration(c.duration_s, base.pos_rate_hz), mode=c.mode)
+        mc = monte_carlo(s, study, stacks, c.trajectory, cfg, nav, progress)
         summary["monte_carlo"] = {k: v for k, v in mc.items() if k != "flights"}
     summary["tables"] = paper_tables(summary)
     return dict(summary=summary, series=series, monte_carlo=mc)

@@ -160,7 +160,7 @@ def check_study_limits(loop: SampledLoop, sec: dict) -> None:
         per_s = loop.rate_hz * sim.substeps
         durations = [("sim.duration_s", sim.duration_s)]
         for name, st in sec.get("scenarios", ()):
-            if "duration_s" in dict(st.values):
+            if "duration_s" in st:
                 durations.append((f"scenarios.{name}.duration_s", st["duration_s"]))
         for field, dur in durations:
             n = dur * per_s

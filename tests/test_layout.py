@@ -83,15 +83,7 @@ def test_joint_tuning_leaves_x64_to_the_caller():
 # imported module) of the project's own modules, as "importer -> module.name". This list names
 # each one left and must only shrink: a new one fails, and so does an entry that no longer occurs
 # (delete it). A name another module needs is made public where it belongs instead.
-PRIVATE_IMPORTS_ALLOWED = frozenset({
-    "experiments.run_config -> sims.scenarios._cases",
-    "optimize.joint.config -> sims.scenarios._cases",
-    "optimize.joint.flights -> sims.scenarios._cases",
-    "sims.controllers.ac_pid -> sims.controllers.discrete._norm",
-    "sims.controllers.arducopter -> sims.controllers.discrete._norm",
-    "sims.montecarlo.certify -> sims.scenarios._cases",
-    "sims.montecarlo.worst_case -> sims.scenarios._cases",
-})
+PRIVATE_IMPORTS_ALLOWED: frozenset[str] = frozenset()
 
 
 def _private(name: str) -> bool:

@@ -234,6 +234,44 @@ def test_settings_validation_and_defaults():
     assert scenario_settings("square", {"mc_flights": 0, "radius_m": 0.0})["radius_m"] == 0.0
 
 
+def test_settings_are_typed_per_scenario_and_cases_named():
+    from dataclasses import FrozenInstanceError, fields
+
+    from sims.scenarios import (
+        SETTINGS_TYPES,
+        STACKS,
+        ScenarioCase,
+        ScenarioSettings,
+        scenario_cases,
+    )
+    for name in SCENARIOS:
+        s = scenario_settings(name)
+        assert isinstance(s, SETTINGS_TYPES[name]) and isinstance(s, ScenarioSettings)
+        assert s.name == name and s.keys() == tuple(f.name for f in fields(s)) == tuple(DEFAULTS[name])
+        assert s.to_dict() == DEFAULTS[name] and s == scenario_settings(name, s.to_dict())
+        assert all(s[k] == getattr(s, k) for k in DEFAULTS[name])
+    hover = scenario_settings("hover", n_plants=3)
+    assert hover.n_plants == 3 and hover.duration_s == 20.0 and hover.stacks == STACKS
+    assert "duration_s" in hover and "side_m" not in hover and hover.get("side_m", 1) == 1
+    with pytest.raises(KeyError):
+        hover["side_m"]
+    with pytest.raises(AttributeError, match="HoverSettings"):
+        _ = hover.side_m
+    with pytest.raises(FrozenInstanceError):
+        hover.n_plants = 1
+    cases = scenario_cases("disturbance", scenario_settings("disturbance"))
+    assert all(isinstance(c, ScenarioCase) for c in cases)
+    assert [(c.name, c.mode, c.windy) for c in cases] == [("gimbal", "gimbal", False),
+                                                         ("hover", "free", False)]
+    assert cases[0].duration_s == 6.0 and cases[0].events["onset"] > 2.0
+    assert [c.name for c in scenario_cases("disturbance", {**DEFAULTS["disturbance"],
+                                                           "modes": ["hover", "gimbal"]})] == \
+        ["hover", "gimbal"]                                  # a plain mapping works too, in order
+    (step,) = scenario_cases("step", scenario_settings("step"))
+    assert step.name == "gimbal" and [e["amp_deg"] for e in step.events["steps"]] == [5.0, 15.0, 25.0]
+    assert step.duration_s == pytest.approx(1.0 + 3 * 2 * 3.0)
+
+
 def test_param_file_in_config(tmp_path):
     import tomllib
     pf = tmp_path / "iris.param"
@@ -278,11 +316,13 @@ def test_recovery_time_helpers():
 
 
 def test_square_reference_is_the_scurve_and_navigation_section_is_typed():
-    from sims.scenarios import _cases
+    from sims.scenarios import scenario_cases
     from sims.scurve import SCurveTrajectory
     s = scenario_settings("square")
-    (case, mode, tr, _, windy, dur, ev), = _cases("square", s)
-    assert isinstance(tr, SCurveTrajectory) and windy and dur == tr.duration
+    (c,) = scenario_cases("square", s)
+    tr, dur, ev = c.trajectory, c.duration_s, c.events
+    assert c.name == "square" and c.mode == "free"
+    assert isinstance(tr, SCurveTrajectory) and c.windy and dur == tr.duration
     t = np.linspace(0.0, dur, 20001)
     acc = np.asarray(jax.vmap(lambda x: tr.at(x).acc)(t))
     a = np.linalg.norm(acc[:, :2], axis=1)

@@ -179,7 +179,8 @@ def check_tuning_budget(cfg: TuningConfig, study) -> None:
     durations = []
     for name in EVAL_CASES:
         scen, case = CASES[name]
-        durations += [c[5] for c in sc._cases(scen, study.scenario(scen).to_dict()) if c[0] == case]
+        durations += [c.duration_s for c in sc.scenario_cases(scen, study.scenario(scen).to_dict())
+                      if c.name == case]
     ticks = math.ceil(max(durations) * rate - 1e-9)
     for split in ("validation", "test"):
         P, W = getattr(cfg, f"{split}_plants"), getattr(cfg, f"{split}_wind")

@@ -3,7 +3,7 @@ noise keys are flown, and the per-sample time series the losses read.
 
 A :class:`FlightSet` is one scenario case flown by ``P × W`` samples (plants × wind cases, drawn
 from the study's ``[vehicle]`` and ``[wind]`` with a seed of the split it belongs to). The
-scenario geometry (trajectory, disturbance, onset) comes from :func:`sims.scenarios._cases`, so
+scenario geometry (trajectory, disturbance, onset) comes from :func:`sims.scenarios.scenario_cases`, so
 the tuner flies exactly the references the scenarios fly. Training windows share one length and
 the free-flight mode, so every training case reuses one compiled gradient.
 """
@@ -47,17 +47,17 @@ def geometry(study, name: str, duration_s: float | None = None) -> CaseGeometry:
     """Case ``name`` of :data:`CASES`, cut to ``duration_s`` (None: the full case)."""
     scen, case = CASES[name]
     s = study.scenario(scen).to_dict()
-    for c, mode, traj, dist, windy, dur, ev in sc._cases(scen, s):
-        if c != case:
+    for c in sc.scenario_cases(scen, s):
+        if c.name != case:
             continue
-        d = dur if duration_s is None else duration_s
+        d = c.duration_s if duration_s is None else duration_s
         d = math.ceil(d * study.sim.pos_rate_hz - 1e-9) / study.sim.pos_rate_hz
         window = duration_s is not None
-        cfg = replace(study.sim, duration_s=d, mode=mode, record_every=1,
-                      turbulence=study.sim.turbulence and (windy or window), workers=1)
-        axis = 1 if int(getattr(dist, "rotor", 3)) in (1, 3) else 0
-        return CaseGeometry(name, cfg, reference_table(traj, cfg), dist, windy,
-                            ev.get("onset"), axis, window)
+        cfg = replace(study.sim, duration_s=d, mode=c.mode, record_every=1,
+                      turbulence=study.sim.turbulence and (c.windy or window), workers=1)
+        axis = 1 if int(getattr(c.disturbance, "rotor", 3)) in (1, 3) else 0
+        return CaseGeometry(name, cfg, reference_table(c.trajectory, cfg), c.disturbance, c.windy,
+                            c.events.get("onset"), axis, window)
     raise KeyError(name)
 
 

@@ -25,7 +25,12 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from sims.controllers.discrete import _norm, limit_length, lowpass_alpha, match_dtypes
+from sims.controllers.discrete import (
+    limit_length,
+    lowpass_alpha,
+    match_dtypes,
+    safe_norm,
+)
 
 
 def _pytree(cls):
@@ -178,7 +183,7 @@ def pid2d_update_i(integrator, error, ki, imax, dt: float, limit):
     (Since ArduPilot commit b7801947 "let I term change direction but not grow when limited",
     2021; before it the whole change was dropped.)"""
     delta = error * ki * dt
-    length = _norm(integrator)
+    length = safe_norm(integrator)
     i_new = integrator + delta
     shorten = jnp.sum(delta * limit, axis=-1) > 0
     i_lim, _ = limit_length(i_new, length)

@@ -135,8 +135,8 @@ from sims.controllers.ardu_params import (ARDUCOPTER_DEFAULT, IRIS_PLUS, NAMES, 
                                           ArduCopterParams, make_params, param_value,
                                           parse_param_text)
 from sims.controllers.base import AttitudeSetpoint, Observation, Reference
-from sims.controllers.discrete import (_norm, inv_sqrt_controller, limit_accel_xy, limit_length,
-                                       lowpass_alpha, match_dtypes, sqrt_controller)
+from sims.controllers.discrete import (inv_sqrt_controller, limit_accel_xy, limit_length,
+                                       lowpass_alpha, match_dtypes, safe_norm, sqrt_controller)
 from sims.controllers.limits import GRAVITY_MSS, RECON, authority
 from qftjax.errors import QFTInputError
 
@@ -274,7 +274,7 @@ def _euler_rates_to_body(eu, de):
 def _sqrt_controller_vec(err, p, lim, dt):
     """AP_Math ``sqrt_controller(Vector2f)``: the scalar sqrt controller on the error's length,
     along the error (zero for a zero error)."""
-    n = _norm(err)
+    n = safe_norm(err)
     nz = n > 0
     return err / jnp.where(nz, n, 1.0) * jnp.where(nz, sqrt_controller(n, p, lim, dt), 0.0)
 
@@ -352,7 +352,7 @@ class ArduPositionController:
         rate·dt; as in the firmware the reference velocity and acceleration are not scaled."""
         P = self.params
         vt = state.vel_desired
-        n = _norm(vt)
+        n = safe_norm(vt)
         moving = n > 0
         n_s = jnp.where(moving, n, 1.0)
         d = vt / n_s

@@ -8,6 +8,8 @@ recurrences. (The Tustin map is :func:`qftjax.linear.kernels.tustin`, shared wit
 * :func:`sqrt_controller` is ArduPilot's AP_Math ``sqrt_controller``.
 * :func:`limit_length` and :func:`limit_accel_xy` are AP_Math's ``Vector2::limit_length`` and
   ``limit_accel_xy`` (control.cpp).
+* :func:`safe_norm` is the Euclidean length over the last axis with a zero (finite) gradient at
+  the zero vector, where ``jnp.linalg.norm``'s gradient is NaN.
 """
 from __future__ import annotations
 
@@ -78,7 +80,7 @@ def inv_sqrt_controller(output, p, d_max):
                      jnp.where(p_on, linear, 0.0))
 
 
-def _norm(v):
+def safe_norm(v):
     """Euclidean length over the last axis, with a finite (zero) gradient at the zero vector."""
     n2 = jnp.sum(v ** 2, axis=-1)
     pos = n2 > 0
@@ -89,7 +91,7 @@ def limit_length(v, max_length):
     """AP_Math ``Vector2::limit_length``: scale ``v`` down to ``max_length`` when it is longer
     (and non-zero). Returns (vector, limited)."""
     v = _float(v)
-    n = _norm(v)
+    n = safe_norm(v)
     limited = (n > max_length) & (n > 0)
     scale = jnp.where(limited, max_length / jnp.where(limited, n, 1.0), 1.0)
     return v * scale[..., None], limited
@@ -108,7 +110,7 @@ def limit_accel_xy(vel, accel, accel_max):
     am = jnp.where(am_on, accel_max, 1.0)
     over = am_on & (jnp.sum(accel ** 2, axis=-1) > am ** 2)
     simple, _ = limit_length(accel, am)
-    vn = _norm(vel)
+    vn = safe_norm(vel)
     moving = vn > 0
     u = vel / jnp.where(moving, vn, 1.0)[..., None]
     a_dir = jnp.sum(u * accel, axis=-1)

@@ -105,7 +105,7 @@ def _frequency(study, veh: dict) -> dict:
 
 
 def _time_domain(study, cls_name, veh, wind, calm, idx, seed) -> dict:
-    from sims.scenarios import _cases, build_stacks, tracking_envelope
+    from sims.scenarios import build_stacks, scenario_cases, tracking_envelope
     from sims.vehicle.params import make_params
     cfg = study.certify
     scen = {"step": "step", "hanging_mass": "disturbance", "square": "square"}[cls_name]
@@ -113,17 +113,19 @@ def _time_domain(study, cls_name, veh, wind, calm, idx, seed) -> dict:
     stacks, _ = build_stacks(study)
     stack = stacks["qft_fuzzy"]
     out = {}
-    for case, mode, traj, dist, windy, dur, ev in _cases(scen, s):
-        if cls_name == "hanging_mass" and case != "gimbal":
+    for c in scenario_cases(scen, s):
+        if cls_name == "hanging_mass" and c.name != "gimbal":
             continue
-        simcfg = replace(study.sim, duration_s=math.ceil(dur * study.sim.pos_rate_hz - 1e-9) / study.sim.pos_rate_hz,
-                         mode=mode, record_every=0 if cls_name == "square" else 1,
+        windy, ev = c.windy, c.events
+        simcfg = replace(study.sim, duration_s=math.ceil(c.duration_s * study.sim.pos_rate_hz - 1e-9) / study.sim.pos_rate_hz,
+                         mode=c.mode, record_every=0 if cls_name == "square" else 1,
                          turbulence=study.sim.turbulence and windy)
         params = make_params({k: np.asarray(v)[idx] for k, v in veh.items()}, frame=study.vehicle.frame,
                              dtype=study.sim.jdtype)
         w = jax.tree_util.tree_map(lambda x: x[idx], wind) if windy else \
             jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), idx.size, axis=0), calm)
-        r = _simulate(params, w, stack, traj, dist, simcfg, study.sensors, seed, idx, study.certify.chunk_size)
+        r = _simulate(params, w, stack, c.trajectory, c.disturbance, simcfg, study.sensors, seed, idx,
+                      study.certify.chunk_size)
         ok = R.status_ok(r.status)
         if cls_name == "step":
             viol = R.step_envelope_violation(r.series, ev, s["step_s"], s["axis"],
@@ -226,7 +228,7 @@ def failures_by_requirement(cols: dict, classes) -> dict:
 def hanging_mass_histories(study, n: int, seed: int, samples) -> dict:
     """Time histories (t, disturbed-axis attitude error in deg) of the gimbal hanging mass for the
     given global sample indices, re-simulated exactly as in the run (same draws and keys)."""
-    from sims.scenarios import _cases, build_stacks
+    from sims.scenarios import build_stacks, scenario_cases
     from sims.vehicle.params import make_params
     p = study.problem
     C = (tuple(np.asarray(p.controller.num, float).tolist()), tuple(np.asarray(p.controller.den, float).tolist()))
@@ -236,16 +238,17 @@ def hanging_mass_histories(study, n: int, seed: int, samples) -> dict:
     veh, _, calm = _draws(task)
     idx = np.asarray(samples, int)
     s = study.scenario("disturbance")
-    _, mode, traj, dist, _, dur, ev = next(c for c in _cases("disturbance", s) if c[0] == "gimbal")
-    simcfg = replace(study.sim, duration_s=math.ceil(dur * study.sim.pos_rate_hz - 1e-9) / study.sim.pos_rate_hz,
-                     mode=mode, record_every=1, turbulence=False)
+    case = next(c for c in scenario_cases("disturbance", s) if c.name == "gimbal")
+    simcfg = replace(study.sim, duration_s=math.ceil(case.duration_s * study.sim.pos_rate_hz - 1e-9) / study.sim.pos_rate_hz,
+                     mode=case.mode, record_every=1, turbulence=False)
     params = make_params({k: np.asarray(v)[idx] for k, v in veh.items()}, frame=study.vehicle.frame,
                          dtype=study.sim.jdtype)
     w = jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), idx.size, axis=0), calm)
     stack = build_stacks(study)[0]["qft_fuzzy"]
-    r = _simulate(params, w, stack, traj, dist, simcfg, study.sensors, seed, idx, study.certify.chunk_size)
+    r = _simulate(params, w, stack, case.trajectory, case.disturbance, simcfg, study.sensors, seed, idx,
+                  study.certify.chunk_size)
     ax = 1 if s["rotor"] in (1, 3) else 0
     t = np.asarray(r.series["t"], float)
     t = t[0] if t.ndim == 2 else t
     err = np.degrees(np.asarray(r.series["euler"])[..., ax] - np.asarray(r.series["sp"])[..., ax])
-    return dict(t=t, error_deg=err, samples=idx, onset_s=ev["onset"])
+    return dict(t=t, error_deg=err, samples=idx, onset_s=case.events["onset"])

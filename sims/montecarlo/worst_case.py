@@ -18,13 +18,13 @@ def hanging_mass_worst_case(study, n_starts: int = 8, n_steps: int = 10, seed: i
     over the uncertain vehicle parameters (box coordinates through a sigmoid, so every iterate is
     inside the box). Returns the worst case found: parameters, peak (deg, exact max), history."""
     from sims.rollout import reference_table, rollout
-    from sims.scenarios import _cases, build_stacks
+    from sims.scenarios import build_stacks, scenario_cases
     from sims.vehicle.params import make_params, with_values
     s = study.scenario("disturbance")
-    case = next(c for c in _cases("disturbance", s) if c[0] == "gimbal")
-    _, mode, traj, dist, _, dur, ev = case
-    cfg = replace(study.sim, duration_s=math.ceil(dur * study.sim.pos_rate_hz - 1e-9) / study.sim.pos_rate_hz,
-                  mode=mode, record_every=1, turbulence=False, sensor_noise=False, remat_tick=True)
+    case = next(c for c in scenario_cases("disturbance", s) if c.name == "gimbal")
+    dist = case.disturbance
+    cfg = replace(study.sim, duration_s=math.ceil(case.duration_s * study.sim.pos_rate_hz - 1e-9) / study.sim.pos_rate_hz,
+                  mode=case.mode, record_every=1, turbulence=False, sensor_noise=False, remat_tick=True)
     stack = build_stacks(study)[0]["qft_fuzzy"]
     nom = study.vehicle.nominal_dict()
     names = [k for k, (_, rng) in study.vehicle.box.items()
@@ -34,9 +34,9 @@ def hanging_mass_worst_case(study, n_starts: int = 8, n_steps: int = 10, seed: i
     from sims.environment.wind import make_wind_cases
     calm = make_wind_cases(replace(study.wind, mean_speed_kmh=0.0, mean_speed_spread_kmh=0.0, turbulence="none",
                                    w20_m_s=None, sigma_m_s=None), 1, cfg.dt_att, seed=0, dtype=cfg.jdtype)
-    tab = reference_table(traj, cfg)
+    tab = reference_table(case.trajectory, cfg)
     ax = 1 if s["rotor"] in (1, 3) else 0
-    onset = ev["onset"]
+    onset = case.events["onset"]
     tie = study.vehicle.tie_roll_pitch
 
     base = make_params({k: np.full(1, v) for k, v in nom.items()}, frame=study.vehicle.frame,
