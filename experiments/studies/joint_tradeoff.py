@@ -27,6 +27,8 @@ def run(out: Path, config: str = "paper", weights=(0.25, 0.5, 1.0, 2.0), steps: 
         progress: bool = False) -> dict:
     import qftjax
     qftjax.enable_x64()
+    from optimize.compile_cache import enable
+    enable()            # $QFTJAX_COMPILE_CACHE: the tunings share their compiled programs
     from optimize.joint import tune_study
     from optimize.joint.config import tuning_config
     from sims.study import load_study
