@@ -15,19 +15,19 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import jax
-
 import jax.numpy as jnp
 import numpy as np
 
-from qftjax.verify import dense_grid, plant_coeffs_np
+from optimize.loop import closed_loop_poly, effective_plant, realised_freqresp, stability_margin
+from optimize.structures import Structure
 from qftjax.bounds import compute_bounds, phase_grid
-from qftjax.templates import Template
-from qftjax.linear import closed_loop, kernels as K
+from qftjax.linear import closed_loop
+from qftjax.linear import kernels as K
 from qftjax.linear.freqresp import freqresp_np
 from qftjax.loop import SampledLoop
 from qftjax.specs import weight_db
-from optimize.loop import closed_loop_poly, effective_plant, realised_freqresp, stability_margin
-from optimize.structures import Structure
+from qftjax.templates import Template
+from qftjax.verify import dense_grid, plant_coeffs_np
 
 PER_PLANT = ("stability", "output_disturbance", "input_disturbance", "control_effort")
 # a point counts as feasible (kept by the solver, accepted by the tuner) when every margin is at

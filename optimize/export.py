@@ -60,10 +60,12 @@ def export_json(controller, prefilter, loop: SampledLoop = SampledLoop(), meta: 
     Gd, Fd = discrete_parts(controller, prefilter, loop)
     out = {**loop.to_json(),
            "form": "direct form II transposed sections [b0, b1, b2, 1, a1, a2]; u = C(F(r) - y)",
-           "controller": {"sos": to_sos(Gd).tolist(), "num_z": np.asarray(Gd.num).tolist(), "den_z": np.asarray(Gd.den).tolist()},
+           "controller": {"sos": to_sos(Gd).tolist(), "num_z": np.asarray(Gd.num).tolist(),
+                          "den_z": np.asarray(Gd.den).tolist()},
            "prefilter": None if Fd is None else {"sos": to_sos(Fd).tolist(), "num_z": np.asarray(Fd.num).tolist(),
                                                  "den_z": np.asarray(Fd.den).tolist()},
-           "continuous": {"controller": {"num": np.asarray(controller.num).tolist(), "den": np.asarray(controller.den).tolist()},
+           "continuous": {"controller": {"num": np.asarray(controller.num).tolist(),
+                                         "den": np.asarray(controller.den).tolist()},
                           "prefilter": None if prefilter is None else {"num": np.asarray(prefilter.num).tolist(),
                                                                        "den": np.asarray(prefilter.den).tolist()}}}
     if meta:

@@ -37,15 +37,16 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from qftjax.errors import QFTInputError
 from optimize.constraints import constraint_fn
 from optimize.solver import SolverOptions, SolverStats, as_f64, best_feasible, compile_kernels, keep_best
+from qftjax.errors import QFTInputError
 
 __all__ = ["BATCHINGS", "FamilyMember", "make_family_solver", "plan_modes", "tune_family"]
 
@@ -58,14 +59,14 @@ class _FamilyKernels:
     family axis: every argument carries it (data, box and required margins included)."""
 
     opts: SolverOptions
-    constraints: object
-    vg: object              # (theta (V,B,n), lam (V,B,M), rho (V,B), data (V,...)) -> ((L, (f, c)), grad)
-    adam_init: object
-    lbfgs_init: object
-    adam_step: object
-    lbfgs_step: object
-    keep: object
-    select: object          # (active (V,), new, old) -> new where active else old (any pytree)
+    constraints: Any
+    vg: Any              # (theta (V,B,n), lam (V,B,M), rho (V,B), data (V,...)) -> ((L, (f, c)), grad)
+    adam_init: Any
+    lbfgs_init: Any
+    adam_step: Any
+    lbfgs_step: Any
+    keep: Any
+    select: Any          # (active (V,), new, old) -> new where active else old (any pytree)
 
 
 def _take(tree, ids):
@@ -272,11 +273,11 @@ def family_solver(structure, pf, opts: SolverOptions, batching: str | None = Non
 class FamilyMember:
     """One design problem of a family (the arguments of :func:`optimize.qft_tuner.tune`)."""
 
-    plant: object
+    plant: Any
     specs: list
-    design_omegas: object
-    structure: object
-    options: object                      # optimize.qft_tuner.TuneOptions
+    design_omegas: Any
+    structure: Any
+    options: Any                      # optimize.qft_tuner.TuneOptions
     reference: tuple | None = None
     initial_samples: dict | None = None
     mode: str = field(default="", init=False)   # set by tune_family: "vectorised" | "sequential"
@@ -333,7 +334,8 @@ def plan_modes(members, min_group: int = 2) -> list:
     sigs = []
     for m in members:
         o = m.options
-        samples = m.initial_samples if m.initial_samples is not None else qt.template_samples(m.plant, o.n_sobol, o.seed)
+        samples = (m.initial_samples if m.initial_samples is not None
+                   else qt.template_samples(m.plant, o.n_sobol, o.seed))
         S = qt.setup_tuning(m.plant, m.specs, m.design_omegas, m.structure, o, m.reference)
         sigs.append(_signature(S, qt.round_problem(S, qt.TuneState(samples, S.seeds))[0]))
     return ["vectorised" if sum(t == s for t in sigs) >= min_group else "sequential" for s in sigs]
@@ -357,7 +359,8 @@ def tune_family(members, progress: bool = True, verify_result: bool = True, on_d
     Ss, sts = [], []
     for m in members:
         o = m.options
-        samples = m.initial_samples if m.initial_samples is not None else qt.template_samples(m.plant, o.n_sobol, o.seed)
+        samples = (m.initial_samples if m.initial_samples is not None
+                   else qt.template_samples(m.plant, o.n_sobol, o.seed))
         S = qt.setup_tuning(m.plant, m.specs, m.design_omegas, m.structure, o, m.reference)
         Ss.append(S)
         sts.append(qt.TuneState(samples, S.seeds))

@@ -13,10 +13,10 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from optimize.structures import Structure
 from qftjax.linear import kernels as K
 from qftjax.linear.tf import TransferFunction
 from qftjax.loop import SampledLoop
-from optimize.structures import Structure
 
 
 def plant_coeffs(plant, samples):
@@ -28,8 +28,8 @@ def effective_plant(plant, samples, w, disc: SampledLoop | None) -> np.ndarray:
     """(N, F) complex responses of the plant as the controller sees it (NumPy: plant
     coefficients from :func:`qftjax.verify.plant_coeffs_np`, batched NumPy ZOH)."""
     from qftjax.linear.freqresp import freqresp_np
-    from qftjax.verify import plant_coeffs_np
     from qftjax.linear.margins import NpTF
+    from qftjax.verify import plant_coeffs_np
     w = np.asarray(w, float)
     t = plant_coeffs_np(plant, samples)
     if disc is None:

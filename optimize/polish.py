@@ -3,7 +3,8 @@
 The batched augmented-Lagrangian solve (:mod:`optimize.solver`) finds the basins; it ends near,
 not on, the active constraints. ``polish`` takes the best few of its points and solves
 min f(θ) s.t. c(θ) >= ``margin_db`` (the solver's target margin; entries whose requirement is
-reduced, as the tracking band near DC, keep at least half their starting margin) inside the box by SLSQP, with f, c and their
+reduced, as the tracking band near DC, keep at least half their starting margin) inside the box
+by SLSQP, with f, c and their
 Jacobians (``jax.jacfwd``, one jitted call per point) on the constraints that are within
 ``active_db`` of active at the start (the others cannot become active in a local step; a point is
 accepted only if *every* margin meets its requirement). A polished point replaces its start only

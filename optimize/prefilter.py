@@ -12,13 +12,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from qftjax.verify import dense_grid
-from qftjax.linear import closed_loop
-from qftjax.linear.kernels import bilinear, tustin_constant
-from qftjax.linear.tf import TransferFunction
-from qftjax.linear.freqresp import freqresp_np
 from optimize.loop import controller_tf, effective_plant, realised_freqresp_np
 from optimize.structures import Structure
+from qftjax.linear import closed_loop
+from qftjax.linear.freqresp import freqresp_np
+from qftjax.linear.kernels import bilinear, tustin_constant
+from qftjax.linear.tf import TransferFunction
+from qftjax.verify import dense_grid
 
 
 def prefilter_bands(plant, structure: Structure, theta, specs, samples: dict, design_omegas, disc,
@@ -91,8 +91,8 @@ def step_data(plant, controller: TransferFunction, specs, samples: dict, disc, n
         _, yl = step_response(tr.lower, (n - 1) / disc.rate_hz, n)
         one = NpTF(np.array([1.0, 0.0]), np.array([1.0, 0.0]), np.zeros(()), disc.dt)  # z/z = 1, order 1
         _, y, _ = loop_step_response(one, Gd, Pd, n, disc.computation_delay_samples)
-        out.append({"dt": disc.dt, "c": tustin_constant(disc.dt, disc.prewarp_rad_s), "yT": np.asarray(y), "yu": np.asarray(yu),
-                    "yl": np.asarray(yl), "disc": disc})
+        out.append({"dt": disc.dt, "c": tustin_constant(disc.dt, disc.prewarp_rad_s), "yT": np.asarray(y),
+                    "yu": np.asarray(yu), "yl": np.asarray(yl), "disc": disc})
     return out
 
 

@@ -22,25 +22,26 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from qftjax.config import VerificationConfig
-from qftjax.config.budget import DEFAULT_STARTS
-from qftjax.verify import verify
-from qftjax.errors import QFTInputError
-from qftjax.linear.tf import TransferFunction
-from qftjax.uncertainty import bucket_size, concat_samples, n_samples, pad_samples
 from optimize.constraints import build_problem, constraint_fn, describe_violation
-from qftjax.loop import SampledLoop
 from optimize.loop import controller_tf
 from optimize.prefilter import prefilter_bands, prefilter_tf, refine_prefilter, step_data
 from optimize.seeding import classical_seeds
 from optimize.solver import SolverOptions, make_solver
 from optimize.structures import DEFAULT_PREFILTER, Structure, jitted, search_box
 from optimize.worst_plant_search import make_margin_fn, worst_case_search
+from qftjax.config import VerificationConfig
+from qftjax.config.budget import DEFAULT_STARTS
+from qftjax.errors import QFTInputError
+from qftjax.linear.tf import TransferFunction
+from qftjax.loop import SampledLoop
+from qftjax.uncertainty import bucket_size, concat_samples, n_samples, pad_samples
+from qftjax.verify import verify
 
 _OPTION_KEYS = {"n_starts", "seed", "margin_db", "max_rounds", "n_sobol", "n_dense", "discrete", "rate_hz",
                 "derivative_filter_hz", "delay_samples", "n_outer", "n_inner", "lbfgs_steps", "learning_rate",
@@ -144,7 +145,8 @@ class TuneResult:
     prefilter_structure: Structure | None
     prefilter_theta: np.ndarray | None
     passed: bool
-    status: str                               # "verified" | "infeasible" (proven) | "no_feasible_design_found" | "not_verified"
+    status: str                               # "verified" | "infeasible" (proven) | "no_feasible_design_found"
+                                              # | "not_verified"
     best_per_start: list                      # 20·log10 k_hf per start of the last round (None: infeasible)
     rounds: list
     wall_time_s: float
@@ -162,7 +164,8 @@ class TuneResult:
                                        "den": np.asarray(self.initial_controller.den).tolist()},
                 "best_objective_per_start_db": self.best_per_start, "n_starts": len(self.best_per_start),
                 "rounds": self.rounds, "wall_time_s": self.wall_time_s,
-                "search_time_s": getattr(self, "search_time_s", None), "verify_time_s": getattr(self, "verify_time_s", None), "verification": self.verification,
+                "search_time_s": getattr(self, "search_time_s", None),
+                "verify_time_s": getattr(self, "verify_time_s", None), "verification": self.verification,
                 "diagnosis": self.diagnosis, "infeasibility_proof": getattr(self, "proof", []),
                 "advice": getattr(self, "advice", None), "resumed_from": getattr(self, "resumed_from", None),
                 "note": "accepted only if the classical verifier passes (verification.passed); never the tuner's loss"}
@@ -209,15 +212,15 @@ def reference_theta(structure: Structure, pf: Structure | None, controller, pref
 class TuneSetup:
     """What a tuning run fixes before its first round."""
 
-    plant: object
-    specs: object                   # sequence of qftjax.specs.Spec
-    design_omegas: object
+    plant: Any
+    specs: Any                   # sequence of qftjax.specs.Spec
+    design_omegas: Any
     structure: Structure
     options: TuneOptions
     pf: Structure | None            # prefilter structure (None: no tracking spec)
-    cfn: object                     # constraints(theta, data) -> margins
-    solve: object                   # see optimize.solver.make_solver
-    evaluate: object
+    cfn: Any                     # constraints(theta, data) -> margins
+    solve: Any                   # see optimize.solver.make_solver
+    evaluate: Any
     seeds: np.ndarray               # (n_starts, n) classical starts (the last one: the reference)
     ref_theta: np.ndarray | None    # the reference design's theta, when it fits the structure
     bounds: tuple                   # (lo, hi) per theta entry
@@ -247,7 +250,7 @@ class TuneState:
     ver: dict | None = None             # last verifier report
     t_verify: float = 0.0
     init_theta: np.ndarray | None = None
-    margin_fn: object = None            # optimize.worst_plant_search.MarginFn of the worst-case search, built once
+    margin_fn: Any = None            # optimize.worst_plant_search.MarginFn of the worst-case search, built once
 
 
 def setup_tuning(plant, specs, design_omegas, structure: Structure, options: TuneOptions, reference
@@ -398,7 +401,8 @@ def round_problem(S: TuneSetup, st: TuneState):
 
 def set_initial(S: TuneSetup, st: TuneState, f0, c0):
     """The initial controller (reported beside the result): the best feasible seed, else the least violating."""
-    st.init_theta = S.seeds[int(np.argmax(c0))] if not np.any(c0 >= 0) else S.seeds[int(np.argmin(np.where(c0 >= 0, f0, np.inf)))]
+    st.init_theta = (S.seeds[int(np.argmax(c0))] if not np.any(c0 >= 0)
+                     else S.seeds[int(np.argmin(np.where(c0 >= 0, f0, np.inf)))])
 
 
 def search_record(S: TuneSetup, st: TuneState, r: int, theta, f, c, stats) -> dict:
@@ -437,8 +441,9 @@ def _worst_case(S: TuneSetup, st: TuneState, r: int, thC):
     if st.margin_fn is None:
         st.margin_fn = make_margin_fn(S.plant, S.structure, S.specs, S.design_omegas, S.disc, o.n_dense)
     g = st.margin_fn
-    F_loops = tuple(None if S.pf is None else jitted(S.pf, "freqresp")(jnp.asarray(np.asarray(st.F_theta, np.float64)),
-                                                                      jnp.asarray(w if d is None else d.warp(np.asarray(w), np)))
+    F_loops = tuple(None if S.pf is None else jitted(S.pf, "freqresp")(
+                        jnp.asarray(np.asarray(st.F_theta, np.float64)),
+                        jnp.asarray(w if d is None else d.warp(np.asarray(w), np)))
                     for w, d in zip(g.grids, S.loops))
     bad, _, worst = worst_case_search(S.plant, g, jnp.asarray(thC), F_loops, o.worst_case_random,
                                       seed=o.seed + r)
@@ -479,7 +484,8 @@ def finish_round(S: TuneSetup, st: TuneState, r: int, problem, n_cap: int, rec: 
     last = r == o.max_rounds - 1
     tr0, tb, ts = times
     if not np.any(st.c >= 0):
-        rec["blocking"] = describe_violation(problem, np.asarray(S.cfn(jnp.asarray(st.best), problem.data)) - problem.required)
+        rec["blocking"] = describe_violation(problem,
+                                             np.asarray(S.cfn(jnp.asarray(st.best), problem.data)) - problem.required)
         rec["proof"] = problem.empty_bounds
         st.rounds.append(rec)
         return True
@@ -490,7 +496,8 @@ def finish_round(S: TuneSetup, st: TuneState, r: int, problem, n_cap: int, rec: 
     tp = time.perf_counter()
     bad, worst = _worst_case(S, st, r, thC)
     rec["worst_case_margin_db"] = worst
-    rec["timing_s"] = {"build": tb - tr0, "solve": ts - tb, "prefilter": tp - ts, "worst_case": time.perf_counter() - tp}
+    rec["timing_s"] = {"build": tb - tr0, "solve": ts - tb, "prefilter": tp - ts,
+                       "worst_case": time.perf_counter() - tp}
     st.ver = None
     if verify_result and (worst >= -1e-4 or last):
         bad = _verify_design(S, st, C, bad, rec)
@@ -643,7 +650,7 @@ def prefilter_seeds(pf: Structure, specs, n: int, seed: int) -> np.ndarray:
     wb = float(w[np.argmax(mag < mag[0] / np.sqrt(2))])
     rng = np.random.default_rng(seed + 17)
     out = []
-    for k in range(n):
+    for _k in range(n):
         s = wb * 10 ** rng.uniform(-0.3, 0.5)
         out.append(pf.from_roots(None, [2 * s] * pf.n_real_zeros, [s * (1 + j) for j in range(pf.n_real_poles)],
                                  [(2 * s, 0.7)] * pf.n_complex_zeros, [(s, 0.7)] * pf.n_complex_poles))

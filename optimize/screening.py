@@ -187,8 +187,8 @@ def tracking_band_fn(structure):
     """``fn(theta_c, data) -> [(lo, hi) per loop]``: the band (dB, per dense frequency; ±inf
     where tracking does not apply) a prefilter must keep |F| in for the controller ``theta_c``
     to meet TL <= |F·T_i| <= TU on every template plant: lo = TL - min_i |T_i|, hi = TU - max_i |T_i|."""
-    from qftjax.linear import closed_loop
     from optimize.loop import realised_freqresp
+    from qftjax.linear import closed_loop
 
     def fn(theta, data):
         out = []

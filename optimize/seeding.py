@@ -41,7 +41,8 @@ def classical_seeds(structure: Structure, plant_nominal, design_omegas, n_starts
             cz = [(wc / a, 0.7)] * structure.n_complex_zeros
             cp = [(wc * a, 0.5)] * structure.n_complex_poles
             ll = [(wc / np.sqrt(a), wc * np.sqrt(a))] * structure.n_lead_lag
-            notch = [(res[i][0], res[i][1], 0.7) if i < len(res) else (wc * a, 0.3, 0.7) for i in range(structure.n_notch)]
+            notch = [(res[i][0], res[i][1], 0.7) if i < len(res) else (wc * a, 0.3, 0.7)
+                     for i in range(structure.n_notch)]
             hf = [2 * wc * a * (1.0 + i) for i in range(structure.n_extra_poles)]
             base.append(structure.from_roots(1.0, zr, pr, cz, cp, ll, notch, hf))
             wcs.append(wc)

@@ -14,6 +14,7 @@ are feasible.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -80,12 +81,12 @@ class _Kernels:
     """The compiled pieces of one solver: the vmapped Lagrangian value-and-grad and the steps."""
 
     opts: SolverOptions
-    constraints: object
-    vg: object              # (theta, lam, rho, data) -> ((L, (f, c)), grad), vmapped over starts
-    adam: object
-    lbfgs: object
-    adam_step: object
-    lbfgs_step: object
+    constraints: Any
+    vg: Any              # (theta, lam, rho, data) -> ((L, (f, c)), grad), vmapped over starts
+    adam: Any
+    lbfgs: Any
+    adam_step: Any
+    lbfgs_step: Any
 
 
 def compile_kernels(objective, constraints, opts: SolverOptions) -> _Kernels:
@@ -125,7 +126,7 @@ def compile_kernels(objective, constraints, opts: SolverOptions) -> _Kernels:
 class _Problem:
     """One solve's fixed inputs (float64 JAX arrays): data, box, required margins."""
 
-    data: object
+    data: Any
     lo: jax.Array
     hi: jax.Array
     required: jax.Array     # (M,)
@@ -259,7 +260,8 @@ def make_solver(objective, constraints, opts: SolverOptions):
     ``solve(theta0 (B, n), data, progress_cb, bounds=None, required=None, feasibility=True) ->
     (theta, f, min_margin, SolverStats)`` (NumPy arrays; ``feasibility=False`` skips phase 1, for
     starts that are already feasible; ``short=True`` stops after one outer iteration
-    and skips the L-BFGS phase, for a solve whose best points a local method polishes next) and ``evaluate(theta (B, n), data, required=None)
+    and skips the L-BFGS phase, for a solve whose best points a local method polishes next) and
+    ``evaluate(theta (B, n), data, required=None)
     -> (f, min_margin)``. ``bounds = (lo, hi)`` per theta entry (projected steps; default
     ±THETA_CLIP); ``required`` (M,): margins a point must have to count as feasible (default 0).
     """

@@ -17,6 +17,7 @@ and zeros. Prefilters are DC-gain normalised (F(0) = 1) and have no gain paramet
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -54,13 +55,15 @@ class Structure:
     def __post_init__(self):
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name.startswith("n_") and not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and 0 <= v <= 8):
+            if f.name.startswith("n_") and not (isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+                                                and 0 <= v <= 8):
                 raise QFTInputError(f"design.tune.{f.name[2:]}", v, "an integer from 0 to 8")
         if self.kind not in ("controller", "prefilter"):
             raise QFTInputError("structure.kind", self.kind, "'controller' or 'prefilter'")
         if self.kind == "prefilter":
             if self.n_integrators:
-                raise QFTInputError("design.tune.prefilter.integrators", self.n_integrators, "a prefilter has no integrators")
+                raise QFTInputError("design.tune.prefilter.integrators", self.n_integrators,
+                                    "a prefilter has no integrators")
             if self.n_zeros_raw > self.n_poles_raw:
                 raise QFTInputError("design.tune.prefilter", f"{self.n_zeros_raw} zeros > {self.n_poles_raw} poles",
                                     "a prefilter must be proper")
@@ -228,8 +231,10 @@ class Structure:
             if len(vals) != n:
                 raise QFTInputError(f"structure.{name}", len(vals), f"this structure has {n}")
             for v in vals:
-                if np.any(v[:1] <= 0) or (name != "notch" and name not in ("complex_zeros", "complex_poles") and np.any(v <= 0)):
-                    raise QFTInputError(f"structure.{name}", v.tolist(), "frequencies must be > 0 (left-half-plane roots)")
+                if np.any(v[:1] <= 0) or (name != "notch" and name not in ("complex_zeros", "complex_poles")
+                                          and np.any(v <= 0)):
+                    raise QFTInputError(f"structure.{name}", v.tolist(),
+                                        "frequencies must be > 0 (left-half-plane roots)")
                 if name in ("complex_zeros", "complex_poles"):
                     parts.append([np.log(v[0]), logit(v[1])])
                 elif name == "notch":
@@ -278,13 +283,16 @@ class Structure:
                 "real_poles_rad_s": np.exp(b["real_poles"][:, 0]).tolist() + np.exp(b["hf_poles"][:, 0]).tolist(),
                 "complex_zeros": [{"wn_rad_s": float(np.exp(r[0])), "zeta": sig(r[1])} for r in b["complex_zeros"]],
                 "complex_poles": [{"wn_rad_s": float(np.exp(r[0])), "zeta": sig(r[1])} for r in b["complex_poles"]],
-                "lead_lag": [{"zero_rad_s": float(np.exp(r[0])), "pole_rad_s": float(np.exp(r[1]))} for r in b["lead_lag"]],
-                "notch": [{"wn_rad_s": float(np.exp(r[0])), "zeta_zero": sig(r[1]), "zeta_pole": sig(r[2])} for r in b["notch"]],
+                "lead_lag": [{"zero_rad_s": float(np.exp(r[0])), "pole_rad_s": float(np.exp(r[1]))}
+                             for r in b["lead_lag"]],
+                "notch": [{"wn_rad_s": float(np.exp(r[0])), "zeta_zero": sig(r[1]), "zeta_pole": sig(r[2])}
+                          for r in b["notch"]],
                 "num": num, "den": den}
 
     # ------------------------------------------------------------------ config
     def to_dict(self) -> dict:
-        return {k: getattr(self, v) for k, v in STRUCTURE_KEYS.items() if not (self.kind == "prefilter" and k == "integrators")}
+        return {k: getattr(self, v) for k, v in STRUCTURE_KEYS.items()
+                if not (self.kind == "prefilter" and k == "integrators")}
 
     @classmethod
     def from_dict(cls, d: dict, field: str = "design.tune", kind: str = "controller") -> "Structure":
@@ -292,8 +300,9 @@ class Structure:
             raise QFTInputError(field, d, "a table of structure counts")
         unknown = set(d) - set(STRUCTURE_KEYS)
         if unknown:
-            raise QFTInputError(f"{field}.{sorted(unknown)[0]}", d[sorted(unknown)[0]], f"allowed keys: {sorted(STRUCTURE_KEYS)}")
-        kw = {}
+            raise QFTInputError(f"{field}.{sorted(unknown)[0]}", d[sorted(unknown)[0]],
+                                f"allowed keys: {sorted(STRUCTURE_KEYS)}")
+        kw: dict[str, Any] = {}
         for k, v in d.items():
             if k == "proper":
                 if not isinstance(v, bool):

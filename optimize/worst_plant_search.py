@@ -9,20 +9,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import partial
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from qftjax.verify import dense_grid
-from qftjax.linear import closed_loop
-from qftjax.linear.kernels import zoh_freqresp
-from qftjax.linear.freqresp import freqresp_np
-from qftjax.loop import SampledLoop
-from qftjax.specs import weight_db
 from optimize.loop import realised_freqresp
 from optimize.structures import Structure
+from qftjax.linear import closed_loop
+from qftjax.linear.freqresp import freqresp_np
+from qftjax.linear.kernels import zoh_freqresp
+from qftjax.loop import SampledLoop
+from qftjax.specs import weight_db
+from qftjax.verify import dense_grid
 
 
 def _plant_response(plant, params: dict, w, disc: SampledLoop | None):
@@ -42,7 +43,7 @@ class MarginFn:
     grid and the spec rows)."""
 
     key: tuple
-    g: object
+    g: Any
     data: tuple
 
     @property

@@ -448,14 +448,14 @@ def tracking_pairs(r, theta, d2, multiple: int = 8):
     d2/r_i²). Rows are padded to a common width by repeating their own points (exact)."""
     K = r.shape[0]
     z = r * np.exp(1j * theta)
-    I, J = [], []
+    I, J = [], []  # noqa: E741 (I, J: index sets, as in the docstring)
     for k in range(K):
         u = np.unique(z[k], return_index=True)[1]
         I.append(u)
         J.append(u[_hull_candidates(1.0 / z[k, u])])
     Ri = -(-max(len(x) for x in I) // multiple) * multiple
     Hj = -(-max(len(x) for x in J) // multiple) * multiple
-    I = np.stack([np.resize(x, Ri) for x in I])
+    I = np.stack([np.resize(x, Ri) for x in I])  # noqa: E741
     J = np.stack([np.resize(x, Hj) for x in J])
     take = lambda a, ix: np.take_along_axis(a, ix, 1)
     d = d2[:, None]

@@ -57,7 +57,7 @@ def nichols_chart(bounds: Bounds | None, template: Template | None = None, loops
                                     lw=0)
     if template is not None:
         ph, mg = template.nichols()
-        for k, w in enumerate(template.omegas):
+        for k, _w in enumerate(template.omegas):
             shift = 360.0 * np.floor((ph[k, template.nominal_index] + 360.0) / 360.0) if ph[k, 0] > 0 else 0.0
             ax.scatter(ph[k] - shift, mg[k], s=3, color=cols[k], alpha=0.4)
             ax.scatter(ph[k, template.nominal_index] - shift, mg[k, template.nominal_index], marker="x",

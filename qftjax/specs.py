@@ -101,7 +101,8 @@ class Spec:
             raise QFTInputError("specs.type", self.kind, f"allowed: {list(SPEC_KINDS)}")
         if self.kind == "tracking":
             if self.upper is None or self.lower is None:
-                raise QFTInputError("specs.tracking", None, "tracking needs 'upper' (TU) and 'lower' (TL) transfer functions")
+                raise QFTInputError("specs.tracking", None,
+                                    "tracking needs 'upper' (TU) and 'lower' (TL) transfer functions")
         elif self.weight is None:
             raise QFTInputError(f"specs.{self.kind}.weight", None, "a weight is required")
         lo, hi = self.freq_range_rad_s

@@ -67,7 +67,8 @@ def compute_template(plant: UncertainPlant, samples: dict, omegas, nominal_index
     if not np.all(np.isfinite(pts)):
         bad = int(np.argwhere(~np.isfinite(pts))[0][1])
         raise QFTInputError("plant", {k: float(np.asarray(v)[bad]) for k, v in samples.items()},
-                            "the plant response is not finite there (a pole on the imaginary axis at a design frequency?)")
+                            "the plant response is not finite there (a pole on the imaginary axis at a "
+                            "design frequency?)")
     r = plant.radius_at(w)
     if np.any(r > 0):
         theta = np.exp(1j * np.linspace(0, 2 * np.pi, N_RADIUS_ANGLES, endpoint=False))

@@ -153,7 +153,7 @@ class ParameterBox:
         elif method == "uniform":
             unit = np.random.default_rng(seed).random((n, d))
         else:
-            from scipy.stats import qmc        # lazy: scipy.stats takes ~0.4 s to import
+            from scipy.stats import qmc  # lazy: scipy.stats takes ~0.4 s to import
             unit = qmc.Sobol(d, scramble=True, seed=seed).random(n)
         full = np.repeat(self.nominal[None], unit.shape[0], axis=0)
         for j, i in enumerate(unc):
@@ -180,4 +180,5 @@ def bucket_size(n: int) -> int:
 def pad_samples(s: dict, n: int) -> dict:
     """Repeat the nominal (first) sample up to ``n`` samples: fixed shapes, one compilation."""
     k = n - n_samples(s)
-    return s if k <= 0 else {name: np.concatenate([np.asarray(v), np.repeat(np.asarray(v)[:1], k)]) for name, v in s.items()}
+    return s if k <= 0 else {name: np.concatenate([np.asarray(v), np.repeat(np.asarray(v)[:1], k)])
+                             for name, v in s.items()}

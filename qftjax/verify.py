@@ -13,7 +13,8 @@ The loop checked is described by a :class:`qftjax.loop.SampledLoop` (the flown l
 field honoured). Everything after the plant coefficients is NumPy/SciPy, through the shared
 kernels of :mod:`qftjax.linear.kernels` run with ``xp=numpy`` and the frequency responses of
 :mod:`qftjax.linear.freqresp`: a verifier built from eager JAX
-operations paid one XLA compilation per operation and shape, seconds per call in a fresh process. The plant coefficients come from one jitted evaluation of the plant's expressions
+operations paid one XLA compilation per operation and shape, seconds per call in a fresh process.
+The plant coefficients come from one jitted evaluation of the plant's expressions
 per batch-size bucket (:func:`plant_coeffs_np`).
 """
 from __future__ import annotations
@@ -26,16 +27,25 @@ from qftjax import require_x64
 from qftjax.errors import QFTInputError
 from qftjax.linear.freqresp import freqresp_np, rational_loop, series, unity_feedback
 from qftjax.linear.kernels import powers_of, roots, trim
-from qftjax.linear.tf import TransferFunction
-from qftjax.linear.margins import (MarginAccumulator, NpTF, as_np, eval_on_grid, grid_points, margins,
-                                   member_blocks, nyquist_unstable_count, stable_by_poles, take_members)
+from qftjax.linear.margins import (
+    MarginAccumulator,
+    NpTF,
+    as_np,
+    eval_on_grid,
+    grid_points,
+    margins,
+    member_blocks,
+    nyquist_unstable_count,
+    stable_by_poles,
+    take_members,
+)
 from qftjax.linear.realisation import sampled_controller, sampled_loop_parts
+from qftjax.linear.tf import TransferFunction
+from qftjax.linear.timeresp import loop_step_response, settle_horizon, step_response
 from qftjax.loop import SampledLoop
 from qftjax.plants import UncertainPlant
 from qftjax.specs import Spec, weight_db
-from qftjax.linear.timeresp import loop_step_response, settle_horizon, step_response
 from qftjax.uncertainty import bucket_size, concat_samples, n_samples
-
 
 # ----------------------------------------------------------------------------- NumPy kernels
 _PLANT_FNS: dict = {}
@@ -58,7 +68,8 @@ def plant_coeffs_np(plant: UncertainPlant, samples: dict) -> NpTF:
             return t.num, t.den, jnp.broadcast_to(jnp.asarray(t.delay, float), t.num.shape[:-1])
         _PLANT_FNS[key] = (plant, jax.jit(fn))
     fn = _PLANT_FNS[key][1]
-    padded = {k: np.concatenate([np.asarray(v, float), np.repeat(np.asarray(v, float)[:1], nb - n)]) for k, v in samples.items()}
+    padded = {k: np.concatenate([np.asarray(v, float), np.repeat(np.asarray(v, float)[:1], nb - n)])
+              for k, v in samples.items()}
     num, den, delay = (np.asarray(a)[:n] for a in fn(padded))
     return NpTF(trim(num, np), trim(den, np), delay, None)
 
@@ -286,7 +297,8 @@ def _stability_summary(st: dict, mg: dict, samples, nyquist_cross_check: bool) -
     res.update({
         "all_stable": bool(np.all(ok)),
         "n_unstable": int(np.sum(~ok)),
-        "first_unstable_plant": ({"index": int(np.argmin(ok)), "parameters": {n: float(samples[n][int(np.argmin(ok))]) for n in samples}}
+        "first_unstable_plant": ({"index": int(np.argmin(ok)),
+                                  "parameters": {n: float(samples[n][int(np.argmin(ok))]) for n in samples}}
                                  if not np.all(ok) else None),
         "min_phase_margin_deg": float(np.min(mg["phase_margin_deg"])),
         "min_gain_margin_db": float(np.min(mg["gain_increase_margin_db"])),
@@ -348,7 +360,8 @@ def check_step(t, y, y_upper, y_lower, samples) -> dict:
             "tolerance": STEP_TOL, "worst_time_s": float(t[j]),
             "worst_plant": {"index": int(i), "parameters": {n: float(samples[n][i]) for n in samples}},
             "n_violating_plants": int(np.sum(np.any(margin < -STEP_TOL, axis=1))),
-            "max_overshoot": float(np.max(y) - 1.0), "final_value_range": [float(y[:, -1].min()), float(y[:, -1].max())]}
+            "max_overshoot": float(np.max(y) - 1.0),
+            "final_value_range": [float(y[:, -1].min()), float(y[:, -1].max())]}
 
 
 def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: TransferFunction | None,

@@ -44,22 +44,23 @@ import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
+from typing import Any, TypeVar, dataclass_transform
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from qftjax.errors import require
+from sims import navigation as navm
 from sims.controllers.base import AttitudeSetpoint, Observation, Reference
 from sims.environment.disturbances import Disturbance
-from qftjax.errors import require
-from sims.vehicle.dynamics import Env, PlantState, euler_from_quat, hover_state, integrate_tick
-from sims.vehicle.mixer import mix
-from sims.vehicle.params import GRAVITY, VehicleParams, validate_params
-from sims import navigation as navm
+from sims.environment.wind import N_DRYDEN, WindCases, dryden_step, wind_at
 from sims.navigation import NavigationConfig, NavState
 from sims.rng import key_words, normals
 from sims.sensors import SensorConfig, lowpass2p_coeffs, lowpass2p_reset, lowpass2p_step, sense
-from sims.environment.wind import N_DRYDEN, WindCases, dryden_step, wind_at
+from sims.vehicle.dynamics import Env, PlantState, euler_from_quat, hover_state, integrate_tick
+from sims.vehicle.mixer import mix
+from sims.vehicle.params import GRAVITY, VehicleParams, validate_params
 
 STATUS_OK, STATUS_ATTITUDE, STATUS_POSITION, STATUS_NONFINITE, STATUS_SATURATED = 0, 1, 2, 3, 4
 STATUS_NAMES = {0: "ok", 1: "diverged_attitude", 2: "diverged_position", 3: "non_finite",
@@ -69,8 +70,8 @@ STATUS_NAMES = {0: "ok", 1: "diverged_attitude", 2: "diverged_position", 3: "non
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class ControllerStack:
-    position: object
-    attitude: object
+    position: Any
+    attitude: Any
 
 
 @dataclass(frozen=True)
@@ -215,7 +216,11 @@ def _select(ok, new, old):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
 
 
-def _pytree(cls):
+_T = TypeVar("_T")
+
+
+@dataclass_transform(frozen_default=True)     # lets type checkers see the frozen dataclass
+def _pytree(cls: type[_T]) -> type[_T]:
     return jax.tree_util.register_dataclass(dataclass(frozen=True)(cls))
 
 
@@ -259,16 +264,16 @@ class RolloutCarry:
     eu: tuple               # (3,) true Euler angles of x, rad
     dry: tuple              # Dryden filter states (N_DRYDEN,)
     filt: tuple             # (3,) sensor's filtered Euler angles, rad
-    att_s: object           # attitude controller state
-    pos_s: object           # position controller state
+    att_s: Any           # attitude controller state
+    pos_s: Any           # position controller state
     sp: AttitudeSetpoint    # held position-loop setpoint
     status: jax.Array       # () int32 STATUS_* (0 while alive)
     fail_t: jax.Array       # () time of the first failure, s (inf while alive)
     m: MetricSums
-    imu: object = None      # ImuCarry: the IMU's two-pole filter states
-    nav: object = None      # NavCarry with a navigation model, else None (empty pytree)
+    imu: Any = None      # ImuCarry: the IMU's two-pole filter states
+    nav: Any = None      # NavCarry with a navigation model, else None (empty pytree)
     held_pv: tuple = ()     # (pos (3,), vel (3,)) the position loop read on the last position tick
-    path_t: object = ()     # () the reference's clock in attitude ticks (a position controller
+    path_t: Any = ()     # () the reference's clock in attitude ticks (a position controller
                             # that ``advances_path_clock``), else ()
 
 
@@ -313,8 +318,8 @@ class _SampleRun:
     dist: Disturbance
     kw: tuple               # key words of this sample's counter-based noise
     dir_cs: tuple           # (cos, sin) of the mean wind direction
-    nav: object = None      # sims.navigation.NavigationModel or None (white-noise pos/vel)
-    ref_tab: object = None  # the whole Reference table, when the path clock runs (path_clock)
+    nav: Any = None      # sims.navigation.NavigationModel or None (white-noise pos/vel)
+    ref_tab: Any = None  # the whole Reference table, when the path clock runs (path_clock)
 
     @property
     def dtype(self):

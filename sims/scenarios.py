@@ -32,16 +32,15 @@ from typing import Any, ClassVar
 import jax
 import numpy as np
 
+from qftjax.errors import QFTInputError, require
 from sims.controllers import arducopter as ac
 from sims.controllers.qft_attitude import QFTAttitudeController
 from sims.environment.disturbances import Disturbance, hanging_mass
-from qftjax.errors import QFTInputError, require
-from sims.vehicle.params import GRAVITY
-from sims.rollout import (STATUS_OK, ControllerStack, cross, n_workers, simulate, simulate_chunked,
-                          status_counts)
+from sims.environment.wind import make_wind_cases
+from sims.rollout import STATUS_OK, ControllerStack, cross, n_workers, simulate, simulate_chunked, status_counts
 from sims.scurve import SCurveTrajectory, square_scurve_reference
 from sims.trajectory import Trajectory, TrajectoryBuilder, square_waypoints
-from sims.environment.wind import make_wind_cases
+from sims.vehicle.params import GRAVITY
 
 STACKS = ("qft_fuzzy", "arducopter")
 _COMMON = dict(n_plants=4, n_wind=2, seed=0, sampling="uniform", stacks=list(STACKS))
@@ -519,7 +518,7 @@ def _metrics(name, case, ev, s, r, env) -> dict:
     t = np.asarray(ser["t"])
     t = t[0] if t.ndim == 2 else t
     ok = np.asarray(r.status) == STATUS_OK
-    from qftjax.errors import require_finite          # a sample flagged ok must have finite metrics
+    from qftjax.errors import require_finite  # a sample flagged ok must have finite metrics
     for key in ("att_mae_rad", "pos_mae_m", "sat_fraction"):
         require_finite(r.metrics[key], f"simulate {name}/{case}", f"metric {key} of a sample with status ok", ok)
     att_err = ser["euler"][..., :2] - ser["sp"][..., :2]         # (B, T, 2)

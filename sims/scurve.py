@@ -17,7 +17,8 @@ and covers ``V·(4tj + t2 + t4 + t6)/2`` (V the speed reached); a leg that reach
 
 Limits as AC_WPNav passes them: ``speed``/``accel`` horizontal (WPNAV_SPEED/WPNAV_ACCEL), combined
 with the vertical ones by :func:`kinematic_limit`; ``jerk`` as given (AC_WPNav uses
-``min(WPNAV_JERK, ATC_RATE_R/P_MAX·g)``, the rate limits 0 = off by default: WPNAV_JERK); snap :func:`scurve_snap` (AC_WPNav::calc_scurve_jerk_and_snap:
+``min(WPNAV_JERK, ATC_RATE_R/P_MAX·g)``, the rate limits 0 = off by default: WPNAV_JERK); snap
+:func:`scurve_snap` (AC_WPNav::calc_scurve_jerk_and_snap:
 ``0.5·min(J·π/(2·max(ATC_INPUT_TC, 0.1)), min(ATC_ACCEL_R_MAX, ATC_ACCEL_P_MAX)·g)``; with the
 ArduCopter defaults and J = 1 m/s³: 5.236 m/s⁴, i.e. ``tj = 2·ATC_INPUT_TC = 0.3 s``).
 

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import jax.numpy as jnp
 
-from sims.controllers.base import Observation
 from qftjax.errors import require
+from sims.controllers.base import Observation
 
 
 @dataclass(frozen=True)

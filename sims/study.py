@@ -14,12 +14,13 @@ the simulator's attitude tick all read that one object.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Any
 
 from qftjax.config import ProblemConfig, parse_config, parse_toml, read_config_text
 from qftjax.config.schema import check_keys, choice, table
 from qftjax.errors import QFTInputError
 from qftjax.loop import SampledLoop
-from sims.configs import STUDY_PRESETS, shipped_studies   # the presets (light; re-exported here)
+from sims.configs import STUDY_PRESETS, shipped_studies  # the presets (light; re-exported here)
 from sims.controllers.arducopter import ArduCopterConfig
 from sims.controllers.fuzzy_position import FuzzyPositionConfig
 from sims.controllers.qft_attitude import AttitudeConfig
@@ -178,7 +179,7 @@ def _qft_names():
 
 
 def _simulator_sections(raw: dict, vehicle: VehicleConfig, loop: SampledLoop, names=SIM_SECTIONS) -> dict:
-    out = {}
+    out: dict[str, Any] = {}
     if "wind" in names:
         out["wind"] = WindConfig.from_dict(raw.get("wind"))
     if "sensors" in names:

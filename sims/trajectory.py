@@ -14,8 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sims.controllers.base import Reference
 from qftjax.errors import require
+from sims.controllers.base import Reference
 
 _FIELDS = ("t0", "dur", "p0", "dirn", "length", "ta", "tc", "vp", "acc", "yaw", "euler", "use_att")
 

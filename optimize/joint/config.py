@@ -9,6 +9,7 @@ mass (forward only).
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
+from typing import Any
 
 from qftjax.config.schema import boolean, check_keys, choice, integer, number, table
 
@@ -71,7 +72,8 @@ class TuningConfig:
     acceleration_feedforward: bool = False   # [RECON] tune a reference-acceleration feedforward too
     checkpoint_every: int = 4
     constraint_margin_db: float = 0.1   # every iterate's QFT margins exceed the tuner's requirement plus this
-                                        # (projection after each step; entries where the band leaves no room: the requirement)
+                                        # (projection after each step; entries where the band leaves no
+                                        # room: the requirement)
     qft_start: str = "auto"             # "auto": [design] if it verifies, else the QFT tuner; "config"; "tune"
     n_sobol: int = 32                   # template plants of the QFT constraint (nominal + vertices + Sobol)
     qft: str = "tune"                   # "tune": QFT controller/prefilter tuned under the bounds; "fixed": the
@@ -88,7 +90,7 @@ class TuningConfig:
         d = {} if d is None else table(d, "tuning")
         names = [f.name for f in fields(cls) if not f.name.startswith("seed_")] + ["seeds"]
         check_keys(d, names, "tuning")
-        kw = {}
+        kw: dict[str, Any] = {}
         for k, v in d.items():
             p = f"tuning.{k}"
             if k in ("steps", "train_plants", "train_wind", "validation_plants", "validation_wind",
@@ -162,8 +164,8 @@ def check_tuning_budget(cfg: TuningConfig, study) -> None:
     evaluation case (cases run one after another, so the largest one sets the peak)."""
     import math
 
-    from qftjax.config.budget import require_product_fits
     from optimize.joint.flights import CASES, EVAL_CASES
+    from qftjax.config.budget import require_product_fits
     from sims import scenarios as sc
     default = TuningConfig()
     rate = study.sim.pos_rate_hz

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import Any
 
 import jax
 import numpy as np
@@ -32,8 +33,8 @@ class CaseGeometry:
 
     name: str
     cfg: SimConfig
-    ref_tab: object
-    dist: object
+    ref_tab: Any
+    dist: Any
     windy: bool
     onset_s: float | None
     disturbed_axis: int          # 0 roll, 1 pitch (the hanging mass's axis)
@@ -64,9 +65,9 @@ def geometry(study, name: str, duration_s: float | None = None) -> CaseGeometry:
 @dataclass(frozen=True)
 class FlightSet:
     geo: CaseGeometry
-    params: object
-    wind: object
-    key: object
+    params: Any
+    wind: Any
+    key: Any
     seed: int
 
     @property

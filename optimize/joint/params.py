@@ -25,9 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qftjax.fuzzy import breakpoints_from_free, breakpoints_to_free, from_free, to_free
-from qftjax.linear.tf import TransferFunction
 from optimize.structures import PAPER_CONTROLLER, Structure
+from qftjax.fuzzy import breakpoints_from_free, from_free, to_free
+from qftjax.linear.tf import TransferFunction
 from sims.controllers.fuzzy_position import FuzzyAxisConfig, FuzzyPositionController
 from sims.controllers.qft_attitude import QFTAttitudeController
 from sims.rollout import ControllerStack

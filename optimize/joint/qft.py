@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, replace
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -35,7 +36,8 @@ def summary(ver: dict) -> dict:
         out[p["loop"]] = {"passed": bool(p["passed"]),
                           "worst_margin_db": {s["name"]: s["worst_margin_db"] for s in p["specs"]},
                           "all_stable": bool(p["stability"]["all_stable"]),
-                          "step_envelope": None if not p.get("step_envelope") else bool(p["step_envelope"].get("passed", True))}
+                          "step_envelope": (None if not p.get("step_envelope")
+                                            else bool(p["step_envelope"].get("passed", True)))}
     return out
 
 
@@ -63,7 +65,7 @@ class QFTConstraint:
     where the band leaves room for it (the tracking band closes at DC: entries with a reduced
     requirement keep it)."""
 
-    problem: object
+    problem: Any
     required_raw: np.ndarray      # the tuner's requirement per entry (dB)
     extra: np.ndarray             # the extra margin asked of each entry by the projection (dB)
     lo: np.ndarray                # box on θ_qft (the [design.tune] structure's bounds)

@@ -29,7 +29,7 @@ _HEADER = re.compile(r"^\s*\[\[?\s*([^\]]+?)\s*\]\]?\s*(#.*)?$")
 
 def _sections(lines):
     """[(name, start, end)]: each header line index and the end (exclusive) of its body."""
-    heads = [(i, m.group(1)) for i, l in enumerate(lines) if (m := _HEADER.match(l))]
+    heads = [(i, m.group(1)) for i, line in enumerate(lines) if (m := _HEADER.match(line))]
     out = []
     for j, (i, name) in enumerate(heads):
         out.append((name, i, heads[j + 1][0] if j + 1 < len(heads) else len(lines)))
@@ -43,7 +43,7 @@ def drop_section(text: str, name: str) -> str:
     for n, a, b in _sections(lines):
         if n == name or n.startswith(name + "."):
             keep[a:b] = False
-    return "\n".join(l for l, k in zip(lines, keep) if k) + "\n"
+    return "\n".join(line for line, k in zip(lines, keep) if k) + "\n"
 
 
 def set_keys(text: str, section: str, values: dict, note: str = "") -> str:
@@ -171,7 +171,8 @@ def plot_surfaces(path, before, after, ranges):
             out = out * (180 / np.pi if a != "z" else 1.0)
             ax = fig.add_subplot(2, 3, 3 * j + i + 1)
             cs = ax.contourf(E, R, out, levels=21, cmap="viridis")
-            fig.colorbar(cs, ax=ax, label="u_x (deg)" if a == "x" else "u_y (deg; roll = -u_y)" if a == "y" else "thrust (N)")
+            fig.colorbar(cs, ax=ax,
+                         label="u_x (deg)" if a == "x" else "u_y (deg; roll = -u_y)" if a == "y" else "thrust (N)")
             ax.set_xlabel("position error (m)")
             ax.set_ylabel("velocity error (m/s)")
             ax.set_title(f"{a} ({lab})")

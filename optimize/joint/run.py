@@ -93,7 +93,8 @@ def requirements(test: dict, passed: bool, history: list | None = None) -> dict:
             "position_estimate_below_arducopter": lt(t.get("position_aad_est_m"), a.get("position_aad_est_m")),
             "navigation_error_m": t.get("navigation_error_m"),
             "attitude_below_arducopter": lt(t["attitude_aad_deg"], a["attitude_aad_deg"]),
-            "hanging_mass_peak_le_20deg": None if t["hanging_mass_peak_deg"] is None else bool(t["hanging_mass_peak_deg"] <= 20.0),
+            "hanging_mass_peak_le_20deg": (None if t["hanging_mass_peak_deg"] is None
+                                           else bool(t["hanging_mass_peak_deg"] <= 20.0)),
             "recovery_le_1s": None if t["attenuation_time_s"] is None else bool(t["attenuation_time_s"] <= 1.0),
             "verifier_passed": bool(passed),
             "every_iterate_within_qft_bounds": None if not history else
@@ -144,9 +145,9 @@ def tune_study(study, out_dir, progress: bool = True, resume: bool = False, step
 
 
 def _finish(P, st, out: Path, t0: float, plots: bool) -> dict:
+    from qftjax.config import parse_toml
     from sims.scenarios import build_stacks
     from sims.study import parse_study
-    from qftjax.config import parse_toml
     study, tcfg = P.study, P.tcfg
     best = st["best"]
     theta = tr.jnp_tree(best["theta"]) if best is not None else P.theta0
@@ -166,7 +167,8 @@ def _finish(P, st, out: Path, t0: float, plots: bool) -> dict:
                            "(Euclidean; what the position loop controls and a flight log records), "
                            "position_aad_m = mean |true position - reference|, navigation_error_m = mean "
                            "|estimate - true position| (the floor of position_aad_m for a stack that tracks "
-                           "its estimate), attitude_aad_deg = mean |roll, pitch - setpoint|; hanging_mass_peak_deg = peak disturbed-axis attitude "
+                           "its estimate), attitude_aad_deg = mean |roll, pitch - setpoint|; "
+                           "hanging_mass_peak_deg = peak disturbed-axis attitude "
                            "error and attenuation_time_s = first time after the peak below max(10 % of "
                            "peak, 1 deg), hanging mass on the gimbal. untuned = the config's stack as "
                            "flown by simulate; start = the tuning's start (config fuzzy + start QFT design)"}

@@ -12,6 +12,7 @@ import pickle
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -33,7 +34,7 @@ CHECKPOINT = "checkpoint.pkl"
 class Problem:
     """Everything a run fixes before its first step (rebuilt identically on resume)."""
 
-    study: object
+    study: Any
     tcfg: TuningConfig
     template: pm.JointTemplate
     theta0: dict
@@ -43,7 +44,7 @@ class Problem:
     start_verdict: dict
     train_geos: list
     eval_geos: list
-    arducopter: object
+    arducopter: Any
     omega_max: float
 
 

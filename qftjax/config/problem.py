@@ -2,13 +2,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from qftjax.config.budget import DEFAULT_STARTS, check_problem_budget
 from qftjax.config.files import QFT_PRESETS, parse_toml, read_config_text, text_sha256
-from qftjax.config.schema import (boolean, check_keys, choice, integer, number, number_list,
-                                  numeric_leaves, table)
+from qftjax.config.schema import boolean, check_keys, choice, integer, number, number_list, numeric_leaves, table
 from qftjax.errors import QFTInputError
 from qftjax.linear.tf import TransferFunction
 from qftjax.loop import FILTER_MODES, SampledLoop
@@ -125,7 +125,7 @@ def parse_loop(d) -> SampledLoop:
     """``[loop]`` → SampledLoop; omit ``derivative_filter_hz``/``prewarp_rad_s`` for none."""
     check_keys(d, ("rate_hz", "derivative_filter_hz", "filter_mode", "computation_delay_samples",
                    "prewarp_rad_s"), "loop")
-    kw = {}
+    kw: dict[str, Any] = {}
     if "rate_hz" in d:
         kw["rate_hz"] = number(d["rate_hz"], "loop.rate_hz", lo=0, lo_open=True, unit="Hz")
     if "derivative_filter_hz" in d:
@@ -256,7 +256,7 @@ def _parse_verification(v) -> VerificationConfig:
                "verification",
                moved={"discrete": "the flown loop is described once, in [loop] (rate_hz, "
                                   "derivative_filter_hz, computation_delay_samples, prewarp_rad_s)"})
-    kw = {}
+    kw: dict[str, Any] = {}
     if "n_random" in v:
         kw["n_random"] = integer(v["n_random"], "verification.n_random", lo=0)
     if "seed" in v:
@@ -353,7 +353,8 @@ def parse_config(raw: dict, *, plant: UncertainPlant | None = None, extra_sectio
     number_list(d["frequencies_rad_s"], "design.frequencies_rad_s", min_length=0)
     freqs = check_frequencies(np.asarray(d["frequencies_rad_s"], float), "design.frequencies_rad_s")
     if np.any(np.diff(freqs) <= 0):
-        raise QFTInputError("design.frequencies_rad_s", d["frequencies_rad_s"], "strictly increasing frequencies (rad/s)")
+        raise QFTInputError("design.frequencies_rad_s", d["frequencies_rad_s"],
+                            "strictly increasing frequencies (rad/s)")
     if freqs.size > 1000:
         raise QFTInputError("design.frequencies_rad_s", f"{freqs.size} frequencies", "at most 1000 design frequencies")
     step = number(d.get("phase_step_deg", 1.0), "design.phase_step_deg", lo=0, lo_open=True, hi=30, unit="deg")

@@ -8,6 +8,7 @@ function per plant). Everything numeric is a leaf, so ``jit``, ``vmap`` and ``gr
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -21,6 +21,7 @@ integrator's length, growth along a limit vector stopped by :func:`pid2d_update_
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeVar, dataclass_transform
 
 import jax
 import jax.numpy as jnp
@@ -32,8 +33,11 @@ from sims.controllers.discrete import (
     safe_norm,
 )
 
+_T = TypeVar("_T")
 
-def _pytree(cls):
+
+@dataclass_transform(frozen_default=True)     # lets type checkers see the frozen dataclass
+def _pytree(cls: type[_T]) -> type[_T]:
     return jax.tree_util.register_dataclass(dataclass(frozen=True)(cls))
 
 

@@ -127,18 +127,44 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 
-from sims.controllers.ac_pid import (PID2DGains, PID2DState, PIDBasicGains, PIDBasicState, PIDGains,
-                                     PIDState, pid2d_init, pid2d_step, pid_basic_init,
-                                     pid_basic_step, pid_init, pid_step)
-# the parameter type, its presets and the .param parser (re-exported here: see __all__)
-from sims.controllers.ardu_params import (ARDUCOPTER_DEFAULT, IRIS_PLUS, NAMES, PRESETS,
-                                          ArduCopterParams, make_params, param_value,
-                                          parse_param_text)
-from sims.controllers.base import AttitudeSetpoint, Observation, Reference
-from sims.controllers.discrete import (inv_sqrt_controller, limit_accel_xy, limit_length,
-                                       lowpass_alpha, match_dtypes, safe_norm, sqrt_controller)
-from sims.controllers.limits import GRAVITY_MSS, RECON, authority
 from qftjax.errors import QFTInputError
+from sims.controllers.ac_pid import (
+    PID2DGains,
+    PID2DState,
+    PIDBasicGains,
+    PIDBasicState,
+    PIDGains,
+    PIDState,
+    pid2d_init,
+    pid2d_step,
+    pid_basic_init,
+    pid_basic_step,
+    pid_init,
+    pid_step,
+)
+
+# the parameter type, its presets and the .param parser (re-exported here: see __all__)
+from sims.controllers.ardu_params import (
+    ARDUCOPTER_DEFAULT,
+    IRIS_PLUS,
+    NAMES,
+    PRESETS,
+    ArduCopterParams,
+    make_params,
+    param_value,
+    parse_param_text,
+)
+from sims.controllers.base import AttitudeSetpoint, Observation, Reference
+from sims.controllers.discrete import (
+    inv_sqrt_controller,
+    limit_accel_xy,
+    limit_length,
+    lowpass_alpha,
+    match_dtypes,
+    safe_norm,
+    sqrt_controller,
+)
+from sims.controllers.limits import GRAVITY_MSS, RECON, authority
 
 CDEG = math.pi / 18000.0       # centi-degree → rad
 # AC_ATTITUDE_ACCEL_{RP,Y}_CONTROLLER_{MIN,MAX}_RADSS (40°/720° roll/pitch, 10°/120° yaw per s²)

@@ -9,13 +9,16 @@ x forward/east, y left/north, z up); body rates (p, q, r) in rad/s.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar, dataclass_transform
 
 import jax
 import jax.numpy as jnp
 
+_T = TypeVar("_T")
 
-def _pytree(cls):
+
+@dataclass_transform(frozen_default=True)     # lets type checkers see the frozen dataclass
+def _pytree(cls: type[_T]) -> type[_T]:
     return jax.tree_util.register_dataclass(dataclass(frozen=True)(cls))
 
 

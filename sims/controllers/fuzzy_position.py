@@ -27,15 +27,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sims.controllers.base import AttitudeSetpoint, Observation, Reference
 from qftjax.errors import require
-from qftjax.fuzzy import (DEFUZZ_METHODS, FuzzyController, N_LABELS, make_controller,
-                          recon_rules, validate_breakpoints, validate_rules)
+from qftjax.fuzzy import (
+    DEFUZZ_METHODS,
+    N_LABELS,
+    FuzzyController,
+    make_controller,
+    recon_rules,
+    validate_breakpoints,
+    validate_rules,
+)
+from sims.controllers.base import AttitudeSetpoint, Observation, Reference
 
 GRAVITY = 9.80665  # m/s^2
 _EVEN = (-1.0, -0.5, 0.0, 0.5, 1.0)
@@ -69,7 +77,7 @@ class FuzzyAxisConfig:
                    "integral_limit", "acceleration_feedforward")
         from qftjax.config.schema import check_keys
         check_keys(d, allowed, prefix)
-        kw = {}
+        kw: dict[str, Any] = {}
         for k in ("error_range_m", "rate_range_m_s"):
             v = d.get(k, getattr(base, k))
             require(_is_num(v) and math.isfinite(v) and v > 0, f"{prefix}.{k}", v,

@@ -49,17 +49,18 @@ times the frame's full-yaw torque (see :mod:`sims.controllers.limits`) is the ya
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from qftjax.errors import QFTInputError
+from qftjax.linear.kernels import tustin, tustin_constant
 from sims.controllers.ac_pid import PIDGains, PIDState, pid_init, pid_step
 from sims.controllers.base import AttitudeSetpoint, Observation
 from sims.controllers.discrete import match_dtypes
-from qftjax.linear.kernels import tustin, tustin_constant
 from sims.controllers.limits import max_torques_nm
-from qftjax.errors import QFTInputError
 
 _TAU_MAX = max_torques_nm()                 # [RECON] vehicle, ArduPilot-style authority
 
@@ -332,7 +333,7 @@ class AttitudeConfig:
     def from_dict(cls, d: dict | None) -> "AttitudeConfig":
         from qftjax.config.schema import check_keys, number, number_list
         d = check_keys({} if d is None else d, cls.__dataclass_fields__, "attitude", moved=_MOVED_TO_LOOP)
-        kw = {}
+        kw: dict[str, Any] = {}
         for k, v in d.items():
             f = f"attitude.{k}"
             if k == "torque_max_nm":

@@ -117,7 +117,8 @@ def _time_domain(study, cls_name, veh, wind, calm, idx, seed) -> dict:
         if cls_name == "hanging_mass" and c.name != "gimbal":
             continue
         windy, ev = c.windy, c.events
-        simcfg = replace(study.sim, duration_s=math.ceil(c.duration_s * study.sim.pos_rate_hz - 1e-9) / study.sim.pos_rate_hz,
+        simcfg = replace(study.sim,
+                         duration_s=math.ceil(c.duration_s * study.sim.pos_rate_hz - 1e-9) / study.sim.pos_rate_hz,
                          mode=c.mode, record_every=0 if cls_name == "square" else 1,
                          turbulence=study.sim.turbulence and windy)
         params = make_params({k: np.asarray(v)[idx] for k, v in veh.items()}, frame=study.vehicle.frame,
@@ -239,7 +240,8 @@ def hanging_mass_histories(study, n: int, seed: int, samples) -> dict:
     idx = np.asarray(samples, int)
     s = study.scenario("disturbance")
     case = next(c for c in scenario_cases("disturbance", s) if c.name == "gimbal")
-    simcfg = replace(study.sim, duration_s=math.ceil(case.duration_s * study.sim.pos_rate_hz - 1e-9) / study.sim.pos_rate_hz,
+    simcfg = replace(study.sim,
+                     duration_s=math.ceil(case.duration_s * study.sim.pos_rate_hz - 1e-9) / study.sim.pos_rate_hz,
                      mode=case.mode, record_every=1, turbulence=False)
     params = make_params({k: np.asarray(v)[idx] for k, v in veh.items()}, frame=study.vehicle.frame,
                          dtype=study.sim.jdtype)

@@ -4,6 +4,7 @@ results where it gives them: ≈ 20° hanging-mass peak attenuated in ≈ 1 s)."
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from qftjax.config.schema import boolean, check_keys, choice, integer, number, number_list, table
 from qftjax.errors import QFTInputError
@@ -56,7 +57,7 @@ class CertifyConfig:
     @classmethod
     def from_dict(cls, d: dict | None) -> "CertifyConfig":
         d = check_keys(table(d or {}, "certify"), tuple(cls.__dataclass_fields__), "certify")
-        kw = {}
+        kw: dict[str, Any] = {}
         for k, v in d.items():
             p = f"certify.{k}"
             if k in ("epsilon", "beta"):

@@ -23,7 +23,8 @@ def hanging_mass_worst_case(study, n_starts: int = 8, n_steps: int = 10, seed: i
     s = study.scenario("disturbance")
     case = next(c for c in scenario_cases("disturbance", s) if c.name == "gimbal")
     dist = case.disturbance
-    cfg = replace(study.sim, duration_s=math.ceil(case.duration_s * study.sim.pos_rate_hz - 1e-9) / study.sim.pos_rate_hz,
+    cfg = replace(study.sim,
+                  duration_s=math.ceil(case.duration_s * study.sim.pos_rate_hz - 1e-9) / study.sim.pos_rate_hz,
                   mode=case.mode, record_every=1, turbulence=False, sensor_noise=False, remat_tick=True)
     stack = build_stacks(study)[0]["qft_fuzzy"]
     nom = study.vehicle.nominal_dict()

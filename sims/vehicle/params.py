@@ -188,7 +188,7 @@ class VehicleConfig:
                 box[k] = (number(v, f"vehicle.{k}", lo=lo, lo_open=strict), None)
         cfg = cls(box=box, frame=frame, tie_roll_pitch=tie)
         cfg.nominal_params(validate=True)
-        for k, (nom, rng) in box.items():
+        for k, (_nom, rng) in box.items():
             if rng is not None:
                 make_params({k: np.array(rng)}, frame=frame)  # range ends must be physical too
         return cfg
