@@ -105,8 +105,8 @@ def stage_simulate(name: str):
 
 
 def _scenario_headline(m: dict) -> dict:
-    keys = ("n_samples", "n_ok", "att_aad_deg", "pos_aad_m", "pos_aad_norm_m", "pos_aad_est_m", "att_peak_deg",
-            "tilt_peak_deg", "recovery_time_s", "recovery_definition", "sat_fraction", "envelope")
+    keys = ("n_samples", "n_ok", "att_aad_deg", "pos_aad_m", "pos_aad_norm_m", "pos_aad_est_m", "nav_err_aad_m",
+            "att_peak_deg", "tilt_peak_deg", "recovery_time_s", "recovery_definition", "sat_fraction", "envelope")
     return {k: m[k] for k in keys if k in m}
 
 
