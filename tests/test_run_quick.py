@@ -60,10 +60,16 @@ def test_report_json_fields_for_tools(quick_run):
     pc = rep["paper_comparison"]
     sq = json.loads((out / "simulate_square" / "summary.json").read_text())
     case = next(iter(sq["cases"].values()))
-    for key, stage_key in (("attitude_aad_deg", "att_aad_deg"), ("position_aad_m", "pos_aad_m")):
+    # with navigation the position headline is the estimate's AAD (what a flight log records), the
+    # true position's AAD and the navigation floor beside it
+    assert pc["position_aad_m"]["measure"] == "estimate"
+    for key, stage_key in (("attitude_aad_deg", "att_aad_deg"), ("position_aad_m", "pos_aad_est_m")):
         assert set(pc[key]) >= {"qft", "arducopter", "paper_qft", "paper_arducopter"}
         for ours, stack in (("qft", "qft_fuzzy"), ("arducopter", "arducopter")):   # the square stage's numbers
             assert pc[key][ours] == pytest.approx(float(np.mean(case[stack][stage_key])), rel=1e-12)
+    for sub, stage_key in (("true_position", "pos_aad_m"), ("navigation_floor", "nav_err_aad_m")):
+        for ours, stack in (("qft", "qft_fuzzy"), ("arducopter", "arducopter")):
+            assert pc["position_aad_m"][sub][ours] == pytest.approx(float(np.mean(case[stack][stage_key])), rel=1e-12)
     assert (pc["attitude_aad_deg"]["paper_qft"], pc["attitude_aad_deg"]["paper_arducopter"]) == (0.51, 1.28)
     assert (pc["position_aad_m"]["paper_qft"], pc["position_aad_m"]["paper_arducopter"]) == (0.66, 1.05)
     q, a = pc["position_aad_m"]["qft"], pc["position_aad_m"]["arducopter"]
@@ -79,7 +85,7 @@ def test_report_json_fields_for_tools(quick_run):
     assert not c["certified"]                  # 48 samples cannot certify eps = 0.01, beta = 1e-6
     assert rep["config"]["reconstructed"] is True and rep["config"]["quick"] is True
     # the numbers are the stages' numbers
-    assert q == pytest.approx(sum(case["qft_fuzzy"]["pos_aad_m"]) / 3)
+    assert q == pytest.approx(sum(case["qft_fuzzy"]["pos_aad_est_m"]) / 3)
     cert = json.loads((out / "certify" / "certificate.json").read_text())
     assert c["violation_upper_bound"] == pytest.approx(cert["violation_upper_bound"])
 
