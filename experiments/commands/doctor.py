@@ -93,7 +93,8 @@ def check_compile_cache(path: str | None) -> dict:
 
 def check_ray(address: str | None) -> dict:
     if importlib.util.find_spec("ray") is None:
-        return _ok("ray_cluster", False, "ray not installed")
+        from qftjax.optional import install_command
+        return _ok("ray_cluster", False, f"ray not installed ({install_command('ray')})")
     import ray
     t0 = time.perf_counter()
     try:

@@ -61,9 +61,9 @@ def start_design(study, how: str, samples, progress: bool = False):
 class QFTConstraint:
     """The QFT bounds as constraints on θ_qft = [controller θ, prefilter θ]:
     ``margins(θ)`` = signed bound distance − requirement (dB; ≥ 0: every bound of the continuous
-    and the sampled loop holds), the projection target ``target`` = requirement + ``margin_db``
-    where the band leaves room for it (the tracking band closes at DC: entries with a reduced
-    requirement keep it)."""
+    and the sampled loop holds); the projection asks each entry for its requirement plus ``extra``
+    (``margin_db`` where the band leaves room for it: the tracking band closes at DC, so entries
+    with a reduced requirement get less or none)."""
 
     problem: Any
     required_raw: np.ndarray      # the tuner's requirement per entry (dB)
@@ -95,11 +95,6 @@ class QFTConstraint:
         lc, hc = controller_structure.bounds(root)
         lp, hp = prefilter_structure.bounds(root)
         return cls(pr, req, extra, np.concatenate([lc, lp]), np.concatenate([hc, hp]))
-
-    @property
-    def required(self) -> np.ndarray:
-        """Requirement plus the extra margin (what the projection asks for)."""
-        return self.required_raw + self.extra
 
     def raw_margins(self, th):
         return self.problem.constraint_fn()(th, self.problem.data) - jnp.asarray(self.required_raw)
@@ -138,7 +133,7 @@ class QFTConstraint:
         free = np.ones(x_f.size, bool) if free is None else np.asarray(free, bool)
         y = np.where(free, np.clip(np.asarray(target, np.float64), self.lo, self.hi), x_f)
         g_y = np.asarray(gfun(jnp.asarray(y)))
-        rec = {"moved_db": 0.0, "method": "none"}
+        rec: dict = {"method": "none"}
         if np.min(g_y) >= 0.0:
             return y, dict(rec, min_margin_db=float(np.min(g_y + self.extra)))
         idx = np.flatnonzero(free)

@@ -293,9 +293,8 @@ def stop_reason(t: TuningConfig, st: dict, elapsed_s: float) -> str | None:
     without a better verified validation loss (early stopping), or ``budget_s`` that the next
     step (at the mean time per step so far, validations included) would overrun."""
     if t.patience:
-        val = [v for v in st["validation"]]
         b = st["best"]
-        since = [v for v in val if b is None or v["step"] > b["step"]]
+        since = [v for v in st["validation"] if b is None or v["step"] > b["step"]]
         if len(since) >= t.patience:
             return f"early stopping: {len(since)} validations without a better verified one"
     if t.budget_s is not None and st["step"] > 0:
