@@ -5,15 +5,16 @@ vectorised solver (vmap over family × starts).
 round by round, but each round's search stage (the expensive gradient multi-start solve of
 :mod:`optimize.solver`) runs for every member at once: the problem data (templates, bounds,
 dense responses), search boxes, required margins and starts of all members are stacked on a
-leading *family* axis and every solver step is one jitted call of the same kernels vmapped over
-(members, starts). XLA may round a vmapped batch differently from the one-member solver (seen
-on CPU for some batch sizes and problems), and the multi-start non-convex search can turn that
-round-off into another local optimum of similar HF gain: see the benchmark
-``experiments/benchmarks/sweep_family.py``. The other stages (the Sobol screen, the SLSQP polish,
-prefilter fit, worst-case search, classical verification, template augmentation) run member by
-member with the tuner's own functions; with the polish on they are most of a member's time.
-On CPU the vmapped solve costs more per member than the one-member solver (which already
-batches its starts), so ``qftjax sweep --mode auto`` tunes one by one there.
+leading *family* axis, and the one solver loop (:func:`optimize.solver.solve_members`, the same
+loop a single problem runs) drives the same kernels vmapped over (members, starts). XLA may
+round a vmapped batch differently from the one-member kernels (seen on CPU for some batch sizes
+and problems), and the multi-start non-convex search can turn that round-off into another local
+optimum of similar HF gain: see the benchmark ``experiments/benchmarks/sweep_family.py``. The
+other stages (the Sobol screen, the SLSQP polish, prefilter fit, worst-case search, classical
+verification, template augmentation) run member by member with the tuner's own functions; with
+the polish on they are most of a member's time. On CPU the vmapped solve costs more per member
+than the one-member solver (which already batches its starts), so ``qftjax sweep --mode auto``
+tunes one by one there.
 
 Equivalence with one-by-one tuning: every member runs exactly the iterations it would run
 alone — the solver's early stops (outer loop, L-BFGS polish) are decided per member, and a
@@ -45,48 +46,13 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from optimize.constraints import constraint_fn
-from optimize.solver import SolverOptions, SolverStats, as_f64, best_feasible, compile_kernels, keep_best
+from optimize.solver import BatchKernels, SolverOptions, as_f64, batch_kernels, compile_kernels, pow2, solve_members
 from qftjax.errors import QFTInputError
 
 __all__ = ["BATCHINGS", "FamilyMember", "make_family_solver", "plan_modes", "tune_family"]
 
 
 # ---------------------------------------------------------------------------- the family solver
-
-@dataclass(frozen=True)
-class _FamilyKernels:
-    """The per-problem solver kernels (:func:`optimize.solver.compile_kernels`) vmapped over a leading
-    family axis: every argument carries it (data, box and required margins included)."""
-
-    opts: SolverOptions
-    constraints: Any
-    vg: Any              # (theta (V,B,n), lam (V,B,M), rho (V,B), data (V,...)) -> ((L, (f, c)), grad)
-    adam_init: Any
-    lbfgs_init: Any
-    adam_step: Any
-    lbfgs_step: Any
-    keep: Any
-    select: Any          # (active (V,), new, old) -> new where active else old (any pytree)
-
-
-def _take(tree, ids):
-    """Rows ``ids`` of every leaf (the family axis)."""
-    ix = jnp.asarray(ids)
-    return jax.tree_util.tree_map(lambda x: x[ix], tree)
-
-
-def _scatter(full, ids, part):
-    """``full`` with rows ``ids`` replaced by ``part`` (the first row of a repeated member)."""
-    ids = np.asarray(ids)
-    first = np.unique(ids, return_index=True)[1]
-    ix, rows = jnp.asarray(ids[first]), jnp.asarray(first)
-    return jax.tree_util.tree_map(lambda f, x: f.at[ix].set(x[rows]), full, part)
-
-
-def _select(active, new, old):
-    return jax.tree_util.tree_map(
-        lambda a, b: jnp.where(jnp.reshape(active, active.shape + (1,) * (a.ndim - 1)), a, b), new, old)
-
 
 BATCHINGS = ("auto", "vmap")
 
@@ -100,157 +66,31 @@ def _batching(batching: str | None) -> str:
     return "vmap"
 
 
-def _over_members(fn, batching: str):
-    return jax.vmap(fn)
-
-
 def make_family_solver(objective, constraints, opts: SolverOptions, batching: str | None = None):
     """``solve(theta0 (V, B, n), data (stacked, leading V), lo (V, n), hi (V, n), required (V, M),
     progress=None, feasibility=None, short=None) -> (theta (V,B,n), f (V,B), min_margin (V,B),
     [SolverStats] * V)`` (the flags per member, as ``make_solver``'s) and
     ``evaluate(theta (V,B,n), data, required (V,M)) -> (f, min_margin)``: member v's result is
     :func:`optimize.solver.make_solver`'s ``solve(theta0[v], data[v], bounds=(lo[v], hi[v]),
-    required=required[v])`` (the same kernels, iterations and early stops)."""
-    K = compile_kernels(objective, constraints, opts)
-    over = lambda fn: jax.jit(_over_members(fn, _batching(batching)))   # noqa: E731
-    FK = _FamilyKernels(opts, constraints, over(K.vg), jax.vmap(jax.vmap(K.adam.init)),
-                        jax.vmap(jax.vmap(K.lbfgs.init)), over(K.adam_step), over(K.lbfgs_step), over(keep_best),
-                        jax.jit(_select))
+    required=required[v])``: the same loop (:func:`optimize.solver.solve_members`) on the same
+    kernels vmapped over the members, with the same iterations and early stops."""
+    _batching(batching)
+    BK = batch_kernels(compile_kernels(objective, constraints, opts))
 
     def solve(theta0, data, lo, hi, required, progress=None, feasibility=None, short=None):
-        return _solve_family(FK, theta0, data, lo, hi, required, progress, feasibility, short)
+        return solve_members(BK, theta0, data, lo, hi, required, progress, feasibility, short)
 
     def evaluate(theta, data, required):
-        return _evaluate_family(FK, theta, data, required)
+        return _evaluate_family(BK, theta, data, required)
     return solve, evaluate
 
 
-def _member0(data):
-    return jax.tree_util.tree_map(lambda x: x[0], data)
-
-
-def _n_constraints(FK: _FamilyKernels, theta, data) -> int:
-    return jax.eval_shape(FK.constraints, theta[0, 0], _member0(data)).shape[0]
-
-
-def _evaluate_family(FK: _FamilyKernels, theta, data, required):
+def _evaluate_family(BK: BatchKernels, theta, data, required):
     theta = as_f64(theta)
     V, B = theta.shape[:2]
-    M = _n_constraints(FK, theta, data)
-    _, (f, c) = FK.vg(theta, as_f64(np.zeros((V, B, M))), as_f64(np.ones((V, B))), data)[0]
+    M = jax.eval_shape(BK.constraints, theta[0, 0], jax.tree_util.tree_map(lambda x: x[0], data)).shape[0]
+    _, (f, c) = BK.vg(theta, as_f64(np.zeros((V, B, M))), as_f64(np.ones((V, B))), data)[0]
     return np.asarray(f), np.asarray(jnp.min(c - as_f64(required)[:, None, :], -1))
-
-
-def _adam_loop(FK, P, theta, best, lam, rho, n: int):
-    st = FK.adam_init(theta)
-    for _ in range(n):
-        (_, (f, c)), g = FK.vg(theta, lam, rho, P["data"])
-        theta, st, best = FK.adam_step(theta, g, st, f, c, best, P["lo"], P["hi"], P["req"])
-    return theta, best
-
-
-def _multiplier_update(FK, P, theta, lam, rho, prev):
-    opts = FK.opts
-    (_, (f, c)), _ = FK.vg(theta, lam, rho, P["data"])
-    cm = c - opts.margin_db
-    lam = jnp.maximum(0.0, lam - rho[..., None] * cm)
-    worst = jnp.min(cm, -1)
-    rho = jnp.where(worst < jnp.minimum(0.0, 0.5 * prev), jnp.minimum(rho * 4.0, opts.rho_max), rho)
-    return lam, rho, worst
-
-
-def _solve_family(FK: _FamilyKernels, theta0, data, lo, hi, required, progress=None, feasibility=None, short=None):
-    """:func:`optimize.solver._solve` with a family axis; early stops per member (a stopped
-    member's state is frozen). ``feasibility`` / ``short`` (V,) bool: the solver's flags per member
-    (default True / False)."""
-    opts = FK.opts
-    theta = as_f64(theta0)
-    V, B, n = theta.shape
-    lo, hi = as_f64(lo), as_f64(hi)
-    theta = jnp.clip(theta, lo[:, None], hi[:, None])
-    M = _n_constraints(FK, theta, data)
-    P = {"data": data, "lo": lo, "hi": hi, "req": as_f64(required)}
-    lam = as_f64(np.zeros((V, B, M)))
-    rho = as_f64(np.full((V, B), opts.rho0))
-    best = (theta, as_f64(np.full((V, B), np.inf)), as_f64(np.full((V, B), -np.inf)))
-    n_adam = np.zeros(V, int)
-    feas = np.ones(V, bool) if feasibility is None else np.asarray(feasibility, bool)
-    short = np.zeros(V, bool) if short is None else np.asarray(short, bool)
-    min_batch = max(1, V // 8)
-    if opts.n_feasibility and feas.any():      # phase 1, in a batch of the members that run it
-        ids1 = _batch_ids(np.flatnonzero(feas), V, min_batch)
-        P1 = {key: _take(v, ids1) for key, v in P.items()}
-        th1, best1 = _adam_loop(FK, P1, _take(theta, ids1), _take(best, ids1), _take(lam, ids1),
-                                as_f64(np.full((len(ids1), B), opts.rho_max)), opts.n_feasibility)
-        th1 = jnp.where((best1[2] >= 0)[..., None], best1[0], th1)
-        theta, best = _scatter((theta, best), ids1, (th1, best1))
-        n_adam[feas] += opts.n_feasibility
-    # augmented-Lagrangian outer loop, stationary stop per member; once the running members fit a
-    # smaller batch (a power of two, at least V / 8: a few compiled sizes) they move to it, the
-    # others keep their final state
-    prev = as_f64(np.full((V, B), -np.inf))
-    hist = [[] for _ in range(V)]
-    active = np.ones(V, bool)
-    state = (theta, best, lam, rho, prev)       # of every member (rows of the batch ``ids`` are current)
-    ids = np.arange(V)                          # batch row -> member (padding rows repeat one)
-    Pc, cur = P, state
-    for k in range(opts.n_outer):
-        if not active.any():
-            break
-        state, ids, Pc, cur = _rebatch(state, ids, Pc, cur, P, np.flatnonzero(active), V, min_batch)
-        theta, best, lam, rho, prev = cur
-        th2, best2 = _adam_loop(FK, Pc, theta, best, lam, rho, opts.n_inner)
-        lam2, rho2, prev2 = _multiplier_update(FK, Pc, th2, lam, rho, prev)
-        cur = FK.select(jnp.asarray(active[ids]), (th2, best2, lam2, rho2, prev2), cur)
-        bf, bc = np.asarray(cur[1][1]), np.asarray(cur[1][2])
-        for row, v in _active_rows(ids, active):
-            h = hist[v]
-            h.append(best_feasible(bf[row], bc[row]))
-            n_adam[v] += opts.n_inner
-            if short[v] or (k + 1 >= opts.min_outer and np.isfinite(h[-1]) and len(h) >= 2
-                            and abs(h[-1] - h[-2]) < opts.stop_tol_db):
-                active[v] = False
-        if progress is not None:
-            progress(opts.n_inner, bf, bc)
-    theta, best, lam, rho, prev = _scatter(state, ids, cur)
-    # L-BFGS polish from each start's best point, stationary stop per member, in a batch of the
-    # members still polishing (a short solve has no L-BFGS phase); the batch shrinks as above
-    theta_outer, theta = theta, best[0]
-    active = ~short
-    n_lb = np.zeros(V, int)
-    last = [None] * V
-    full = (theta, FK.lbfgs_init(theta), best)
-    ids, Pc, cur = np.arange(V), P, full
-    for i in range(opts.lbfgs_steps):
-        if not active.any():
-            break
-        run = np.flatnonzero(active)
-        full, ids, Pc, cur = _rebatch(full, ids, Pc, cur, P, run, V, min_batch)
-        th_c, st_c, best_c = cur
-        (_, (f, c)), g = FK.vg(th_c, *_take((lam, rho), ids), Pc["data"])
-        th2, st2, best2 = FK.lbfgs_step(th_c, g, st_c, f, c, best_c, Pc["lo"], Pc["hi"], Pc["req"])
-        cur = FK.select(jnp.asarray(active[ids]), (th2, st2, best2), cur)
-        n_lb[run] += 1
-        if i % 5 == 4:
-            bf, bc = np.asarray(cur[2][1]), np.asarray(cur[2][2])
-            for row, v in _active_rows(ids, active):
-                top = np.sort(np.where(bc[row] >= 0, bf[row], np.inf))[:opts.n_polish]
-                fin = np.isfinite(top)
-                if (last[v] is not None and fin.any() and np.array_equal(fin, np.isfinite(last[v]))
-                        and np.max(np.abs(top[fin] - last[v][fin])) < 1e-3):
-                    active[v] = False
-                else:
-                    last[v] = top
-    theta, _, best = _scatter(full, ids, cur)
-    theta = FK.select(jnp.asarray(short), theta_outer, theta)   # a short solve's last iterate is a candidate too
-    (_, (f, c)), _ = FK.vg(theta, lam, rho, data)
-    best = FK.keep(best, theta, f, c, P["req"])
-    best_th, best_f, best_c = (np.asarray(x) for x in best)
-    if progress is not None:
-        progress(opts.lbfgs_steps, best_f, best_c)
-    stats = [SolverStats(len(h), int(na), int(nl), tuple(None if not np.isfinite(x) else x for x in h))
-             for h, na, nl in zip(hist, n_adam, n_lb)]
-    return best_th, best_f, best_c, stats
 
 
 _FAMILY_SOLVERS: dict = {}
@@ -288,37 +128,6 @@ def _signature(S, problem) -> tuple:
     leaves, tree = jax.tree_util.tree_flatten(problem.data)
     return (S.structure, S.pf, S.options.solver, np.shape(S.seeds), np.shape(problem.required), tree,
             tuple((np.shape(x), jnp.result_type(x)) for x in leaves))
-
-
-def _pow2(n: int) -> int:
-    return 1 << max(0, int(n - 1).bit_length())
-
-
-def _active_rows(ids, active):
-    """(batch row, member) of the first row of each still-active member in the batch ``ids``."""
-    seen = set()
-    for row, v in enumerate(ids):
-        if active[v] and v not in seen:
-            seen.add(v)
-            yield row, int(v)
-
-
-def _rebatch(full, ids, Pc, cur, P, run, V: int, min_batch: int):
-    """Move the members ``run`` to a smaller batch when :func:`_batch_ids` gives one: returns
-    (every member's state with the batch's rows written back, new batch rows, the batch's problem
-    data, the batch's state); unchanged when the batch would not shrink."""
-    new = _batch_ids(run, V, min_batch)
-    if len(new) >= len(ids):
-        return full, ids, Pc, cur
-    full = _scatter(full, ids, cur)
-    return full, new, {key: _take(v, new) for key, v in P.items()}, _take(full, new)
-
-
-def _batch_ids(run, V: int, min_batch: int) -> np.ndarray:
-    """Batch rows for the members ``run`` of a family of ``V``: the members, padded (repeating
-    the first) to a power of two of at least ``min_batch`` (at most V): a few compiled sizes."""
-    size = min(V, max(_pow2(len(run)), min_batch))
-    return np.concatenate([run, np.repeat(run[:1], size - len(run))]).astype(int)
 
 
 def _stack(trees):
@@ -415,7 +224,7 @@ def _padded(n: int, r: int, batching: str) -> int:
     """Family axis of a solve of ``n`` members in round ``r``: the next power of two, so a
     handful of compiled sizes serve every round (and vmapped batches of some sizes, e.g. 3, round
     the gradients differently from the one-member solver)."""
-    return _pow2(n)
+    return pow2(n)
 
 
 def _family_search(Ss, sts, problems, idx, r: int, bar, recs, batching=None):
