@@ -78,6 +78,7 @@ def loop_constraints(structure: Structure, theta, lp: LoopData, prefilter: Struc
             if thF is None:
                 out.append(jnp.where(mask, wdb[0] - wdb[1] - (jnp.max(tdb, 0) - jnp.min(tdb, 0)), 200.0))
             else:
+                assert prefilter is not None  # thF is set only with a prefilter
                 wF = lp.w_dense if lp.disc is None else lp.disc.warp(lp.w_dense, jnp)
                 Fr = prefilter.freqresp(thF, wF)
                 ft = tdb + closed_loop.db(Fr, jnp)[None]
@@ -123,16 +124,17 @@ def constraint_fn(structure, prefilter=None):
     return _FN_CACHE[key]
 
 
-def bound_margins_db(arrays, phases_deg: np.ndarray, L0):
+def bound_margins_db(arrays, phases_deg: tuple[float, float, int], L0):
     """Signed distance (dB, > 0 inside) of L0 (K,) from each spec's bound (S, K): the exact
-    (unsmoothed) form of ``qftjax.bounds.loop_margins_db``, with a static phase grid so it jits."""
+    (unsmoothed) form of ``qftjax.bounds.loop_margins_db``, with a static phase grid so it jits
+    (``phases_deg``: (first, last, count), as :attr:`LoopData.phase_span`)."""
     m = gain_db(L0)
     LO, HI, BLO, BHI = bounds_at_phase(arrays, phases_deg, L0)
     band = jnp.maximum(BLO - m, m - BHI)
     return jnp.minimum(jnp.minimum(m - LO, HI - m), band)
 
 
-def bounds_at_phase(arrays, phases_deg: tuple, L0):
+def bounds_at_phase(arrays, phases_deg: tuple[float, float, int], L0):
     """Each spec's bound (S, K) at the phase of L0 (K,), linear in phase between grid points:
     (lower edge LO, upper edge HI, forbidden band BLO..BHI), dB. The magnitude of L0 does not
     enter (a gain change moves L0 along its bound's magnitude axis)."""
@@ -209,7 +211,7 @@ def describe_violation(problem: Problem, margins, top: int = 5) -> list[dict]:
     """The most violated constraints: which bound (or dense spec) at which frequency blocks."""
     m = np.asarray(margins)
     order = np.argsort(m)[:top]
-    out = []
+    out: list[dict] = []
     for i in order:
         if m[i] >= 0 and out:
             break

@@ -176,7 +176,7 @@ def tune_family(members, progress: bool = True, verify_result: bool = True, on_d
     total = sum(S.options.max_rounds * (S.options.solver.n_outer * S.options.solver.n_inner
                                         + S.options.solver.lbfgs_steps) for S in Ss)
     bar = tqdm(total=total, desc=f"tuning a family of {len(members)}", unit="it", disable=not progress, leave=False)
-    results = [None] * len(members)
+    results: list = [None] * len(members)
     running = list(range(len(members)))
     r = 0
     while running:

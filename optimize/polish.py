@@ -14,6 +14,8 @@ active set's edge) is first restored by raising the gain in small steps.
 """
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -69,7 +71,7 @@ def polish(objective, constraints, key, theta0: np.ndarray, data, required, boun
         full = rq >= np.max(np.asarray(required, np.float64)) - 1e-12
         slack = np.where(full, np.maximum(margin_db - rq, 1e-9),
                          np.where(c0[act] > 0, np.minimum(margin_db - rq, 0.5 * c0[act]), 1e-9))
-        rec = {"start_db": float(f0), "start_margin_db": float(np.min(c0))}
+        rec: dict[str, Any] = {"start_db": float(f0), "start_margin_db": float(np.min(c0))}
         x, f1, c1, sl = np.clip(th0, lo, hi), f0, c0, slack.copy()
         for attempt in range(2):     # a second pass from the end point, asking more of what fell short
             cons = {"type": "ineq", "fun": lambda z, sl=sl: fval(z)[1] - sl, "jac": lambda z: jval(z)[1]}
@@ -95,10 +97,14 @@ def polish(objective, constraints, key, theta0: np.ndarray, data, required, boun
         # that has it, even at a higher objective
         short0 = np.min(c0[act] - slack) < -1e-6 if act.size else False
         if ok1 and (not ok0 or f1 <= f0 or (short0 and np.min(c1[act] - slack) >= -1e-6)):
-            out_th.append(x), out_f.append(float(f1)), out_c.append(float(np.min(c1)))
+            out_th.append(x)
+            out_f.append(float(f1))
+            out_c.append(float(np.min(c1)))
             rec.update({"end_db": float(f1), "end_margin_db": float(np.min(c1)), "accepted": True})
         else:
-            out_th.append(th0), out_f.append(float(f0)), out_c.append(float(np.min(c0)))
+            out_th.append(th0)
+            out_f.append(float(f0))
+            out_c.append(float(np.min(c0)))
             rec.update({"end_db": float(f1), "end_margin_db": float(np.min(c1)), "accepted": False})
         recs.append(rec)
     return np.asarray(out_th), np.asarray(out_f), np.asarray(out_c), recs

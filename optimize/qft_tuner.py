@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import jax.numpy as jnp
 import numpy as np
@@ -88,7 +88,8 @@ class TuneOptions:
         if unknown:
             k = sorted(unknown)[0]
             raise QFTInputError(f"{field}.{k}", d[k], f"allowed keys: {sorted(_OPTION_KEYS | set(STRUCTURE_KEYS))}")
-        kw, sk = {}, {}
+        kw: dict[str, Any] = {}     # keyword arguments of TuneOptions
+        sk: dict[str, Any] = {}     # ... and of SolverOptions
         for k in ("n_starts", "seed", "max_rounds", "n_sobol", "n_dense", "n_verify_random", "worst_case_random",
                   "prefilter_plants", "n_screen", "n_polish"):
             if k in d:
@@ -153,6 +154,13 @@ class TuneResult:
     verification: dict | None
     initial_controller: TransferFunction
     diagnosis: list = field(default_factory=list)
+    if TYPE_CHECKING:
+        # set after construction by tune_result (and tune); not fields: to_json reads them with getattr
+        proof: list = field(init=False)
+        advice: str | None = field(init=False)
+        search_time_s: float = field(init=False)
+        verify_time_s: float = field(init=False)
+        resumed_from: dict | None = field(init=False)
 
     def to_json(self) -> dict:
         return {"status": self.status, "passed": self.passed, "hf_gain": self.hf_gain,
@@ -253,8 +261,8 @@ class TuneState:
     margin_fn: Any = None            # optimize.worst_plant_search.MarginFn of the worst-case search, built once
 
 
-def setup_tuning(plant, specs, design_omegas, structure: Structure, options: TuneOptions, reference
-                 ) -> TuneSetup:
+def setup_tuning(plant, specs, design_omegas, structure: Structure, options: TuneOptions,
+                 reference: tuple[TransferFunction | None, TransferFunction | None] | None) -> TuneSetup:
     """Objective, constraints, the (cached) compiled solver, starts and box of a tuning run."""
     has_tracking = any(s.kind == "tracking" for s in specs)
     pf = options.prefilter if has_tracking else None
@@ -422,6 +430,7 @@ def search_record(S: TuneSetup, st: TuneState, r: int, theta, f, c, stats) -> di
 def _fit_prefilter(S: TuneSetup, st: TuneState, r: int, n_cap: int, C, rec: dict):
     """Prefilter: band + step envelope on a fresh plant draw; sets ``st.F_theta`` and ``st.best``."""
     o, nC = S.options, S.nC
+    assert st.best is not None and S.pf is not None  # after the round's search; only with a prefilter
     thC = st.best[:nC]
     vs = concat_samples(st.samples, S.plant.box.sample(o.prefilter_plants + n_cap - n_samples(st.samples),
                                                        "uniform", seed=o.seed + 5 + r))
@@ -471,6 +480,7 @@ def _augment(S: TuneSetup, st: TuneState, bad: dict):
     """Next round: the violating plants join the template; starts = the best half of this
     round's points plus the leading classical seeds."""
     n = S.options.n_starts
+    assert st.theta is not None and st.f is not None and st.c is not None  # set by search_record
     st.samples = concat_samples(st.samples, _dedupe(bad, 8))
     order = np.argsort(np.where(st.c >= 0, st.f, np.inf))
     st.theta0 = np.concatenate([st.theta[order[: n // 2]], S.seeds[: n - n // 2]])
@@ -483,6 +493,7 @@ def finish_round(S: TuneSetup, st: TuneState, r: int, problem, n_cap: int, rec: 
     o = S.options
     last = r == o.max_rounds - 1
     tr0, tb, ts = times
+    assert st.c is not None and st.best is not None  # set by the round's search (search_record)
     if not np.any(st.c >= 0):
         rec["blocking"] = describe_violation(problem,
                                              np.asarray(S.cfn(jnp.asarray(st.best), problem.data)) - problem.required)
@@ -515,6 +526,8 @@ def finish_round(S: TuneSetup, st: TuneState, r: int, problem, n_cap: int, rec: 
 def tune_result(S: TuneSetup, st: TuneState, t0: float) -> TuneResult:
     """The TuneResult of the last round (status, diagnosis, timings)."""
     structure, pf, nC, best, F_theta, ver = S.structure, S.pf, S.nC, st.best, st.F_theta, st.ver
+    assert best is not None and st.f is not None and st.c is not None  # set by search_record
+    assert st.init_theta is not None  # set by set_initial in round 1's search
     rounds = st.rounds
     passed = bool(ver is not None and ver["passed"])
     none_found = bool(rounds) and rounds[-1]["n_feasible_starts"] == 0
@@ -528,7 +541,9 @@ def tune_result(S: TuneSetup, st: TuneState, t0: float) -> TuneResult:
         diag = diag + _verifier_failures(ver)
     per_start = [float(v) if ok else None for v, ok in zip(st.f, st.c >= 0)]
     wall = time.perf_counter() - t0
-    res = TuneResult(controller_tf(structure, best[:nC]), None if F_theta is None else prefilter_tf(pf, F_theta),
+    # F_theta is set (by _fit_prefilter) only with a prefilter structure
+    res = TuneResult(controller_tf(structure, best[:nC]),
+                     None if F_theta is None else prefilter_tf(cast(Structure, pf), F_theta),
                      float(np.asarray(jitted(structure, "hf_gain")(jnp.asarray(np.asarray(best[:nC], np.float64))))),
                      structure, np.asarray(best[:nC]),
                      pf if F_theta is not None else None, F_theta, passed, status, per_start, rounds,

@@ -209,11 +209,12 @@ def tracking_band_fn(structure):
 _PAIR: dict = {}
 
 
-def pair_prefilters(structure, pf, theta_c: np.ndarray, theta_f: np.ndarray, data, box_f, n: int,
-                    seed: int) -> np.ndarray:
+def pair_prefilters(structure, pf, theta_c: np.ndarray, theta_f: np.ndarray, data,
+                    box_f: tuple[np.ndarray, np.ndarray], n: int, seed: int) -> np.ndarray:
     """Joint starts: each controller row of ``theta_c`` with the prefilter, among the starts
-    ``theta_f`` and ``n`` Sobol points of ``box_f``, whose |F| sits deepest inside that
-    controller's tracking band (:func:`tracking_band_fn`; the worst dense frequency counts)."""
+    ``theta_f`` and ``n`` Sobol points of ``box_f`` ((lo, hi), :func:`screening_box`), whose |F|
+    sits deepest inside that controller's tracking band (:func:`tracking_band_fn`; the worst
+    dense frequency counts)."""
     key = (structure, pf)
     if key not in _PAIR:
         band = tracking_band_fn(structure)

@@ -33,7 +33,7 @@ def classical_seeds(structure: Structure, plant_nominal, design_omegas, n_starts
     w = np.asarray(design_omegas, float)
     wc_grid = np.logspace(np.log10(w.min()) + 0.3, np.log10(w.max()) - 0.3, max(n_starts // len(spreads), 1))
     res = _plant_resonances(plant_nominal.num, plant_nominal.den)
-    base, wcs = [], []
+    base_rows, wc_rows = [], []   # one start per (spread, crossover), as arrays below
     for a in spreads:
         for wc in wc_grid:
             zr = [wc / a * (1.0 + 0.5 * i) for i in range(structure.n_real_zeros)]
@@ -44,9 +44,9 @@ def classical_seeds(structure: Structure, plant_nominal, design_omegas, n_starts
             notch = [(res[i][0], res[i][1], 0.7) if i < len(res) else (wc * a, 0.3, 0.7)
                      for i in range(structure.n_notch)]
             hf = [2 * wc * a * (1.0 + i) for i in range(structure.n_extra_poles)]
-            base.append(structure.from_roots(1.0, zr, pr, cz, cp, ll, notch, hf))
-            wcs.append(wc)
-    base, wcs = np.asarray(base), np.asarray(wcs)
+            base_rows.append(structure.from_roots(1.0, zr, pr, cz, cp, ll, notch, hf))
+            wc_rows.append(wc)
+    base, wcs = np.asarray(base_rows), np.asarray(wc_rows)
     if structure.has_gain:
         num, den = (np.asarray(a) for a in jitted(structure, "coefficients")(jnp.asarray(base)))
         s = 1j * wcs

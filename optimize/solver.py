@@ -349,20 +349,20 @@ def solve_members(BK: BatchKernels, theta0, data, lo, hi, required, progress=Non
     active = ~short
     n_lb = np.zeros(V, int)
     last: list = [None] * V
-    full = (theta, BK.lbfgs_init(theta), best)
-    ids, Pc, cur = mb.full(), P, full
+    lb_full = (theta, BK.lbfgs_init(theta), best)
+    ids, Pc, lb_cur = mb.full(), P, lb_full
     for i in range(opts.lbfgs_steps):
         if not active.any():
             break
         run = np.flatnonzero(active)
-        full, ids, Pc, cur = mb.rebatch(full, ids, Pc, cur, P, run)
-        th_c, st_c, best_c = cur
+        lb_full, ids, Pc, lb_cur = mb.rebatch(lb_full, ids, Pc, lb_cur, P, run)
+        th_c, st_c, best_c = lb_cur
         (_, (f, c)), g = BK.vg(th_c, *mb.take((lam, rho), ids), Pc["data"])
         th2, st2, best2 = BK.lbfgs_step(th_c, g, st_c, f, c, best_c, Pc["lo"], Pc["hi"], Pc["req"])
-        cur = mb.select(active[ids], (th2, st2, best2), cur)
+        lb_cur = mb.select(active[ids], (th2, st2, best2), lb_cur)
         n_lb[run] += 1
         if i % 5 == 4:
-            bf, bc = mb.rows(cur[2][1]), mb.rows(cur[2][2])
+            bf, bc = mb.rows(lb_cur[2][1]), mb.rows(lb_cur[2][2])
             for row, v in _active_rows(ids, active):
                 top = np.sort(np.where(bc[row] >= 0, bf[row], np.inf))[:opts.n_polish]
                 fin = np.isfinite(top)
@@ -371,7 +371,7 @@ def solve_members(BK: BatchKernels, theta0, data, lo, hi, required, progress=Non
                     active[v] = False
                 else:
                     last[v] = top
-    theta, _, best = mb.scatter(full, ids, cur)
+    theta, _, best = mb.scatter(lb_full, ids, lb_cur)
     theta = mb.select(short, theta_outer, theta)   # a short solve's last iterate is a candidate too
     (_, (f, c)), _ = BK.vg(theta, lam, rho, data)
     best = BK.keep(best, theta, f, c, P["req"])

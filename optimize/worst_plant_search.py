@@ -66,7 +66,8 @@ def make_margin_fn(plant, structure: Structure, specs, design_omegas, disc, n_de
     for d in ([None] if disc is None else [None, disc]):
         w_max = None if d is None else 0.999 * np.pi * d.rate_hz
         w = dense_grid(design_omegas, n_dense, w_max=w_max)
-        kinds, rows = [], []
+        kinds = []
+        rows: list[tuple[jax.Array, jax.Array, jax.Array | None]] = []   # (mask, upper dB, lower dB | None)
         for s in specs:
             m = s.applies(w)
             if not np.any(m):

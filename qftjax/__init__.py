@@ -26,7 +26,8 @@ def require_x64(what: str) -> None:
     """Raise a clear error when 64-bit mode is off (frequency-domain work would lose precision)."""
     import jax
 
-    if not jax.config.jax_enable_x64:
+    # jax.config's options are attributes added at run time (Config.add_option): not in its types
+    if not jax.config.jax_enable_x64:  # type: ignore[attr-defined]
         raise QFTInputError(what, "jax_enable_x64 = False",
                             "64-bit mode: call qftjax.enable_x64() (or "
                             "jax.config.update('jax_enable_x64', True)) before computing")

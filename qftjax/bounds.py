@@ -33,6 +33,7 @@ repeated template points are dropped first (exact).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import cast
 
 import jax
 import jax.numpy as jnp
@@ -448,15 +449,16 @@ def tracking_pairs(r, theta, d2, multiple: int = 8):
     d2/r_i²). Rows are padded to a common width by repeating their own points (exact)."""
     K = r.shape[0]
     z = r * np.exp(1j * theta)
-    I, J = [], []  # noqa: E741 (I, J: index sets, as in the docstring)
+    I_rows: list[np.ndarray] = []   # per row k: the index sets I, J (as in the docstring)
+    J_rows: list[np.ndarray] = []
     for k in range(K):
         u = np.unique(z[k], return_index=True)[1]
-        I.append(u)
-        J.append(u[_hull_candidates(1.0 / z[k, u])])
-    Ri = -(-max(len(x) for x in I) // multiple) * multiple
-    Hj = -(-max(len(x) for x in J) // multiple) * multiple
-    I = np.stack([np.resize(x, Ri) for x in I])  # noqa: E741
-    J = np.stack([np.resize(x, Hj) for x in J])
+        I_rows.append(u)
+        J_rows.append(u[_hull_candidates(1.0 / z[k, u])])
+    Ri = -(-max(len(x) for x in I_rows) // multiple) * multiple
+    Hj = -(-max(len(x) for x in J_rows) // multiple) * multiple
+    I = np.stack([np.resize(x, Ri) for x in I_rows])  # noqa: E741 (I, J: index sets, as in the docstring)
+    J = np.stack([np.resize(x, Hj) for x in J_rows])
     take = lambda a, ix: np.take_along_axis(a, ix, 1)
     d = d2[:, None]
     ri, ti, rj, tj = take(r, I), take(theta, I), take(r, J), take(theta, J)
@@ -587,7 +589,7 @@ def compute_bounds(template: Template, specs: list[Spec], phases_deg=None, max_t
     pim = np.abs(template.points)
     ph_rad = np.radians(phases)
     point_keep = _outline(theta, logmag, rel.shape[1] if max_points is None else max_points)
-    parts = [None] * len(specs)
+    parts: list[list[np.ndarray] | None] = [None] * len(specs)
     pp = [s for s, spec in enumerate(specs) if spec.kind != "tracking"]
     if pp:
         out = _point_specs([specs[s].kind for s in pp], np.stack([specs[s].weight_at(w) for s in pp]),
@@ -605,7 +607,8 @@ def compute_bounds(template: Template, specs: list[Spec], phases_deg=None, max_t
         out = _tracking(np.take_along_axis(rho, track_keep, 1), np.take_along_axis(theta, track_keep, 1), delta,
                         np.asarray(spec.applies(w)), ph_rad)
         parts[s] = [np.asarray(o) for o in out]
-    lo, hi, blo, bhi = (np.stack([p[i] for p in parts]) for i in range(4))
+    filled = cast("list[list[np.ndarray]]", parts)  # every spec is per-point or tracking: all set above
+    lo, hi, blo, bhi = (np.stack([p[i] for p in filled]) for i in range(4))
     lo, hi, blo, bhi = normalise_bands(lo, hi, blo, bhi)
     return Bounds(np.asarray(w), phases, tuple(s.name for s in specs), lo, hi, blo, bhi,
                   meta={"n_template_points": int(rel.shape[1]),

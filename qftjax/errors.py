@@ -21,7 +21,7 @@ class QFTInputError(ValueError):
         self.field = field
         self.value = value
         self.allowed = allowed
-        self.source = None
+        self.source: str | None = None
         super().__init__(f"{field}: got {_short(value)}; {allowed}")
 
     def in_file(self, source: str) -> "QFTInputError":

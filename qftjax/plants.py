@@ -198,7 +198,8 @@ class UncertainPlant:
             d = len(self.box.uncertain)
             corners = self.tf(self.box.sample(method="vertices") if d <= 12 else
                               self.box.sample(4096, method="sobol", seed=0))
-            finite = np.all(np.isfinite(np.asarray(corners.num))) and np.all(np.isfinite(np.asarray(corners.den)))
+            finite: bool | np.bool_ = (np.all(np.isfinite(np.asarray(corners.num)))
+                                       and np.all(np.isfinite(np.asarray(corners.den))))
             finite = (finite and np.all(np.isfinite(np.asarray(corners.delay)))
                       and np.all(np.asarray(corners.delay) >= 0))
             finite = finite and not np.any(np.all(np.asarray(corners.den) == 0, axis=-1))

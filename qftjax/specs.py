@@ -15,6 +15,7 @@ tracking            TL <= |F·T| <= TU                   TU, TL (TFs)
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -120,8 +121,10 @@ class Spec:
     def weight_at(self, w_rad_s) -> np.ndarray:
         """|W(jω)|; for tracking the allowed spread |TU|/|TL| (absolute)."""
         if self.kind == "tracking":
+            assert self.upper is not None and self.lower is not None  # tracking: checked in __post_init__
             w = np.asarray(w_rad_s, float)
             return np.abs(np.asarray(self.upper.freqresp(w))) / np.abs(np.asarray(self.lower.freqresp(w)))
+        assert self.weight is not None  # non-tracking: checked in __post_init__
         return self.weight.magnitude(w_rad_s)
 
     @classmethod
@@ -158,16 +161,18 @@ class Spec:
     def to_json(self) -> dict:
         out = {"name": self.name, "type": self.kind, "freq_range_rad_s": list(self.freq_range_rad_s)}
         if self.kind == "tracking":
+            assert self.upper is not None and self.lower is not None  # tracking: checked in __post_init__
             out["upper"] = Weight(self.upper).to_json()
             out["lower"] = Weight(self.lower).to_json()
         else:
+            assert self.weight is not None  # non-tracking: checked in __post_init__
             out["weight"] = self.weight.to_json()
         return out
 
 
 def weight_db(spec: Spec, w) -> np.ndarray:
     """20·log10 |W(jω)| of a non-tracking spec at ``w`` rad/s (NumPy)."""
-    v = spec.weight.value
+    v = cast(Weight, spec.weight).value  # a non-tracking spec has a weight (__post_init__)
     if isinstance(v, TransferFunction):
         return 20 * np.log10(np.abs(freqresp_np(v, w)))
     return np.full(np.shape(w), 20 * np.log10(float(v)))

@@ -97,8 +97,9 @@ class ParameterBox:
         return {n: {"nominal": float(c), "range": [float(a), float(b)]}
                 for n, a, b, c in zip(self.names, self.lower, self.upper, self.nominal)}
 
-    def contains(self, samples: dict[str, np.ndarray], rtol: float = 1e-12) -> np.ndarray:
-        ok = None
+    def contains(self, samples: dict[str, np.ndarray], rtol: float = 1e-12) -> np.ndarray | None:
+        """Boolean mask of the samples inside the box (None for a box without parameters)."""
+        ok: np.ndarray | None = None
         for n, a, b in zip(self.names, self.lower, self.upper):
             x = np.asarray(samples[n])
             tol = rtol * max(abs(a), abs(b), 1.0)

@@ -20,6 +20,7 @@ per batch-size bucket (:func:`plant_coeffs_np`).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -177,7 +178,7 @@ class SpecGrid:
         one_l = _db(1.0 + re, im)                       # 20 log10 |1 + L|
         l_db = _db(re, im) if self.need_l else None
         p_db = _cdb(Pw) if self.need_p else None
-        out = []
+        out: list[str | tuple[np.ndarray, np.ndarray] | None] = []
         for spec, sel, bound in self.rows:
             if sel is None or isinstance(sel, str):
                 out.append(sel)
@@ -185,14 +186,17 @@ class SpecGrid:
             d1 = one_l[:, sel]
             if spec.kind == "tracking":
                 up, lo, f_db = bound
+                assert l_db is not None  # need_l: a tracking spec
                 ft = l_db[:, sel] - d1
                 ft += f_db[None]                           # 20 log10 |F L / (1 + L)|
                 margin = np.minimum(up[None] - ft, ft - lo[None])
             elif spec.kind == "stability":
+                assert l_db is not None  # need_l: a stability spec
                 margin = bound[0][None] - (l_db[:, sel] - d1)
             elif spec.kind == "output_disturbance":
                 margin = bound[0][None] + d1
             elif spec.kind == "input_disturbance":
+                assert p_db is not None  # need_p: an input-disturbance spec
                 margin = bound[0][None] - (p_db[:, sel] - d1)
             elif spec.kind == "control_effort":
                 margin = bound[0][None] - (bound[1][None] - d1)
@@ -234,7 +238,7 @@ def _spec_summary(grid: SpecGrid, w, per_plant: list, samples) -> list[dict]:
 
 def concat_spec_margins(parts: list) -> list:
     """Join the per-block results of :meth:`SpecGrid.margins` (a list per block) over plants."""
-    out = []
+    out: list[str | tuple[np.ndarray, np.ndarray] | None] = []
     for rows in zip(*parts):
         if rows[0] is None or isinstance(rows[0], str):
             out.append(rows[0])
@@ -386,19 +390,20 @@ def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: Trans
         raise QFTInputError("verification.n_random", n_random, "an integer >= 0")
     samples = verification_samples(plant, template_samples, n_random, seed)
     P = plant_coeffs_np(plant, samples)
-    controller = as_np(controller)
-    prefilter = None if prefilter is None else as_np(prefilter)
+    controller_np = as_np(controller)
+    prefilter_np = None if prefilter is None else as_np(prefilter)
     w = dense_grid(design_omegas, n_freq)
-    Gw = freqresp_np(controller, w)
-    Fw = None if prefilter is None else freqresp_np(prefilter, w)
-    L = series(controller, P)
+    Gw = freqresp_np(controller_np, w)
+    Fw = None if prefilter_np is None else freqresp_np(prefilter_np, w)
+    L = series(controller_np, P)
     pp = loop_per_plant(specs, w, P, Gw, Fw, L, nyquist_cross_check=nyquist_cross_check)
     spec_res = _spec_summary(pp["grid"], w, pp["specs"], samples)
     stab = _stability_summary(pp["stability"], pp["margins"], samples, nyquist_cross_check)
     tracking = [s for s in specs if s.kind == "tracking"]
     step = None
-    if tracking and prefilter is not None and step_envelope:
+    if tracking and prefilter_np is not None and step_envelope:
         tr = tracking[0]
+        assert tr.upper is not None and tr.lower is not None  # a tracking spec (Spec.__post_init__)
         if step_time_s is None:
             step_time_s = settle_horizon(tr.lower)
         t, yu = step_response(tr.upper, step_time_s, n_step)
@@ -407,20 +412,20 @@ def verify(plant: UncertainPlant, controller: TransferFunction, prefilter: Trans
             dt = step_time_s / (n_step - 1) / 8
             # the continuous loop with a plant delay: stepped as a fine plain-Tustin/ZOH loop
             fine = SampledLoop(1.0 / dt, None, "derivative", 0, None)
-            Gd, Pd, _ = sampled_loop_parts(controller, P, fine)
-            _, Fd = sampled_controller(controller, fine, prefilter)
+            Gd, Pd, _ = sampled_loop_parts(controller_np, P, fine)
+            _, Fd = sampled_controller(controller_np, fine, prefilter_np)
             _, yy, _ = loop_step_response(Fd, Gd, Pd, 8 * (n_step - 1) + 1)
             y = yy[:, ::8]
         else:
-            _, y = step_response(series(prefilter, unity_feedback(L)), step_time_s, n_step)
+            _, y = step_response(series(prefilter_np, unity_feedback(L)), step_time_s, n_step)
         step = check_step(t, y, yu, yl, samples) if stab["all_stable"] else {
             "name": "step_envelope", "passed": False, "note": "skipped: closed loop unstable for some plant"}
     passed = all(r["passed"] for r in spec_res) and stab["all_stable"] and (step is None or step["passed"])
     res = VerificationResult(bool(passed), spec_res, stab, step, n_samples(samples), int(w.size),
                              (float(w.min()), float(w.max())))
-    check_own_poles(res, controller, prefilter)
+    check_own_poles(res, controller_np, prefilter_np)
     if loop is not None:
-        res.discrete = verify_sampled(plant, controller, prefilter, specs, samples, design_omegas, n_freq,
+        res.discrete = verify_sampled(plant, controller_np, prefilter_np, specs, samples, design_omegas, n_freq,
                                       step_time_s, loop, step_envelope, nyquist_cross_check=nyquist_cross_check)
     return res
 
@@ -431,7 +436,7 @@ def check_own_poles(res: VerificationResult, controller, prefilter) -> dict:
     poles on the imaginary axis (integrators) but none in Re p > 0. Fails ``res`` otherwise and
     records the check in its JSON (``own_poles``)."""
     tol = 1e-9
-    out = {"name": "own_poles", "passed": True}
+    out: dict[str, Any] = {"name": "own_poles", "passed": True}
     for key, t, strict in (("controller", controller, False), ("prefilter", prefilter, True)):
         if t is None:
             continue

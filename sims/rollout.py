@@ -726,6 +726,7 @@ def simulate(params: VehicleParams, wind: WindCases, ctrl: ControllerStack, refe
     tab = reference_table(reference, cfg)
     fn = _jitted(cfg, sensors, controller_batched, navigation)
     B = params.batch_size
+    assert B is not None       # check_inputs requires a leading batch axis
     n = max(1, min(n_workers(cfg), B // MIN_SHARD))
     if n == 1:
         return fn(params, wind, ctrl, tab, dist, key, jnp.arange(B))
@@ -747,7 +748,9 @@ def simulate_chunked(params: VehicleParams, wind: WindCases, ctrl: ControllerSta
     check_inputs(params, wind, cfg, dist, navigation)
     key = jax.random.key(0) if key is None else key
     tab = reference_table(reference, cfg)
-    B, C = params.batch_size, min(cfg.chunk_size, params.batch_size)
+    B = params.batch_size
+    assert B is not None       # check_inputs requires a leading batch axis
+    C = min(cfg.chunk_size, B)
     fn = _jitted(cfg, sensors, False, navigation)
     return _run_shards(fn, params, wind, ctrl, tab, dist, key, False, list(range(0, B, C)), C, B,
                        n_workers(cfg), to_numpy=True, progress=progress)

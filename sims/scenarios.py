@@ -171,7 +171,7 @@ def scenario_settings(name: str, table: dict | None = None, **override) -> Scena
         raise QFTInputError("scenario", name, (f"did you mean {close[0]!r}? " if close else "")
                             + f"one of {list(SCENARIOS)}")
     sec = dict(check_keys({} if table is None else table, DEFAULTS[name], f"scenarios.{name}"))
-    out = dict(DEFAULTS[name])
+    out: dict[str, Any] = dict(DEFAULTS[name])    # heterogeneous settings, checked one by one below
     for k, v in {**sec, **{k: v for k, v in override.items() if v is not None}}.items():
         f = f"scenarios.{name}.{k}"
         if k not in out:
@@ -213,8 +213,8 @@ def scenario_settings(name: str, table: dict | None = None, **override) -> Scena
         require(out["rotor"] in (1, 2, 3, 4), "scenarios.disturbance.rotor", out["rotor"], "1..4")
     require(out["sampling"] in ("uniform", "sobol", "grid", "vertices", "edges"),
             f"scenarios.{name}.sampling", out["sampling"], "uniform, sobol, grid, vertices or edges")
-    return SETTINGS_TYPES[name](**{k: tuple(v) if isinstance(v, list) else v
-                                   for k, v in out.items()})
+    kwargs: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in out.items()}
+    return SETTINGS_TYPES[name](**kwargs)
 
 
 def load_param_file(path) -> tuple[dict, list[str]]:
@@ -287,7 +287,8 @@ def scenario_cases(name: str, settings: ScenarioSettings | Mapping[str, Any]) ->
                                     dict(onset=onset)))
     elif name == "square":
         # AUTO-mode reference (AC_WPNav S-curves, WPNAV_JERK/WPNAV_RADIUS blending) for both stacks
-        tr = square_scurve_reference(s, jerk=s["jerk_m_s3"], radius=s["radius_m"], corner=s["corner"])
+        tr: Trajectory | SCurveTrajectory = square_scurve_reference(
+            s, jerk=s["jerk_m_s3"], radius=s["radius_m"], corner=s["corner"])
         wps = [[0.0, 0.0, s["z_m"]]] + [list(map(float, w))
                                         for w in square_waypoints(s["side_m"], s["z_m"])]
         out.append(ScenarioCase("square", "free", tr, Disturbance(), True, tr.duration,
@@ -420,7 +421,7 @@ def run_scenario(name: str, study, n_plants: int | None = None, n_wind: int | No
                    provenance="vehicle, uncertainty, wind, fuzzy and QFT defaults are [RECON] "
                               "reconstructions (sims/configs/reconstruction.md), not the paper's "
                               "numbers")
-    series = {st: {} for st in s["stacks"]}
+    series: dict[str, dict[str, dict[str, np.ndarray]]] = {st: {} for st in s["stacks"]}
     for c in scenario_cases(name, s):
         case, windy, ev = c.name, c.windy, c.events
         cfg = replace(base, duration_s=_round_duration(c.duration_s, base.pos_rate_hz), mode=c.mode,
@@ -525,6 +526,7 @@ def _metrics(name, case, ev, s, r, env) -> dict:
     pos_err = ser["pos"] - ser["ref_pos"]                          # (B, T, 3)
     pnorm = np.linalg.norm(pos_err, axis=-1)
     rec, rec_def = _recovery(name, case, ev, s, t, att_err, pnorm)
+    rec_out: dict[str, Any] | None
     if isinstance(rec, dict):
         rec_out = {k: dict(mean=_stat(v, ok), max=_peak(v, ok),
                            n_recovered=int(np.sum(np.isfinite(v[ok])))) for k, v in rec.items()}

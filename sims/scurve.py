@@ -51,7 +51,9 @@ Planning is NumPy at build time (static); :meth:`SCurveTrajectory.at` is pure JA
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
@@ -59,6 +61,9 @@ import numpy as np
 
 from qftjax.errors import require
 from sims.controllers.base import Reference
+
+if TYPE_CHECKING:
+    from sims.scenarios import ScenarioSettings
 
 # ArduCopter 4.x library defaults (AC_WPNav, AC_AttitudeControl) as plain constants here (not read
 # from ArduCopterParams, sims/controllers/ardu_params.py).
@@ -184,7 +189,7 @@ def calculate_path(Sm: float, Jm: float, V0: float, Am: float, Vm: float, L: flo
 class _Segments:
     """SCurve's segment[] array (end_time, seg_type, jerk_ref, end_accel, end_vel, end_pos)."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.rows: list[list[float]] = [[0.0, CONST, 0.0, 0.0, 0.0, 0.0]]   # SCurve::init
 
     def add(self, T, typ, J, A, V, P):
@@ -473,12 +478,12 @@ def plan_waypoints(start, waypoints, speed: float, accel: float, jerk: float = W
         _check_pos(k, v)
     ac = accel_corner if accel_corner > 0 else 2.0 * accel
     pos = np.asarray(start, float)
-    require(pos.shape == (3,) and np.all(np.isfinite(pos)), "scurve.start", start,
+    require(bool(pos.shape == (3,) and np.all(np.isfinite(pos))), "scurve.start", start,
             "3 finite numbers (m)")
     legs: list[_Leg] = []
     for i, w in enumerate(waypoints):
         w = np.asarray(w, float)
-        require(w.shape == (3,) and np.all(np.isfinite(w)), f"scurve.waypoints[{i}]", w,
+        require(bool(w.shape == (3,) and np.all(np.isfinite(w))), f"scurve.waypoints[{i}]", w,
                 "3 finite numbers (m)")
         d = w - pos
         L = float(np.linalg.norm(d))
@@ -556,16 +561,16 @@ def _tabulate(start, legs, end, yaw, dtype) -> SCurveTrajectory:
     K = max(1, max(len(x) for x in terms))
     B = np.ones((n, K))
     Cc, Sc = np.zeros((n, K, 3)), np.zeros((n, K, 3))
-    for k, lst in enumerate(terms):
+    for i, lst in enumerate(terms):
         for m, (b, c, s_) in enumerate(lst):
-            B[k, m], Cc[k, m], Sc[k, m] = b, c, s_
+            B[i, m], Cc[i, m], Sc[i, m] = b, c, s_
     arrival = np.array([lg.t0 + lg.duration for lg in legs])
     f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     return SCurveTrajectory(f(tk), f(P), f(V), f(A), f(J), f(Cc), f(Sc), f(B), f(yaw),
                             f(arrival), f(end))
 
 
-def square_scurve_reference(settings: dict, jerk: float = WPNAV_JERK_M_S3,
+def square_scurve_reference(settings: ScenarioSettings | Mapping[str, Any], jerk: float = WPNAV_JERK_M_S3,
                             radius: float = WPNAV_RADIUS_M, corner: str = "blend",
                             dtype=jnp.float32, snap: float | None = None) -> SCurveTrajectory:
     """The ``square`` scenario's path (sims.scenarios settings) planned as ArduPilot AUTO would."""

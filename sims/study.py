@@ -207,7 +207,8 @@ def _simulator_sections(raw: dict, vehicle: VehicleConfig, loop: SampledLoop, na
         out["fuzzy"] = fuzzy
     if "arducopter" in names:
         ac = table(raw.get("arducopter", {}), "arducopter")
-        values, unknown = None, ()
+        values: dict | None = None
+        unknown: tuple[str, ...] | list[str] = ()
         if isinstance(ac.get("param_file"), str):
             values, unknown = load_param_file(ac["param_file"])
         out["arducopter"] = ArduCopterConfig.from_dict(ac, values, unknown)

@@ -65,7 +65,7 @@ class TrajectoryBuilder:
 
     def __init__(self, start=(0.0, 0.0, 0.0), yaw: float = 0.0):
         start = np.asarray(start, float)
-        require(start.shape == (3,) and np.all(np.isfinite(start)), "trajectory.start", start,
+        require(bool(start.shape == (3,) and np.all(np.isfinite(start))), "trajectory.start", start,
                 "3 finite numbers (m)")
         self._pos = start
         self._yaw = float(yaw)
@@ -88,7 +88,7 @@ class TrajectoryBuilder:
     def move_to(self, point, speed_m_s: float, accel_m_s2: float) -> "TrajectoryBuilder":
         """Straight leg to ``point`` at constant ``speed`` with acceleration limit ``accel``."""
         point = np.asarray(point, float)
-        require(point.shape == (3,) and np.all(np.isfinite(point)), "trajectory.waypoint", point,
+        require(bool(point.shape == (3,) and np.all(np.isfinite(point))), "trajectory.waypoint", point,
                 "3 finite numbers (m)")
         require(speed_m_s > 0 and math.isfinite(speed_m_s), "trajectory.speed_m_s", speed_m_s, "> 0")
         require(accel_m_s2 > 0 and math.isfinite(accel_m_s2), "trajectory.accel_m_s2", accel_m_s2, "> 0")

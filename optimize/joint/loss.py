@@ -21,6 +21,7 @@ Aggregation across the batch: ``mean``, ``worst_k`` (mean of the k largest) or `
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import jax
 import jax.numpy as jnp
@@ -63,7 +64,7 @@ def sample_terms(res, cfg, onset_s, is_disturbance, disturbed_axis: int, omega_m
 
 
 def sample_loss(terms: dict, weights) -> jnp.ndarray:
-    return sum(getattr(weights, k) * v for k, v in terms.items())
+    return cast(jnp.ndarray, sum(getattr(weights, k) * v for k, v in terms.items()))  # terms: never empty
 
 
 def aggregate(losses, how: str, alpha: float = 0.5, k: int = 4):
@@ -105,14 +106,14 @@ def flight_metrics(res, geo) -> dict:
         mag = np.abs(att_err[..., geo.disturbed_axis])
         sel = t >= geo.onset_s
         peak = mag[:, sel].max(1)
-        rec = []
+        rec_s: list[float] = []
         for b in range(mag.shape[0]):
             e = mag[b, sel]
             k = int(np.argmax(e))
             band = max(0.1 * e[k], 1.0)
             idx = np.flatnonzero(e[k:] <= band)
-            rec.append(float(t[sel][k + idx[0]] - geo.onset_s) if idx.size else math.inf)
-        rec = np.asarray(rec)
+            rec_s.append(float(t[sel][k + idx[0]] - geo.onset_s) if idx.size else math.inf)
+        rec = np.asarray(rec_s)
         out["hanging_mass_peak_deg"] = mean(peak)
         out["hanging_mass_peak_max_deg"] = float(peak[ok].max()) if ok.any() else None
         out["attenuation_time_s"] = mean(rec)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -72,8 +73,9 @@ class JointTemplate:
 
     def position_controller(self, theta) -> FuzzyPositionController:
         f = theta["fuzzy"]
-        axes = {a: from_free({**f[a], "out_offset": getattr(self.position, a).out_offset},
-                             getattr(self.position, a)) for a in AXES}
+        # keyword arguments of replace() for the fields x, y, z (each a FuzzyController)
+        axes: dict[str, Any] = {a: from_free({**f[a], "out_offset": getattr(self.position, a).out_offset},
+                                             getattr(self.position, a)) for a in AXES}
         pos = replace(self.position, **axes)
         if self.integral:
             pos = replace(pos, ki=jnp.exp(theta["integral"]["log_ki"]))
@@ -136,7 +138,7 @@ def initial_theta(position: FuzzyPositionController, controller: TransferFunctio
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), th), pf
 
 
-def fuzzy_axis_values(theta, template: JointTemplate, axis: str, base: FuzzyAxisConfig) -> dict:
+def fuzzy_axis_values(theta, template: JointTemplate, axis: str, base: FuzzyAxisConfig | None) -> dict:
     """``[fuzzy.<axis>]`` values of θ (config units: m, m/s, deg or fraction of m·g)."""
     f = jax.tree_util.tree_map(np.asarray, theta["fuzzy"][axis])
     scale = FuzzyAxisConfig.output_scale(axis, template.mass_kg)

@@ -31,7 +31,7 @@ def verify_design(study, controller, prefilter, samples) -> dict:
 def summary(ver: dict) -> dict:
     """Short verdict: passed, continuous and sampled-loop verdicts, worst margins."""
     parts = [ver] + ([ver["discrete"]] if ver.get("discrete") else [])
-    out = {"passed": bool(ver["passed"] and all(p["passed"] for p in parts))}
+    out: dict[str, Any] = {"passed": bool(ver["passed"] and all(p["passed"] for p in parts))}
     for p in parts:
         out[p["loop"]] = {"passed": bool(p["passed"]),
                           "worst_margin_db": {s["name"]: s["worst_margin_db"] for s in p["specs"]},

@@ -12,7 +12,7 @@ import pickle
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import jax
 import jax.numpy as jnp
@@ -218,6 +218,7 @@ def train_step(P: Problem, theta, step: int):
         loss += float(agg)
         terms[fs.geo.name] = {k: float(v) for k, v in tm.items()}
         grads = g if grads is None else jax.tree_util.tree_map(jnp.add, grads, g)
+    grads = cast(dict, grads)  # summed over the training batches (one per training geometry)
     grads = {**grads, "qft": qft_gradients(grads["qft"], P.tcfg.qft)}
     return loss, terms, grads
 

@@ -218,7 +218,9 @@ def _parse_tune(tune, loop: SampledLoop | None) -> dict:
 def _check_prefilter_structure(v: dict, field: str) -> None:
     """A tuned prefilter (``[design.tune.prefilter]``, the counts of optimize.structures with its
     prefilter defaults: no integrator, one real pole) is proper: zeros <= poles."""
-    n = lambda key, default=0: int(v.get(key, default))  # noqa: E731
+    def n(key: str, default: int = 0) -> int:
+        return int(v.get(key, default))
+
     if n("integrators"):
         raise QFTInputError(f"{field}.integrators", v["integrators"], "0: a prefilter has no integrators "
                             "(it is DC-gain normalised, F(0) = 1)")
@@ -233,6 +235,7 @@ def _check_prefilter_structure(v: dict, field: str) -> None:
 def _check_spec_models(s: Spec, sd: dict, field: str) -> None:
     """Tracking models stable, TL <= TU at every design-relevant frequency; weights proper."""
     if s.kind == "tracking":
+        assert s.upper is not None and s.lower is not None  # tracking: checked in Spec.__post_init__
         require_stable(s.upper, f"{field}.upper", sd["upper"])
         require_stable(s.lower, f"{field}.lower", sd["lower"])
         w = np.logspace(-3, 4, 141)
@@ -244,11 +247,13 @@ def _check_spec_models(s: Spec, sd: dict, field: str) -> None:
         if np.all(tu <= tl * (1 + 1e-6)):
             raise QFTInputError(f"{field}.upper", sd["upper"], "|upper| above |lower| somewhere (upper and lower "
                                 "are equal: no room for the plant uncertainty)")
-    elif isinstance(s.weight.value, TransferFunction):
-        n_deg, d_deg = s.weight.value.degrees()
-        if n_deg > d_deg:
-            raise QFTInputError(f"{field}.weight", sd["weight"], f"a proper weight (numerator degree {n_deg} > "
-                                f"denominator degree {d_deg})")
+    else:
+        assert s.weight is not None  # non-tracking: checked in Spec.__post_init__
+        if isinstance(s.weight.value, TransferFunction):
+            n_deg, d_deg = s.weight.value.degrees()
+            if n_deg > d_deg:
+                raise QFTInputError(f"{field}.weight", sd["weight"], f"a proper weight (numerator degree {n_deg} > "
+                                    f"denominator degree {d_deg})")
 
 
 def _parse_verification(v) -> VerificationConfig:

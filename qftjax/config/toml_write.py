@@ -94,7 +94,8 @@ def set_dotted(d: dict, key: str, value, field: str = "--set"):
     parts = key.split(".")
     if not key or any(p == "" for p in parts):
         raise QFTInputError(field, key, "a dotted key such as vehicle.mass or specs.0.weight")
-    node, where = d, []
+    where: list[str] = []
+    node = d
     for i, p in enumerate(parts):
         here = ".".join(where) or "the config"
         if isinstance(node, list):

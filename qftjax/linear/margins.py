@@ -35,7 +35,7 @@ def as_np(L) -> NpTF:
     return NpTF(np.asarray(L.num, float), np.asarray(L.den, float), np.asarray(L.delay, float), L.dt)
 
 
-def _eval(sys: TransferFunction, s: np.ndarray) -> np.ndarray:
+def _eval(sys: TransferFunction | NpTF, s: np.ndarray) -> np.ndarray:
     """Evaluate a batched TF at per-member points s (batch..., M) (complex), including delay."""
     sys = as_np(sys)
     num = sys.num[..., None, :]
@@ -109,16 +109,16 @@ def eval_on_grid(sys, x, V=None) -> np.ndarray:
     return val
 
 
-def characteristic_polynomial(L: TransferFunction) -> np.ndarray:
+def characteristic_polynomial(L: TransferFunction | NpTF) -> np.ndarray:
     """den + num of the loop (delay ignored): closed-loop poles are its roots."""
     return polyadd(np.asarray(L.den, float), np.asarray(L.num, float), np)
 
 
-def closed_loop_poles(L: TransferFunction) -> np.ndarray:
+def closed_loop_poles(L: TransferFunction | NpTF) -> np.ndarray:
     return roots(characteristic_polynomial(L), np)
 
 
-def stable_by_poles(L: TransferFunction, tol: float = 1e-9) -> np.ndarray:
+def stable_by_poles(L: TransferFunction | NpTF, tol: float = 1e-9) -> np.ndarray:
     """Closed-loop stability of every member from its characteristic polynomial (no delay)."""
     p = closed_loop_poles(L)
     if L.dt is None:
@@ -126,7 +126,7 @@ def stable_by_poles(L: TransferFunction, tol: float = 1e-9) -> np.ndarray:
     return np.all(np.abs(p) < 1.0 - tol, axis=-1)
 
 
-def nyquist_unstable_count(L: TransferFunction, w_max: float, n: int = 6000) -> np.ndarray:
+def nyquist_unstable_count(L: TransferFunction | NpTF, w_max: float, n: int = 6000) -> np.ndarray:
     """Number of closed-loop poles in the open right half plane (continuous) or outside the unit
     circle (discrete) by the Nyquist criterion: Z = N_cw + P_ol. The contour runs just right of the
     imaginary axis (or just outside the unit circle), which indents around integrators and other
@@ -249,7 +249,7 @@ def _first_smallest(member: np.ndarray, key: np.ndarray, valid: np.ndarray) -> n
     return o[np.concatenate([[True], member[o][1:] != member[o][:-1]])]
 
 
-def margins(L: TransferFunction, w: np.ndarray, Lw: np.ndarray | None = None) -> dict:
+def margins(L: TransferFunction | NpTF, w: np.ndarray, Lw: np.ndarray | None = None) -> dict:
     """Gain margin (dB), phase margin (deg), disk margin of every member of a batched loop.
 
     Crossings are located on the grid ``w`` (rad/s) and refined by bisection on the exact

@@ -8,6 +8,7 @@ function per plant). Everything numeric is a leaf, so ``jit``, ``vmap`` and ``gr
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, cast
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +16,9 @@ import numpy as np
 
 from qftjax.errors import QFTInputError
 from qftjax.linear import kernels as K
+
+if TYPE_CHECKING:
+    from qftjax.arrays import ArrayLike, NDArray
 
 
 def _is_concrete(x) -> bool:
@@ -32,12 +36,22 @@ def _as_coeffs(x) -> jax.Array:
 
 @dataclass(frozen=True)
 class TransferFunction:
-    """num(s)/den(s) · exp(-s·delay); coefficients in descending powers, batch on leading axes."""
+    """num(s)/den(s) · exp(-s·delay); coefficients in descending powers, batch on leading axes.
+
+    ``num``: ``(*batch, k_num)``, ``den``: ``(*batch, k_den)``, ``delay``: ``()`` or ``batch`` (s).
+    The constructor accepts array-likes; ``__post_init__`` converts concrete values to float
+    ``jax.Array`` (under a transformation the leaves are tracers, and ``delay`` may stay as given).
+    """
 
     num: jax.Array
     den: jax.Array
-    delay: jax.Array = 0.0
+    delay: ArrayLike = 0.0
     dt: float | None = field(default=None, metadata=dict(static=True))
+
+    if TYPE_CHECKING:
+        # The generated __init__ takes what __post_init__ converts: any array-like coefficients.
+        def __init__(self, num: ArrayLike, den: ArrayLike, delay: ArrayLike = 0.0,
+                     dt: float | None = None) -> None: ...
 
     def __post_init__(self):
         if not (_is_concrete(self.num) and _is_concrete(self.den)):
@@ -91,7 +105,7 @@ class TransferFunction:
         """Select batch members (index on the leading axes)."""
         delay = self.delay
         if jnp.ndim(delay) > 0:
-            delay = delay[idx]
+            delay = cast("jax.Array | NDArray", delay)[idx]  # ndim > 0: an array, not a scalar
         shape = self.batch_shape
         num = jnp.broadcast_to(self.num, shape + self.num.shape[-1:])[idx]
         den = jnp.broadcast_to(self.den, shape + self.den.shape[-1:])[idx]

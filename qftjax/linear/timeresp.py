@@ -7,11 +7,16 @@ shape used to cost seconds per call in a fresh process. Inputs may be JAX-backed
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, cast
+
 import numpy as np
 
 from qftjax.errors import QFTInputError
 from qftjax.linear import kernels as K
 from qftjax.linear.tf import TransferFunction
+
+if TYPE_CHECKING:
+    from qftjax.linear.margins import NpTF
 
 
 def _flat_ss(num, den):
@@ -34,7 +39,7 @@ def _run_ss(Ad, Bd, C, D, u):
     return y
 
 
-def step_response(sys: TransferFunction, t_final_s: float, n_points: int = 1001):
+def step_response(sys: TransferFunction | NpTF, t_final_s: float, n_points: int = 1001):
     """Exact (ZOH-sampled) unit-step response of continuous rational TFs, batched.
 
     Returns ``(t, y)`` with ``y`` of shape batch + (n_points,). Delays shift the response by
@@ -76,7 +81,7 @@ def _delay_rows(y, d):
     return flat.reshape(y.shape)
 
 
-def discrete_step(sys: TransferFunction, n_points: int) -> np.ndarray:
+def discrete_step(sys: TransferFunction | NpTF, n_points: int) -> np.ndarray:
     num, den = K.trim(sys.num, np), K.trim(sys.den, np)
     if num.shape[-1] > den.shape[-1]:
         raise QFTInputError("discrete step system", f"numerator degree {num.shape[-1] - 1} > denominator degree "
@@ -87,7 +92,7 @@ def discrete_step(sys: TransferFunction, n_points: int) -> np.ndarray:
     return _delay_rows(y, k) if np.any(k > 0) else y
 
 
-def loop_step_response(F: TransferFunction, G: TransferFunction, P: TransferFunction,
+def loop_step_response(F: TransferFunction | NpTF, G: TransferFunction | NpTF, P: TransferFunction | NpTF,
                        n_points: int, extra_delay_samples: int = 0):
     """Step response of a sampled loop: all three systems discrete with the same ``dt``.
 
@@ -97,7 +102,7 @@ def loop_step_response(F: TransferFunction, G: TransferFunction, P: TransferFunc
     and plant, plus ``round(P.delay/dt)`` samples of plant delay (the largest in the batch).
     Returns (t, y, u), y and u of shape P.batch_shape + (n_points,) (broadcast with F and G).
     """
-    dt = P.dt
+    dt = cast(float, P.dt)  # a sampled loop: P is discrete
     d = int(extra_delay_samples + np.max(np.round(np.asarray(P.delay, float) / dt)))
     parts = []
     for s in (F, G, P):

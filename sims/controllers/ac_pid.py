@@ -34,6 +34,7 @@ from sims.controllers.discrete import (
 )
 
 _T = TypeVar("_T")
+Gain = float | jax.Array   # a gain leaf: a Python float (ArduCopterParams presets), an array or a tracer
 
 
 @dataclass_transform(frozen_default=True)     # lets type checkers see the frozen dataclass
@@ -45,14 +46,14 @@ def _pytree(cls: type[_T]) -> type[_T]:
 class PIDGains:
     """AC_PID gains and filters (FLT* in Hz, 0 = no filter). Every field is a pytree leaf."""
 
-    kp: jax.Array
-    ki: jax.Array
-    kd: jax.Array
-    imax: jax.Array
-    fltt_hz: jax.Array
-    flte_hz: jax.Array
-    fltd_hz: jax.Array
-    ff: jax.Array
+    kp: Gain
+    ki: Gain
+    kd: Gain
+    imax: Gain
+    fltt_hz: Gain
+    flte_hz: Gain
+    fltd_hz: Gain
+    ff: Gain
 
     @staticmethod
     def make(kp, ki, kd, imax, fltt_hz=0.0, flte_hz=0.0, fltd_hz=0.0, ff=0.0) -> "PIDGains":
@@ -105,13 +106,13 @@ class PIDBasicGains:
     """AC_PID_Basic (and AC_PID_2D) gains (FLTE/FLTD in Hz, 0 = no filter). Every field is a
     pytree leaf."""
 
-    kp: jax.Array
-    ki: jax.Array
-    kd: jax.Array
-    ff: jax.Array
-    imax: jax.Array
-    flte_hz: jax.Array
-    fltd_hz: jax.Array
+    kp: Gain
+    ki: Gain
+    kd: Gain
+    ff: Gain
+    imax: Gain
+    flte_hz: Gain
+    fltd_hz: Gain
 
     @staticmethod
     def make(kp, ki=0.0, kd=0.0, ff=0.0, imax=0.0, flte_hz=0.0, fltd_hz=0.0) -> "PIDBasicGains":

@@ -241,18 +241,22 @@ class FuzzyPositionController:
 
     def feedforward(self, obs: Observation, ref: Reference):
         """(roll rad, pitch rad, thrust N) of the reference acceleration (see class doc)."""
+        ff, ff_mass_kg = self.ff, self.ff_mass_kg
+        assert ff is not None and ff_mass_kg is not None   # the feedforward path is on (build sets both)
         a = ref.acc
         c, s = jnp.cos(obs.euler[2]), jnp.sin(obs.euler[2])
-        a_fwd = self.ff[0] * (c * a[0] + s * a[1])
-        a_left = self.ff[1] * (-s * a[0] + c * a[1])
+        a_fwd = ff[0] * (c * a[0] + s * a[1])
+        a_left = ff[1] * (-s * a[0] + c * a[1])
         pitch = jnp.arctan(a_fwd / GRAVITY)
         roll = jnp.arctan(-a_left * jnp.cos(pitch) / GRAVITY)
-        return roll, pitch, self.ff[2] * self.ff_mass_kg * a[2]
+        return roll, pitch, ff[2] * ff_mass_kg * a[2]
 
     def step(self, state: FuzzyPositionState, obs: Observation, ref: Reference, dt: float):
         roll, pitch, thrust = self.commands(obs, ref)
         att = ref.use_attitude_ref
         if self.ki is not None:
+            # the integral path is on: init() gave the state its integral, build() the limits
+            assert state.integ is not None and self.i_limit is not None
             e = jnp.stack(self.errors(obs, ref)[0])
             ui = jnp.clip(state.integ + self.ki * e * dt, -self.i_limit, self.i_limit)
             ui = jnp.where(att, state.integ, ui).astype(state.integ.dtype)

@@ -33,16 +33,16 @@ class PIDAttitudeState:
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class PIDPosition:
-    kp_xy: jax.Array = 1.2
-    kd_xy: jax.Array = 1.8
-    ki_xy: jax.Array = 0.1
-    kp_z: jax.Array = 4.0
-    kd_z: jax.Array = 3.0
-    ki_z: jax.Array = 1.0
-    k_yaw: jax.Array = 1.0
-    mass: jax.Array = 1.5          # nominal mass for the thrust feed-forward, kg
-    max_lean: jax.Array = 0.6      # rad
-    i_limit: jax.Array = 2.0       # integrator limit, m s
+    kp_xy: float | jax.Array = 1.2
+    kd_xy: float | jax.Array = 1.8
+    ki_xy: float | jax.Array = 0.1
+    kp_z: float | jax.Array = 4.0
+    kd_z: float | jax.Array = 3.0
+    ki_z: float | jax.Array = 1.0
+    k_yaw: float | jax.Array = 1.0
+    mass: float | jax.Array = 1.5          # nominal mass for the thrust feed-forward, kg
+    max_lean: float | jax.Array = 0.6      # rad
+    i_limit: float | jax.Array = 2.0       # integrator limit, m s
 
     def init(self) -> PIDPositionState:
         return PIDPositionState(jnp.zeros(3))
@@ -69,14 +69,14 @@ class PIDPosition:
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class PIDAttitude:
-    kp: jax.Array = 60.0       # 1/s^2 (times the nominal inertia -> N m/rad)
-    kd: jax.Array = 12.0       # 1/s
-    ki: jax.Array = 20.0       # 1/s^3
-    kr_yaw: jax.Array = 8.0    # 1/s (yaw-rate loop)
-    ixx: jax.Array = 0.029
-    iyy: jax.Array = 0.029
-    izz: jax.Array = 0.055
-    i_limit: jax.Array = 0.2   # rad s
+    kp: float | jax.Array = 60.0       # 1/s^2 (times the nominal inertia -> N m/rad)
+    kd: float | jax.Array = 12.0       # 1/s
+    ki: float | jax.Array = 20.0       # 1/s^3
+    kr_yaw: float | jax.Array = 8.0    # 1/s (yaw-rate loop)
+    ixx: float | jax.Array = 0.029
+    iyy: float | jax.Array = 0.029
+    izz: float | jax.Array = 0.055
+    i_limit: float | jax.Array = 0.2   # rad s
 
     def init(self) -> PIDAttitudeState:
         return PIDAttitudeState(jnp.zeros(2))

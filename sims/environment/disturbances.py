@@ -36,15 +36,15 @@ class Disturbance:
 
     force_w: jax.Array = field(default_factory=lambda: jnp.zeros(3))
     torque_b: jax.Array = field(default_factory=lambda: jnp.zeros(3))
-    on_s: jax.Array = 0.0
-    off_s: jax.Array = 1e9
-    mass: jax.Array = 0.0
-    string_m: jax.Array = 0.63
-    arm_m: jax.Array = 0.25
-    release_s: jax.Array = 2.0
-    snatch_s: jax.Array = 0.02
-    hang_s: jax.Array = 1.0
-    removal_s: jax.Array = 1.0
+    on_s: float | jax.Array = 0.0
+    off_s: float | jax.Array = 1e9
+    mass: float | jax.Array = 0.0
+    string_m: float | jax.Array = 0.63
+    arm_m: float | jax.Array = 0.25
+    release_s: float | jax.Array = 2.0
+    snatch_s: float | jax.Array = 0.02
+    hang_s: float | jax.Array = 1.0
+    removal_s: float | jax.Array = 1.0
     rotor: int = field(default=3, metadata=dict(static=True))
     frame: str = field(default="+", metadata=dict(static=True))
 

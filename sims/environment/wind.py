@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import jax
 import jax.numpy as jnp
@@ -229,7 +230,7 @@ def make_wind_cases(cfg: WindConfig, n: int, dt: float, seed: int = 0, dtype=jnp
     elif cfg.direction_deg == "uniform":
         dirn = rng.uniform(-np.pi, np.pi, n)
     else:
-        dirn = np.full(n, math.radians(cfg.direction_deg))
+        dirn = np.full(n, math.radians(cast(float, cfg.direction_deg)))   # validated: a number
     require(bool(np.all(np.isfinite(spd)) and np.all(spd >= 0)), "wind.mean_speed_m_s", spd, ">= 0")
     sig, L = cfg.sigmas_lengths()
     V = np.maximum(spd if cfg.airspeed_m_s is None else np.full(n, cfg.airspeed_m_s), cfg.v_floor_m_s)
@@ -257,17 +258,17 @@ def make_wind_cases(cfg: WindConfig, n: int, dt: float, seed: int = 0, dtype=jnp
     else:
         st, sv = np.asarray(series[0], float), np.asarray(series[1], float)
         sv = np.broadcast_to(sv, (n,) + sv.shape[-2:]).copy()
-        require(st.ndim == 1 and st.size >= 2 and np.all(np.diff(st) > 0), "wind.series.t", st,
+        require(bool(st.ndim == 1 and st.size >= 2 and np.all(np.diff(st) > 0)), "wind.series.t", st,
                 "increasing times (K >= 2)")
-        require(sv.shape[1:] == (st.size, 3) and np.all(np.isfinite(sv)), "wind.series.v",
+        require(bool(sv.shape[1:] == (st.size, 3) and np.all(np.isfinite(sv))), "wind.series.v",
                 sv.shape, f"(K, 3) or (n, K, 3) finite values, K = {st.size}")
     out = dict(mean_speed=spd, mean_dir=dirn, shear_exp=np.full(n, cfg.shear_exponent),
                shear_href=np.full(n, cfg.shear_ref_height_m), x0=x0,
                gust_amp=np.tile(np.asarray(cfg.gust_amplitude_m_s, float), (n, 1)),
                gust_t0=np.full(n, cfg.gust_start_s), gust_dur=np.full(n, cfg.gust_duration_s),
                series_v=sv, **mats)
-    out = {k: jnp.asarray(v, dtype) for k, v in out.items()}
-    return WindCases(**out, series_t=jnp.asarray(np.tile(st, (n, 1)), dtype))
+    leaves = {k: jnp.asarray(v, dtype) for k, v in out.items()}
+    return WindCases(**leaves, series_t=jnp.asarray(np.tile(st, (n, 1)), dtype))
 
 
 def dryden_step(c: WindCases, x, noise):

@@ -215,6 +215,7 @@ def run_certificate(study, n: int, seed: int, store, executor: str = "local", ad
         except IncompleteStore:
             if attempt == 2:
                 raise
+    raise AssertionError("unreachable: the last attempt returns or raises")
 
 
 def failures_by_requirement(cols: dict, classes) -> dict:

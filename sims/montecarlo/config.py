@@ -122,7 +122,7 @@ def certify_seeds(study) -> dict:
 
 def excluded_seeds(used: dict) -> list[int]:
     """The distinct seeds of :func:`certify_seeds` (and any added to it), sorted."""
-    out = set()
+    out: set[int] = set()
     for v in used.values():
         out.update(int(x) for x in (v if isinstance(v, (list, tuple)) else [v]))
     return sorted(out)

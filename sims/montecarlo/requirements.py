@@ -75,4 +75,5 @@ def overall(columns: dict, classes) -> np.ndarray:
             if name in columns:
                 v = np.asarray(columns[name], bool)
                 ok = v if ok is None else ok & v
+    assert ok is not None, "no column of the checked requirement classes"   # classes: non-empty
     return ok

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -61,8 +62,8 @@ def hanging_mass_worst_case(study, n_starts: int = 8, n_steps: int = 10, seed: i
     exact = jax.jit(lambda u: peaks(u)[1])
     rng = np.random.default_rng(seed)
     opt = optax.adam(learning_rate)
-    best = None
-    history = []
+    best: dict[str, Any] | None = None
+    history: list[dict[str, Any]] = []
     for k in range(n_starts):
         u = jnp.asarray(rng.normal(0.0, 1.5, len(names)))
         st = opt.init(u)

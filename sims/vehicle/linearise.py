@@ -108,7 +108,7 @@ def axis_transfer_functions(p: VehicleParams, tol: float = 1e-9) -> dict:
         nums = [c[ax][0] for c in coeffs]
         dens = [c[ax][1] for c in coeffs]
         ln, ld = max(map(len, nums)), max(map(len, dens))
-        nums = np.array([np.pad(x, (ln - len(x), 0)) for x in nums])
-        dens = np.array([np.pad(x, (ld - len(x), 0)) for x in dens])
-        out[ax] = TransferFunction(nums[0], dens[0]) if n is None else TransferFunction(nums, dens)
+        num = np.array([np.pad(x, (ln - len(x), 0)) for x in nums])     # one zero-padded row per plant
+        den = np.array([np.pad(x, (ld - len(x), 0)) for x in dens])
+        out[ax] = TransferFunction(num[0], den[0]) if n is None else TransferFunction(num, den)
     return out

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from qftjax.arrays import Array, NDArray
 from qftjax.errors import QFTInputError, require
 
 GRAVITY = 9.80665  # m/s^2
@@ -47,28 +48,30 @@ RECON_VEHICLE = {
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class VehicleParams:
-    """Quadrotor parameters (SI). Each leaf is a scalar or has one leading batch axis.
+    """Quadrotor parameters (SI). Each leaf is a scalar or has one leading batch axis: a
+    ``jax.Array`` (what :func:`make_params` returns) or a host NumPy array (the values it checks
+    before converting them, or a batch gathered on the host).
 
     ``frame`` ("+" or "x") is static structure. "+" rotors: 1 front (+x), 2 right (-y), 3 rear
     (-x), 4 left (+y); "x" rotors: 1 front-right, 2 rear-right, 3 rear-left, 4 front-left.
     Rotors 1 and 3 spin counter-clockwise seen from above (reaction torque -z), 2 and 4 clockwise.
     """
 
-    mass: jax.Array
-    ixx: jax.Array
-    iyy: jax.Array
-    izz: jax.Array
-    arm: jax.Array
-    b: jax.Array
-    d: jax.Array
-    tau_m: jax.Array
-    drag_lin_xy: jax.Array
-    drag_lin_z: jax.Array
-    drag_quad_xy: jax.Array
-    drag_quad_z: jax.Array
-    rotor_inertia: jax.Array
-    omega_min: jax.Array
-    omega_max: jax.Array
+    mass: Array | NDArray
+    ixx: Array | NDArray
+    iyy: Array | NDArray
+    izz: Array | NDArray
+    arm: Array | NDArray
+    b: Array | NDArray
+    d: Array | NDArray
+    tau_m: Array | NDArray
+    drag_lin_xy: Array | NDArray
+    drag_lin_z: Array | NDArray
+    drag_quad_xy: Array | NDArray
+    drag_quad_z: Array | NDArray
+    rotor_inertia: Array | NDArray
+    omega_min: Array | NDArray
+    omega_max: Array | NDArray
     frame: str = field(default="+", metadata=dict(static=True))
 
     @property
