@@ -51,9 +51,42 @@ def build_parser() -> argparse.ArgumentParser:
     for mod in _command_modules():
         p = sub.add_parser(mod.NAME, help=mod.HELP, description=mod.HELP)
         mod.add_arguments(p)
+        if getattr(mod, "COMPILE_CACHE", False):
+            _add_compile_cache_arguments(p)
         p.set_defaults(_run=mod.run, _lock_out=getattr(mod, "LOCK_OUT", True),
                        _light=getattr(mod, "light", None))
     return parser
+
+
+def _add_compile_cache_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--compile-cache", default=None, metavar="DIR",
+                   help="persistent JAX compilation cache directory (default: $QFTJAX_COMPILE_CACHE, else "
+                        "~/.cache/qftjax/jax-compile-cache): the first run compiles, later runs with the same "
+                        "program shapes load the compiled programs")
+    g.add_argument("--no-compile-cache", action="store_true",
+                   help="compile everything in this process, without the persistent cache "
+                        "(also QFTJAX_COMPILE_CACHE=off)")
+
+
+def _configure_compile_cache(args) -> None:
+    """A compiling command uses the persistent compilation cache unless told not to
+    (:mod:`optimize.compile_cache`); the stages it calls see the choice in ``args.compile_cache``
+    and, when it is off, in ``$QFTJAX_COMPILE_CACHE`` (so no library call switches it on)."""
+    import os
+
+    from optimize.compile_cache import ENV, cli_choice, enable
+    if args.compile_cache:               # asked for by name: it must be usable
+        try:
+            os.makedirs(args.compile_cache, exist_ok=True)
+        except OSError as exc:
+            raise QFTInputError("--compile-cache", args.compile_cache,
+                                f"a directory this process can create and write ({exc.strerror or exc})") from None
+    chosen = cli_choice(args.compile_cache, args.no_compile_cache)
+    used = enable(chosen) if chosen else None
+    args.compile_cache = used
+    if used is None:
+        os.environ[ENV] = "off"
 
 
 def _configure_runtime() -> None:
@@ -124,9 +157,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     light = getattr(args, "_light", None)
-    if not (light is not None and light(args)):
-        _configure_runtime()
     try:
+        if not (light is not None and light(args)):
+            _configure_runtime()
+            if hasattr(args, "no_compile_cache"):
+                _configure_compile_cache(args)
         with interrupt_signals(), _output_held(args):
             return int(args._run(args) or 0)
     except QFTInputError as exc:

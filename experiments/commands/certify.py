@@ -6,6 +6,7 @@ its :class:`~experiments.pipeline.certify.CertifyRequest`. Exit status 0 when ce
 from __future__ import annotations
 
 NAME = "certify"
+COMPILE_CACHE = True     # the CLI adds --compile-cache DIR / --no-compile-cache (on by default)
 HELP = "Monte Carlo robustness certificate (epsilon, beta) of a design on samples never used to tune it"
 
 

@@ -7,6 +7,7 @@ verifier fails the design).
 from __future__ import annotations
 
 NAME = "design"
+COMPILE_CACHE = True     # the CLI adds --compile-cache DIR / --no-compile-cache (on by default)
 HELP = "QFT design of a config: templates, bounds, tuning (if asked), classical verification, plots"
 
 
@@ -17,9 +18,6 @@ def add_arguments(p):
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted design from the tuner's last completed round (its checkpoint next to --out)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.add_argument("--compile-cache", default=None, metavar="DIR",
-                   help="persistent JAX compilation cache (opt-in; also $QFTJAX_COMPILE_CACHE): a later process "
-                        "with the same problem shapes skips most compilation")
 
 
 def run(args) -> int:

@@ -12,7 +12,6 @@ import importlib.util
 import json
 import os
 import shutil
-import tempfile
 import time
 
 NAME = "doctor"
@@ -28,7 +27,8 @@ def add_arguments(p):
     p.add_argument("--ray", action="store_true", help="also start and stop a local Ray (or connect to --ray-address)")
     p.add_argument("--ray-address", default=None, help="a Ray cluster address to check instead of a local Ray")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
-                   help="compile-cache directory to check (default $QFTJAX_COMPILE_CACHE, else a temporary one)")
+                   help="compile-cache directory to check (default: the one the commands use, $QFTJAX_COMPILE_CACHE "
+                        "or ~/.cache/qftjax/jax-compile-cache)")
     p.add_argument("--config", default=None, help="a study config: its [certify] Ray address (executor = "
                    "\"ray\") is checked too")
     p.add_argument("--json", action="store_true", help="print the findings as JSON instead of lines")
@@ -76,19 +76,18 @@ def check_extras() -> list[dict]:
 
 
 def check_compile_cache(path: str | None) -> dict:
-    from optimize.compile_cache import ENV
-    path = path or os.environ.get(ENV)
-    label = path or "(temporary directory; set --compile-cache or $" + ENV + ")"
+    from optimize.compile_cache import cli_choice
+    path = cli_choice(path, False)
+    if path is None:
+        return _ok("compile_cache", True, "compile cache switched off (QFTJAX_COMPILE_CACHE=off): every "
+                   "process compiles")
     try:
-        if path is None:
-            with tempfile.TemporaryDirectory() as d:
-                _probe_write(d)
-        else:
-            os.makedirs(path, exist_ok=True)
-            _probe_write(path)
-        return _ok("compile_cache", True, f"compile cache writable: {label}")
+        os.makedirs(path, exist_ok=True)
+        _probe_write(path)
+        return _ok("compile_cache", True, f"compile cache writable: {path}")
     except OSError as exc:
-        return _ok("compile_cache", False, f"compile cache not writable: {label} ({exc.strerror or exc})")
+        return _ok("compile_cache", False, f"compile cache not writable: {path} ({exc.strerror or exc}); the "
+                   "commands compile without it (--compile-cache DIR or $QFTJAX_COMPILE_CACHE moves it)")
 
 
 def check_ray(address: str | None) -> dict:

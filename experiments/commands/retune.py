@@ -9,6 +9,7 @@ written). The work is :func:`experiments.pipeline.retune.retune` (helpers in
 from __future__ import annotations
 
 NAME = "retune"
+COMPILE_CACHE = True     # the CLI adds --compile-cache DIR / --no-compile-cache (on by default)
 HELP = ("re-tune a previous run's design for a changed vehicle (--set KEY=VALUE) or ArduPilot .param file, "
         "warm-started; verify, export and diff against the previous design")
 
@@ -33,8 +34,6 @@ def add_arguments(p):
     p.add_argument("--certify-n", type=int, default=None, metavar="N",
                    help="certificate samples (default: the config's [certify] n_samples)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.add_argument("--compile-cache", default=None, metavar="DIR",
-                   help="persistent JAX compilation cache (opt-in; also $QFTJAX_COMPILE_CACHE)")
 
 
 def run(args) -> int:

@@ -8,6 +8,7 @@ turns the arguments into its :class:`~experiments.pipeline.run.RunRequest` and p
 from __future__ import annotations
 
 NAME = "run"
+COMPILE_CACHE = True     # the CLI adds --compile-cache DIR / --no-compile-cache (on by default)
 HELP = ("run the whole study on a config (default: the shipped paper config): design, verify, tune, "
         "simulate, certify, report; resumable by stage")
 
@@ -21,8 +22,6 @@ def add_arguments(p):
                    help="base seed: design/verification N, scenarios N, tuning N+1000/2000/3000, certify N+4000")
     p.add_argument("--force", action="store_true", help="recompute every stage")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.add_argument("--compile-cache", default=None, metavar="DIR",
-                   help="persistent JAX compilation cache (opt-in; also $QFTJAX_COMPILE_CACHE)")
 
 
 def run(args) -> int:

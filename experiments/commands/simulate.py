@@ -11,6 +11,7 @@ paper's layout, PNG plots per case, the square's Monte Carlo files), are
 from __future__ import annotations
 
 NAME = "simulate"
+COMPILE_CACHE = True     # the CLI adds --compile-cache DIR / --no-compile-cache (on by default)
 HELP = "fly a scenario (step, disturbance, square, hover) with the QFT-fuzzy and ArduCopter stacks"
 
 

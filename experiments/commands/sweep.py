@@ -54,6 +54,7 @@ from qftjax.testhooks import pause_after_checkpoint
 from experiments.output import atomic_output_dir, json_ready, provenance, write_json
 
 NAME = "sweep"
+COMPILE_CACHE = True     # the CLI adds --compile-cache DIR / --no-compile-cache (on by default)
 HELP = "tune a family of QFT problems (--vary KEY=START:STOP:COUNT) and tabulate HF gain, crossover, margins, verdict"
 FIGURES = ("hf_gain", "crossover_min_rad_s", "crossover_max_rad_s", "min_phase_margin_deg", "min_gain_margin_db")
 DEFAULT_TUNE = {"integrators": 1, "real_zeros": 2}
@@ -81,9 +82,6 @@ def add_arguments(p):
     p.add_argument("--chunk-size", type=int, default=None,
                    help=f"variants per chunk (one family solve; one Ray task; the unit of --resume for Ray runs; "
                         f"default {DEFAULT_CHUNK})")
-    p.add_argument("--compile-cache", default=None, metavar="DIR",
-                   help="persistent JAX compilation cache (opt-in; also $QFTJAX_COMPILE_CACHE): a later process "
-                        "with the same problem shapes skips most compilation")
 
 
 def parse_vary(text: str) -> tuple[str, np.ndarray]:

@@ -3,6 +3,7 @@ design through the simulator (``optimize.joint``), judged on held-out test fligh
 from __future__ import annotations
 
 NAME = "tune"
+COMPILE_CACHE = True     # the CLI adds --compile-cache DIR / --no-compile-cache (on by default)
 HELP = ("Joint tuning: fuzzy breakpoints/universes + QFT controller/prefilter through the simulator, "
         "under the QFT bounds; tuning.json, tuned.toml, plots")
 
@@ -15,8 +16,6 @@ def add_arguments(p):
     p.add_argument("--position-integral", choices=("on", "off"), default=None,
                    help="override [tuning] position_integral")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--compile-cache", default=None, metavar="DIR",
-                   help="persistent JAX compilation cache (opt-in; also $QFTJAX_COMPILE_CACHE)")
 
 
 def run(args) -> int:
