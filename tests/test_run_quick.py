@@ -51,6 +51,11 @@ def test_quick_run_completes_every_stage(quick_run):
     for name in STAGES:
         assert (out / name / "stage.json").is_file()
     assert summary["quick"] is True and summary["overrides"]
+    # what the process compiled (or loaded from the persistent cache), in all and per stage
+    xla = summary["xla_compilations"]
+    assert set(xla) >= {"compiled", "compiled_over_1s", "compile_s", "cache_hits"}
+    assert xla["compiled"] + xla["cache_hits"] > 0
+    assert sum(summary["stage_status"][n]["xla_compilations"]["compiled"] for n in STAGES) <= xla["compiled"]
 
 
 @pytest.mark.slow

@@ -163,9 +163,10 @@ def run_study(req: RunRequest) -> RunOutcome:
         load_run_config,
         quick_compiler_flags,
     )
-    from optimize.compile_cache import enable
+    from optimize.compile_cache import CompileLog, enable
     xla_flags = quick_compiler_flags() if req.quick else []   # before the first JAX computation
-    enable(req.compile_cache)
+    cache_dir = enable(req.compile_cache)
+    compiles = CompileLog()
     study, raw, overrides = load_run_config(req.config, req.quick, req.seed)   # every check first
     out = Path(req.out)
     if out.exists() and not out.is_dir():
@@ -175,7 +176,8 @@ def run_study(req: RunRequest) -> RunOutcome:
     R = Run(study, raw, overrides, out, req)
     summary = R.summary = {"config": study.source, "config_sha256": study.sha256, "quick": bool(req.quick),
                "seed": req.seed, "overrides": overrides, "stages": {}, "stage_status": {},
-               "provenance": provenance(study), "xla_flags_added": xla_flags}
+               "provenance": provenance(study), "xla_flags_added": xla_flags,
+               "compile_cache": cache_dir}
     R.summary_status, R.provenance = summary["stage_status"], summary["provenance"]
     plan = stages()
     todo = [n for n, _, flight in plan if R.flight or not flight]
@@ -208,6 +210,7 @@ def run_study(req: RunRequest) -> RunOutcome:
         print(f"{head} running ...", flush=True)
         R.key = key
         t0 = time.time()
+        stage_compiles = CompileLog()
         try:
             with atomic_output_dir(stage_dir) as tmp:
                 result = fn(R, tmp)
@@ -235,12 +238,14 @@ def run_study(req: RunRequest) -> RunOutcome:
         result = json.loads((stage_dir / "stage.json").read_text())["result"]
         summary["stages"][name] = result
         R.results[name] = result
-        summary["stage_status"][name] = {"status": "completed", "wall_time_s": wall}
+        summary["stage_status"][name] = {"status": "completed", "wall_time_s": wall,
+                                         "xla_compilations": stage_compiles.counts()}
         print(f"{head} done in {wall:.0f} s{_verdict(name, result)}")
     R.results = summary["stages"]
     ok = failed is None and all(_passed(n, r) for n, r in summary["stages"].items())
     summary["failed_stage"] = failed
     summary["passed"] = ok
+    summary["xla_compilations"] = compiles.counts()   # this process (stages reused from disk compile nothing)
     write_json(out / "summary.json", summary)
     rep = out / "report" / "report.html"
     verdict = ("all stages passed" if ok else failure_headline(summary["stage_status"]) if failed
