@@ -7,8 +7,8 @@ cached executable is the one XLA would compile).
 
 - The ``qftjax`` command uses the cache by default, in the user's cache directory
   (:func:`user_cache_dir`: ``$XDG_CACHE_HOME/qftjax/jax-compile-cache``, else
-  ``~/.cache/qftjax/jax-compile-cache``, at most :data:`MAX_SIZE_BYTES`, least recently used
-  entries evicted); ``--compile-cache DIR`` or ``$QFTJAX_COMPILE_CACHE`` moves it,
+  ``~/.cache/qftjax/jax-compile-cache``; JAX does not evict: delete the directory to reclaim
+  the space); ``--compile-cache DIR`` or ``$QFTJAX_COMPILE_CACHE`` moves it,
   ``--no-compile-cache`` (or ``QFTJAX_COMPILE_CACHE=off``) switches it off. ``qftjax bench``
   keeps it off unless asked: its compile times are cold ones.
 - Library calls (``experiments.pipeline`` from Python, the tuners) use it only when asked
@@ -26,7 +26,6 @@ from pathlib import Path
 
 ENV = "QFTJAX_COMPILE_CACHE"
 OFF_VALUES = ("off", "none", "no", "0", "false")
-MAX_SIZE_BYTES = 2 * 1024 ** 3           # LRU-evicted beyond this (jax_compilation_cache_max_size)
 
 
 def user_cache_dir() -> str:
@@ -75,7 +74,6 @@ def enable(path: str | None = None) -> str | None:
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    jax.config.update("jax_compilation_cache_max_size", MAX_SIZE_BYTES)
     return str(path)
 
 
