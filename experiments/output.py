@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from qftjax.testhooks import kill_point
+
 
 def _default(obj):
     if isinstance(obj, np.ndarray):
@@ -60,6 +62,7 @@ def write_json(path: str | os.PathLike, data) -> None:
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise
+    kill_point("json-tmp", path)    # test hook (qftjax.testhooks): nothing unless set
     os.replace(tmp, path)           # a reader sees the old file or the new one, never half of one
 
 
@@ -102,9 +105,11 @@ def atomic_output_dir(out: str | os.PathLike):
             with contextlib.suppress(OSError):
                 p.rmdir()
         raise
+    kill_point("outdir-commit", out)
     if out.exists():
         backup = out.parent / f".{out.name}.old-{os.getpid()}"
         out.rename(backup)
+        kill_point("outdir-aside", out)
         tmp.rename(out)
         shutil.rmtree(backup, ignore_errors=True)
     else:

@@ -27,6 +27,8 @@ import logging
 import os
 from pathlib import Path
 
+from qftjax.testhooks import kill_point
+
 FORMAT = 1
 MAGIC = b"QFTJAX-RECORD "
 SIDECAR_SUFFIX = ".meta"
@@ -64,6 +66,7 @@ def atomic_write_bytes(path, data: bytes) -> Path:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
+        kill_point("write-tmp", path)          # test hook (qftjax.testhooks): nothing unless set
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
@@ -95,9 +98,13 @@ def write_record(path, payload: bytes, *, kind: str, config_hash: str, sidecar: 
     head = _header(payload, kind, config_hash)
     if sidecar:
         atomic_write_bytes(sidecar_path(path), (json.dumps(head, sort_keys=True) + "\n").encode())
-        return atomic_write_bytes(path, payload)
-    line = json.dumps(head, sort_keys=True).encode()
-    return atomic_write_bytes(path, MAGIC + str(FORMAT).encode() + b"\n" + line + b"\n" + payload)
+        kill_point("sidecar-written", path)
+        out = atomic_write_bytes(path, payload)
+    else:
+        line = json.dumps(head, sort_keys=True).encode()
+        out = atomic_write_bytes(path, MAGIC + str(FORMAT).encode() + b"\n" + line + b"\n" + payload)
+    kill_point("record-stored", path)
+    return out
 
 
 def _split_sealed(path: Path, blob: bytes) -> tuple[dict, bytes]:

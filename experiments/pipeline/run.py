@@ -35,6 +35,7 @@ from experiments.pipeline.tune import TuneResult, stage_tune
 from experiments.pipeline.verify import stage_verify
 from experiments.report.failures import failure_headline, fix_hint
 from qftjax.errors import QFTInputError
+from qftjax.testhooks import kill_point
 
 STAGES = ("design", "verify", "tune", *(f"simulate_{n}" for n in SCENARIO_STAGES), "certify", "report")
 # Rough wall time per stage (s) on a 2-core CPU, measured with `qftjax run` on the shipped paper
@@ -136,11 +137,25 @@ def _key(sha: str, name: str, before: dict) -> str:
 
 
 def _done(stage_dir: Path, key: str) -> dict | None:
-    marker = stage_dir / "stage.json"
-    if not marker.is_file():
+    """The stored result of the stage if it completed with these inputs; None otherwise, and when
+    ``stage.json`` fails its check (against its header ``stage.json.meta``, :mod:`qftjax.integrity`):
+    then it is reported and moved aside, and the stage runs again; it is never read."""
+    from qftjax import integrity
+    payload = integrity.load_valid(stage_dir / "stage.json", kind="stage", config_hash=None, sidecar=True,
+                                   what="stage result", action="running the stage again")
+    if payload is None:
         return None
-    data = json.loads(marker.read_text())
+    data = json.loads(payload)
     return data if data.get("stage_key") == key and data.get("status") == "completed" else None
+
+
+def _write_stage(path: Path, key: str, data: dict) -> None:
+    """``stage.json`` (indented JSON, as :func:`write_json` writes it) with its header
+    ``stage.json.meta`` (checksum, version, the stage key): a checked record."""
+    from experiments.output import json_ready
+    from qftjax import integrity
+    integrity.write_record(path, (json.dumps(json_ready(data), indent=2) + "\n").encode(), kind="stage",
+                           config_hash=key[:16], sidecar=True)
 
 
 def _expected(out: Path, quick: bool, todo: list[str]) -> tuple[float, str]:
@@ -208,6 +223,7 @@ def run_study(req: RunRequest) -> RunOutcome:
                                              "reused": True}
             continue
         print(f"{head} running ...", flush=True)
+        kill_point("stage-start", name)     # test hook (qftjax.testhooks): nothing unless set
         R.key = key
         t0 = time.time()
         stage_compiles = CompileLog()
@@ -217,9 +233,9 @@ def run_study(req: RunRequest) -> RunOutcome:
                 if hasattr(result, "to_json"):
                     result = result.to_json()
                 wall = time.time() - t0
-                write_json(tmp / "stage.json", {"stage": name, "status": "completed", "stage_key": key,
-                                                "config_sha256": study.sha256, "result": result,
-                                                "wall_time_s": wall, "provenance": summary["provenance"]})
+                _write_stage(tmp / "stage.json", key, {"stage": name, "status": "completed", "stage_key": key,
+                                                       "config_sha256": study.sha256, "result": result,
+                                                       "wall_time_s": wall, "provenance": summary["provenance"]})
         except KeyboardInterrupt:
             write_json(out / "summary.json", {**summary, "interrupted_in": name})
             raise
@@ -233,6 +249,7 @@ def run_study(req: RunRequest) -> RunOutcome:
                                              "wall_time_s": time.time() - t0}
             print(f"{head} FAILED: {type(exc).__name__}: {exc}")
             continue
+        kill_point("stage-done", name)
         # the result as stored (JSON types: numpy scalars as numbers, inf/NaN as null), so the next
         # stage's key is the same in this run and in a re-run that reads it back
         result = json.loads((stage_dir / "stage.json").read_text())["result"]
