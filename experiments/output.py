@@ -107,7 +107,9 @@ def atomic_output_dir(out: str | os.PathLike):
         raise
     kill_point("outdir-commit", out)
     if out.exists():
-        backup = out.parent / f".{out.name}.old-{os.getpid()}"
+        # a fresh name (an empty directory the rename replaces): a backup a killed process left
+        # behind, even one with this process's PID, is never in the way
+        backup = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
         out.rename(backup)
         kill_point("outdir-aside", out)
         tmp.rename(out)

@@ -64,6 +64,24 @@ def test_atomic_output_dir_leaves_nothing_on_interrupt(tmp_path):
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
 
 
+def test_replacing_an_output_is_not_blocked_by_a_killed_process_backup(tmp_path):
+    """A backup ``.NAME.old-<pid>`` that a killed process left behind (even with this process's
+    PID) does not stop a later replacement of ``NAME``."""
+    import os
+
+    from experiments.output import atomic_output_dir, write_json
+    out = tmp_path / "result"
+    with atomic_output_dir(out) as tmp:
+        write_json(tmp / "r.json", {"v": 1})
+    stale = tmp_path / f".result.old-{os.getpid()}"
+    stale.mkdir()
+    (stale / "r.json").write_text("{}")
+    with atomic_output_dir(out) as tmp:
+        write_json(tmp / "r.json", {"v": 2})
+    assert json.loads((out / "r.json").read_text()) == {"v": 2}
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([stale.name, "result"])
+
+
 def test_sigterm_during_design_exits_143_without_output(tmp_path):
     out = tmp_path / "design_out"
     p = _start(["design", "--config", "paper", "--out", str(out)], tmp_path)
