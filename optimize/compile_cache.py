@@ -5,12 +5,12 @@ is most of a cold run's time; with the cache, a later *process* on the same prog
 the compiled executables instead (keyed by the program, the XLA flags and the versions, so a
 cached executable is the one XLA would compile).
 
-- The ``qftjax`` command uses the cache by default, in the user's cache directory
-  (:func:`user_cache_dir`: ``$XDG_CACHE_HOME/qftjax/jax-compile-cache``, else
-  ``~/.cache/qftjax/jax-compile-cache``; JAX does not evict: delete the directory to reclaim
-  the space); ``--compile-cache DIR`` or ``$QFTJAX_COMPILE_CACHE`` moves it,
-  ``--no-compile-cache`` (or ``QFTJAX_COMPILE_CACHE=off``) switches it off. ``qftjax bench``
-  keeps it off unless asked: its compile times are cold ones.
+- The ``qftjax`` commands that compute use it when asked: ``--compile-cache DIR`` or
+  ``$QFTJAX_COMPILE_CACHE``; ``--no-compile-cache`` (or ``QFTJAX_COMPILE_CACHE=off``) overrides
+  the variable. It is not on by default: a warm cache served a program compiled for one
+  controller to another one (two controller classes defined in a test module, reproducible on a
+  second run; the root cause is not found yet), so a user opts in knowingly. ``qftjax bench``
+  keeps it off: its compile times are cold ones.
 - Library calls (``experiments.pipeline`` from Python, the tuners) use it only when asked
   (:func:`enable` with a directory, or ``$QFTJAX_COMPILE_CACHE``).
 
@@ -22,16 +22,9 @@ from __future__ import annotations
 import os
 import threading
 import warnings
-from pathlib import Path
 
 ENV = "QFTJAX_COMPILE_CACHE"
 OFF_VALUES = ("off", "none", "no", "0", "false")
-
-
-def user_cache_dir() -> str:
-    """The default cache directory of the ``qftjax`` command."""
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return str(Path(base) / "qftjax" / "jax-compile-cache")
 
 
 def _env_choice() -> tuple[bool, str | None]:
@@ -45,14 +38,12 @@ def _env_choice() -> tuple[bool, str | None]:
 
 def cli_choice(path: str | None, disabled: bool) -> str | None:
     """The directory the ``qftjax`` command uses: None with ``--no-compile-cache``, else
-    ``--compile-cache DIR``, else ``$QFTJAX_COMPILE_CACHE`` (None when it says off), else
-    :func:`user_cache_dir`."""
+    ``--compile-cache DIR``, else ``$QFTJAX_COMPILE_CACHE`` (None when unset or it says off)."""
     if disabled:
         return None
     if path:
         return path
-    is_set, env = _env_choice()
-    return env if is_set else user_cache_dir()
+    return _env_choice()[1]
 
 
 def enable(path: str | None = None) -> str | None:

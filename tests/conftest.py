@@ -17,24 +17,27 @@ qftjax.enable_x64()
 
 
 def _share_compiled_programs() -> None:
-    """One persistent JAX compilation cache for this session and every ``qftjax`` subprocess it
-    starts (``QFTJAX_COMPILE_CACHE``, :mod:`optimize.compile_cache`): the CLI tests start many
-    processes that compile the same programs. ``QFTJAX_TEST_COMPILE_CACHE`` names the directory
-    (``.ci/run`` shares one between its two pytest calls); otherwise a temporary one per session.
-    A cached executable is the one XLA would compile (keyed by the program, flags and versions),
-    so results do not change."""
+    """One persistent JAX compilation cache for every ``qftjax`` subprocess the tests start
+    (``QFTJAX_COMPILE_CACHE``, :mod:`optimize.compile_cache`): the CLI tests start many processes
+    that compile the same programs. ``QFTJAX_TEST_COMPILE_CACHE`` names the directory (``.ci/run``
+    shares one between its two pytest calls); otherwise a temporary one per session.
+
+    Not in this (pytest) process: here the persistent cache served a program compiled for one
+    controller to another one defined in a test module (``tests/test_rollout.py``'s
+    ``_NaNAttitude`` flew as ``PIDAttitude``, ``tests/test_imu_and_loop_rates.py``'s every-tick
+    counter as the per-position-tick one), reproducibly on a second run with a warm cache.
+    In-process compiles stay in JAX's in-memory caches."""
     import atexit
     import os
     import shutil
     import tempfile
 
-    from optimize.compile_cache import ENV, enable
+    from optimize.compile_cache import ENV
     path = os.environ.get("QFTJAX_TEST_COMPILE_CACHE")
     if not path:
         path = tempfile.mkdtemp(prefix="qftjax-test-cache-")
         atexit.register(shutil.rmtree, path, True)
     os.environ[ENV] = path
-    enable(path)
 
 
 _share_compiled_programs()

@@ -9,13 +9,12 @@ import subprocess
 import sys
 import textwrap
 
-from optimize.compile_cache import ENV, cli_choice, user_cache_dir
+from optimize.compile_cache import ENV, cli_choice
 
 
 def test_choice_order(monkeypatch, tmp_path):
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     monkeypatch.delenv(ENV, raising=False)
-    assert cli_choice(None, False) == str(tmp_path / "xdg" / "qftjax" / "jax-compile-cache") == user_cache_dir()
+    assert cli_choice(None, False) is None            # opt-in
     assert cli_choice("given", False) == "given"
     assert cli_choice("given", True) is None
     monkeypatch.setenv(ENV, str(tmp_path / "env"))

@@ -48,10 +48,10 @@ import jax
 import numpy as np
 
 from sims.controllers.arducopter import (
-    _ACC_CTRL_MAX,
-    _ACC_CTRL_MIN,
-    _ALTHOLD_LEAN_MIN,
-    _ALTHOLD_THR_MAX,
+    ACC_CTRL_MAX,
+    ACC_CTRL_MIN,
+    ALTHOLD_LEAN_MIN,
+    ALTHOLD_THR_MAX,
     CDEG,
     ArduAttitudeController,
     ArduPositionController,
@@ -457,7 +457,7 @@ class ArduAttitude:
         self.tc = max(g("ATC_INPUT_TC"), 0.01)
         self.ff_on = g("ATC_RATE_FF_ENAB") > 0.5
         self.angp = np.asarray([g("ATC_ANG_RLL_P"), g("ATC_ANG_PIT_P"), g("ATC_ANG_YAW_P")], dtype)[:, None]
-        lim = np.clip(acc / 2, _ACC_CTRL_MIN, _ACC_CTRL_MAX)
+        lim = np.clip(acc / 2, ACC_CTRL_MIN, ACC_CTRL_MAX)
         self.lim = np.where(self.acc_on, lim, 0.0).astype(dtype)[:, None]
         self.dt = dt
         z = np.zeros((3, B), dtype)
@@ -556,7 +556,7 @@ class ArduPosition:
 
     @staticmethod
     def _althold_lean_raw(thr):
-        x = np.clip(thr / _ALTHOLD_THR_MAX, 0.0, 1.0)
+        x = np.clip(thr / ALTHOLD_THR_MAX, 0.0, 1.0)
         inner = x < 1.0
         return np.where(inner, np.arccos(np.where(inner, x, 0.5)), 0.0)
 
@@ -586,7 +586,7 @@ class ArduPosition:
         acc_xy = k["kp"] * e + i_new + k["kd"] * d + k["ff"] * tgt + racc[:2]
         self.xy_s = dict(e=e, d=d, i=i_new)
         althold = self.lean_max if started else self._althold_lean_raw(self.thr_hover + 0.0 * pos[2])
-        lean_max = np.minimum(np.maximum(althold, _ALTHOLD_LEAN_MIN), self.lean_cap)
+        lean_max = np.minimum(np.maximum(althold, ALTHOLD_LEAN_MIN), self.lean_cap)
         acc_lim, limited = limit_accel_xy(rvel[:2] + 0.0 * pos[:2], acc_xy, G * np.tan(lean_max))
         self.limit_xy = np.where(limited, acc_xy, 0.0)
         yaw = obs["euler"][2]

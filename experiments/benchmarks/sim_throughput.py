@@ -244,7 +244,7 @@ def _loss_fns(fc: FlownCase, stack: str):
     _, make, _ = fc.stacks[stack]
 
     def loss(tree, *args):
-        agg, (terms, _) = tr._case_loss(P, make(tree), *args, geo.cfg, geo.disturbed_axis)
+        agg, (terms, _) = tr.case_loss(P, make(tree), *args, geo.cfg, geo.disturbed_axis)
         return agg, terms
     fwd = jax.jit(lambda tree, *args: loss(tree, *args)[0])
     if stack == "qft_fuzzy":

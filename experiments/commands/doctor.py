@@ -27,8 +27,7 @@ def add_arguments(p):
     p.add_argument("--ray", action="store_true", help="also start and stop a local Ray (or connect to --ray-address)")
     p.add_argument("--ray-address", default=None, help="a Ray cluster address to check instead of a local Ray")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
-                   help="compile-cache directory to check (default: the one the commands use, $QFTJAX_COMPILE_CACHE "
-                        "or ~/.cache/qftjax/jax-compile-cache)")
+                   help="compile-cache directory to check (default: $QFTJAX_COMPILE_CACHE, the one the commands use)")
     p.add_argument("--config", default=None, help="a study config: its [certify] Ray address (executor = "
                    "\"ray\") is checked too")
     p.add_argument("--json", action="store_true", help="print the findings as JSON instead of lines")
@@ -79,8 +78,8 @@ def check_compile_cache(path: str | None) -> dict:
     from optimize.compile_cache import cli_choice
     path = cli_choice(path, False)
     if path is None:
-        return _ok("compile_cache", True, "compile cache switched off (QFTJAX_COMPILE_CACHE=off): every "
-                   "process compiles")
+        return _ok("compile_cache", True, "no compile cache (opt-in: --compile-cache DIR or "
+                   "$QFTJAX_COMPILE_CACHE): every process compiles")
     try:
         os.makedirs(path, exist_ok=True)
         _probe_write(path)

@@ -116,7 +116,9 @@ def build_problem(study, tcfg: TuningConfig, start=None, progress=False) -> Prob
 _FN: dict = {}
 
 
-def _case_loss(P: Problem, stack, params, wind, ref_tab, dist, key, onset, is_dist, cfg, axis):
+def case_loss(P: Problem, stack, params, wind, ref_tab, dist, key, onset, is_dist, cfg, axis):
+    """One training case: fly ``stack``; returns (aggregated loss, (mean of each loss term, the
+    rollout result)). Also timed by ``experiments/benchmarks/sim_throughput.py``."""
     res = fl.fly(stack, params, wind, ref_tab, dist, key, cfg, P.study.sensors, fl.navigation_of(P.study))
     om = jnp.broadcast_to(P.omega_max, (params.batch_size,))
     terms = ls.sample_terms(res, cfg, onset, is_dist, axis, om, P.tcfg.tilt_limit_deg, P.tcfg.position_measure)
@@ -131,7 +133,7 @@ def grad_fn(P: Problem, geo):
     if key not in _FN:
         def f(theta, params, wind, ref_tab, dist, k, onset, is_dist):
             def L(th):
-                agg, (terms, _) = _case_loss(P, P.template.stack(th), params, wind, ref_tab, dist, k,
+                agg, (terms, _) = case_loss(P, P.template.stack(th), params, wind, ref_tab, dist, k,
                                              onset, is_dist, geo.cfg, geo.disturbed_axis)
                 return agg, terms
             return jax.value_and_grad(L, has_aux=True)(theta)
@@ -144,7 +146,7 @@ def eval_fn(P: Problem, geo):
     key = ("eval", id(P), geo.cfg, geo.disturbed_axis)
     if key not in _FN:
         def f(stack, params, wind, ref_tab, dist, k, onset, is_dist):
-            agg, (_, res) = _case_loss(P, stack, params, wind, ref_tab, dist, k, onset, is_dist,
+            agg, (_, res) = case_loss(P, stack, params, wind, ref_tab, dist, k, onset, is_dist,
                                        geo.cfg, geo.disturbed_axis)
             return agg, res
         _FN[key] = jax.jit(f)

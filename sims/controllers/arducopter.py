@@ -168,12 +168,12 @@ from sims.controllers.limits import GRAVITY_MSS, RECON, authority
 
 CDEG = math.pi / 18000.0       # centi-degree → rad
 # AC_ATTITUDE_ACCEL_{RP,Y}_CONTROLLER_{MIN,MAX}_RADSS (40°/720° roll/pitch, 10°/120° yaw per s²)
-_ACC_CTRL_MIN = tuple(math.radians(v) for v in (40.0, 40.0, 10.0))
-_ACC_CTRL_MAX = tuple(math.radians(v) for v in (720.0, 720.0, 120.0))
+ACC_CTRL_MIN = tuple(math.radians(v) for v in (40.0, 40.0, 10.0))
+ACC_CTRL_MAX = tuple(math.radians(v) for v in (720.0, 720.0, 120.0))
 # AC_AttitudeControl.cpp: AC_ATTITUDE_CONTROL_ANGLE_LIMIT_MIN (10°, Copter) and
 # AC_ATTITUDE_CONTROL_ANGLE_LIMIT_THROTTLE_MAX (0.8) of update_althold_lean_angle_max
-_ALTHOLD_LEAN_MIN = math.radians(10.0)
-_ALTHOLD_THR_MAX = 0.8
+ALTHOLD_LEAN_MIN = math.radians(10.0)
+ALTHOLD_THR_MAX = 0.8
 
 def _pid(P, ax, scale=1.0, imax_scale=1.0):
     g = lambda k: getattr(P, f"{ax}_{k}")  # noqa: E731
@@ -274,8 +274,8 @@ class ArduAttitudeController:
         # angle loop (attitude_controller_run_quat): sqrt controller on the attitude error (plain P
         # when the acceleration limit is 0), plus the shaped rate feed-forward
         angp = jnp.stack([P.ATC_ANG_RLL_P, P.ATC_ANG_PIT_P, P.ATC_ANG_YAW_P])
-        lim = jnp.clip(acc / 2, jnp.asarray(_ACC_CTRL_MIN, acc.dtype),
-                       jnp.asarray(_ACC_CTRL_MAX, acc.dtype))
+        lim = jnp.clip(acc / 2, jnp.asarray(ACC_CTRL_MIN, acc.dtype),
+                       jnp.asarray(ACC_CTRL_MAX, acc.dtype))
         err = _wrap_pi(tgt - att)
         fb = jnp.where(acc > 0, sqrt_controller(err, angp, jnp.where(acc > 0, lim, 0.0), dt),
                        angp * err)
@@ -329,7 +329,7 @@ def accel_to_lean(a_world_xy, yaw, lean_max_rad):
 
 def _althold_lean_raw(thr_in):
     """acos(throttle / 0.8) (update_althold_lean_angle_max, thrust max 1), safe at the ends."""
-    x = jnp.clip(thr_in / _ALTHOLD_THR_MAX, 0.0, 1.0)
+    x = jnp.clip(thr_in / ALTHOLD_THR_MAX, 0.0, 1.0)
     inner = x < 1.0
     return jnp.where(inner, jnp.arccos(jnp.where(inner, x, 0.5)), 0.0)
 
@@ -411,7 +411,7 @@ class ArduPositionController:
         acc_xy = acc_pid + racc[:2]
         # lean limit: min(ANGLE_MAX, althold lean angle of the previous tick's throttle)
         althold = jnp.where(started, state.lean_max, _althold_lean_raw(self.thr_hover))
-        lean_max = jnp.minimum(jnp.maximum(althold, _ALTHOLD_LEAN_MIN), P.ANGLE_MAX * CDEG)
+        lean_max = jnp.minimum(jnp.maximum(althold, ALTHOLD_LEAN_MIN), P.ANGLE_MAX * CDEG)
         acc_lim, limited = limit_accel_xy(rvel[:2], acc_xy, GRAVITY_MSS * jnp.tan(lean_max))
         limit_xy = jnp.where(limited, acc_xy, jnp.zeros_like(acc_xy))
         roll, pitch = _accel_xy_to_lean(acc_lim, obs.euler[2])
