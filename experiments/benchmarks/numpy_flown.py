@@ -495,6 +495,16 @@ class ArduAttitude:
         return torques[0], torques[1], torques[2]
 
 
+
+def _filtered_error_and_derivative(s, k, err, dt, started):
+    """AC_PID's input filter (alpha ``a_e``) on the error and its filtered derivative (``a_d``);
+    the first update resets both (error unfiltered, derivative 0)."""
+    if not started:
+        return err, np.zeros_like(err)
+    e = s["e"] + k["a_e"] * (err - s["e"])
+    return e, s["d"] + k["a_d"] * ((e - s["e"]) / dt - s["d"])
+
+
 class ArduPosition:
     """sims.controllers.arducopter.ArduPositionController (step and path_clock_rate)."""
 
@@ -572,12 +582,7 @@ class ArduPosition:
         vcorr, _ = limit_length(vcorr, self.speed)
         k, s = self.xy, self.xy_s
         tgt, meas = vcorr + rvel[:2], vel[:2]
-        if started:
-            e = s["e"] + k["a_e"] * ((tgt - meas) - s["e"])
-            d = s["d"] + k["a_d"] * ((e - s["e"]) / dt - s["d"])
-        else:
-            e = tgt - meas
-            d = np.zeros_like(e)
+        e, d = _filtered_error_and_derivative(s, k, tgt - meas, dt, started)
         delta = e * k["ki"] * dt                       # AC_PID_2D::update_i
         i_new = s["i"] + delta
         shorten = np.sum(delta * self.limit_xy, axis=0) > 0
@@ -600,12 +605,7 @@ class ArduPosition:
         vz_c = np.clip(sqrt_controller(err_z, self.posz_p, self.accel_z, None), -self.dn, self.up)
         k, s = self.z, self.z_s
         tgt, meas = vz_c + rvel[2], vel[2]
-        if started:
-            e = s["e"] + k["a_e"] * ((tgt - meas) - s["e"])
-            d = s["d"] + k["a_d"] * ((e - s["e"]) / dt - s["d"])
-        else:
-            e = tgt - meas
-            d = np.zeros_like(e)
+        e, d = _filtered_error_and_derivative(s, k, tgt - meas, dt, started)
         hold = (self.thr_lower & (e < 0)) | (self.thr_upper & (e > 0))
         i_new = np.where(hold, s["i"], np.clip(s["i"] + e * k["ki"] * dt, -k["imax"], k["imax"]))
         if k["ki"] == 0:
