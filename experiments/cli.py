@@ -61,15 +61,15 @@ def build_parser() -> argparse.ArgumentParser:
 def _add_compile_cache_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--compile-cache", default=None, metavar="DIR",
-                   help="persistent JAX compilation cache directory (opt-in; also $QFTJAX_COMPILE_CACHE): the "
-                        "first run compiles, later runs with the same program shapes load the compiled programs")
+                   help="persistent JAX compilation cache directory (default: $QFTJAX_COMPILE_CACHE, else "
+                        "~/.cache/qftjax/xla): the first run compiles, later runs with the same program "
+                        "shapes load the compiled programs")
     g.add_argument("--no-compile-cache", action="store_true",
-                   help="compile everything in this process, even when $QFTJAX_COMPILE_CACHE is set "
-                        "(also QFTJAX_COMPILE_CACHE=off)")
+                   help="compile everything in this process, using no cache (also QFTJAX_COMPILE_CACHE=off)")
 
 
 def _configure_compile_cache(args) -> None:
-    """A compiling command uses the persistent compilation cache when asked
+    """A compiling command uses the persistent compilation cache unless told not to
     (:mod:`optimize.compile_cache`); the stages it calls see the choice in ``args.compile_cache``
     and, when it is off, in ``$QFTJAX_COMPILE_CACHE`` (so no library call switches it on)."""
     import os

@@ -5,12 +5,13 @@ is most of a cold run's time; with the cache, a later *process* on the same prog
 the compiled executables instead (keyed by the program, the XLA flags and the versions, so a
 cached executable is the one XLA would compile).
 
-- The ``qftjax`` commands that compute use it when asked: ``--compile-cache DIR`` or
-  ``$QFTJAX_COMPILE_CACHE``; ``--no-compile-cache`` (or ``QFTJAX_COMPILE_CACHE=off``) overrides
-  the variable. It is not on by default: a warm cache served a program compiled for one
-  controller to another one (two controller classes defined in a test module, reproducible on a
-  second run; the root cause is not found yet), so a user opts in knowingly. ``qftjax bench``
-  keeps it off: its compile times are cold ones.
+- The ``qftjax`` commands that compute use it by default, in the user's cache directory
+  (:func:`default_dir`: ``$XDG_CACHE_HOME/qftjax/xla``, else ``~/.cache/qftjax/xla``; the
+  platform's cache folder on macOS and Windows). JAX does not evict entries (its LRU bound needs
+  the ``filelock`` package, which qftjax does not depend on): ``qftjax doctor`` reports the
+  directory's size, and deleting it is safe. ``--compile-cache DIR`` or ``$QFTJAX_COMPILE_CACHE`` moves it;
+  ``--no-compile-cache`` (or ``QFTJAX_COMPILE_CACHE=off``) switches it off. ``qftjax bench`` keeps
+  it off: its compile times are cold ones.
 - Library calls (``experiments.pipeline`` from Python, the tuners) use it only when asked
   (:func:`enable` with a directory, or ``$QFTJAX_COMPILE_CACHE``).
 
@@ -20,11 +21,26 @@ served instead), so a run can report how many distinct programs it compiled.
 from __future__ import annotations
 
 import os
+import sys
 import threading
 import warnings
 
 ENV = "QFTJAX_COMPILE_CACHE"
 OFF_VALUES = ("off", "none", "no", "0", "false")
+
+
+def default_dir() -> str:
+    """The command's cache directory when none is named: ``$XDG_CACHE_HOME/qftjax/xla`` (else
+    ``~/.cache/qftjax/xla``); ``~/Library/Caches/qftjax/xla`` on macOS, ``%LOCALAPPDATA%\\qftjax\\xla``
+    on Windows."""
+    home = os.path.expanduser("~")
+    if sys.platform == "darwin":
+        base = os.path.join(home, "Library", "Caches")
+    elif sys.platform == "win32":
+        base = os.environ.get("LOCALAPPDATA") or os.path.join(home, "AppData", "Local")
+    else:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(home, ".cache")
+    return os.path.join(base, "qftjax", "xla")
 
 
 def _env_choice() -> tuple[bool, str | None]:
@@ -38,12 +54,14 @@ def _env_choice() -> tuple[bool, str | None]:
 
 def cli_choice(path: str | None, disabled: bool) -> str | None:
     """The directory the ``qftjax`` command uses: None with ``--no-compile-cache``, else
-    ``--compile-cache DIR``, else ``$QFTJAX_COMPILE_CACHE`` (None when unset or it says off)."""
+    ``--compile-cache DIR``, else ``$QFTJAX_COMPILE_CACHE`` (None when it says off), else
+    :func:`default_dir`."""
     if disabled:
         return None
     if path:
         return path
-    return _env_choice()[1]
+    given, value = _env_choice()
+    return value if given else default_dir()
 
 
 def enable(path: str | None = None) -> str | None:

@@ -48,12 +48,23 @@ def run(args) -> int:
             raise QFTInputError("--only", n, f"known benchmarks: {sorted(mods)}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    for n in names:
-        t0 = time.perf_counter()
-        res = mods[n].run(quick=args.quick)
-        res = {"benchmark": n, "quick": bool(args.quick), "total_wall_s": time.perf_counter() - t0, **res}
-        tmp = out / f".{n}.json.tmp"
-        write_json(tmp, res)
-        tmp.replace(out / f"{n}.json")
-        print(f"{n}: {res.get('summary', '')} -> {out / (n + '.json')}")
+    import os
+
+    from optimize.compile_cache import ENV
+    before = os.environ.get(ENV)
+    os.environ[ENV] = "off"      # compile times are cold ones (also in the subprocesses benchmarks start)
+    try:
+        for n in names:
+            t0 = time.perf_counter()
+            res = mods[n].run(quick=args.quick)
+            res = {"benchmark": n, "quick": bool(args.quick), "total_wall_s": time.perf_counter() - t0, **res}
+            tmp = out / f".{n}.json.tmp"
+            write_json(tmp, res)
+            tmp.replace(out / f"{n}.json")
+            print(f"{n}: {res.get('summary', '')} -> {out / (n + '.json')}")
+    finally:
+        if before is None:
+            os.environ.pop(ENV, None)
+        else:
+            os.environ[ENV] = before
     return 0

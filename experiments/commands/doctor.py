@@ -27,7 +27,8 @@ def add_arguments(p):
     p.add_argument("--ray", action="store_true", help="also start and stop a local Ray (or connect to --ray-address)")
     p.add_argument("--ray-address", default=None, help="a Ray cluster address to check instead of a local Ray")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
-                   help="compile-cache directory to check (default: $QFTJAX_COMPILE_CACHE, the one the commands use)")
+                   help="compile-cache directory to check (default: the one the commands use, $QFTJAX_COMPILE_CACHE "
+                        "or ~/.cache/qftjax/xla)")
     p.add_argument("--config", default=None, help="a study config: its [certify] Ray address (executor = "
                    "\"ray\") is checked too")
     p.add_argument("--json", action="store_true", help="print the findings as JSON instead of lines")
@@ -78,12 +79,14 @@ def check_compile_cache(path: str | None) -> dict:
     from optimize.compile_cache import cli_choice
     path = cli_choice(path, False)
     if path is None:
-        return _ok("compile_cache", True, "no compile cache (opt-in: --compile-cache DIR or "
-                   "$QFTJAX_COMPILE_CACHE): every process compiles")
+        return _ok("compile_cache", True, "compile cache switched off ($QFTJAX_COMPILE_CACHE): every "
+                   "process compiles")
     try:
         os.makedirs(path, exist_ok=True)
         _probe_write(path)
-        return _ok("compile_cache", True, f"compile cache writable: {path}")
+        n, size = _dir_size(path)
+        return _ok("compile_cache", True, f"compile cache writable: {path} ({n} entries, {size / 2**20:.0f} MiB; "
+                   "never evicted, safe to delete)")
     except OSError as exc:
         return _ok("compile_cache", False, f"compile cache not writable: {path} ({exc.strerror or exc}); the "
                    "commands compile without it (--compile-cache DIR or $QFTJAX_COMPILE_CACHE moves it)")
@@ -112,6 +115,17 @@ def check_ray(address: str | None) -> dict:
             ray.shutdown()
         except Exception:  # noqa: BLE001
             pass
+
+
+def _dir_size(d: str) -> tuple[int, int]:
+    """(files, bytes) directly under ``d`` (the cache is flat)."""
+    n = size = 0
+    with os.scandir(d) as it:
+        for e in it:
+            if e.is_file(follow_symlinks=False):
+                n += 1
+                size += e.stat(follow_symlinks=False).st_size
+    return n, size
 
 
 def _probe_write(d: str) -> None:
