@@ -22,11 +22,12 @@ def _share_compiled_programs() -> None:
     that compile the same programs. ``QFTJAX_TEST_COMPILE_CACHE`` names the directory (``.ci/run``
     shares one between its two pytest calls); otherwise a temporary one per session.
 
-    Not in this (pytest) process: here the persistent cache served a program compiled for one
-    controller to another one defined in a test module (``tests/test_rollout.py``'s
-    ``_NaNAttitude`` flew as ``PIDAttitude``, ``tests/test_imu_and_loop_rates.py``'s every-tick
-    counter as the per-position-tick one), reproducibly on a second run with a warm cache.
-    In-process compiles stay in JAX's in-memory caches."""
+    Not enabled in this (pytest) process at start (in-process CLI calls still switch it on):
+    once, the persistent cache was seen to serve a program compiled for one controller to another
+    one defined in a test module (``tests/test_rollout.py``'s ``_NaNAttitude`` as ``PIDAttitude``).
+    It did not reproduce since (13 sims test files twice with the in-process cache warm on the
+    second run, and standalone scripts loading both programs in either order), so the cause is
+    unknown; keeping in-process compiles in memory keeps the tests independent of it."""
     import atexit
     import os
     import shutil
