@@ -28,7 +28,6 @@ All functions are pure jnp, jit/vmap/grad friendly; they follow the dtype of the
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import jax
@@ -36,10 +35,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from qftjax.errors import QFTInputError, require
-
-LABELS = ("NB", "NS", "ZR", "PS", "PB")
-N_LABELS = 5
-DEFUZZ_METHODS = ("centroid", "centre_of_sums", "bisector")
+from qftjax.fuzzy_rules import (
+    DEFUZZ_METHODS,
+    N_LABELS,
+    recon_rules,
+    validate_breakpoints,
+    validate_rules,
+)
+from qftjax.fuzzy_rules import LABELS as LABELS  # the tables and their checks (no JAX), re-exported
 
 
 # ----------------------------------------------------------------------------- memberships
@@ -214,16 +217,6 @@ def centre_of_sums(bp, rule_levels, rule_labels, lo=-1.0, hi=1.0):
 
 
 # ----------------------------------------------------------------------------- rules
-def recon_rules():
-    """[RECON] rule table: output = round((e + ė)/2), halves away from zero (labels −2..2 = NB..PB).
-
-    Rows are the error label, columns the rate label. Reproduces the paper's rule ZR × PB → PS.
-    """
-    def r(s):
-        return int(math.copysign(math.floor(abs(s) / 2.0 + 0.5), s))
-    return tuple(tuple(r(i + j) for j in range(-2, 3)) for i in range(-2, 3))
-
-
 def rule_mask(rules):
     """(5, 5, 5) boolean: mask[i, j, k] = rule (error i, rate j) has output label k."""
     idx = np.asarray(rules, dtype=int) + 2
@@ -306,23 +299,6 @@ def make_controller(err_bp=None, rate_bp=None, out_bp=None, err_gain=1.0, rate_g
     return FuzzyController(bps["error_breakpoints"], bps["rate_breakpoints"],
                            bps["output_breakpoints"], f64(err_gain), f64(rate_gain),
                            f64(out_gain), f64(out_offset), rules, defuzz, (lo, hi))
-
-
-def validate_breakpoints(a, name):
-    a = np.asarray(a)
-    require(a.shape == (N_LABELS,) and np.issubdtype(a.dtype, np.number), name,
-            a.tolist(), "5 numbers (NB NS ZR PS PB peaks)")
-    require(bool(np.all(np.isfinite(a)) and np.all(np.diff(a) > 0)), name, a.tolist(),
-            "5 finite, strictly increasing numbers")
-
-
-def validate_rules(rules, name):
-    ok = isinstance(rules, (list, tuple)) and len(rules) == N_LABELS and all(
-        isinstance(r, (list, tuple)) and len(r) == N_LABELS and all(
-            isinstance(v, (int, np.integer)) and not isinstance(v, bool) and -2 <= v <= 2 for v in r)
-        for r in rules)
-    require(ok, name, rules, "a 5x5 table of integers -2..2 (NB..PB), rows error, columns rate")
-    return tuple(tuple(int(v) for v in r) for r in rules)
 
 
 # ----------------------------------------------------------------------------- reparameterisation

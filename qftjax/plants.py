@@ -4,20 +4,26 @@ Two forms: coefficient *expressions* (``num = ["k*a"]``, ``den = ["1", "a", "0"]
 safely into an arithmetic tree (numbers, parameter names, ``+ - * / **`` and unary minus; nothing
 else, never ``eval``), or a Python *callable* ``params -> TransferFunction``. Either way the plant
 is evaluated for a whole batch of parameter samples in one vectorised call.
+
+Importing this module imports no JAX: an expression plant is parsed and checked in NumPy (its
+coefficients at the nominal parameters and at the box's corners, float64), so a config is
+validated without JAX; JAX is imported when a plant is first evaluated (:meth:`UncertainPlant.tf`).
 """
 from __future__ import annotations
 
 import ast
 import operator
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
-import jax.numpy as jnp
 import numpy as np
 
 from qftjax.errors import QFTInputError
-from qftjax.linear.tf import TransferFunction
+from qftjax.linear.kernels import check_coefficients, check_delay, require_proper
 from qftjax.uncertainty import ParameterBox
+
+if TYPE_CHECKING:
+    from qftjax.linear.tf import TransferFunction
 
 _BINOPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
            ast.Div: operator.truediv, ast.Pow: operator.pow}
@@ -130,6 +136,9 @@ class UncertainPlant:
     # what ``fn`` computes, independent of the box (None: only ``fn`` itself says): plants of equal
     # key evaluate alike, so compiled evaluations (worst-case search, verifier) can serve them all
     fn_key: tuple | None = field(default=None, compare=False, repr=False)
+    # ``fn`` in NumPy (expression plants; None for a callable): params -> (num, den, delay) float64
+    # arrays, what the checks evaluate (no JAX)
+    np_fn: Callable[[dict], tuple] | None = field(default=None, compare=False, repr=False)
 
     def evaluation_key(self) -> tuple:
         """Hashable: equal for plants whose ``tf`` computes the same function of the parameters
@@ -158,15 +167,24 @@ class UncertainPlant:
                                         f"({', '.join(f'{k}={x:g}' for k, x in nominal.items())}); it gives {v}")
 
         def fn(p):
+            import jax.numpy as jnp
+
+            from qftjax.linear.tf import TransferFunction
             ref = p[box.names[0]]
             one = jnp.ones_like(jnp.asarray(ref, dtype=float))
             nn = jnp.stack([e(p) * one for e in num_e], axis=-1)
             dd = jnp.stack([e(p) * one for e in den_e], axis=-1)
             return TransferFunction(nn, dd, delay_e(p) * one)
 
+        def np_fn(p):
+            p = {k: np.asarray(v, dtype=float) for k, v in p.items()}
+            one = np.ones_like(p[box.names[0]])
+            return (np.stack([e(p) * one for e in num_e], axis=-1),
+                    np.stack([e(p) * one for e in den_e], axis=-1), delay_e(p) * one)
+
         plant = cls(box, fn, f"num={list(num)}, den={list(den)}, delay={delay}", radius,
                     ("expressions", tuple(e.text for e in num_e), tuple(e.text for e in den_e), delay_e.text,
-                     tuple(box.names)))
+                     tuple(box.names)), np_fn)
         plant._validate(field_name)
         return plant
 
@@ -177,32 +195,40 @@ class UncertainPlant:
         plant._validate("plant")
         return plant
 
+    def _coefficients(self, params: dict) -> tuple:
+        """(num, den, delay) NumPy arrays at ``params`` after the TransferFunction's own checks:
+        evaluated in NumPy for an expression plant, through ``tf`` (JAX) for a callable."""
+        if self.np_fn is None:
+            t = self.tf(params)
+            return np.asarray(t.num), np.asarray(t.den), np.asarray(t.delay)
+        num, den, delay = self.np_fn(params)
+        check_coefficients(num, den)
+        check_delay(delay)
+        return num, den, delay
+
     def _validate(self, field_name: str):
         if isinstance(self.radius, (int, float)) and not (np.isfinite(self.radius) and self.radius >= 0):
             raise QFTInputError(f"{field_name}.uncertainty_radius", self.radius, "a finite number >= 0")
         try:
-            nominal = self.tf({k: np.array([v]) for k, v in self.box.nominal_dict().items()})
+            num, den, delay = self._coefficients({k: np.array([v]) for k, v in self.box.nominal_dict().items()})
         except QFTInputError as exc:      # the TransferFunction's own check: name the config keys
             key = {"delay": "delay", "transfer function denominator": "den"}.get(exc.field)
             raise QFTInputError(f"{field_name}.{key}" if key else field_name, exc.value,
                                 f"{exc.allowed} (at the nominal parameters)") from None
-        nominal.require_proper(f"{field_name} (at the nominal parameters)")
-        den = np.asarray(nominal.den)
+        require_proper(num, den, f"{field_name} (at the nominal parameters)")
         if np.all(den[..., 0] == 0):
             raise QFTInputError(f"{field_name}.den[0]", 0.0, "the leading denominator coefficient is zero "
                                 "at the nominal parameters; drop it")
-        if np.any(np.asarray(nominal.delay) < 0):
-            raise QFTInputError(f"{field_name}.delay", np.asarray(nominal.delay).tolist(), "delay must be >= 0 s")
+        if np.any(delay < 0):
+            raise QFTInputError(f"{field_name}.delay", delay.tolist(), "delay must be >= 0 s")
         # corners of the box too: a coefficient expression may go non-finite there
         try:
             d = len(self.box.uncertain)
-            corners = self.tf(self.box.sample(method="vertices") if d <= 12 else
-                              self.box.sample(4096, method="sobol", seed=0))
-            finite: bool | np.bool_ = (np.all(np.isfinite(np.asarray(corners.num)))
-                                       and np.all(np.isfinite(np.asarray(corners.den))))
-            finite = (finite and np.all(np.isfinite(np.asarray(corners.delay)))
-                      and np.all(np.asarray(corners.delay) >= 0))
-            finite = finite and not np.any(np.all(np.asarray(corners.den) == 0, axis=-1))
+            c_num, c_den, c_delay = self._coefficients(self.box.sample(method="vertices") if d <= 12 else
+                                                       self.box.sample(4096, method="sobol", seed=0))
+            finite: bool | np.bool_ = np.all(np.isfinite(c_num)) and np.all(np.isfinite(c_den))
+            finite = finite and np.all(np.isfinite(c_delay)) and np.all(c_delay >= 0)
+            finite = finite and not np.any(np.all(c_den == 0, axis=-1))
         except QFTInputError:
             finite = False
         if not finite:
@@ -212,19 +238,21 @@ class UncertainPlant:
 
     def tf(self, params: dict) -> TransferFunction:
         """Batched transfer function for a sample dict (arrays of shape (n,))."""
+        import jax.numpy as jnp
         p = {k: jnp.asarray(v, dtype=float) for k, v in params.items()}
         return self.fn(p)
 
     def nominal(self) -> TransferFunction:
         return self.tf({k: np.array([v]) for k, v in self.box.nominal_dict().items()})[0]
 
-    def freqresp(self, params: dict, w_rad_s) -> jnp.ndarray:
-        """(n, len(w)) complex responses."""
+    def freqresp(self, params: dict, w_rad_s):
+        """(n, len(w)) complex responses (a JAX array)."""
+        import jax.numpy as jnp
         return self.tf(params).freqresp(jnp.asarray(w_rad_s, dtype=float))
 
     def radius_at(self, w_rad_s) -> np.ndarray:
         w = np.asarray(w_rad_s, float)
-        if isinstance(self.radius, TransferFunction):
+        if hasattr(self.radius, "freqresp"):       # a TransferFunction magnitude weight
             return np.abs(np.asarray(self.radius.freqresp(w)))
         return np.full(w.shape, float(self.radius))
 

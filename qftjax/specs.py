@@ -21,9 +21,10 @@ import numpy as np
 
 from qftjax.errors import QFTInputError
 from qftjax.linear.freqresp import freqresp_np
+from qftjax.linear.margins import NpTF
 from qftjax.linear.tf import TransferFunction
-
-SPEC_KINDS = ("stability", "output_disturbance", "input_disturbance", "control_effort", "tracking")
+from qftjax.spec_records import SPEC_KINDS as SPEC_KINDS  # the parser of the tables (no JAX)
+from qftjax.spec_records import SpecRecord, check_spec, spec_header, weight_value
 
 
 @dataclass(frozen=True)
@@ -39,40 +40,12 @@ class Weight:
             return spec
         if isinstance(spec, TransferFunction):
             return cls(spec)
-        if isinstance(spec, (int, float)) and not isinstance(spec, bool):
-            v = float(spec)
-        elif isinstance(spec, dict):
-            keys = set(spec)
-            if keys == {"db"}:
-                v = 10.0 ** (float(spec["db"]) / 20.0)
-            elif keys == {"abs"}:
-                v = float(spec["abs"])
-            elif keys == {"num", "den"}:
-                try:
-                    num, den = np.asarray(spec["num"], float), np.asarray(spec["den"], float)
-                except (TypeError, ValueError):
-                    raise QFTInputError(field, spec, "num and den must be lists of numbers") from None
-                if num.ndim != 1 or den.ndim != 1 or num.size == 0 or den.size == 0:
-                    raise QFTInputError(field, spec, "num and den must be non-empty flat lists of numbers")
-                if not (np.all(np.isfinite(num)) and np.all(np.isfinite(den))):
-                    raise QFTInputError(field, spec, "num and den must be finite numbers")
-                if not np.any(num != 0) or not np.any(den != 0):
-                    raise QFTInputError(field, spec, "a weight's num and den must not be all zero "
-                                        "(a zero weight allows nothing)")
-                try:
-                    t = TransferFunction(num, den)
-                except (TypeError, ValueError) as exc:
-                    if isinstance(exc, QFTInputError):
-                        raise QFTInputError(field, spec, exc.allowed) from None
-                    raise QFTInputError(field, spec, "num and den must be lists of numbers") from None
-                return cls(t)
-            else:
-                raise QFTInputError(field, spec, "a number, {db = x}, {abs = x} or {num = [...], den = [...]}")
-        else:
-            raise QFTInputError(field, spec, "a number, {db = x}, {abs = x} or {num = [...], den = [...]}")
-        if not (np.isfinite(v) and v > 0):
-            raise QFTInputError(field, spec, "a weight must be a finite number > 0")
-        return cls(v)
+        return cls.from_value(weight_value(spec, field))
+
+    @classmethod
+    def from_value(cls, v: float | NpTF) -> "Weight":
+        """From :func:`qftjax.spec_records.weight_value`'s value (a number or coefficients)."""
+        return cls(TransferFunction(v.num, v.den) if isinstance(v, NpTF) else float(v))
 
     def magnitude(self, w_rad_s) -> np.ndarray:
         w = np.asarray(w_rad_s, float)
@@ -98,18 +71,7 @@ class Spec:
     name: str = ""
 
     def __post_init__(self):
-        if self.kind not in SPEC_KINDS:
-            raise QFTInputError("specs.type", self.kind, f"allowed: {list(SPEC_KINDS)}")
-        if self.kind == "tracking":
-            if self.upper is None or self.lower is None:
-                raise QFTInputError("specs.tracking", None,
-                                    "tracking needs 'upper' (TU) and 'lower' (TL) transfer functions")
-        elif self.weight is None:
-            raise QFTInputError(f"specs.{self.kind}.weight", None, "a weight is required")
-        lo, hi = self.freq_range_rad_s
-        if not (lo >= 0 and hi > lo):
-            raise QFTInputError(f"specs.{self.kind}.freq_range", list(self.freq_range_rad_s),
-                                "[low, high] in rad/s with 0 <= low < high")
+        check_spec(self.kind, self.weight, self.upper, self.lower, self.freq_range_rad_s)
         if not self.name:
             object.__setattr__(self, "name", self.kind)
 
@@ -128,22 +90,16 @@ class Spec:
         return self.weight.magnitude(w_rad_s)
 
     @classmethod
+    def from_record(cls, r: SpecRecord) -> "Spec":
+        """The spec of a :class:`~qftjax.spec_records.SpecRecord` (the JAX-free parse of a table)."""
+        def tf(c):
+            return None if c is None else TransferFunction(c.num, c.den)
+        return cls(r.kind, None if r.weight is None else Weight.from_value(r.weight), tf(r.upper), tf(r.lower),
+                   r.freq_range_rad_s, r.name)
+
+    @classmethod
     def from_dict(cls, d: dict, index: int = 0) -> "Spec":
-        field = f"specs[{index}]"
-        if not isinstance(d, dict):
-            raise QFTInputError(field, d, "a table with 'type' and a weight")
-        kind = d.get("type")
-        if kind not in SPEC_KINDS:
-            raise QFTInputError(f"{field}.type", kind, f"allowed: {list(SPEC_KINDS)}")
-        allowed = {"type", "name", "freq_range"} | ({"upper", "lower"} if kind == "tracking" else {"weight"})
-        unknown = set(d) - allowed
-        if unknown:
-            raise QFTInputError(f"{field}", sorted(unknown), f"allowed keys for {kind}: {sorted(allowed)}")
-        fr = d.get("freq_range", [0.0, float("inf")])
-        if not (isinstance(fr, (list, tuple)) and len(fr) == 2):
-            raise QFTInputError(f"{field}.freq_range", fr, "[low, high] in rad/s")
-        fr = (float(fr[0]), float(fr[1]))
-        name = str(d.get("name", kind))
+        field, kind, fr, name = spec_header(d, index)
         if kind == "tracking":
             tfs = []
             for key in ("upper", "lower"):

@@ -42,7 +42,7 @@ from qftjax.linear.margins import (
 )
 from qftjax.linear.realisation import sampled_controller, sampled_loop_parts
 from qftjax.linear.tf import TransferFunction
-from qftjax.linear.timeresp import loop_step_response, settle_horizon, step_response
+from qftjax.linear.timeresp import STEP_TOL, loop_step_response, settle_horizon, step_response
 from qftjax.loop import SampledLoop
 from qftjax.plants import UncertainPlant
 from qftjax.specs import Spec, weight_db
@@ -74,8 +74,6 @@ def plant_coeffs_np(plant: UncertainPlant, samples: dict) -> NpTF:
     num, den, delay = (np.asarray(a)[:n] for a in fn(padded))
     return NpTF(trim(num, np), trim(den, np), delay, None)
 
-
-STEP_TOL = 1e-3  # envelope tolerance, fraction of the final value
 
 
 @dataclass

@@ -53,13 +53,17 @@ def _unit_open(bits, dtype):
     return (u + np.float32(2.0 ** -23)).astype(dtype)  # (-1, 1), symmetric
 
 
-def normals(kw, counter, stream: int, n: int, dtype=jnp.float32):
+def normals(kw, counter, stream: int, n: int, dtype=jnp.float32, start: int = 0):
     """``n`` standard normals (tuple of arrays) for key words ``kw`` at integer ``counter`` (e.g. the
-    tick index) in draw ``stream`` (a small static int separating sensor and turbulence draws)."""
+    tick index) in draw ``stream`` (a small static int separating sensor and turbulence draws).
+    ``start`` (even, static): the index of the first draw in the stream, so a caller can draw a
+    part of a stream's numbers (the same numbers as the matching slice of a draw from 0)."""
+    if start % 2:
+        raise ValueError(f"normals: start = {start} must be even (draws come in pairs)")
     k0, k1 = kw
     c = jnp.asarray(counter).astype(jnp.uint32)
     out = []
-    for j in range((n + 1) // 2):
+    for j in range(start // 2, start // 2 + (n + 1) // 2):
         a, b = threefry2x32(k0, k1, c, np.uint32(stream * 65536 + j))
         out += [a, b]
     return tuple(np.sqrt(2.0).astype(dtype) * jax.lax.erf_inv(_unit_open(w, dtype)) for w in out[:n])

@@ -37,6 +37,12 @@ are shared by the batch. ``rollout`` is the pure differentiable core (``jax.grad
 ``SimConfig.remat_segment_s`` adds an outer segment level for very long horizons); ``simulate_chunked``
 runs any number of samples in bounded memory. Samples never raise: each carries a status code
 (STATUS_*), its state is frozen at the first failure so no NaN leaks into the metrics.
+
+Per tick only what changes per tick and per sample: the navigation filter's covariance and gains
+(the same for every sample) are run once for the batch before the scan (:func:`_nav_schedule`)
+and the GPS/baro updates are traced per kind of tick (a ``lax.switch`` on the tick, not a
+per-sample select), a ``series`` row is built only on the ticks kept (``record_every``), and
+wind terms the batch does not have (shear, gust, a series: ``WindFeatures``) are not traced.
 """
 from __future__ import annotations
 
@@ -54,10 +60,11 @@ from qftjax.errors import require
 from sims import navigation as navm
 from sims.controllers.base import AttitudeSetpoint, Observation, Reference
 from sims.environment.disturbances import Disturbance
-from sims.environment.wind import N_DRYDEN, WindCases, dryden_step, wind_at
+from sims.environment.wind import N_DRYDEN, WindCases, WindFeatures, dryden_step, wind_at
 from sims.navigation import NavigationConfig, NavState
 from sims.rng import key_words, normals
 from sims.sensors import SensorConfig, lowpass2p_coeffs, lowpass2p_reset, lowpass2p_step, sense
+from sims.sim_config import SimConfig  # the [sim] section (no JAX)
 from sims.vehicle.dynamics import Env, PlantState, euler_from_quat, hover_state, integrate_tick
 from sims.vehicle.mixer import mix
 from sims.vehicle.params import GRAVITY, VehicleParams, validate_params
@@ -72,92 +79,6 @@ STATUS_NAMES = {0: "ok", 1: "diverged_attitude", 2: "diverged_position", 3: "non
 class ControllerStack:
     position: Any
     attitude: Any
-
-
-@dataclass(frozen=True)
-class SimConfig:
-    """[sim] section (static structure of a rollout). Defaults: 400 Hz attitude, 100 Hz position,
-    4 RK4 substeps per attitude tick [PAPER rates; RECON limits]."""
-
-    att_rate_hz: float = 400.0
-    pos_rate_hz: float = 100.0
-    substeps: int = 4
-    duration_s: float = 10.0
-    dtype: str = "float32"
-    mode: str = "free"                 # "free" | "gimbal"
-    gimbal_friction: float = 0.002     # N m s/rad [RECON]
-    max_tilt_deg: float = 75.0         # attitude divergence limit
-    max_pos_err_m: float = 25.0        # position divergence limit (free mode)
-    max_sat_fraction: float = 0.2      # rotor saturated in more than this fraction of ticks
-    turbulence: bool = True            # run the Dryden filters (False: mean wind/gusts/series only)
-    sensor_noise: bool = True
-    record_every: int = 0              # record a time series every k position ticks (0 = off)
-    remat_segment_s: float = 0.0       # jax.checkpoint segment length (0 = one segment)
-    remat_tick: bool = True            # jax.checkpoint each position tick (gradients only)
-    chunk_size: int = 4096
-    unroll: bool = False               # unroll substeps and attitude ticks (slow compile; measured
-                                       # slower than the rolled loops in this version)
-    workers: int = 0                   # concurrent shards on the CPU (0 = one per core, 1 = serial)
-
-    @classmethod
-    def from_dict(cls, d: dict | None) -> "SimConfig":
-        from qftjax.config.schema import check_keys
-        d = dict(check_keys({} if d is None else d, cls.__dataclass_fields__, "sim"))
-        cfg = cls(**d)
-        cfg.validate()
-        return cfg
-
-    def validate(self) -> "SimConfig":
-        def num(k, lo=0.0, strict=True):
-            v = getattr(self, k)
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-            require(ok and (v > lo if strict else v >= lo), f"sim.{k}", v,
-                    f"a finite number {'>' if strict else '>='} {lo}")
-        for k in ("att_rate_hz", "pos_rate_hz", "duration_s", "max_tilt_deg", "max_pos_err_m"):
-            num(k)
-        for k in ("gimbal_friction", "max_sat_fraction", "remat_segment_s"):
-            num(k, strict=False)
-        for k in ("substeps", "chunk_size", "record_every", "workers"):
-            v = getattr(self, k)
-            lo = 0 if k in ("record_every", "workers") else 1
-            require(isinstance(v, int) and not isinstance(v, bool) and v >= lo,
-                    f"sim.{k}", v, f"an integer >= {lo}")
-        for k in ("turbulence", "sensor_noise", "remat_tick", "unroll"):
-            require(isinstance(getattr(self, k), bool), f"sim.{k}", getattr(self, k), "true or false")
-        r = self.att_rate_hz / self.pos_rate_hz
-        require(abs(r - round(r)) < 1e-9 and round(r) >= 1, "sim.pos_rate_hz", self.pos_rate_hz,
-                f"a divisor of the attitude rate ([loop] rate_hz = {self.att_rate_hz:g} Hz; integer ratio)")
-        n = self.duration_s * self.pos_rate_hz
-        require(abs(n - round(n)) < 1e-6 and round(n) >= 1, "sim.duration_s", self.duration_s,
-                "a whole number of position periods")
-        if self.remat_segment_s > 0:
-            s = self.remat_segment_s * self.pos_rate_hz
-            require(abs(s - round(s)) < 1e-6 and round(n) % round(s) == 0, "sim.remat_segment_s",
-                    self.remat_segment_s, "a whole number of position periods dividing duration_s")
-        require(self.dtype in ("float32", "float64"), "sim.dtype", self.dtype, '"float32" or "float64"')
-        require(self.mode in ("free", "gimbal"), "sim.mode", self.mode, '"free" or "gimbal"')
-        require(self.max_tilt_deg <= 180, "sim.max_tilt_deg", self.max_tilt_deg, "<= 180")
-        return self
-
-    @property
-    def ratio(self) -> int:
-        return int(round(self.att_rate_hz / self.pos_rate_hz))
-
-    @property
-    def dt_att(self) -> float:
-        return 1.0 / self.att_rate_hz
-
-    @property
-    def n_pos(self) -> int:
-        return int(round(self.duration_s * self.pos_rate_hz))
-
-    @property
-    def seg_len(self) -> int:
-        return int(round(self.remat_segment_s * self.pos_rate_hz)) if self.remat_segment_s > 0 else self.n_pos
-
-    @property
-    def jdtype(self):
-        return jnp.float32 if self.dtype == "float32" else jnp.float64
 
 
 @jax.tree_util.register_dataclass
@@ -320,6 +241,9 @@ class _SampleRun:
     dir_cs: tuple           # (cos, sin) of the mean wind direction
     nav: Any = None      # sims.navigation.NavigationModel or None (white-noise pos/vel)
     ref_tab: Any = None  # the whole Reference table, when the path clock runs (path_clock)
+    nav_fixes: tuple = ()   # the (GPS, baro) arrivals of the flight's estimator ticks, one traced
+                            # branch each (navigation.fix_schedule)
+    wind_features: WindFeatures | None = None  # the wind terms the batch has (None: all)
 
     @property
     def dtype(self):
@@ -392,19 +316,34 @@ class _SampleRun:
             return None
         n0 = jnp.stack(normals(self.kw, 0, 4, navm.N_INIT_NORMALS, self.dtype))
         s = navm.init(self.nav, jnp.stack(x0.pos), jnp.stack(x0.vel), n0)
-        return NavCarry(s, tuple(x0.vel))
+        # the covariance is the batch's, in the schedule the scan reads (navigation.gain_schedule)
+        return NavCarry(replace(s, P=None), tuple(x0.vel))
 
-    def navigate(self, c: RolloutCarry, kp, obs: Observation):
+    def navigate(self, c: RolloutCarry, kp, obs: Observation, navx):
         """One estimator tick (stream 3) at the true state; the estimate replaces the observed
-        position and velocity and adds the estimated acceleration."""
-        x, dtype = c.x, self.dtype
+        position and velocity. ``navx``: this tick's (gains K (3, 3, 3), index into
+        ``nav_fixes``) of the batch's shared schedule: the mean update of this tick's kind of
+        fixes only (one traced branch per kind, chosen by the tick, not by the sample), and the
+        GPS draws only on a GPS tick (the same numbers as drawing all N_NORMALS every tick)."""
+        x, dtype, m = c.x, self.dtype, self.nav
         dtp = self.cfg.dt_att * self.cfg.ratio
-        vel = jnp.stack(x.vel)
+        pos, vel = jnp.stack(x.pos), jnp.stack(x.vel)
         acc = (vel - jnp.stack(c.nav.vel_prev)) / dtp
-        w = jnp.stack(normals(self.kw, kp, 3, navm.N_NORMALS, dtype))
-        (pe, ve, _), ns = navm.step(self.nav, c.nav.s, jnp.stack(x.pos), vel, acc, w)
+        gains, fix = navx
+        n_gps = navm.N_GPS_NORMALS
+        w = jnp.stack(normals(self.kw, kp, 3, navm.N_NORMALS - n_gps, dtype, start=n_gps))
+        s = navm.propagate(m, c.nav.s, acc, w)
+
+        def fuse(gps: bool, baro: bool):
+            def branch(s):
+                w_gps = jnp.stack(normals(self.kw, kp, 3, n_gps, dtype)) if gps else None
+                return navm.fuse(m, s, gains, pos, vel, w, w_gps, gps, baro)
+            return branch
+        branches = [fuse(gps, baro) for gps, baro in self.nav_fixes]
+        s = branches[0](s) if len(branches) == 1 else jax.lax.switch(fix, branches, s)
+        pe, ve, _ = navm.estimate(s)
         obs = replace(obs, pos=pe.astype(dtype), vel=ve.astype(dtype))
-        return replace(c, nav=NavCarry(ns, tuple(x.vel))), obs
+        return replace(c, nav=NavCarry(s, tuple(x.vel))), obs
 
     def predicted_estimate(self, c: RolloutCarry, j):
         """Position and velocity estimate ``j`` attitude ticks after the last estimator update,
@@ -424,7 +363,8 @@ class _SampleRun:
     def plant_step(self, c: RolloutCarry, cmd, t) -> PlantState:
         """Integrate the plant over one attitude tick with the rotor commands held."""
         cfg = self.cfg
-        wind = wind_at(self.wc, c.dry, t, c.x.pos[2], turbulence=cfg.turbulence, dir_cs=self.dir_cs)
+        wind = wind_at(self.wc, c.dry, t, c.x.pos[2], turbulence=cfg.turbulence, dir_cs=self.dir_cs,
+                       features=self.wind_features)
         fw, tb, pfw, pb = self.dist.terms(t)
         return integrate_tick(self.p, c.x, cmd, Env(wind, fw, tb, pfw, pb), cfg.dt_att, cfg.substeps,
                               self.gimbal, cfg.gimbal_friction, unroll=cfg.unroll)
@@ -513,14 +453,17 @@ class _SampleRun:
         return replace(c, sp=_select(live, sp_new, c.sp), pos_s=_select(live, pos_s, c.pos_s))
 
     def pos_tick(self, c: RolloutCarry, xs):
-        """One position tick: position controller, then ``ratio`` attitude ticks."""
+        """One position tick: position controller, then ``ratio`` attitude ticks. Returns the
+        carry and the setpoint of the last attitude tick."""
         cfg = self.cfg
-        kp, refs = xs                       # kp: position-tick index, refs: (ratio,) references
+        # kp: position-tick index, refs: (ratio,) references, navx: the navigation schedule's
+        # (gains, fix index) of this tick (None without a navigation model)
+        kp, refs, navx = xs
         k0 = kp * cfg.ratio
         ref = jax.tree_util.tree_map(lambda a: a[0], refs)
         c, obs, filt = self.observe(c, k0, kp)
         if self.nav is not None:
-            c, obs = self.navigate(c, kp, obs)
+            c, obs = self.navigate(c, kp, obs, navx)
         every = self.position_every_tick
         if every:
             c = replace(c, held_pv=(obs.pos, obs.vel))
@@ -538,15 +481,18 @@ class _SampleRun:
             else:
                 c, sps = jax.lax.scan(inner, c, jnp.arange(1, cfg.ratio))
                 sp_out = jax.tree_util.tree_map(lambda a: a[-1], sps)
-        if not cfg.record_every:
-            return c, None
+        return c, sp_out
+
+    def recorded(self, c: RolloutCarry, sp: AttitudeSetpoint, refs: Reference) -> dict:
+        """The ``series`` row of the state after a position tick (``sp``: its last setpoint,
+        ``refs``: its (ratio,) references)."""
         ref_pos = reference_at(self.ref_tab, c.path_t).pos if self.path_clock else refs.pos[-1]
-        return c, self.record(c, sp_out, ref_pos)
+        return self.record(c, sp, ref_pos)
 
     @staticmethod
     def record(c: RolloutCarry, sp: AttitudeSetpoint, ref_pos) -> dict:
-        """One row of ``RolloutResult.series`` (before thinning to ``record_every``); with a
-        navigation model also ``est_pos`` (the position estimate after this tick's update)."""
+        """One row of ``RolloutResult.series``; with a navigation model also ``est_pos`` (the
+        position estimate after this tick's update)."""
         x = c.x
         out = dict(pos=jnp.stack(x.pos), vel=jnp.stack(x.vel), euler=jnp.stack(c.eu),
                    rates=jnp.stack(x.omega), rotor=jnp.stack(x.rotor),
@@ -555,51 +501,91 @@ class _SampleRun:
             out["est_pos"] = c.nav.s.x[:, 0]
         return out
 
-    def scan(self, carry: RolloutCarry, ref_tab: Reference):
-        """Every position tick, in segments (``remat_segment_s``) of checkpointed ticks."""
+    @property
+    def record_block(self) -> int:
+        """Position ticks per step of the segment's scan: ``record_every`` when it divides the
+        segment (a row is recorded at the end of each block, so only the rows kept are built),
+        else 1 (a row every tick, thinned after the scan; also without recording)."""
+        k, seg = self.cfg.record_every, self.cfg.seg_len
+        return k if k > 1 and seg % k == 0 else 1
+
+    def scan(self, carry: RolloutCarry, ref_tab: Reference, nav_sched=None):
+        """Every position tick, in segments (``remat_segment_s``) of checkpointed ticks, with a
+        ``series`` row per recorded tick (see :attr:`record_block`). ``nav_sched``: None or the
+        navigation schedule (gains (n_pos, 3, 3, 3), fix index (n_pos,)), read tick by tick."""
         cfg = self.cfg
-        n_pos, seg = cfg.n_pos, cfg.seg_len
-        refs = jax.tree_util.tree_map(lambda a: a.reshape((n_pos // seg, seg, cfg.ratio) + a.shape[1:]),
-                                      ref_tab)
-        kps = jnp.arange(n_pos, dtype=jnp.int32).reshape(n_pos // seg, seg)
+        n_pos, seg, blk = cfg.n_pos, cfg.seg_len, self.record_block
+        refs = jax.tree_util.tree_map(lambda a: a.reshape((n_pos, cfg.ratio) + a.shape[1:]), ref_tab)
+        lead = (n_pos // seg, seg) if blk == 1 else (n_pos // seg, seg // blk, blk)
+        xs = jax.tree_util.tree_map(lambda a: a.reshape(lead + a.shape[1:]),
+                                    (jnp.arange(n_pos, dtype=jnp.int32), refs, nav_sched))
         # remat per position tick: the backward pass recomputes each tick from its carry, so the
         # saved residuals are one carry per tick instead of every RK4 intermediate (no effect
         # without grad)
-        tick_fn = jax.checkpoint(self.pos_tick) if cfg.remat_tick else self.pos_tick
+        tick = jax.checkpoint(self.pos_tick) if cfg.remat_tick else self.pos_tick
 
-        def segment(c, xs):
-            return jax.lax.scan(tick_fn, c, xs)
+        if not cfg.record_every:
+            def step(c, x):
+                return tick(c, x)[0], None
+        elif blk == 1:
+            def step(c, x):
+                c, sp = tick(c, x)
+                return c, self.recorded(c, sp, x[1])
+        else:
+            def step(c, x):
+                # blk ticks, then the row of the last one (its setpoint rides in the carry)
+                (c, sp), _ = jax.lax.scan(lambda cs, xi: (tick(cs[0], xi), None), (c, c.sp), x)
+                return c, self.recorded(c, sp, jax.tree_util.tree_map(lambda a: a[-1], x[1]))
+
+        def segment(c, x):
+            return jax.lax.scan(step, c, x)
         if cfg.remat_segment_s > 0:
             segment = jax.checkpoint(segment)
-        return jax.lax.scan(segment, carry, (kps, refs))
+        return jax.lax.scan(segment, carry, xs)
 
     def series(self, rec):
-        """Recorded rows thinned to every ``record_every`` position ticks, with their times."""
+        """The recorded rows, every ``record_every`` position ticks (thinned here when the scan
+        recorded every tick), with their times."""
         cfg = self.cfg
         n_pos, k = cfg.n_pos, cfg.record_every
-        rec = jax.tree_util.tree_map(lambda a: a.reshape((n_pos,) + a.shape[2:])[k - 1::k], rec)
+        thin = k if self.record_block == 1 else 1
+        rec = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:])[thin - 1::thin], rec)
         rec["t"] = (jnp.arange(n_pos, dtype=self.dtype)[k - 1::k] + 1) * (cfg.dt_att * cfg.ratio)
         return rec
 
 
+def _nav_schedule(navigation: NavigationConfig | None, cfg: SimConfig):
+    """None without an enabled navigation config, else (model, fix kinds, (gains (n_pos, 3, 3, 3),
+    fix index (n_pos,))): the estimator's covariance and gains depend on the model and the tick
+    only (navigation.covariance_step), so they are run once for the batch, before the scan."""
+    if navigation is None or not navigation.enabled:
+        return None
+    m = navigation.build(cfg.jdtype)
+    kinds, idx = navm.fix_schedule(m, cfg.n_pos)
+    return m, kinds, (navm.gain_schedule(m, cfg.n_pos, cfg.jdtype), jnp.asarray(idx))
+
+
 def _single(cfg: SimConfig, scfg: SensorConfig, p: VehicleParams, wc: WindCases,
             ctrl: ControllerStack, ref_tab: Reference, dist: Disturbance, key, x0: PlantState,
-            navigation: NavigationConfig | None = None):
-    """Rollout of one plant/wind sample (vmapped by ``rollout``).
+            nav=None, wind_features: WindFeatures | None = None):
+    """Rollout of one plant/wind sample (vmapped by ``rollout``); ``nav``: None or the batch's
+    navigation model and schedule (:func:`_nav_schedule`); ``wind_features``: see :func:`rollout`.
 
     Noise: counter-based Threefry draws (:mod:`sims.rng`) from this sample's key; stream 0 =
     attitude and rate noise and stream 1 = Dryden inputs at every attitude tick k, stream 2 =
     position and velocity noise at every position tick (position and velocity are measured at the
-    position rate: only the position controller reads them). With ``navigation`` (enabled) the
+    position rate: only the position controller reads them). With a navigation model the
     position controller reads the navigation estimate instead (stream 3 = GPS/baro/IMU draws at
-    every position tick, stream 4 = initial sensor biases) and stream 2 is not drawn.
+    every position tick, the GPS ones only on GPS ticks; stream 4 = initial sensor biases) and
+    stream 2 is not drawn.
     """
-    nav = navigation.build(cfg.jdtype) if navigation is not None and navigation.enabled else None
+    model, fixes, sched = (None, (), None) if nav is None else nav
     run = _SampleRun(cfg, scfg, p, wc, ctrl, dist, key_words(key),
-                     (jnp.cos(wc.mean_dir), jnp.sin(wc.mean_dir)), nav)
+                     (jnp.cos(wc.mean_dir), jnp.sin(wc.mean_dir)), model, nav_fixes=fixes,
+                     wind_features=wind_features)
     if run.path_clock:
         run = replace(run, ref_tab=ref_tab)
-    carry, rec = run.scan(run.init_carry(x0), ref_tab)
+    carry, rec = run.scan(run.init_carry(x0), ref_tab, sched)
     if rec is not None:
         rec = run.series(rec)
     metrics = carry.m.means()
@@ -611,18 +597,24 @@ def _single(cfg: SimConfig, scfg: SensorConfig, p: VehicleParams, wc: WindCases,
 def rollout(params: VehicleParams, wind: WindCases, ctrl: ControllerStack, ref_tab: Reference,
             dist: Disturbance, cfg: SimConfig, key, sensors: SensorConfig = SensorConfig(),
             x0: PlantState | None = None, sample_ids=None, controller_batched: bool = False,
-            navigation: NavigationConfig | None = None) -> RolloutResult:
+            navigation: NavigationConfig | None = None,
+            wind_features: WindFeatures | None = None) -> RolloutResult:
     """Pure, differentiable batched rollout (no validation; call inside jit/grad).
 
     ``navigation`` (static; None or ``enabled = false``: the position loop reads true state plus
     the [sensors] white noise, as before): GPS/baro/IMU and the Kalman estimator of
     :mod:`sims.navigation` at the position rate feed both stacks' position loops.
 
+    ``wind_features`` (static, :class:`sims.environment.wind.WindFeatures`): the optional wind
+    terms (shear, gust, series) to trace; None: those ``wind`` has when its values are known here
+    (outside jit), else all. A term left out must be zero in every case.
+
     ``ref_tab`` from :func:`reference_table`; ``key`` a PRNG key; sample ``i`` uses
     ``fold_in(key, sample_ids[i])`` so results do not depend on chunking. ``x0`` defaults to hover
     at the first reference position.
     """
     dtype = cfg.jdtype
+    wind_features = WindFeatures.of(wind) if wind_features is None else wind_features
     params = params.astype(dtype)
     cast = lambda t: jax.tree_util.tree_map(  # noqa: E731
         lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, t)
@@ -633,8 +625,9 @@ def rollout(params: VehicleParams, wind: WindCases, ctrl: ControllerStack, ref_t
         x0 = jax.vmap(lambda pp: hover_state(pp, pos=pos0, yaw=ref_tab.yaw[0], dtype=dtype))(params)
     ids = jnp.arange(B) if sample_ids is None else sample_ids
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(ids)
-    f = lambda p, w, c, k, x: _single(cfg, sensors, p, w, c, ref_tab, dist, k, x,  # noqa: E731
-                                      navigation)
+    nav = _nav_schedule(navigation, cfg)      # shared by the batch: outside the vmap
+    f = lambda p, w, c, k, x: _single(cfg, sensors, p, w, c, ref_tab, dist, k, x, nav,  # noqa: E731
+                                      wind_features)
     out = jax.vmap(f, in_axes=(0, 0, 0 if controller_batched else None, 0, 0))(
         params, wind, ctrl, keys, x0)
     return RolloutResult(*out)
@@ -672,14 +665,17 @@ def _nav_key(navigation):
     return navigation if navigation is not None and navigation.enabled else None
 
 
-def _jitted(cfg: SimConfig, sensors: SensorConfig, controller_batched: bool, navigation=None):
-    """One compiled rollout per static configuration (``workers`` does not change the program)."""
+def _jitted(cfg: SimConfig, sensors: SensorConfig, controller_batched: bool, navigation=None,
+            wind_features: WindFeatures = WindFeatures()):
+    """One compiled rollout per static configuration (``workers`` does not change the program);
+    ``wind_features``: the wind terms traced (:meth:`WindFeatures.of` the batch)."""
     navigation = _nav_key(navigation)
-    key = (replace(cfg, workers=0), sensors, controller_batched, navigation)
+    key = (replace(cfg, workers=0), sensors, controller_batched, navigation, wind_features)
     fn = _JIT_CACHE.get(key)
     if fn is None:
         fn = jax.jit(lambda p, w, c, r, d, k, ids: rollout(p, w, c, r, d, cfg, k, sensors, None, ids,
-                                                           controller_batched, navigation))
+                                                           controller_batched, navigation,
+                                                           wind_features))
         _JIT_CACHE[key] = fn
     return fn
 
@@ -724,7 +720,7 @@ def simulate(params: VehicleParams, wind: WindCases, ctrl: ControllerStack, refe
     check_inputs(params, wind, cfg, dist, navigation)
     key = jax.random.key(0) if key is None else key
     tab = reference_table(reference, cfg)
-    fn = _jitted(cfg, sensors, controller_batched, navigation)
+    fn = _jitted(cfg, sensors, controller_batched, navigation, WindFeatures.of(wind))
     B = params.batch_size
     assert B is not None       # check_inputs requires a leading batch axis
     n = max(1, min(n_workers(cfg), B // MIN_SHARD))
@@ -751,7 +747,7 @@ def simulate_chunked(params: VehicleParams, wind: WindCases, ctrl: ControllerSta
     B = params.batch_size
     assert B is not None       # check_inputs requires a leading batch axis
     C = min(cfg.chunk_size, B)
-    fn = _jitted(cfg, sensors, False, navigation)
+    fn = _jitted(cfg, sensors, False, navigation, WindFeatures.of(wind))
     return _run_shards(fn, params, wind, ctrl, tab, dist, key, False, list(range(0, B, C)), C, B,
                        n_workers(cfg), to_numpy=True, progress=progress)
 

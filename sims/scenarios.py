@@ -25,203 +25,33 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, fields, replace
-from pathlib import Path
-from typing import Any, ClassVar
+from dataclasses import dataclass, replace
+from typing import Any
 
 import jax
 import numpy as np
 
-from qftjax.errors import QFTInputError, require
 from sims.controllers import arducopter as ac
 from sims.controllers.qft_attitude import QFTAttitudeController
 from sims.environment.disturbances import Disturbance, hanging_mass
 from sims.environment.wind import make_wind_cases
 from sims.rollout import STATUS_OK, ControllerStack, cross, n_workers, simulate, simulate_chunked, status_counts
+from sims.scenario_settings import (  # noqa: F401  (re-exported: the settings, no JAX)
+    DEFAULTS,
+    SCENARIOS,
+    SETTINGS_TYPES,
+    STACKS,
+    DisturbanceSettings,
+    HoverSettings,
+    ScenarioSettings,
+    SquareSettings,
+    StepSettings,
+    load_param_file,
+    scenario_settings,
+)
 from sims.scurve import SCurveTrajectory, square_scurve_reference
 from sims.trajectory import Trajectory, TrajectoryBuilder, square_waypoints
 from sims.vehicle.params import GRAVITY
-
-STACKS = ("qft_fuzzy", "arducopter")
-_COMMON = dict(n_plants=4, n_wind=2, seed=0, sampling="uniform", stacks=list(STACKS))
-DEFAULTS = {
-    "step": dict(_COMMON, n_wind=1, amplitudes_deg=[5.0, 15.0, 25.0], axis="pitch",
-                 step_s=3.0, lead_s=1.0, band=0.05),
-    "disturbance": dict(_COMMON, n_wind=1, modes=["gimbal", "hover"], mass_kg=0.1,
-                        string_m=0.63, rotor=3, release_s=2.0, hang_s=1.0, removal_s=1.0,
-                        duration_s=6.0, z_m=5.0, wind=False),
-    "square": dict(_COMMON, n_plants=1, n_wind=5, side_m=20.0, z_m=5.0, speed_m_s=1.5,
-                   accel_m_s2=2.5, jerk_m_s3=1.0, corner="blend", radius_m=2.0,
-                   start_hold_s=3.0, end_hold_s=3.0, mc_flights=1000),
-    "hover": dict(_COMMON, duration_s=20.0, z_m=5.0),
-}
-SCENARIOS = tuple(DEFAULTS)
-_INT_KEYS = {"n_plants", "n_wind", "seed", "rotor", "mc_flights"}
-_NONNEG_KEYS = {"seed", "mc_flights", "radius_m"}   # may be 0
-
-
-@dataclass(frozen=True)
-class ScenarioSettings:
-    """Validated settings of one scenario (``[scenarios.<name>]`` over ``DEFAULTS[name]``), as
-    returned by :func:`scenario_settings`: one frozen dataclass per scenario (:class:`StepSettings`,
-    :class:`DisturbanceSettings`, :class:`SquareSettings`, :class:`HoverSettings`) whose fields are
-    the keys of ``DEFAULTS[name]`` in that order (lists frozen to tuples). Read by attribute
-    (``s.n_plants``) or like a mapping (``s["n_plants"]``, ``s.get(k)``, ``k in s``); this base
-    holds the keys every scenario has."""
-
-    name: ClassVar[str]        # the scenario (a key of DEFAULTS), set by each subclass
-    n_plants: int
-    n_wind: int
-    seed: int
-    sampling: str
-    stacks: tuple[str, ...]
-
-    def keys(self) -> tuple[str, ...]:
-        """The settings' names, in ``DEFAULTS[name]`` order."""
-        return tuple(f.name for f in fields(self))
-
-    def __contains__(self, k) -> bool:
-        return k in self.keys()
-
-    def __getitem__(self, k):
-        if k not in self.keys():
-            raise KeyError(k)
-        return getattr(self, k)
-
-    def get(self, k, default=None):
-        return getattr(self, k) if k in self.keys() else default
-
-    def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v)
-                for k, v in ((k, getattr(self, k)) for k in self.keys())}
-
-    def with_overrides(self, **override) -> "ScenarioSettings":
-        """Copy with some keys replaced (``None`` = keep), validated again."""
-        return scenario_settings(self.name, {**self.to_dict(), **{k: v for k, v in override.items()
-                                                                   if v is not None}})
-
-
-@dataclass(frozen=True)
-class StepSettings(ScenarioSettings):
-    """``[scenarios.step]``: gimbal attitude steps."""
-
-    name = "step"
-    amplitudes_deg: tuple[float, ...]
-    axis: str                  # "roll" or "pitch"
-    step_s: float
-    lead_s: float
-    band: float                # settling band, a fraction of the step
-
-
-@dataclass(frozen=True)
-class DisturbanceSettings(ScenarioSettings):
-    """``[scenarios.disturbance]``: the hanging mass, on the gimbal and/or in free hover."""
-
-    name = "disturbance"
-    modes: tuple[str, ...]     # "gimbal" and/or "hover"
-    mass_kg: float
-    string_m: float
-    rotor: int                 # 1..4
-    release_s: float
-    hang_s: float
-    removal_s: float
-    duration_s: float
-    z_m: float
-    wind: bool
-
-
-@dataclass(frozen=True)
-class SquareSettings(ScenarioSettings):
-    """``[scenarios.square]``: the 8-waypoint square mission in wind (and its Monte Carlo)."""
-
-    name = "square"
-    side_m: float
-    z_m: float
-    speed_m_s: float
-    accel_m_s2: float
-    jerk_m_s3: float
-    corner: str                # "blend" or "stop"
-    radius_m: float
-    start_hold_s: float
-    end_hold_s: float
-    mc_flights: int
-
-
-@dataclass(frozen=True)
-class HoverSettings(ScenarioSettings):
-    """``[scenarios.hover]``: position hold in wind."""
-
-    name = "hover"
-    duration_s: float
-    z_m: float
-
-
-SETTINGS_TYPES: dict[str, type[ScenarioSettings]] = {
-    "step": StepSettings, "disturbance": DisturbanceSettings, "square": SquareSettings,
-    "hover": HoverSettings}
-
-
-def scenario_settings(name: str, table: dict | None = None, **override) -> ScenarioSettings:
-    """Validated settings of scenario ``name``: defaults < ``table`` (the ``[scenarios.<name>]``
-    table) < overrides (``None`` = not given)."""
-    from qftjax.config.schema import check_keys
-    if name not in DEFAULTS:
-        import difflib
-        close = difflib.get_close_matches(str(name), SCENARIOS, n=1)
-        raise QFTInputError("scenario", name, (f"did you mean {close[0]!r}? " if close else "")
-                            + f"one of {list(SCENARIOS)}")
-    sec = dict(check_keys({} if table is None else table, DEFAULTS[name], f"scenarios.{name}"))
-    out: dict[str, Any] = dict(DEFAULTS[name])    # heterogeneous settings, checked one by one below
-    for k, v in {**sec, **{k: v for k, v in override.items() if v is not None}}.items():
-        f = f"scenarios.{name}.{k}"
-        if k not in out:
-            raise QFTInputError(f, v, f"one of {sorted(out)}")
-        d = out[k]
-        if isinstance(d, bool):
-            require(isinstance(v, bool), f, v, "true or false")
-        elif k in _INT_KEYS:
-            nonneg = k in _NONNEG_KEYS
-            require(isinstance(v, int) and not isinstance(v, bool) and v >= (0 if nonneg else 1),
-                    f, v, "a positive integer" if not nonneg else "an integer >= 0")
-        elif isinstance(d, float):
-            nonneg = k in _NONNEG_KEYS
-            require(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                    and (v >= 0 if nonneg else v > 0), f, v,
-                    "a finite number >= 0" if nonneg else "a finite number > 0")
-            v = float(v)
-        elif isinstance(d, list):
-            require(isinstance(v, (list, tuple)) and len(v) > 0, f, v, "a non-empty list")
-            v = list(v)
-        elif isinstance(d, str):
-            require(isinstance(v, str), f, v, "a string")
-        out[k] = v
-    for s in out["stacks"]:
-        require(s in STACKS, f"scenarios.{name}.stacks", s, f"entries from {list(STACKS)}")
-    if name == "step":
-        require(out["axis"] in ("roll", "pitch"), "scenarios.step.axis", out["axis"], "roll or pitch")
-        for a in out["amplitudes_deg"]:
-            require(isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a)
-                    and 0 < abs(a) < 45, "scenarios.step.amplitudes_deg",
-                    a, "angles with 0 < |a| < 45 deg (the gimbal's range)")
-        require(0 < out["band"] < 1, "scenarios.step.band", out["band"], "a fraction in (0, 1)")
-    if name == "square":
-        require(out["corner"] in ("blend", "stop"), "scenarios.square.corner", out["corner"],
-                '"blend" (ArduPilot fast waypoints) or "stop"')
-    if name == "disturbance":
-        for m in out["modes"]:
-            require(m in ("gimbal", "hover"), "scenarios.disturbance.modes", m, "gimbal and/or hover")
-        require(out["rotor"] in (1, 2, 3, 4), "scenarios.disturbance.rotor", out["rotor"], "1..4")
-    require(out["sampling"] in ("uniform", "sobol", "grid", "vertices", "edges"),
-            f"scenarios.{name}.sampling", out["sampling"], "uniform, sobol, grid, vertices or edges")
-    kwargs: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in out.items()}
-    return SETTINGS_TYPES[name](**kwargs)
-
-
-def load_param_file(path) -> tuple[dict, list[str]]:
-    """Read an ArduPilot ``.param`` file: (known values, unknown names)."""
-    p = Path(path)
-    require(p.is_file(), "arducopter.param_file", str(path), "an existing .param file")
-    return ac.parse_param_text(p.read_text(), str(p))
 
 
 def build_stacks(study) -> tuple[dict, dict]:

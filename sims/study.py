@@ -10,28 +10,38 @@ plant set is derived from ``[vehicle]`` (:func:`sims.vehicle.axis_model.attitude
 empty ``[vehicle]`` table states the built-in quadrotor). The flown loop is
 ``[loop]`` (``qftjax.loop.SampledLoop``): the verifier, the tuner, the flown QFT controller and
 the simulator's attitude tick all read that one object.
+
+Validation imports no JAX: :func:`check_study` / :func:`validate_study` parse and check every
+section into a :class:`StudyRecord` (the QFT problem as a plain
+:class:`~qftjax.config.validate.ProblemRecord`, every other section its typed config value);
+:func:`load_study` / :func:`parse_study` then build the :class:`StudyConfig` (the JAX transfer
+functions of the problem). Both give the same verdicts: the build only constructs.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-from typing import Any
+from dataclasses import dataclass, fields, replace
+from typing import TYPE_CHECKING, Any
 
-from qftjax.config import ProblemConfig, parse_config, parse_toml, read_config_text
+from qftjax.config.files import parse_toml, read_config_text
 from qftjax.config.schema import check_keys, choice, table
+from qftjax.config.validate import QFT_SECTIONS, ProblemRecord, parse_loop, validate_config
 from qftjax.errors import QFTInputError
 from qftjax.loop import SampledLoop
 from sims.configs import STUDY_PRESETS, shipped_studies  # the presets (light; re-exported here)
-from sims.controllers.arducopter import ArduCopterConfig
-from sims.controllers.fuzzy_position import FuzzyPositionConfig
-from sims.controllers.qft_attitude import AttitudeConfig
-from sims.environment.wind import WindConfig
+from sims.controllers.arducopter_config import ArduCopterConfig
+from sims.controllers.attitude_config import AttitudeConfig
+from sims.controllers.fuzzy_config import FuzzyPositionConfig
+from sims.environment.wind_config import WindConfig
 from sims.montecarlo.config import CertifyConfig, certify_seeds, check_fresh_seed
-from sims.navigation import NavigationConfig
-from sims.rollout import SimConfig
-from sims.scenarios import SCENARIOS, ScenarioSettings, load_param_file, scenario_settings
-from sims.sensors import SensorConfig
+from sims.navigation_config import NavigationConfig
+from sims.scenario_settings import SCENARIOS, ScenarioSettings, load_param_file, scenario_settings
+from sims.sensor_config import SensorConfig
+from sims.sim_config import SimConfig
 from sims.vehicle.axis_model import AXIS_INERTIA, attitude_plant
-from sims.vehicle.params import VehicleConfig
+from sims.vehicle.vehicle_config import VehicleConfig
+
+if TYPE_CHECKING:
+    from qftjax.config.problem import ProblemConfig
 
 SIM_SECTIONS = ("vehicle", "wind", "sensors", "sim", "attitude", "fuzzy", "arducopter", "scenarios",
                 "certify", "navigation")
@@ -82,16 +92,73 @@ class StudyConfig:
         return replace(self, problem=p)
 
 
-def load_study(path_or_name: str = "paper") -> StudyConfig:
-    """Read, parse and validate a whole config file (or a shipped preset by name)."""
+@dataclass(frozen=True)
+class StudyRecord:
+    """A whole study validated, nothing built (no JAX object): :class:`StudyConfig`'s fields, the
+    QFT problem a plain :class:`~qftjax.config.validate.ProblemRecord`. :meth:`build` gives the
+    StudyConfig."""
+
+    problem: ProblemRecord
+    loop: SampledLoop
+    vehicle: VehicleConfig
+    wind: WindConfig
+    sensors: SensorConfig
+    sim: SimConfig
+    attitude: AttitudeConfig
+    fuzzy: FuzzyPositionConfig
+    arducopter: ArduCopterConfig
+    scenarios: tuple
+    axis: str = "pitch"
+    source: str = ""
+    sha256: str = ""
+    text: str = ""
+    contains_recon: bool = False
+    certify: CertifyConfig = CertifyConfig()
+    navigation: NavigationConfig = NavigationConfig()
+
+    @property
+    def name(self) -> str:
+        return self.problem.name
+
+    def scenario(self, name: str) -> ScenarioSettings:
+        d = dict(self.scenarios)
+        if name not in d:
+            return scenario_settings(name)       # raises with the list of scenarios
+        return d[name]
+
+    def build(self) -> StudyConfig:
+        """The :class:`StudyConfig` (the problem's JAX objects built)."""
+        kw = {f.name: getattr(self, f.name) for f in fields(self)}
+        kw["problem"] = self.problem.build()
+        return StudyConfig(**kw)
+
+
+def check_study(path_or_name: str = "paper") -> StudyRecord:
+    """Read, parse and validate a whole config file (or a shipped preset by name), building
+    nothing: every verdict of :func:`load_study`, without JAX."""
     text, source = read_config_text(path_or_name, STUDY_PRESETS)
     try:
-        return parse_study(parse_toml(text, source), text=text, source=source)
+        return validate_study(parse_toml(text, source), text=text, source=source)
     except QFTInputError as exc:
         raise exc.in_file(source) from None
 
 
+def load_study(path_or_name: str = "paper") -> StudyConfig:
+    """Read, parse and validate a whole config file (or a shipped preset by name)."""
+    record = check_study(path_or_name)
+    try:
+        return record.build()
+    except QFTInputError as exc:
+        raise exc.in_file(record.source) from None
+
+
 def parse_study(raw: dict, text: str = "", source: str = "") -> StudyConfig:
+    """Parse and validate a whole study (the TOML tables ``raw``) and build it."""
+    return validate_study(raw, text=text, source=source).build()
+
+
+def validate_study(raw: dict, text: str = "", source: str = "") -> StudyRecord:
+    """Parse and validate a whole study into a :class:`StudyRecord` (no JAX)."""
     table(raw, "config")
     check_keys(raw, tuple(_qft_names()) + SIM_SECTIONS + TOOL_SECTIONS, "")
     design = dict(table(raw.get("design", {}), "design"))
@@ -110,11 +177,11 @@ def parse_study(raw: dict, text: str = "", source: str = "") -> StudyConfig:
     qft = {k: v for k, v in raw.items() if k not in SIM_SECTIONS + TOOL_SECTIONS}
     if "design" in raw:
         qft["design"] = design
-    problem = parse_config(qft, plant=plant, text=text, source=source)
+    problem = validate_config(qft, plant=plant, text=text, source=source)
     loop = problem.loop if problem.loop is not None else SampledLoop()
     sec = _simulator_sections(raw, vehicle, loop)
     check_study_limits(loop, sec)
-    study = StudyConfig(problem, loop, vehicle, sec["wind"], sec["sensors"], sec["sim"], sec["attitude"],
+    study = StudyRecord(problem, loop, vehicle, sec["wind"], sec["sensors"], sec["sim"], sec["attitude"],
                         sec["fuzzy"], sec["arducopter"], sec["scenarios"], axis, source, problem.sha256,
                         text, problem.contains_recon,
                         certify=CertifyConfig.from_dict(raw.get("certify")),
@@ -133,7 +200,6 @@ def parse_sections(raw: dict, names=SIM_SECTIONS) -> dict:
     vehicle = VehicleConfig.from_dict(raw.get("vehicle"))
     loop = SampledLoop()
     if "loop" in raw:
-        from qftjax.config import parse_loop
         loop = parse_loop(raw["loop"])
     sec = _simulator_sections(raw, vehicle, loop, names)
     sec["vehicle"] = vehicle
@@ -174,7 +240,6 @@ def check_study_limits(loop: SampledLoop, sec: dict) -> None:
 
 
 def _qft_names():
-    from qftjax.config import QFT_SECTIONS
     return QFT_SECTIONS
 
 
@@ -218,5 +283,5 @@ def _simulator_sections(raw: dict, vehicle: VehicleConfig, loop: SampledLoop, na
     return out
 
 
-__all__ = ["StudyConfig", "load_study", "parse_study", "parse_sections", "shipped_studies",
-           "SIM_SECTIONS", "STUDY_PRESETS"]
+__all__ = ["StudyConfig", "StudyRecord", "check_study", "load_study", "parse_study", "parse_sections",
+           "shipped_studies", "validate_study", "SIM_SECTIONS", "STUDY_PRESETS"]

@@ -16,6 +16,7 @@ import numpy as np
 
 from qftjax.errors import require
 from sims.controllers.base import Reference
+from sims.scurve_plan import square_waypoints as square_waypoints  # re-exported (no JAX)
 
 _FIELDS = ("t0", "dur", "p0", "dirn", "length", "ta", "tc", "vp", "acc", "yaw", "euler", "use_att")
 
@@ -132,14 +133,6 @@ class TrajectoryBuilder:
         cols = {k: np.array([s[k] for s in self._segs]) for k in _FIELDS}
         out = {k: jnp.asarray(v, dtype if k != "use_att" else bool) for k, v in cols.items()}
         return Trajectory(**out)
-
-
-def square_waypoints(side_m: float = 20.0, z_m: float = 5.0):
-    """The [RECON] square: corners and side midpoints (8 waypoints), counter-clockwise from (0,0)."""
-    h = side_m / 2
-    pts = [(h, 0), (side_m, 0), (side_m, h), (side_m, side_m), (h, side_m), (0, side_m), (0, h),
-           (0, 0)]
-    return [(x, y, z_m) for x, y in pts]
 
 
 def constant_reference(pos=(0.0, 0.0, 0.0), yaw=0.0, euler=None, dtype=jnp.float32):

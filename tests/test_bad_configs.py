@@ -17,7 +17,7 @@ import pytest
 
 from qftjax.config import shipped_config_text
 from qftjax.errors import QFTInputError
-from sims.study import STUDY_PRESETS, load_study, parse_study
+from sims.study import STUDY_PRESETS, load_study, parse_study, validate_study
 
 PAPER_TEXT = shipped_config_text("paper", STUDY_PRESETS)
 PAPER = tomllib.loads(PAPER_TEXT)
@@ -270,6 +270,23 @@ def test_bad_config_refused_at_load(base, path, value, field, what, heavy_work_c
         assert internal not in text
 
 
+def _verdict(parse, raw):
+    """(field, message) of the QFTInputError ``parse(raw)`` raises, None when it accepts."""
+    try:
+        parse(raw)
+    except QFTInputError as exc:
+        return exc.field, str(exc)
+    return None
+
+
+@pytest.mark.parametrize("base,path,value,field,what", CASES, ids=[f"{c[1]}:{c[4]}" for c in CASES])
+def test_check_path_gives_the_same_verdicts(base, path, value, field, what):
+    """``validate_study`` (no JAX object built: what ``qftjax config check`` runs) refuses what
+    ``parse_study`` refuses, with the same key path and message, and accepts what it accepts."""
+    raw = edited(PAPER if base == P else TEXTBOOK, path, value)
+    assert _verdict(validate_study, raw) == _verdict(parse_study, raw)
+
+
 @pytest.mark.parametrize("path", ["vehicle.masss", "design.tune.n_start", "scenarios.sqaure", "fuzzy.x.defuz"])
 def test_unknown_keys_say_did_you_mean(path):
     with pytest.raises(QFTInputError) as e:
@@ -462,6 +479,24 @@ def test_random_config_edits_raise_only_input_errors(data):
         parse_study(raw)
     except QFTInputError as exc:
         assert exc.field and "\n" not in exc.one_line()
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_random_config_edits_same_verdict_without_jax_objects(data):
+    """Random edits: the JAX-free validation and the full parse agree (refusal, key, message)."""
+    textbook = data.draw(st.booleans())
+    base, paths = (TEXTBOOK, TEXTBOOK_PATHS) if textbook else (PAPER, PAPER_PATHS)
+    raw = base
+    for _ in range(data.draw(st.integers(1, 2))):
+        raw = edited(raw, data.draw(st.sampled_from(paths)), data.draw(_JUNK))
+    try:
+        expected = _verdict(parse_study, raw)
+    except Exception as exc:        # a non-QFTInputError failure: the check path fails alike
+        with pytest.raises(type(exc)):
+            validate_study(raw)
+        return
+    assert _verdict(validate_study, raw) == expected
 
 
 @settings(max_examples=150, deadline=None)

@@ -16,8 +16,8 @@ from scipy.optimize import brentq
 
 from qftjax.errors import QFTInputError
 from sims.controllers.base import Reference
-from sims.scurve import (_seg_eval, leg_eval, leg_phases, leg_segments, plan_waypoints,
-                         square_scurve_reference)
+from sims.scurve import leg_eval, leg_phases, leg_segments, plan_waypoints, square_scurve_reference
+from sims.scurve_plan import _seg_eval
 
 _EVAL = jax.jit(jax.vmap(lambda tr, t: tr.state_at(t), in_axes=(None, 0)))
 _PAD = 128

@@ -1,13 +1,14 @@
-"""Start-up time of the ``qftjax`` front door: ``--help``, ``config list``, ``config show paper``
-and ``config check paper``, each run in a fresh Python process (median of ``repeats`` wall
-times), against ``python -c "import jax"`` timed the same way in the same run (the baseline: the
-cost the light commands no longer pay). ``--help`` and ``config list/show`` import no JAX (the
-target is 0.5 s each); ``config check`` parses and validates the whole study, which builds JAX
-transfer functions in 64-bit mode, so it pays the JAX import and its first calls.
+"""Start-up time of the ``qftjax`` front door: ``--help``, ``config list``, ``config show paper``,
+``config check paper`` and ``config check <path of sims/configs/paper.toml>``, each run in a fresh
+Python process (median of ``repeats`` wall times), against ``python -c "import jax"`` timed the
+same way in the same run (the baseline: the cost the light commands no longer pay). Every one of
+them imports no JAX (the target is 0.5 s each): ``config check`` validates the whole study in
+NumPy (:func:`sims.study.check_study`), building no JAX object.
 
 JSON: per command its median, min and all wall times (s), whether JAX was imported (checked in a
-separate fresh process), the ratio of its median to the baseline's, and ``met`` (median <=
-``TARGET_S`` for the commands that should not import JAX).
+separate fresh process), the ratio of its median to the baseline's and to ``--help``'s (the
+interpreter + CLI start-up every command pays, measured in the same run), and ``met`` (median <=
+``TARGET_S`` and no JAX, for every light command).
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ import statistics
 import subprocess
 import sys
 import time
+from importlib import resources
 
 NAME = "cli_startup"
 
@@ -25,8 +27,9 @@ COMMANDS = {
     "config_list": ["config", "list"],
     "config_show": ["config", "show", "paper"],
     "config_check": ["config", "check", "paper"],
+    "config_check_file": ["config", "check", str(resources.files("sims.configs").joinpath("paper.toml"))],
 }
-LIGHT = ("help", "config_list", "config_show")      # must not import JAX
+LIGHT = ("help", "config_list", "config_show", "config_check", "config_check_file")      # must not import JAX
 
 _CLI = "import sys; from experiments.cli import main; sys.exit(main(sys.argv[1:]))"
 _PROBE = ("import sys, contextlib, io\nfrom experiments.cli import main\n"
@@ -61,6 +64,8 @@ def run(quick: bool = False, repeats: int | None = None) -> dict:
         m = statistics.median(t)
         commands[name] = {"argv": ["qftjax", *args], "median_s": m, "min_s": min(t), "times_s": t,
                           "imports_jax": _imports_jax(args), "ratio_to_import_jax": m / b}
+    for v in commands.values():
+        v["ratio_to_help"] = v["median_s"] / commands["help"]["median_s"]
     met = all(commands[k]["median_s"] <= TARGET_S and not commands[k]["imports_jax"] for k in LIGHT)
     summary = ", ".join(f"{k} {v['median_s']:.2f} s" for k, v in commands.items())
     return {

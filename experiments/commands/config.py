@@ -1,4 +1,5 @@
-"""``qftjax config``: list and print the shipped configurations."""
+"""``qftjax config``: list, print and check configurations (all three without JAX: ``check``
+validates every section into plain records, :func:`sims.study.check_study`)."""
 from __future__ import annotations
 
 from qftjax.config.files import shipped_config_text
@@ -19,9 +20,9 @@ def add_arguments(p):
 
 
 def light(args) -> bool:
-    """``list`` and ``show`` only read files: the CLI skips its JAX set-up (``check`` parses and
-    validates the study, which builds JAX transfer functions in 64-bit mode)."""
-    return args.action in ("list", "show")
+    """Every action is light: ``list`` and ``show`` only read files, ``check`` validates the whole
+    study in NumPy (no JAX object is built), so the CLI skips its JAX and plotting set-up."""
+    return True
 
 
 def run(args) -> int:
@@ -31,8 +32,8 @@ def run(args) -> int:
     elif args.action == "show":
         print(shipped_config_text(args.name, STUDY_PRESETS), end="")
     else:
-        from sims.study import load_study
-        st = load_study(args.path)
+        from sims.study import check_study
+        st = check_study(args.path)
         _check_tool_sections(st)
         cfg = st.problem
         plant = "derived from [vehicle], " + st.axis + " axis" if "plant" not in _tables(st.text) else "[plant]"

@@ -15,6 +15,10 @@ from qftjax.config.schema import boolean, check_keys, choice, integer, number, t
 
 AGGREGATIONS = ("mean", "worst_k", "cvar")
 TRAIN_SCENARIOS = ("square", "hover", "disturbance_hover")
+# the flown cases (optimize.joint.flights): case name -> (scenario, case inside the scenario)
+CASES = {"square": ("square", "square"), "hover": ("hover", "hover"),
+         "disturbance_hover": ("disturbance", "hover"), "disturbance_gimbal": ("disturbance", "gimbal")}
+EVAL_CASES = ("square", "disturbance_gimbal")      # validation and test: full length
 QFT_MODES = ("tune", "fixed", "prefilter")
 WEIGHT_KEYS = ("position_aad", "attitude_aad", "peak", "recovery", "saturation", "tilt", "effort",
                "failure")
@@ -164,9 +168,8 @@ def check_tuning_budget(cfg: TuningConfig, study) -> None:
     evaluation case (cases run one after another, so the largest one sets the peak)."""
     import math
 
-    from optimize.joint.flights import CASES, EVAL_CASES
     from qftjax.config.budget import require_product_fits
-    from sims import scenarios as sc
+    from sims.scenario_settings import case_durations
     default = TuningConfig()
     rate = study.sim.pos_rate_hz
     per_tick = FLIGHT_TICK_BYTES * (2 if study.sim.dtype == "float64" else 1)
@@ -181,8 +184,7 @@ def check_tuning_budget(cfg: TuningConfig, study) -> None:
     durations = []
     for name in EVAL_CASES:
         scen, case = CASES[name]
-        durations += [c.duration_s for c in sc.scenario_cases(scen, study.scenario(scen).to_dict())
-                      if c.name == case]
+        durations += [d for c, d in case_durations(scen, study.scenario(scen).to_dict()).items() if c == case]
     ticks = math.ceil(max(durations) * rate - 1e-9)
     for split in ("validation", "test"):
         P, W = getattr(cfg, f"{split}_plants"), getattr(cfg, f"{split}_wind")

@@ -16,14 +16,11 @@ from typing import Any
 import jax
 import numpy as np
 
+from optimize.joint.config import CASES  # the flight cases (no JAX), re-exported
+from optimize.joint.config import EVAL_CASES as EVAL_CASES
 from sims import scenarios as sc
 from sims.environment.wind import make_wind_cases
 from sims.rollout import SimConfig, cross, reference_table, rollout
-
-# case name -> (scenario, case inside the scenario)
-CASES = {"square": ("square", "square"), "hover": ("hover", "hover"),
-         "disturbance_hover": ("disturbance", "hover"), "disturbance_gimbal": ("disturbance", "gimbal")}
-EVAL_CASES = ("square", "disturbance_gimbal")      # validation and test: full length
 
 
 @dataclass(frozen=True)

@@ -86,7 +86,7 @@ def check_problem_budget(*, template_method: str, template_n: int, n_uncertain: 
     """Check the template, verification and tuning sizes of a QFT problem; returns the number
     of template plants. A refusal names the key whose value (against its default) makes the
     estimate too large."""
-    from qftjax.config.problem import TemplateConfig, VerificationConfig
+    from qftjax.config.validate import TemplateConfig, VerificationConfig
     n_tpl = sample_count(template_method, template_n, n_uncertain) + 1      # + nominal
     tpl_growth = n_tpl / (sample_count(template_method, TemplateConfig.n, n_uncertain) + 1)
     n_phase = max(1, int(round(360.0 / phase_step_deg)))

@@ -1,58 +1,34 @@
-"""The QFT sections of a config, parsed into a frozen :class:`ProblemConfig`."""
+"""The QFT sections of a config, parsed into a frozen :class:`ProblemConfig`.
+
+Parsing and validation are :func:`qftjax.config.validate.validate_config` (no JAX: every verdict,
+into a plain :class:`~qftjax.config.validate.ProblemRecord`); this module builds the JAX objects
+from that record (:func:`build_problem`): the plant set, the specs' transfer functions, the
+controller and the prefilter.
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
-from qftjax.config.budget import DEFAULT_STARTS, check_problem_budget
-from qftjax.config.files import QFT_PRESETS, parse_toml, read_config_text, text_sha256
-from qftjax.config.schema import boolean, check_keys, choice, integer, number, number_list, numeric_leaves, table
+from qftjax.config.files import QFT_PRESETS, parse_toml, read_config_text
+from qftjax.config.validate import (  # re-exported: the parser's names (no JAX)
+    QFT_SECTIONS,
+    TUNE_STRUCTURE_KEYS,
+    PlantRecord,
+    ProblemRecord,
+    TemplateConfig,
+    VerificationConfig,
+    check_step_envelope,
+    parse_loop,
+    require_stable,
+    validate_config,
+)
 from qftjax.errors import QFTInputError
 from qftjax.linear.tf import TransferFunction
-from qftjax.loop import FILTER_MODES, SampledLoop
+from qftjax.loop import SampledLoop
 from qftjax.plants import UncertainPlant
-from qftjax.specs import SPEC_KINDS, Spec
-from qftjax.templates import check_frequencies
-from qftjax.uncertainty import SAMPLING_METHODS, ParameterBox
-
-QFT_SECTIONS = ("name", "description", "plant", "template", "design", "specs", "verification", "loop")
-
-# [design.tune]: structure counts (optimize.structures) and tuner options (optimize.qft_tuner)
-TUNE_STRUCTURE_KEYS = ("integrators", "real_zeros", "real_poles", "complex_zeros", "complex_poles",
-                       "lead_lag", "notch", "proper")
-_TUNE_INT = ("n_starts", "seed", "max_rounds", "n_sobol", "n_dense", "n_verify_random",
-             "worst_case_random", "prefilter_plants", "n_outer", "n_inner", "lbfgs_steps")
-_TUNE_KEYS = TUNE_STRUCTURE_KEYS + _TUNE_INT + ("margin_db", "learning_rate", "min_root_rad_s",
-                                                "tracking_margin_db", "discrete", "prefilter",
-                                                "search_box_decades")
-_MOVED_TO_LOOP = {"rate_hz": "[loop] rate_hz", "derivative_filter_hz": "[loop] derivative_filter_hz",
-                  "delay_samples": "[loop] computation_delay_samples",
-                  "computation_delay_samples": "[loop] computation_delay_samples",
-                  "filter_mode": "[loop] filter_mode", "prewarp_rad_s": "[loop] prewarp_rad_s"}
-
-
-@dataclass(frozen=True)
-class TemplateConfig:
-    method: str = "grid"
-    n: int = 10
-    seed: int = 0
-
-
-@dataclass(frozen=True)
-class VerificationConfig:
-    """``[verification]``: fresh random plants (and their seed), dense-grid size, step horizon (s;
-    None = from TL's settling time)."""
-
-    n_random: int = 1000
-    seed: int = 1
-    n_frequencies: int = 400
-    step_time_s: float | None = None
-    step_envelope: bool = True      # check the closed-loop steps against the TU/TL step envelope
-    # rational loops: the closed-loop poles decide stability; true adds the Nyquist winding count
-    # as a cross-check (both must say stable). A continuous loop with a delay always uses Nyquist.
-    nyquist_cross_check: bool = False
+from qftjax.specs import Spec
 
 
 @dataclass(frozen=True)
@@ -88,295 +64,24 @@ def load_config(path_or_name: str = "textbook_integrator", packages=QFT_PRESETS)
         raise exc.in_file(source) from None
 
 
-def _tf_field(d, field_name: str, proper: bool = False, stable: bool = False) -> TransferFunction:
-    if not (isinstance(d, dict) and set(d) == {"num", "den"}):
-        raise QFTInputError(field_name, d, "a table {num = [...], den = [...]} (descending powers)")
-    for k in ("num", "den"):
-        if not isinstance(d[k], list) or not d[k]:
-            raise QFTInputError(f"{field_name}.{k}", d[k], "a non-empty list of numbers")
-    num = np.asarray(number_list(d["num"], f"{field_name}.num"), float)
-    den = np.asarray(number_list(d["den"], f"{field_name}.den"), float)
-    if not np.any(den):
-        raise QFTInputError(f"{field_name}.den", d["den"], "the denominator must not be zero")
-    if len(num) > 21 or len(den) > 21:
-        raise QFTInputError(field_name, d, "at most 21 coefficients (degree 20) in num and den")
-    t = TransferFunction(num, den)
-    if proper:
-        n_deg, d_deg = t.degrees()
-        if n_deg > d_deg:
-            raise QFTInputError(field_name, d, f"a proper transfer function (numerator degree {n_deg} > "
-                                f"denominator degree {d_deg})")
-    if stable:
-        require_stable(t, field_name, d)
-    return t
-
-
-def require_stable(t: TransferFunction, field_name: str, shown=None) -> None:
-    """Refuse a transfer function with a pole at Re(s) >= 0 (a prefilter, a spec model)."""
-    p = np.asarray(t.trimmed().poles()).reshape(-1)
-    bad = p[np.real(p) >= -1e-12]
-    if bad.size:
-        raise QFTInputError(f"{field_name}.den", shown["den"] if isinstance(shown, dict) else shown,
-                            f"a stable denominator (every pole in Re(s) < 0); poles at "
-                            f"{[complex(round(z.real, 6), round(z.imag, 6)) for z in bad]}")
-
-
-def parse_loop(d) -> SampledLoop:
-    """``[loop]`` → SampledLoop; omit ``derivative_filter_hz``/``prewarp_rad_s`` for none."""
-    check_keys(d, ("rate_hz", "derivative_filter_hz", "filter_mode", "computation_delay_samples",
-                   "prewarp_rad_s"), "loop")
-    kw: dict[str, Any] = {}
-    if "rate_hz" in d:
-        kw["rate_hz"] = number(d["rate_hz"], "loop.rate_hz", lo=0, lo_open=True, unit="Hz")
-    if "derivative_filter_hz" in d:
-        kw["derivative_filter_hz"] = number(d["derivative_filter_hz"], "loop.derivative_filter_hz", lo=0,
-                                            lo_open=True, unit="Hz")
-    if "filter_mode" in d:
-        kw["filter_mode"] = choice(d["filter_mode"], "loop.filter_mode", FILTER_MODES)
-    if "computation_delay_samples" in d:
-        kw["computation_delay_samples"] = integer(d["computation_delay_samples"],
-                                                  "loop.computation_delay_samples", lo=0, hi=10)
-    if "prewarp_rad_s" in d:
-        v = d["prewarp_rad_s"]
-        if v == 0 and not isinstance(v, bool):
-            raise QFTInputError("loop.prewarp_rad_s", v, "a prewarp frequency > 0 rad/s; omit the key "
-                                "for plain Tustin (0 is not accepted as 'off')")
-        kw["prewarp_rad_s"] = number(v, "loop.prewarp_rad_s", lo=0, lo_open=True, unit="rad/s")
-    return SampledLoop(**kw)
-
-
-def _parse_plant(plant_d) -> UncertainPlant:
-    check_keys(plant_d, ("num", "den", "delay", "uncertainty_radius", "parameters"), "plant")
-    params = plant_d.get("parameters")
-    if isinstance(params, dict):
-        for k, v in params.items():
-            f = f"plant.parameters.{k}"
-            if not (isinstance(k, str) and k.isidentifier() and not k.startswith("_")):
-                raise QFTInputError(f, k, "a parameter name is an identifier (letters, digits, _)")
-            if isinstance(v, dict):
-                check_keys(v, ("nominal", "range"), f)
-                if not v:
-                    raise QFTInputError(f, v, "give 'nominal' and/or 'range'")
-                if "range" in v and not (isinstance(v["range"], list) and len(v["range"]) == 2):
-                    raise QFTInputError(f"{f}.range", v["range"], "[lower, upper]")
-            elif not isinstance(v, (int, float)) or isinstance(v, bool):
-                raise QFTInputError(f, v, "a number (fixed) or a table {nominal = ..., range = [lower, upper]}")
-            if isinstance(v, dict):
-                if "nominal" in v:
-                    number(v["nominal"], f"{f}.nominal")
-                if "range" in v:
-                    number_list(v["range"], f"{f}.range", length=2)
-            else:
-                number(v, f)
-            if isinstance(v, dict) and "range" in v:
-                lo, hi = v["range"]
-                if lo > hi:
-                    raise QFTInputError(f"{f}.range", v["range"], "[lower, upper] with lower <= upper")
-                if "nominal" in v and not lo <= v["nominal"] <= hi:
-                    raise QFTInputError(f"{f}.nominal", v["nominal"], f"a nominal inside the range [{lo:g}, {hi:g}]")
-    elif params is not None:
-        raise QFTInputError("plant.parameters", params, "a table of parameters ([plant.parameters])")
-    box = ParameterBox.from_dict(params, "plant.parameters")
-    radius = plant_d.get("uncertainty_radius", 0.0)
-    if isinstance(radius, dict):
-        radius = _tf_field(radius, "plant.uncertainty_radius")
-    else:
-        radius = number(radius, "plant.uncertainty_radius", lo=0.0)
-    return UncertainPlant.from_expressions(plant_d.get("num"), plant_d.get("den"), box,
-                                           plant_d.get("delay", 0.0), radius, "plant")
-
-
-def _parse_tune(tune, loop: SampledLoop | None) -> dict:
-    check_keys(tune, _TUNE_KEYS, "design.tune", moved=_MOVED_TO_LOOP)
-    for k, v in tune.items():
-        f = f"design.tune.{k}"
-        if k == "proper" or k == "discrete":
-            boolean(v, f)
-        elif k in TUNE_STRUCTURE_KEYS:
-            integer(v, f, lo=0, hi=8)
-        elif k in _TUNE_INT:
-            integer(v, f, lo=1 if k in ("n_starts", "max_rounds") else 0)
-        elif k in ("margin_db", "learning_rate"):
-            number(v, f, lo=0.0)
-        elif k == "min_root_rad_s":
-            number(v, f, lo=0.0, lo_open=True, unit="rad/s")
-        elif k == "tracking_margin_db":
-            number(v, f, lo=0.0, hi=6.0, hi_open=True, unit="dB")
-        elif k == "search_box_decades":
-            number(v, f, lo=0.5, hi=30.0, unit="decades")
-        elif k == "prefilter":
-            check_keys(v, TUNE_STRUCTURE_KEYS, f)
-            for kk, vv in v.items():
-                boolean(vv, f"{f}.{kk}") if kk == "proper" else integer(vv, f"{f}.{kk}", lo=0, hi=8)
-            _check_prefilter_structure(v, f)
-    if tune.get("discrete") and loop is None:
-        raise QFTInputError("design.tune.discrete", True, "tuning the sampled loop needs a [loop] section "
-                            "(rate_hz, derivative_filter_hz, ...); or set discrete = false")
-    return dict(tune)
-
-
-def _check_prefilter_structure(v: dict, field: str) -> None:
-    """A tuned prefilter (``[design.tune.prefilter]``, the counts of optimize.structures with its
-    prefilter defaults: no integrator, one real pole) is proper: zeros <= poles."""
-    def n(key: str, default: int = 0) -> int:
-        return int(v.get(key, default))
-
-    if n("integrators"):
-        raise QFTInputError(f"{field}.integrators", v["integrators"], "0: a prefilter has no integrators "
-                            "(it is DC-gain normalised, F(0) = 1)")
-    zeros = n("real_zeros") + 2 * n("complex_zeros") + n("lead_lag") + 2 * n("notch")
-    poles = n("real_poles", 1) + 2 * n("complex_poles") + n("lead_lag") + 2 * n("notch")
-    if zeros > poles:
-        raise QFTInputError(field, f"{zeros} zeros > {poles} poles", "a proper prefilter: real_zeros + "
-                            "2 complex_zeros <= real_poles (default 1) + 2 complex_poles (lead_lag and "
-                            "notch add as many poles as zeros)")
-
-
-def _check_spec_models(s: Spec, sd: dict, field: str) -> None:
-    """Tracking models stable, TL <= TU at every design-relevant frequency; weights proper."""
-    if s.kind == "tracking":
-        assert s.upper is not None and s.lower is not None  # tracking: checked in Spec.__post_init__
-        require_stable(s.upper, f"{field}.upper", sd["upper"])
-        require_stable(s.lower, f"{field}.lower", sd["lower"])
-        w = np.logspace(-3, 4, 141)
-        tu, tl = np.abs(np.asarray(s.upper.freqresp(w))), np.abs(np.asarray(s.lower.freqresp(w)))
-        bad = np.nonzero(tl > tu * (1 + 1e-9) + 1e-300)[0]
-        if bad.size:
-            raise QFTInputError(f"{field}.lower", sd["lower"], f"|lower| <= |upper| at every frequency (the lower "
-                                f"tracking bound is above the upper one from {w[bad[0]]:.3g} rad/s: swapped?)")
-        if np.all(tu <= tl * (1 + 1e-6)):
-            raise QFTInputError(f"{field}.upper", sd["upper"], "|upper| above |lower| somewhere (upper and lower "
-                                "are equal: no room for the plant uncertainty)")
-    else:
-        assert s.weight is not None  # non-tracking: checked in Spec.__post_init__
-        if isinstance(s.weight.value, TransferFunction):
-            n_deg, d_deg = s.weight.value.degrees()
-            if n_deg > d_deg:
-                raise QFTInputError(f"{field}.weight", sd["weight"], f"a proper weight (numerator degree {n_deg} > "
-                                    f"denominator degree {d_deg})")
-
-
-def _parse_verification(v) -> VerificationConfig:
-    check_keys(v, ("n_random", "seed", "n_frequencies", "step_time_s", "step_envelope", "nyquist_cross_check"),
-               "verification",
-               moved={"discrete": "the flown loop is described once, in [loop] (rate_hz, "
-                                  "derivative_filter_hz, computation_delay_samples, prewarp_rad_s)"})
-    kw: dict[str, Any] = {}
-    if "n_random" in v:
-        kw["n_random"] = integer(v["n_random"], "verification.n_random", lo=0)
-    if "seed" in v:
-        kw["seed"] = integer(v["seed"], "verification.seed", lo=0)
-    if "n_frequencies" in v:
-        kw["n_frequencies"] = integer(v["n_frequencies"], "verification.n_frequencies", lo=10)
-    if "step_time_s" in v:
-        kw["step_time_s"] = number(v["step_time_s"], "verification.step_time_s", lo=0, lo_open=True, unit="s")
-    if "step_envelope" in v:
-        kw["step_envelope"] = boolean(v["step_envelope"], "verification.step_envelope")
-    if "nyquist_cross_check" in v:
-        kw["nyquist_cross_check"] = boolean(v["nyquist_cross_check"], "verification.nyquist_cross_check")
-    return VerificationConfig(**kw)
-
-
-def check_step_envelope(specs, vcfg: VerificationConfig) -> None:
-    """With ``[verification] step_envelope = true``: the TU/TL step envelope must be non-empty
-    (step(TU) >= step(TL) - tolerance at every time up to the horizon), else every design fails
-    the verifier's step check; raises naming the time and the gap."""
-    tr = [s for s in specs if s.kind == "tracking"]
-    if not (vcfg.step_envelope and tr):
-        return
-    from qftjax.linear.timeresp import settle_horizon, step_response
-    from qftjax.verify import STEP_TOL
-    horizon = vcfg.step_time_s or settle_horizon(tr[0].lower)
-    t, yu = step_response(tr[0].upper, horizon, 1201)
-    _, yl = step_response(tr[0].lower, horizon, 1201)
-    gap = np.asarray(yu) - np.asarray(yl)
-    j = int(np.argmin(gap))
-    if gap[j] < -STEP_TOL:
-        raise QFTInputError("verification.step_envelope", True,
-                            f"a non-empty TU/TL step envelope: step(TU) < step(TL) by {-gap[j]:.4g} at "
-                            f"t = {float(t[j]):.4g} s, so every design fails the step check; set "
-                            "[verification] step_envelope = false (frequency-domain tracking only) or "
-                            "change TU/TL")
+def build_problem(r: ProblemRecord) -> ProblemConfig:
+    """The :class:`ProblemConfig` of a validated record (the JAX objects built here)."""
+    def tf(c):
+        return None if c is None else TransferFunction(c.num, c.den)
+    plant = r.plant.build() if isinstance(r.plant, PlantRecord) else r.plant
+    return ProblemConfig(r.name, plant, tuple(Spec.from_record(s) for s in r.specs), r.frequencies_rad_s,
+                         r.phase_step_deg, tf(r.controller), tf(r.prefilter), r.tune, r.template,
+                         r.verification, r.loop, r.source, r.sha256, r.text, r.contains_recon)
 
 
 def parse_config(raw: dict, *, plant: UncertainPlant | None = None, extra_sections=(), text: str = "",
                  source: str = "") -> ProblemConfig:
     """Parse the QFT sections of ``raw``. ``plant``: a plant set the caller derived (then the file
     must not have ``[plant]``); ``extra_sections``: top-level names a caller parses itself."""
-    check_keys(raw, tuple(QFT_SECTIONS) + tuple(extra_sections), "")
-    for k in ("name", "description"):
-        if k in raw and not isinstance(raw[k], str):
-            raise QFTInputError(k, raw[k], "a string")
-    if plant is None:
-        if raw.get("plant") is None:
-            raise QFTInputError("plant", None, "a [plant] section with num, den and [plant.parameters] is "
-                                "required (a quadrotor study describes its [vehicle] instead: sims.study)")
-        plant = _parse_plant(raw["plant"])
-    elif "plant" in raw:
-        raise QFTInputError("plant", "[plant]", "the plant set is derived here; remove [plant]")
+    return build_problem(validate_config(raw, plant=plant, extra_sections=extra_sections, text=text,
+                                         source=source))
 
-    loop = parse_loop(raw["loop"]) if "loop" in raw else None
 
-    t_d = check_keys(raw.get("template", {}), ("method", "n", "seed"), "template")
-    tcfg = TemplateConfig(choice(t_d.get("method", "grid"), "template.method", SAMPLING_METHODS),
-                          integer(t_d.get("n", 10), "template.n", lo=1),
-                          integer(t_d.get("seed", 0), "template.seed", lo=0))
-
-    specs_d = raw.get("specs")
-    if not isinstance(specs_d, list) or not specs_d:
-        raise QFTInputError("specs", specs_d, "at least one [[specs]] table")
-    for i, sd in enumerate(specs_d):
-        table(sd, f"specs[{i}]")
-        for k in ("weight", "upper", "lower"):
-            if k in sd:
-                numeric_leaves(sd[k], f"specs[{i}].{k}")
-        kind = choice(sd.get("type"), f"specs[{i}].type", SPEC_KINDS)
-        check_keys(sd, ("type", "name", "freq_range") + (("upper", "lower") if kind == "tracking" else ("weight",)),
-                   f"specs[{i}]")
-        if "name" in sd and not isinstance(sd["name"], str):
-            raise QFTInputError(f"specs[{i}].name", sd["name"], "a string")
-        if "freq_range" in sd and isinstance(sd["freq_range"], list) and len(sd["freq_range"]) == 2:
-            lo, hi = sd["freq_range"]
-            number(lo, f"specs[{i}].freq_range[0]", lo=0.0, unit="rad/s")
-            if not (isinstance(hi, (int, float)) and not isinstance(hi, bool) and hi > lo):
-                raise QFTInputError(f"specs[{i}].freq_range", sd["freq_range"], "[low, high] rad/s with low < high")
-    specs = tuple(Spec.from_dict(d, i) for i, d in enumerate(specs_d))
-    for i, s in enumerate(specs):
-        _check_spec_models(s, specs_d[i], f"specs[{i}]")
-    names = [s.name for s in specs]
-    if len(set(names)) != len(names):
-        raise QFTInputError("specs.name", names, "spec names must be unique (set name = ... on repeats)")
-
-    d = raw.get("design")
-    if d is None:
-        raise QFTInputError("design", None, "a [design] section with frequencies_rad_s is required")
-    check_keys(d, ("frequencies_rad_s", "phase_step_deg", "controller", "prefilter", "tune"), "design")
-    if "frequencies_rad_s" not in d:
-        raise QFTInputError("design.frequencies_rad_s", None, "a list of design frequencies in rad/s")
-    if not isinstance(d["frequencies_rad_s"], list):
-        raise QFTInputError("design.frequencies_rad_s", d["frequencies_rad_s"], "a list of numbers (rad/s)")
-    number_list(d["frequencies_rad_s"], "design.frequencies_rad_s", min_length=0)
-    freqs = check_frequencies(np.asarray(d["frequencies_rad_s"], float), "design.frequencies_rad_s")
-    if np.any(np.diff(freqs) <= 0):
-        raise QFTInputError("design.frequencies_rad_s", d["frequencies_rad_s"],
-                            "strictly increasing frequencies (rad/s)")
-    if freqs.size > 1000:
-        raise QFTInputError("design.frequencies_rad_s", f"{freqs.size} frequencies", "at most 1000 design frequencies")
-    step = number(d.get("phase_step_deg", 1.0), "design.phase_step_deg", lo=0, lo_open=True, hi=30, unit="deg")
-    ctrl = _tf_field(d["controller"], "design.controller") if "controller" in d else None
-    pre = _tf_field(d["prefilter"], "design.prefilter", proper=True, stable=True) if "prefilter" in d else None
-    tune = d.get("tune")
-    if tune is not None:
-        tune = _parse_tune(table(tune, "design.tune"), loop)
-    if ctrl is None and tune is None:
-        raise QFTInputError("design.controller", None, "give a controller {num, den} or a [design.tune] table")
-
-    vcfg = _parse_verification(raw.get("verification", {}))
-    check_step_envelope(specs, vcfg)
-    check_problem_budget(template_method=tcfg.method, template_n=tcfg.n, n_uncertain=len(plant.box.uncertain),
-                         n_design_freqs=freqs.size, phase_step_deg=step, n_verify_random=vcfg.n_random,
-                         n_verify_freqs=vcfg.n_frequencies,
-                         n_starts=None if tune is None else int(tune.get("n_starts", DEFAULT_STARTS)))
-    return ProblemConfig(str(raw.get("name", "unnamed")), plant, specs, freqs, step, ctrl, pre, tune,
-                         tcfg, vcfg, loop, source, text_sha256(text) if text else "", text,
-                         "[RECON]" in text)
+__all__ = ["ProblemConfig", "TemplateConfig", "VerificationConfig", "QFT_SECTIONS", "TUNE_STRUCTURE_KEYS",
+           "build_problem", "check_step_envelope", "load_config", "parse_config", "parse_loop",
+           "require_stable"]

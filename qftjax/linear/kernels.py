@@ -9,22 +9,37 @@ Conventions: polynomials are coefficient arrays in descending powers on the last
 leading batch axes broadcasting; transfer functions are ``(num, den)`` pairs of such arrays.
 Shapes are static: only :func:`trim` and :func:`roots`' fallback look at values (concrete
 arrays only; tracers pass through ``trim`` unchanged).
+
+Importing this module imports no JAX, so NumPy callers (the JAX-free config check) never load
+JAX: ``jax.numpy`` is used only for JAX arguments (or ``xp=jax.numpy``), so only once JAX is loaded.
 """
 from __future__ import annotations
 
 import math
+import sys
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from qftjax.errors import QFTInputError
 
 
 # ----------------------------------------------------------------------------- namespace
+def _jax():
+    """The ``jax`` module when it is loaded (else None: no argument can be a JAX array)."""
+    return sys.modules.get("jax")
+
+
+def _jnp():
+    import jax.numpy as jnp
+    return jnp
+
+
 def array_namespace(*arrays):
     """``jax.numpy`` when any argument is a JAX array (or tracer), else ``numpy``."""
-    return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
+    jax = _jax()
+    if jax is None or not hasattr(jax, "Array"):
+        return np
+    return _jnp() if any(isinstance(a, jax.Array) for a in arrays) else np
 
 
 def _ns(xp, *arrays):
@@ -37,7 +52,8 @@ def _float(a, xp):
 
 
 def _is_traced(x) -> bool:
-    return isinstance(x, jax.core.Tracer)
+    jax = _jax()
+    return jax is not None and hasattr(jax, "core") and isinstance(x, jax.core.Tracer)
 
 
 def _pad_last(a, left: int, right: int, xp):
@@ -153,8 +169,47 @@ def trim(c, xp=None):
     nz = np.any(arr.reshape(-1, arr.shape[-1]) != 0, axis=0)
     idx = np.flatnonzero(nz)
     start = int(idx[0]) if idx.size else arr.shape[-1] - 1
-    out = np.asarray(c, float) if xp is np else jnp.asarray(c)
+    out = np.asarray(c, float) if xp is np else _jnp().asarray(c)
     return out[..., start:]
+
+
+def degree(c) -> int:
+    """Degree of a (batched) polynomial, leading zeros common to the batch removed (0 for the
+    zero polynomial)."""
+    c = np.asarray(c)
+    nz = np.any(c.reshape(-1, c.shape[-1]) != 0, axis=0)
+    idx = np.flatnonzero(nz)
+    return int(c.shape[-1] - 1 - idx[0]) if idx.size else 0
+
+
+def require_proper(num, den, field_name: str = "transfer function") -> None:
+    """QFTInputError unless deg num <= deg den (:func:`degree`)."""
+    n, d = degree(num), degree(den)
+    if n > d:
+        raise QFTInputError(field_name, f"numerator degree {n} > denominator degree {d}",
+                            "the transfer function must be proper (deg num <= deg den)")
+
+
+def check_coefficients(num, den, dt=None) -> None:
+    """A concrete transfer function's coefficient checks (``TransferFunction``'s own, also run on
+    NumPy coefficients without one): every coefficient finite, a denominator not identically
+    zero, a sample time > 0 s (or None)."""
+    num, den = np.asarray(num), np.asarray(den)
+    if not (np.all(np.isfinite(num)) and np.all(np.isfinite(den))):
+        raise QFTInputError("transfer function coefficients", (num.tolist(), den.tolist()),
+                            "all coefficients must be finite numbers")
+    if np.all(den == 0):
+        raise QFTInputError("transfer function denominator", den.tolist(),
+                            "the denominator must not be identically zero")
+    if dt is not None and not (float(dt) > 0):
+        raise QFTInputError("dt", dt, "sample time must be > 0 s (or None for continuous)")
+
+
+def check_delay(delay) -> None:
+    """A concrete delay (s, any shape): finite and >= 0."""
+    d = np.asarray(delay, float)
+    if np.any(d < 0) or not np.all(np.isfinite(d)):
+        raise QFTInputError("delay", d.tolist(), "delay must be finite and >= 0 s")
 
 
 def companion_matrix(p, xp=None):
@@ -244,7 +299,7 @@ def expm(M, xp=None, order: int = 14, theta: float = 0.5, max_squarings: int = 1
         s = np.asarray(s)
         n_sq = int(s.max()) if s.size else 0
     else:
-        s = jnp.minimum(s, max_squarings)
+        s = _jnp().minimum(s, max_squarings)
         n_sq = max_squarings
     A = M / (2.0 ** s)[..., None, None]
     eye = xp.broadcast_to(xp.eye(M.shape[-1], dtype=M.dtype), M.shape)

@@ -8,11 +8,14 @@ JAX operation is dispatched (each eager JAX op costs a compilation per new shape
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from qftjax.linear.kernels import polyadd, polyval, polyval_grid, powers_of, roots
-from qftjax.linear.tf import TransferFunction
+
+if TYPE_CHECKING:
+    from qftjax.linear.tf import TransferFunction
 
 
 @dataclass(frozen=True)

@@ -57,20 +57,12 @@ class TransferFunction:
         if not (_is_concrete(self.num) and _is_concrete(self.den)):
             return  # inside a transformation: trust the structure
         num, den = _as_coeffs(self.num), _as_coeffs(self.den)
-        if not (np.all(np.isfinite(np.asarray(num))) and np.all(np.isfinite(np.asarray(den)))):
-            raise QFTInputError("transfer function coefficients", (np.asarray(num).tolist(),
-                                np.asarray(den).tolist()), "all coefficients must be finite numbers")
-        if np.all(np.asarray(den) == 0):
-            raise QFTInputError("transfer function denominator", np.asarray(den).tolist(),
-                                "the denominator must not be identically zero")
-        if self.dt is not None and not (float(self.dt) > 0):
-            raise QFTInputError("dt", self.dt, "sample time must be > 0 s (or None for continuous)")
+        K.check_coefficients(np.asarray(num), np.asarray(den), self.dt)
         object.__setattr__(self, "num", num)
         object.__setattr__(self, "den", den)
         if _is_concrete(self.delay):
             d = jnp.asarray(self.delay, dtype=float)
-            if np.any(np.asarray(d) < 0) or not np.all(np.isfinite(np.asarray(d))):
-                raise QFTInputError("delay", np.asarray(d).tolist(), "delay must be finite and >= 0 s")
+            K.check_delay(np.asarray(d))
             object.__setattr__(self, "delay", d)
 
     # ----------------------------------------------------------------- basic properties
@@ -84,17 +76,14 @@ class TransferFunction:
 
     def degrees(self) -> tuple[int, int]:
         """(numerator degree, denominator degree), leading zeros common to the batch removed."""
-        return _degree(self.num), _degree(self.den)
+        return K.degree(self.num), K.degree(self.den)
 
     def is_proper(self) -> bool:
         n, d = self.degrees()
         return n <= d
 
     def require_proper(self, field_name: str = "transfer function") -> "TransferFunction":
-        n, d = self.degrees()
-        if n > d:
-            raise QFTInputError(field_name, f"numerator degree {n} > denominator degree {d}",
-                                "the transfer function must be proper (deg num <= deg den)")
+        K.require_proper(self.num, self.den, field_name)
         return self
 
     def trimmed(self) -> "TransferFunction":
@@ -287,13 +276,6 @@ def zpk(zeros, poles, gain, dt: float | None = None) -> TransferFunction:
     num = np.real_if_close(np.poly(np.asarray(zeros, complex))) * gain if len(zeros) else np.array([gain], float)
     den = np.real_if_close(np.poly(np.asarray(poles, complex))) if len(poles) else np.array([1.0])
     return TransferFunction(np.real(num), np.real(den), 0.0, dt)
-
-
-def _degree(c) -> int:
-    c = np.asarray(c)
-    nz = np.any(c.reshape(-1, c.shape[-1]) != 0, axis=0)
-    idx = np.flatnonzero(nz)
-    return int(c.shape[-1] - 1 - idx[0]) if idx.size else 0
 
 
 def _require_unbatched(sys: TransferFunction):

@@ -13,10 +13,12 @@ import numpy as np
 
 from qftjax.errors import QFTInputError
 from qftjax.linear import kernels as K
-from qftjax.linear.tf import TransferFunction
 
 if TYPE_CHECKING:
     from qftjax.linear.margins import NpTF
+    from qftjax.linear.tf import TransferFunction
+
+STEP_TOL = 1e-3  # step-envelope tolerance, fraction of the final value (the verifier, the config check)
 
 
 def _flat_ss(num, den):

@@ -127,7 +127,6 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 
-from qftjax.errors import QFTInputError
 from sims.controllers.ac_pid import (
     PID2DGains,
     PID2DState,
@@ -147,13 +146,13 @@ from sims.controllers.ac_pid import (
 from sims.controllers.ardu_params import (
     ARDUCOPTER_DEFAULT,
     IRIS_PLUS,
-    NAMES,
     PRESETS,
     ArduCopterParams,
     make_params,
     param_value,
     parse_param_text,
 )
+from sims.controllers.arducopter_config import ArduCopterConfig  # the [arducopter] section (no JAX)
 from sims.controllers.base import AttitudeSetpoint, Observation, Reference
 from sims.controllers.discrete import (
     inv_sqrt_controller,
@@ -461,38 +460,6 @@ class ArduPositionController:
                                 lean_max=lean_next, track_err=jnp.concatenate([err_xy, err_z[None]]),
                                 vel_desired=rvel, track_scalar=state.track_scalar)
         return sp, match_dtypes(new, state)
-
-
-@dataclass(frozen=True)
-class ArduCopterConfig:
-    """``[arducopter]``: ``preset`` (arducopter_default | iris_plus), ``param_file`` (an ArduPilot
-    .param file, read by the study loader: ``param_values`` / ``param_file_unknown``) applied over
-    the preset, then ``overrides`` (ArduPilot names → values)."""
-
-    preset: str = "arducopter_default"
-    overrides: tuple = ()            # ((NAME, value), ...)
-    param_file: str | None = None
-    param_values: tuple = ()         # ((NAME, value), ...) read from param_file
-    param_file_unknown: tuple = ()   # names in param_file this model does not use
-
-    @classmethod
-    def from_dict(cls, d: dict | None, param_values: dict | None = None,
-                  param_file_unknown=()) -> "ArduCopterConfig":
-        from qftjax.config.schema import check_keys, choice, table
-        d = check_keys({} if d is None else d, ("preset", "overrides", "param_file"), "arducopter")
-        preset = choice(d.get("preset", "arducopter_default"), "arducopter.preset", sorted(PRESETS))
-        ov = table(d.get("overrides", {}), "arducopter.overrides")
-        check_keys(ov, NAMES, "arducopter.overrides")
-        overrides = tuple((k, param_value(k, v, f"arducopter.overrides.{k}")) for k, v in ov.items())
-        pf = d.get("param_file")
-        if pf is not None and not isinstance(pf, str):
-            raise QFTInputError("arducopter.param_file", pf, "a path to an ArduPilot .param file")
-        for k, v in (param_values or {}).items():
-            param_value(k, v, f"arducopter.param_file ({pf}): {k}")
-        return cls(preset, overrides, pf, tuple((param_values or {}).items()), tuple(param_file_unknown))
-
-    def params(self) -> ArduCopterParams:
-        return make_params(self.preset, {**dict(self.param_values), **dict(self.overrides)})
 
 
 def from_config(cfg: "ArduCopterConfig | None" = None, vehicle: dict | None = None):

@@ -25,163 +25,16 @@ m·g·(1 ± 0.25)) when both inputs are beyond their universes: the PB set is a 
 """
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from qftjax.errors import require
-from qftjax.fuzzy import (
-    DEFUZZ_METHODS,
-    N_LABELS,
-    FuzzyController,
-    make_controller,
-    recon_rules,
-    validate_breakpoints,
-    validate_rules,
-)
+from qftjax.fuzzy import FuzzyController
 from sims.controllers.base import AttitudeSetpoint, Observation, Reference
+from sims.controllers.fuzzy_config import FuzzyAxisConfig, FuzzyPositionConfig  # the [fuzzy] section (no JAX)
 
 GRAVITY = 9.80665  # m/s^2
-_EVEN = (-1.0, -0.5, 0.0, 0.5, 1.0)
-
-
-@dataclass(frozen=True)
-class FuzzyAxisConfig:
-    """One axis. Ranges are physical; breakpoints normalised (inputs: ±1 = ±range)."""
-
-    error_range_m: float = 4.0                 # [RECON] error universe ±, m
-    rate_range_m_s: float = 2.0                # [RECON] velocity-error universe ±, m/s
-    output_range: tuple = (-15.0, 15.0)        # [RECON] deg (x, y) or fraction of m·g (z)
-    error_breakpoints: tuple = _EVEN
-    rate_breakpoints: tuple = _EVEN
-    output_breakpoints: tuple = _EVEN
-    rules: tuple = field(default_factory=recon_rules)
-    defuzz: str = "centroid"
-    integral_gain: float = 0.0                 # output units per (m·s); 0 = no integral path
-    integral_limit: float = 5.0                # |integral term| clamp, output units
-    acceleration_feedforward: float = 0.0      # gain on the reference acceleration (1 = exact lean
-                                               # / thrust for it); 0 = none [PAPER structure]
-
-    @classmethod
-    def from_dict(cls, d: dict, axis: str) -> "FuzzyAxisConfig":
-        prefix = f"fuzzy.{axis}"
-        require(isinstance(d, dict), prefix, d, "a table")
-        out_key = "output_range_hover" if axis == "z" else "output_range_deg"
-        base = cls.default(axis)
-        allowed = ("error_range_m", "rate_range_m_s", out_key, "error_breakpoints",
-                   "rate_breakpoints", "output_breakpoints", "rules", "defuzz", "integral_gain",
-                   "integral_limit", "acceleration_feedforward")
-        from qftjax.config.schema import check_keys
-        check_keys(d, allowed, prefix)
-        kw: dict[str, Any] = {}
-        for k in ("error_range_m", "rate_range_m_s"):
-            v = d.get(k, getattr(base, k))
-            require(_is_num(v) and math.isfinite(v) and v > 0, f"{prefix}.{k}", v,
-                    "a finite number > 0")
-            kw[k] = float(v)
-        rng = d.get(out_key, base.output_range)
-        require(isinstance(rng, (list, tuple)) and len(rng) == 2 and all(_is_num(v) for v in rng)
-                and all(math.isfinite(v) for v in rng) and rng[0] < rng[1], f"{prefix}.{out_key}",
-                rng, "[lo, hi] with lo < hi")
-        if axis == "z":
-            require(rng[0] > 0, f"{prefix}.{out_key}", rng, "fractions of m·g with lo > 0")
-        kw["output_range"] = (float(rng[0]), float(rng[1]))
-        for k in ("error_breakpoints", "rate_breakpoints", "output_breakpoints"):
-            v = d.get(k, getattr(base, k))
-            require(isinstance(v, (list, tuple)) and all(_is_num(x) for x in v), f"{prefix}.{k}",
-                    v, f"{N_LABELS} numbers")
-            validate_breakpoints(np.asarray(v, dtype=float), f"{prefix}.{k}")
-            kw[k] = tuple(float(x) for x in v)
-        kw["rules"] = validate_rules(d.get("rules", base.rules), f"{prefix}.rules")
-        kw["defuzz"] = d.get("defuzz", base.defuzz)
-        require(kw["defuzz"] in DEFUZZ_METHODS, f"{prefix}.defuzz", kw["defuzz"],
-                f"one of {DEFUZZ_METHODS}")
-        for k, strict in (("integral_gain", False), ("integral_limit", True)):
-            v = d.get(k, getattr(base, k))
-            require(_is_num(v) and math.isfinite(v) and (v > 0 if strict else v >= 0),
-                    f"{prefix}.{k}", v, f"a finite number {'>' if strict else '>='} 0 (output "
-                    f"units{' per m·s' if k == 'integral_gain' else ''})")
-            kw[k] = float(v)
-        v = d.get("acceleration_feedforward", base.acceleration_feedforward)
-        require(_is_num(v) and math.isfinite(v) and 0.0 <= v <= 2.0,
-                f"{prefix}.acceleration_feedforward", v, "a number in [0, 2] (1 = full feedforward)")
-        kw["acceleration_feedforward"] = float(v)
-        return cls(**kw)
-
-    @classmethod
-    def default(cls, axis: str) -> "FuzzyAxisConfig":
-        if axis == "z":
-            return cls(error_range_m=2.0, rate_range_m_s=1.0, output_range=(0.7, 1.3),
-                       integral_limit=0.1)
-        return cls()
-
-    @staticmethod
-    def output_scale(axis: str, mass_kg: float) -> float:
-        """Internal output unit per config output unit: rad/deg (x, y) or N per m·g (z)."""
-        return mass_kg * GRAVITY if axis == "z" else math.pi / 180.0
-
-    def build(self, axis: str, mass_kg: float) -> FuzzyController:
-        lo, hi = self.output_range
-        if axis == "z":
-            scale = mass_kg * GRAVITY
-        else:
-            scale = math.pi / 180.0
-        return make_controller(self.error_breakpoints, self.rate_breakpoints,
-                               self.output_breakpoints, err_gain=1.0 / self.error_range_m,
-                               rate_gain=1.0 / self.rate_range_m_s,
-                               out_gain=scale * (hi - lo) / 2.0, out_offset=scale * (hi + lo) / 2.0,
-                               rules=self.rules, defuzz=self.defuzz, field_prefix=f"fuzzy.{axis}")
-
-
-def _is_num(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
-@dataclass(frozen=True)
-class FuzzyPositionConfig:
-    """The ``[fuzzy]`` config table: ``yaw_p``, ``mass_kg`` and sub-tables ``x``, ``y``, ``z``."""
-
-    x: FuzzyAxisConfig = field(default_factory=lambda: FuzzyAxisConfig.default("x"))
-    y: FuzzyAxisConfig = field(default_factory=lambda: FuzzyAxisConfig.default("y"))
-    z: FuzzyAxisConfig = field(default_factory=lambda: FuzzyAxisConfig.default("z"))
-    yaw_p: float = 0.0         # 1/s; 0 = yaw-rate setpoint 0 [PAPER]
-    mass_kg: float = 1.5       # [RECON] nominal mass for the thrust universe m·g·[lo, hi]
-
-    @classmethod
-    def from_dict(cls, d: dict | None) -> "FuzzyPositionConfig":
-        d = {} if d is None else d
-        require(isinstance(d, dict), "fuzzy", d, "a table")
-        from qftjax.config.schema import check_keys
-        check_keys(d, ("x", "y", "z", "yaw_p", "mass_kg"), "fuzzy")
-        kw = {a: FuzzyAxisConfig.from_dict(d.get(a, {}), a) for a in ("x", "y", "z")}
-        yaw_p = d.get("yaw_p", 0.0)
-        require(_is_num(yaw_p) and math.isfinite(yaw_p) and yaw_p >= 0, "fuzzy.yaw_p", yaw_p,
-                "a finite number >= 0 (1/s)")
-        mass = d.get("mass_kg", 1.5)
-        require(_is_num(mass) and math.isfinite(mass) and mass > 0, "fuzzy.mass_kg", mass,
-                "a finite number > 0 (kg)")
-        return cls(yaw_p=float(yaw_p), mass_kg=float(mass), **kw)
-
-    def build(self, mass_kg: float | None = None) -> "FuzzyPositionController":
-        """The controller; ``mass_kg`` overrides the nominal mass used for the thrust universe."""
-        m = self.mass_kg if mass_kg is None else float(mass_kg)
-        require(math.isfinite(m) and m > 0, "fuzzy.mass_kg", m, "a finite number > 0 (kg)")
-        axes = (self.x, self.y, self.z)
-        ki = lim = None
-        if any(a.integral_gain > 0 for a in axes):     # the optional position-loop integral path
-            sc = [FuzzyAxisConfig.output_scale(n, m) for n in "xyz"]
-            ki = jnp.asarray([a.integral_gain * s for a, s in zip(axes, sc)], jnp.float64)
-            lim = jnp.asarray([a.integral_limit * s for a, s in zip(axes, sc)], jnp.float64)
-        ff = None
-        if any(a.acceleration_feedforward > 0 for a in axes):   # the optional reference-acceleration path
-            ff = jnp.asarray([a.acceleration_feedforward for a in axes], jnp.float64)
-        return FuzzyPositionController(self.x.build("x", m), self.y.build("y", m),
-                                       self.z.build("z", m), jnp.asarray(self.yaw_p, jnp.float64),
-                                       ki, lim, ff, None if ff is None else jnp.asarray(m, jnp.float64))
 
 
 def wrap_angle(a):

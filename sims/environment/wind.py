@@ -22,10 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from qftjax.errors import require
+from sims.environment.wind_config import INTENSITY_W20_KT as INTENSITY_W20_KT  # the [wind] section (no JAX)
+from sims.environment.wind_config import WindConfig
 
 FT = 0.3048
 KT = 0.514444
-INTENSITY_W20_KT = {"none": 0.0, "light": 15.0, "moderate": 30.0, "severe": 45.0}
 N_DRYDEN = 5  # states: u (1), v (2), w (2)
 
 
@@ -133,86 +134,6 @@ def _stationary_cov(A, B):
     return np.linalg.solve(K, rhs).reshape(n, m, m)
 
 
-@dataclass(frozen=True)
-class WindConfig:
-    """[wind] section. Defaults [RECON]: mean speed uniform in 15 +- 5 km/h, direction uniform,
-    light Dryden turbulence (W20 = 15 kt) at 5 m, frozen-field speed floored at 1 m/s, no shear."""
-
-    mean_speed_kmh: float = 15.0
-    mean_speed_spread_kmh: float = 5.0
-    direction_deg: float | str = "uniform"
-    shear_exponent: float = 0.0
-    shear_ref_height_m: float = 5.0
-    turbulence: str = "light"
-    w20_m_s: float | None = None       # overrides `turbulence`
-    sigma_m_s: tuple | None = None     # (sigma_u, sigma_v, sigma_w) given directly; overrides W20
-    altitude_m: float = 5.0            # altitude for the Dryden scale lengths
-    airspeed_m_s: float | None = None  # frozen-field speed; None = mean wind speed
-    v_floor_m_s: float = 1.0
-    gust_amplitude_m_s: tuple = (0.0, 0.0, 0.0)
-    gust_start_s: float = 0.0
-    gust_duration_s: float = 1.0
-
-    @classmethod
-    def from_dict(cls, d: dict | None) -> "WindConfig":
-        from qftjax.config.schema import check_keys, number_list
-        d = dict(check_keys({} if d is None else d, cls.__dataclass_fields__, "wind"))
-        for k in ("sigma_m_s", "gust_amplitude_m_s"):
-            if d.get(k) is not None:
-                v = d[k]
-                d[k] = number_list(v if isinstance(v, (list, tuple)) else [v] * 3, f"wind.{k}",
-                                   length=3, unit="m/s")
-        if isinstance(d.get("direction_deg"), str):
-            require(d["direction_deg"] == "uniform", "wind.direction_deg", d["direction_deg"],
-                    '"uniform" or a heading in degrees')
-
-        cfg = cls(**d)
-        cfg.validate()
-        return cfg
-
-    def validate(self):
-        def fin(name, v, lo=None, strict=False):
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-            if ok and lo is not None:
-                ok = v > lo if strict else v >= lo
-            require(ok, f"wind.{name}", v, "a finite number" + (f" {'>' if strict else '>='} {lo}"
-                                                                  if lo is not None else ""))
-        fin("mean_speed_kmh", self.mean_speed_kmh, 0.0)
-        fin("mean_speed_spread_kmh", self.mean_speed_spread_kmh, 0.0)
-        require(self.mean_speed_spread_kmh <= self.mean_speed_kmh, "wind.mean_speed_spread_kmh",
-                self.mean_speed_spread_kmh, "<= mean_speed_kmh (speeds stay >= 0)")
-        if self.direction_deg != "uniform":
-            fin("direction_deg", self.direction_deg)
-        fin("shear_exponent", self.shear_exponent, 0.0)
-        fin("shear_ref_height_m", self.shear_ref_height_m, 0.0, True)
-        require(self.turbulence in INTENSITY_W20_KT, "wind.turbulence", self.turbulence,
-                f"one of {list(INTENSITY_W20_KT)}")
-        if self.w20_m_s is not None:
-            fin("w20_m_s", self.w20_m_s, 0.0)
-        if self.sigma_m_s is not None:
-            for s in self.sigma_m_s:
-                fin("sigma_m_s", s, 0.0)
-        fin("altitude_m", self.altitude_m, 0.0, True)
-        if self.airspeed_m_s is not None:
-            fin("airspeed_m_s", self.airspeed_m_s, 0.0)
-        fin("v_floor_m_s", self.v_floor_m_s, 0.0, True)
-        for g in self.gust_amplitude_m_s:
-            fin("gust_amplitude_m_s", g)
-        fin("gust_start_s", self.gust_start_s, 0.0)
-        fin("gust_duration_s", self.gust_duration_s, 0.0, True)
-
-    def sigmas_lengths(self):
-        w20 = self.w20_m_s if self.w20_m_s is not None else INTENSITY_W20_KT[self.turbulence] * KT
-        sig, L = dryden_sigma_length(self.altitude_m, w20)
-        if self.sigma_m_s is not None:
-            sig = tuple(self.sigma_m_s)
-        return sig, L
-
-    @property
-    def turbulent(self) -> bool:
-        return max(self.sigmas_lengths()[0]) > 0
-
-
 def make_wind_cases(cfg: WindConfig, n: int, dt: float, seed: int = 0, dtype=jnp.float32,
                     mean_speed_m_s=None, mean_dir_rad=None, series=None) -> WindCases:
     """Draw ``n`` wind cases for control period ``dt`` (s). ``mean_speed_m_s`` / ``mean_dir_rad``
@@ -297,21 +218,50 @@ def _series_at(ts, vs, t):
     return tuple(vs[i, a] + w * (vs[i + 1, a] - vs[i, a]) for a in range(3))
 
 
-def wind_at(c: WindCases, x, t, z, turbulence: bool = True, dir_cs=None):
+@dataclass(frozen=True)
+class WindFeatures:
+    """Which optional terms of :func:`wind_at` a batch of cases has (static and hashable: a term
+    that is off is not traced, so it costs nothing per tick; the result is the same, the term
+    being exactly zero). ``WindFeatures()``: all on."""
+
+    shear: bool = True     # power-law altitude profile (some shear_exp > 0)
+    gust: bool = True      # 1-cosine gust (some gust_amp != 0)
+    series: bool = True    # user wind series (some series_v != 0)
+
+    @staticmethod
+    def of(c: WindCases) -> "WindFeatures":
+        """The terms the cases ``c`` use, read from their values; all on when they are traced
+        (inside ``jit``, where the values are unknown)."""
+        try:
+            shear, gust, series = (np.asarray(a) for a in (c.shear_exp, c.gust_amp, c.series_v))
+        except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+            return WindFeatures()
+        return WindFeatures(shear=bool(np.any(shear > 0)), gust=bool(np.any(gust != 0)),
+                            series=bool(np.any(series != 0)))
+
+
+def wind_at(c: WindCases, x, t, z, turbulence: bool = True, dir_cs=None,
+            features: WindFeatures | None = None):
     """World wind velocity (3-tuple, m/s) for one case at time t (s) and altitude z (m).
 
     ``dir_cs``: (cos, sin) of ``c.mean_dir`` when the caller has them (the simulator computes them
-    once per rollout instead of once per tick).
+    once per rollout instead of once per tick). ``features``: the optional terms to evaluate
+    (:class:`WindFeatures`, static; None: all); a term left out must be zero for ``c``.
     """
+    f = WindFeatures() if features is None else features
     cs, sn = (jnp.cos(c.mean_dir), jnp.sin(c.mean_dir)) if dir_cs is None else dir_cs
-    U = c.mean_speed * jnp.where(c.shear_exp > 0,
-                                 (jnp.maximum(z, 0.5) / c.shear_href) ** c.shear_exp, 1.0)
+    U = c.mean_speed
+    if f.shear:
+        U = U * jnp.where(c.shear_exp > 0, (jnp.maximum(z, 0.5) / c.shear_href) ** c.shear_exp, 1.0)
     wx, wy, wz = U * cs, U * sn, jnp.zeros_like(U)
     if turbulence:
         tu, tv, tw = turbulence_uvw(c, x)
         wx, wy, wz = wx + tu * cs - tv * sn, wy + tu * sn + tv * cs, wz + tw
-    tau = jnp.clip((t - c.gust_t0) / c.gust_dur, 0.0, 1.0)
-    shape = 0.5 * (1 - jnp.cos(2 * jnp.pi * tau))
-    sv = _series_at(c.series_t, c.series_v, t)
-    return (wx + shape * c.gust_amp[0] + sv[0], wy + shape * c.gust_amp[1] + sv[1],
-            wz + shape * c.gust_amp[2] + sv[2])
+    if f.gust:
+        tau = jnp.clip((t - c.gust_t0) / c.gust_dur, 0.0, 1.0)
+        shape = 0.5 * (1 - jnp.cos(2 * jnp.pi * tau))
+        wx, wy, wz = wx + shape * c.gust_amp[0], wy + shape * c.gust_amp[1], wz + shape * c.gust_amp[2]
+    if f.series:
+        sv = _series_at(c.series_t, c.series_v, t)
+        wx, wy, wz = wx + sv[0], wy + sv[1], wz + sv[2]
+    return wx, wy, wz
