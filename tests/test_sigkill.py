@@ -49,7 +49,8 @@ ENV.update(JAX_PLATFORMS="cpu", PYTHONWARNINGS="ignore")
 N_KILLS = 5
 # clock readings, provenance and what says how a result was reached (resumed or not, compiles)
 VOLATILE = {"wall_time_s", "time_s", "timing_s", "search_time_s", "verify_time_s", "finish_wall_time_s",
-            "elapsed_s", "provenance", "resumed_from", "reused", "xla_compilations", "compile_cache"}
+            "elapsed_s", "provenance", "resumed_from", "reused", "xla_compilations", "compile_cache",
+            "peak_rss_mib"}
 INVALID = "is invalid"                     # the integrity warning (qftjax.integrity.discard)
 
 

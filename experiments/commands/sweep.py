@@ -51,7 +51,7 @@ import numpy as np
 from qftjax.errors import QFTInputError
 from qftjax.testhooks import pause_after_checkpoint
 
-from experiments.output import atomic_output_dir, json_ready, provenance, write_json
+from experiments.output import atomic_output_dir, json_ready, provenance
 
 NAME = "sweep"
 COMPILE_CACHE = True     # the CLI adds --compile-cache DIR / --no-compile-cache (on by default)
@@ -174,7 +174,9 @@ def run(args) -> int:
     if not args.resume and ckpt.exists():
         shutil.rmtree(ckpt)
     t_all = time.perf_counter()
-    done = {i: d for i, (_, _, key) in enumerate(variants)
+    # finished variants: only their rows stay in memory (the details are read back from the
+    # checkpoints one at a time when sweep.json is written), so memory stays flat over the family
+    done = {i: d["row"] for i, (_, _, key) in enumerate(variants)
             if args.resume and (d := _checkpointed(ckpt, i, key)) is not None}
     todo = tuple((i, values, raw) for i, (values, raw, _) in enumerate(variants) if i not in done)
     # fixed chunks [a, b) of the family (the same for every executor and on resume)
@@ -185,7 +187,11 @@ def run(args) -> int:
         text = json.dumps(json_ready({"key": variants[i][2], "row": row, "detail": detail}), indent=2) + "\n"
         integrity.write_record(ckpt / f"variant_{i:05d}.json", text.encode(), kind="sweep",
                                config_hash=variants[i][2], sidecar=True)
-        done[i] = _checkpointed(ckpt, i, variants[i][2])   # the same JSON round trip as a resumed variant
+        back = _checkpointed(ckpt, i, variants[i][2])      # the same JSON round trip as a resumed variant
+        if back is None:
+            raise QFTInputError("sweep checkpoint", str(ckpt / f"variant_{i:05d}.json"),
+                                "a checkpoint that reads back as written (it was damaged just after writing)")
+        done[i] = back["row"]
         pause_after_checkpoint("sweep")
 
     if todo:
@@ -198,8 +204,7 @@ def run(args) -> int:
             for i, row, detail in out["variants"]:
                 if i not in done:
                     finish(i, row, detail)
-    rows = [done[i]["row"] for i in range(n)]
-    details = [done[i]["detail"] for i in range(n)]
+    rows = [done[i] for i in range(n)]
     modes = {m: sum(r.get("mode") == m for r in rows) for m in ("vectorised", "sequential")}
     mode_note = {"requested": args.mode, "resolved": mode, "backend": _backend(), "executor": args.executor or "local", "chunk_size": chunk,
                  "n_vectorised": modes["vectorised"], "n_sequential": modes["sequential"],
@@ -211,11 +216,13 @@ def run(args) -> int:
             w = csv.DictWriter(fh, fieldnames=list(rows[0]))
             w.writeheader()
             w.writerows(rows)
-        write_json(tmp / "sweep.json", {"config": source, "vary": [{"key": k, "values": v.tolist()} for k, v in varies],
-                                        "mode": mode_note,
-                                        "rows": rows, "variants": details, "wall_time_s": time.perf_counter() - t_all,
-                                        "note": "verdicts are the classical verifier's (qftjax.verify.verify)",
-                                        "provenance": provenance(study)})
+        _write_sweep_json(tmp / "sweep.json",
+                          {"config": source, "vary": [{"key": k, "values": v.tolist()} for k, v in varies],
+                           "mode": mode_note, "rows": rows, "variants": _VARIANTS,
+                           "wall_time_s": time.perf_counter() - t_all,
+                           "note": "verdicts are the classical verifier's (qftjax.verify.verify)",
+                           "provenance": provenance(study)},
+                          (_detail(ckpt, i, variants[i][2]) for i in range(n)))
         _plots(tmp, rows, [k for k, _ in varies], [vals for _, vals in varies])
     shutil.rmtree(ckpt, ignore_errors=True)
     n_ok = sum(r["passed"] for r in rows)
@@ -298,6 +305,41 @@ class SweepTask:
             tune_family(todo, progress=self.progress, modes=None if modes is None else [modes[j] for j in pending],
                         on_done=lambda k, res: done(k, res, todo[k].mode))
         return {"variants": sorted(out, key=lambda t: t[0])}
+
+
+_VARIANTS = "\x00sweep-variants\x00"     # where _write_sweep_json puts the variants' details
+
+
+def _detail(ckpt: Path, i: int, key: str) -> dict:
+    d = _checkpointed(ckpt, i, key)
+    if d is None:
+        raise QFTInputError("sweep checkpoint", str(ckpt / f"variant_{i:05d}.json"),
+                            "the finished variant's checkpoint, intact until sweep.json is written "
+                            "(re-run with --resume: the variant is tuned again)")
+    return d["detail"]
+
+
+def _write_sweep_json(path: Path, data: dict, details) -> None:
+    """:func:`experiments.output.write_json` of ``data`` with its ``"variants"`` (the placeholder
+    :data:`_VARIANTS`) written one detail at a time from ``details``: the same text, with one
+    variant's detail in memory at a time."""
+    import os
+
+    from experiments.output import kill_point
+    head, tail = json.dumps(json_ready(data), indent=2).split(json.dumps(_VARIANTS), 1)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "w") as fh:
+            fh.write(head + "[")
+            for k, d in enumerate(details):
+                item = json.dumps(json_ready(d), indent=2).replace("\n", "\n    ")
+                fh.write(("," if k else "") + "\n    " + item)
+            fh.write("\n  ]" + tail + "\n")
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    kill_point("json-tmp", path)
+    os.replace(tmp, path)
 
 
 def _checkpointed(ckpt: Path, i: int, key: str) -> dict | None:

@@ -196,20 +196,24 @@ def _design_hash(study) -> str:
 def write_certificate(job: CertifyJob) -> CertifyOutcome:
     """Run (or resume, from ``OUT/.samples``) the certificate's samples, then write
     ``OUT/certificate.json`` and ``OUT/report`` (certificate, histograms, failures in parameter
-    space, the worst hanging-mass histories, samples.csv); prints the verdict."""
+    space, the worst hanging-mass histories, samples.csv); prints the verdict.
+
+    Memory does not grow with the sample count: each chunk is written to the store and dropped
+    as it arrives, and every figure (counts, summaries, histograms, the scatter's points: at most
+    :data:`MAX_SCATTER_POINTS` a colour, every k-th beyond, samples.csv) is reduced from the store
+    one chunk at a time (:mod:`sims.montecarlo.reduce`); ``resources.peak_rss_mib`` records this
+    process's peak."""
     from qftjax.stats import certificate_statement
-    from sims.montecarlo.certify import (
-        excluded_seeds,
-        failures_by_requirement,
-        run_certificate,
-    )
-    from sims.montecarlo.store import ChunkStore
+    from sims.montecarlo.certify import DRAWS_SCHEME, excluded_seeds, run_certificate
+    from sims.montecarlo.reduce import reduce_samples
+    from sims.montecarlo.store import ChunkStore, IncompleteStore
     study, used, out = job.study, job.used_seeds, job.out
     t0 = time.time() if job.started is None else job.started
     cfg = study.certify
     n = cfg.sample_count
     dh = _design_hash(study)
-    run_hash = hashlib.sha256(f"{study.sha256}|{dh}|{n}|{cfg.seed}|{cfg.requirements}".encode()).hexdigest()[:16]
+    run_hash = hashlib.sha256(f"{study.sha256}|{dh}|{n}|{cfg.seed}|{cfg.requirements}|{DRAWS_SCHEME}".encode()
+                              ).hexdigest()[:16]
     store = ChunkStore(out / ".samples", run_hash)
     bar = None
     if job.progress:
@@ -224,36 +228,55 @@ def write_certificate(job: CertifyJob) -> CertifyOutcome:
             bar.set_postfix(failures=fails, upper_bound=f"{ub:.3g}")
             bar.refresh()
     try:
-        cols = run_certificate(study, n, cfg.seed, store, cfg.executor, cfg.address, progress)
+        for attempt in range(3):     # a chunk failing its check when read back is computed again
+            run_certificate(study, n, cfg.seed, store, cfg.executor, cfg.address, progress, collect=False)
+            try:
+                red = reduce_samples(store, n, cfg.requirements)     # one chunk in memory at a time
+                break
+            except IncompleteStore:
+                if attempt == 2:
+                    raise
     finally:
         if bar is not None:
             bar.close()
-    k = int(np.sum(~np.asarray(cols["passed"], bool)))
+    k = red.n_failures
     cert = certificate_statement(k, n, cfg.epsilon, cfg.beta)
     worst = None
     if job.worst_case and "hanging_mass" in cfg.requirements and cfg.worst_case_starts > 0:
         from sims.montecarlo.worst_case import hanging_mass_worst_case
         worst = hanging_mass_worst_case(study, cfg.worst_case_starts, cfg.worst_case_steps, seed=cfg.seed)
     from experiments.output import provenance
-    result = dict(cert, failures_per_requirement=failures_by_requirement(cols, cfg.requirements),
-                  requirements=list(cfg.requirements), thresholds=cfg.to_json(),
+    result = dict(cert, failures_per_requirement=dict(red.failures), requirements=list(cfg.requirements),
+                  thresholds=cfg.to_json(),
                   seeds={"certify": cfg.seed, "refused_if_equal_to": used,
                          "excluded_seeds": excluded_seeds(used)},
                   design_hash=dh, design_source=job.design_source, config_sha256=study.sha256,
                   executor=cfg.executor, wall_time_s=time.time() - t0, worst_case_search=worst,
-                  metrics_summary=_summary(cols), provenance=provenance(study),
+                  metrics_summary=red.summary(), provenance=provenance(study),
                   note="samples are fresh draws (vehicle box x wind) never used for design or tuning; "
                        "vehicle, wind and thresholds are [RECON] unless marked [PAPER]")
     with atomic_output_dir(out / "report") as tmp:
+        figures = _report_pass(store, n, red, tmp / "samples.csv")   # the CSV written as the chunks are read
+        _plots(figures, cfg, tmp)
+        if "hanging_peak_deg" in red.columns and red.top:
+            _worst_histories(study, n, cfg, [i for i, _ in red.top], tmp)
+        result["resources"] = {"peak_rss_mib": peak_rss_mib(),
+                               "what": "peak resident memory of this process (with --executor ray the driver: "
+                                       "each Ray worker is a process of its own)",
+                               "chunk_size": cfg.chunk_size}
         write_json(tmp / "certificate.json", result)
-        _plots(cols, cfg, tmp)
-        if "hanging_peak_deg" in cols:
-            _worst_histories(study, n, cfg, cols, tmp)
-        _write_csv(cols, tmp / "samples.csv")
     write_json(out / "certificate.json", result)
     verdict = "CERTIFIED" if cert["certified"] else "NOT certified"
     print(f"{study.name}: {verdict}: {cert['statement']}; results in {out}")
     return CertifyOutcome(certified=bool(cert["certified"]), statement=cert["statement"], out=out)
+
+
+def peak_rss_mib() -> float:
+    """Peak resident memory of this process so far (MiB)."""
+    import resource
+    import sys
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return r / 2 ** 20 if sys.platform == "darwin" else r / 1024     # bytes on macOS, KiB on Linux
 
 
 @dataclass(frozen=True)
@@ -294,33 +317,73 @@ def stage_certify(run: Run, tmp: Path) -> CertifyStageResult:
                                                          "design_hash")})
 
 
-def _summary(cols) -> dict:
-    out = {}
-    for k, v in cols.items():
-        a = np.asarray(v)
-        if a.ndim == 1 and a.dtype.kind == "f" and not k.startswith("param_"):
-            fin = a[np.isfinite(a)]
-            out[k] = {"mean": float(fin.mean()) if fin.size else None, "min": float(fin.min()) if fin.size else None,
-                      "max": float(fin.max()) if fin.size else None, "n_nonfinite": int(a.size - fin.size)}
-    return out
+MAX_SCATTER_POINTS = 5000     # per colour in failures_scatter.png: every k-th sample beyond this
 
 
-def _write_csv(cols, path):
-    keys = [k for k, v in cols.items() if np.asarray(v).ndim == 1]
-    rows = [",".join(keys)]
-    for i in range(len(cols["sample"])):
-        rows.append(",".join(str(np.asarray(cols[k])[i]) for k in keys))
-    path.write_text("\n".join(rows) + "\n")
+@dataclass
+class _Figures:
+    """What the report's plots draw, reduced from the store (memory independent of n)."""
+    n: int
+    n_failures: int
+    hists: dict                  # metric -> Histogram (40 bins)
+    params: list                 # the scatter's columns (varying vehicle parameters, wind speed)
+    diag: dict                   # param -> Histogram (20 bins)
+    passing: Any                 # Thinned rows of the passing samples
+    failing: Any                 # Thinned rows of the failing samples
+
+
+def _report_pass(store, n: int, red, csv_path: Path) -> _Figures:
+    """One pass over the store in sample order: ``samples.csv`` written chunk by chunk (every
+    1-D column), the histogram counts and the (thinned) scatter points."""
+    from sims.montecarlo.reduce import Histogram, Thinned
+    cols0 = red.columns
+    metrics = [k for k, (dt, nd) in cols0.items() if np.dtype(dt).kind == "f" and not k.startswith("param_")
+               and not k.startswith("wind_")]
+    hists = {k: Histogram(red.stats[k].edges(40)) for k in metrics if k in red.stats}
+    params = [k for k in cols0 if k.startswith("param_") and k in red.stats
+              and red.stats[k].hi - red.stats[k].lo > 0]
+    params += ["wind_speed_m_s"]
+    diag = {k: Histogram(red.stats[k].edges(20)) for k in params}
+    passing = Thinned(n - red.n_failures, MAX_SCATTER_POINTS, params)
+    failing = Thinned(red.n_failures, MAX_SCATTER_POINTS, params)
+    keys = [k for k, (_, nd) in cols0.items() if nd == 1]
+    with open(csv_path, "w") as fh:
+        fh.write(",".join(keys))
+        for _, _, cols in store.iter_chunks(n):
+            for k, h in hists.items():
+                h.add(cols[k])
+            for k, h in diag.items():
+                h.add(cols[k])
+            fail = ~np.asarray(cols["passed"], bool)
+            passing.add(cols, ~fail)
+            failing.add(cols, fail)
+            text = [_strs(cols[k]) for k in keys]
+            fh.write("".join("\n" + ",".join(row) for row in zip(*text)))
+        fh.write("\n")
+    return _Figures(n, red.n_failures, hists, params, diag, passing, failing)
+
+
+def _strs(v) -> list:
+    """``str`` of each element as NumPy prints the scalar (float64, integer and bool scalars print
+    as the Python numbers do, so those go through ``tolist``; float32 keeps its short form)."""
+    a = np.asarray(v)
+    if a.dtype.kind in "biu" or a.dtype == np.float64:
+        return list(map(str, a.tolist()))
+    return [str(x) for x in a]
 
 
 _THRESH = {"hanging_peak_deg": "hanging_peak_deg", "hanging_recovery_s": "hanging_recovery_s",
            "step_envelope_violation": "step_envelope_tol", "square_sat_fraction": "max_sat_fraction"}
 
 
-def _plots(cols, cfg, out: Path):
+def _bars(ax, h, color):
+    """The histogram ``ax.hist(values, bins)`` draws, from its counts."""
+    ax.hist(h.edges[:-1], bins=h.edges, weights=h.counts, color=color)
+
+
+def _plots(figs: _Figures, cfg, out: Path):
     from matplotlib.figure import Figure
-    metrics = [k for k in cols if np.asarray(cols[k]).dtype.kind == "f" and not k.startswith("param_")
-               and not k.startswith("wind_")]
+    metrics = list(figs.hists)
     n = len(metrics)
     if n:
         ncol = 4
@@ -332,9 +395,7 @@ def _plots(cols, cfg, out: Path):
         for i, a in enumerate(("roll", "pitch")):
             thr[f"square_att_aad_{a}_deg"] = ("square_att_aad_deg", i)
         for ax, k in zip(axs, metrics):
-            v = np.asarray(cols[k], float)
-            v = v[np.isfinite(v)]
-            ax.hist(v, bins=40, color="0.4")
+            _bars(ax, figs.hists[k], "0.4")
             t = thr.get(k)
             if t is not None:
                 val = getattr(cfg, t) if isinstance(t, str) else getattr(cfg, t[0])[t[1]]
@@ -347,37 +408,39 @@ def _plots(cols, cfg, out: Path):
         fig.suptitle("Monte Carlo metrics (red: threshold) — [RECON] configuration", fontsize=9)
         fig.tight_layout()
         fig.savefig(out / "histograms.png", dpi=90)
-    params = [k for k in cols if k.startswith("param_") and np.ptp(np.asarray(cols[k], float)) > 0]
-    params += ["wind_speed_m_s"]
-    fail = ~np.asarray(cols["passed"], bool)
+    params = figs.params
     m = len(params)
     fig = Figure(figsize=(2.2 * m, 2.2 * m))
     axs = fig.subplots(m, m, squeeze=False)
+    ok, bad = figs.passing, figs.failing
     for i, a in enumerate(params):
         for j, b in enumerate(params):
             ax = axs[i, j]
             if i == j:
-                ax.hist(np.asarray(cols[a], float), bins=20, color="0.6")
+                _bars(ax, figs.diag[a], "0.6")
             else:
-                ax.scatter(cols[b][~fail], cols[a][~fail], s=2, c="0.6")
-                ax.scatter(cols[b][fail], cols[a][fail], s=4, c="r")
+                ax.scatter(ok.column(b), ok.column(a), s=2, c="0.6")
+                ax.scatter(bad.column(b), bad.column(a), s=4, c="r")
             if i == m - 1:
                 ax.set_xlabel(b.replace("param_", ""), fontsize=7)
             if j == 0:
                 ax.set_ylabel(a.replace("param_", ""), fontsize=7)
             ax.tick_params(labelsize=5)
-    fig.suptitle(f"failing samples (red, {int(fail.sum())} of {fail.size}) in parameter space", fontsize=9)
+    thin = [f"1 in {t.stride} of the {what} samples drawn" for t, what in ((ok, "passing"), (bad, "failing"))
+            if t.stride > 1]
+    fig.suptitle(f"failing samples (red, {figs.n_failures} of {figs.n}) in parameter space"
+                 + (f" ({'; '.join(thin)})" if thin else ""), fontsize=9)
     fig.tight_layout()
     fig.savefig(out / "failures_scatter.png", dpi=90)
 
 
-def _worst_histories(study, n, cfg, cols, out: Path, k: int = 3):
-    """The k samples with the largest hanging-mass peak, re-simulated: attitude error over time."""
+def _worst_histories(study, n, cfg, worst, out: Path):
+    """The samples ``worst`` (those of the largest hanging-mass peak), re-simulated: attitude
+    error over time."""
     from matplotlib.figure import Figure
 
     from sims.montecarlo.certify import hanging_mass_histories
-    worst = np.argsort(-np.asarray(cols["hanging_peak_deg"], float))[:k]
-    h = hanging_mass_histories(study, n, cfg.seed, np.asarray(cols["sample"])[worst])
+    h = hanging_mass_histories(study, n, cfg.seed, np.asarray(worst, int))
     fig = Figure(figsize=(8, 4))
     ax = fig.subplots()
     for i, s in enumerate(h["samples"]):

@@ -1,7 +1,13 @@
 """Monte Carlo robustness certificate of a design: N fresh samples (vehicle from the [vehicle]
 box × wind case from [wind]), each checked against every requirement class, in chunks streamed to
-a Parquet store, resumable, with identical results for the same seeds whatever the chunk size or
-executor (every sample's draws are fixed by its global index).
+a Parquet store, resumable, with identical results for the same seeds whatever the chunk size,
+executor or sample count (every sample's draws are fixed by its global index: sample i is drawn
+in block i // DRAW_BLOCK, whose draws come from its own seed).
+
+Memory does not grow with the sample count: a chunk draws only the blocks it covers, each result
+is written to the store and dropped as it arrives (:func:`run_certificate` with ``collect=False``),
+and the certificate's figures are reduced from the store one chunk at a time
+(:mod:`sims.montecarlo.reduce`).
 
 ``CertifyTask`` evaluates one chunk [a, b) and is picklable, so a Ray worker can run it.
 """
@@ -21,19 +27,52 @@ from sims.montecarlo.config import certify_seeds, check_fresh_seed, excluded_see
 _VEHICLE_STREAM, _WIND_STREAM = 0xCE27, 0x3D1D
 
 
+DRAW_BLOCK = 1024       # samples per block of draws (vehicle, wind): sample i's are block i // DRAW_BLOCK's
+DRAWS_SCHEME = f"block{DRAW_BLOCK}"   # part of a run's identity (a store of another scheme is another run)
+
+
+def _block_seed(seed: int, stream: int, j: int) -> int:
+    return int(np.random.SeedSequence([seed, stream, j]).generate_state(1)[0])
+
+
 @lru_cache(maxsize=4)
-def _draws(task: "CertifyTask"):
-    """Vehicle samples (dict of (n,)) and wind cases for every sample of the run."""
+def _block(task: "CertifyTask", j: int):
+    """Vehicle samples (dict of (DRAW_BLOCK,)) and wind cases (NumPy leaves) of samples
+    [j·DRAW_BLOCK, (j+1)·DRAW_BLOCK), whatever the run's sample count."""
     from sims.environment.wind import make_wind_cases
-    study, n, seed = task.study(), task.n, task.seed
-    veh = study.vehicle.sample(n, seed=int(np.random.SeedSequence([seed, _VEHICLE_STREAM]).generate_state(1)[0]),
-                               method="uniform")
-    wseed = int(np.random.SeedSequence([seed, _WIND_STREAM]).generate_state(1)[0])
-    wind = make_wind_cases(study.wind, n, study.sim.dt_att, seed=wseed, dtype=study.sim.jdtype)
+    study, seed = task.study(), task.seed
+    veh = study.vehicle.sample(DRAW_BLOCK, seed=_block_seed(seed, _VEHICLE_STREAM, j), method="uniform")
+    wind = make_wind_cases(study.wind, DRAW_BLOCK, study.sim.dt_att, seed=_block_seed(seed, _WIND_STREAM, j),
+                           dtype=study.sim.jdtype)
+    return ({k: np.asarray(v) for k, v in veh.items()},
+            jax.tree_util.tree_map(np.asarray, wind))
+
+
+@lru_cache(maxsize=2)
+def _calm(task: "CertifyTask"):
+    """The one calm wind case (the cases flown without wind)."""
+    from sims.environment.wind import make_wind_cases
+    study = task.study()
     calm = make_wind_cases(replace(study.wind, mean_speed_kmh=0.0, mean_speed_spread_kmh=0.0,
                                    turbulence="none", w20_m_s=None, sigma_m_s=None),
                            1, study.sim.dt_att, seed=0, dtype=study.sim.jdtype)
-    return veh, wind, calm
+    return jax.tree_util.tree_map(np.asarray, calm)
+
+
+def _draws(task: "CertifyTask", idx):
+    """Vehicle samples (dict of (len(idx),)) and wind cases of the global sample indices ``idx``
+    (only the blocks they fall in are drawn), and the calm case."""
+    idx = np.asarray(idx, int)
+    blocks = np.unique(idx // DRAW_BLOCK)
+    parts = [_block(task, int(j)) for j in blocks]
+    pos = np.searchsorted(blocks, idx // DRAW_BLOCK) * DRAW_BLOCK + idx % DRAW_BLOCK   # row in the blocks joined
+    if len(parts) == 1:
+        veh = {k: v[pos] for k, v in parts[0][0].items()}
+        wind = jax.tree_util.tree_map(lambda x: x[pos], parts[0][1])
+    else:
+        veh = {k: np.concatenate([p[0][k] for p in parts])[pos] for k in parts[0][0]}
+        wind = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[pos], *[p[1] for p in parts])
+    return veh, wind, _calm(task)
 
 
 @dataclass(frozen=True)
@@ -53,15 +92,15 @@ class CertifyTask:
     def __call__(self, a: int, b: int) -> dict:
         study = self.study()
         cfg = study.certify
-        veh, wind, calm = _draws(self)
         idx = np.arange(a, b)
+        veh, wind, calm = _draws(self, idx)
         cols = {"sample": idx}
         for k, v in veh.items():
-            cols[f"param_{k}"] = np.asarray(v)[idx]
-        cols["wind_speed_m_s"] = np.asarray(wind.mean_speed)[idx]
-        cols["wind_dir_rad"] = np.asarray(wind.mean_dir)[idx]
+            cols[f"param_{k}"] = v
+        cols["wind_speed_m_s"] = np.asarray(wind.mean_speed)
+        cols["wind_dir_rad"] = np.asarray(wind.mean_dir)
         if "frequency" in cfg.requirements:
-            cols.update(_frequency(study, {k: np.asarray(v)[idx] for k, v in veh.items()}))
+            cols.update(_frequency(study, veh))
         for cls_name in ("step", "hanging_mass", "square"):
             if cls_name in cfg.requirements:
                 cols.update(_time_domain(study, cls_name, veh, wind, calm, idx, self.seed))
@@ -105,6 +144,7 @@ def _frequency(study, veh: dict) -> dict:
 
 
 def _time_domain(study, cls_name, veh, wind, calm, idx, seed) -> dict:
+    """The requirement class's metrics and verdicts for samples ``idx`` (``veh``, ``wind``: theirs)."""
     from sims.scenarios import build_stacks, scenario_cases, tracking_envelope
     from sims.vehicle.params import make_params
     cfg = study.certify
@@ -121,10 +161,8 @@ def _time_domain(study, cls_name, veh, wind, calm, idx, seed) -> dict:
                          duration_s=math.ceil(c.duration_s * study.sim.pos_rate_hz - 1e-9) / study.sim.pos_rate_hz,
                          mode=c.mode, record_every=0 if cls_name == "square" else 1,
                          turbulence=study.sim.turbulence and windy)
-        params = make_params({k: np.asarray(v)[idx] for k, v in veh.items()}, frame=study.vehicle.frame,
-                             dtype=study.sim.jdtype)
-        w = jax.tree_util.tree_map(lambda x: x[idx], wind) if windy else \
-            jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), idx.size, axis=0), calm)
+        params = make_params(veh, frame=study.vehicle.frame, dtype=study.sim.jdtype)
+        w = wind if windy else jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), idx.size, axis=0), calm)
         r = _simulate(params, w, stack, c.trajectory, c.disturbance, simcfg, study.sensors, seed, idx,
                       study.certify.chunk_size)
         ok = R.status_ok(r.status)
@@ -187,35 +225,58 @@ def _simulate(params, wind, stack, traj, dist, simcfg, sensors, seed, idx, pad_t
 
 
 def run_certificate(study, n: int, seed: int, store, executor: str = "local", address: str | None = None,
-                    progress=None, num_cpus: int | None = None) -> dict:
+                    progress=None, num_cpus: int | None = None, collect: bool = True) -> dict | None:
     """Evaluate every missing chunk of ``store`` (a :class:`~sims.montecarlo.store.ChunkStore`),
-    then read all samples back in order. ``progress(done, n, failures)`` after each chunk."""
+    each written to the store and dropped as it arrives; then (``collect``) read all samples back
+    in order, or (``collect=False``, memory independent of ``n``) only check that the store
+    covers them and return None: read the store chunk by chunk (``store.iter_chunks(n)``,
+    :mod:`sims.montecarlo.reduce`). ``progress(done, n, failures)`` after each chunk."""
     from sims.montecarlo.executors import run_tasks
-    p = study.problem
-    C = (tuple(np.asarray(p.controller.num, float).tolist()), tuple(np.asarray(p.controller.den, float).tolist()))
-    F = None if p.prefilter is None else (tuple(np.asarray(p.prefilter.num, float).tolist()),
-                                          tuple(np.asarray(p.prefilter.den, float).tolist()))
-    task = CertifyTask(study.text, study.source, C, F, n, seed)
+    task = _task(study, n, seed)
     import qftjax
     from sims.montecarlo.store import IncompleteStore
     for attempt in range(3):   # a chunk failing its check when read back is recomputed (twice at most)
         ranges = store.missing(n, study.certify.chunk_size)   # invalid chunks: reported, missing
         done = n - sum(b - a for a, b in ranges)
-        fails = int(np.sum(~np.asarray(store.read().get("passed", np.zeros(0, bool)), bool))) if done else 0
+        fails = _stored_failures(store, n) if done else 0
         if progress is not None:
             progress(done, n, fails)
         for a, b, cols in run_tasks(task, ranges, executor, address, num_cpus, setup=qftjax.enable_x64):
             store.write(a, b, cols)
             done += b - a
             fails += int(np.sum(~np.asarray(cols["passed"], bool)))
+            del cols
             if progress is not None:
                 progress(done, n, fails)
+        if not collect:
+            if not store.missing(n, study.certify.chunk_size):
+                return None
+            if attempt == 2:
+                raise IncompleteStore(f"store {store.root} does not cover samples 0..{n - 1}")
+            continue
         try:
             return store.read(n)
         except IncompleteStore:
             if attempt == 2:
                 raise
     raise AssertionError("unreachable: the last attempt returns or raises")
+
+
+def _task(study, n: int, seed: int) -> CertifyTask:
+    p = study.problem
+    C = (tuple(np.asarray(p.controller.num, float).tolist()), tuple(np.asarray(p.controller.den, float).tolist()))
+    F = None if p.prefilter is None else (tuple(np.asarray(p.prefilter.num, float).tolist()),
+                                          tuple(np.asarray(p.prefilter.den, float).tolist()))
+    return CertifyTask(study.text, study.source, C, F, n, seed)
+
+
+def _stored_failures(store, n: int) -> int:
+    """Failing samples among those of [0, n) already in the store (read one chunk at a time)."""
+    fails = 0
+    for a, _, cols in store.iter_chunks(columns=["passed"]):
+        if a < n:
+            fails += int(np.sum(~np.asarray(cols["passed"], bool)[:n - a]))
+    return fails
 
 
 def failures_by_requirement(cols: dict, classes) -> dict:
@@ -232,20 +293,14 @@ def hanging_mass_histories(study, n: int, seed: int, samples) -> dict:
     given global sample indices, re-simulated exactly as in the run (same draws and keys)."""
     from sims.scenarios import build_stacks, scenario_cases
     from sims.vehicle.params import make_params
-    p = study.problem
-    C = (tuple(np.asarray(p.controller.num, float).tolist()), tuple(np.asarray(p.controller.den, float).tolist()))
-    F = None if p.prefilter is None else (tuple(np.asarray(p.prefilter.num, float).tolist()),
-                                          tuple(np.asarray(p.prefilter.den, float).tolist()))
-    task = CertifyTask(study.text, study.source, C, F, n, seed)
-    veh, _, calm = _draws(task)
     idx = np.asarray(samples, int)
+    veh, _, calm = _draws(_task(study, n, seed), idx)
     s = study.scenario("disturbance")
     case = next(c for c in scenario_cases("disturbance", s) if c.name == "gimbal")
     simcfg = replace(study.sim,
                      duration_s=math.ceil(case.duration_s * study.sim.pos_rate_hz - 1e-9) / study.sim.pos_rate_hz,
                      mode=case.mode, record_every=1, turbulence=False)
-    params = make_params({k: np.asarray(v)[idx] for k, v in veh.items()}, frame=study.vehicle.frame,
-                         dtype=study.sim.jdtype)
+    params = make_params(veh, frame=study.vehicle.frame, dtype=study.sim.jdtype)
     w = jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), idx.size, axis=0), calm)
     stack = build_stacks(study)[0]["qft_fuzzy"]
     r = _simulate(params, w, stack, case.trajectory, case.disturbance, simcfg, study.sensors, seed, idx,

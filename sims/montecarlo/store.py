@@ -128,28 +128,36 @@ class ChunkStore:
         pause_after_checkpoint("chunk")
         return path
 
+    def _load(self, a: int, b: int, columns=None) -> dict | None:
+        """The columns (all, or those named) of chunk [a, b), verified on the bytes they are parsed
+        from; None (reported, moved aside) when the chunk fails its check."""
+        pa, pq = _pa()
+        path = self.root / f"chunk_{a:09d}_{b:09d}.parquet"
+        try:
+            data = self._payload(path)
+        except integrity.InvalidRecord as err:
+            integrity.discard(err, "chunk", "recomputing it")
+            return None
+        t = pq.read_table(pa.BufferReader(data), columns=None if columns is None else list(columns))
+        cols = {}
+        for name in t.column_names:
+            col = t.column(name).combine_chunks()
+            if pa.types.is_fixed_size_list(col.type):
+                cols[name] = col.values.to_numpy(zero_copy_only=False).reshape(len(col), -1)
+            else:
+                cols[name] = col.to_numpy(zero_copy_only=False)
+        return cols
+
     def read(self, n: int | None = None) -> dict:
         """Every valid chunk concatenated in sample order (rows [0, n) when n is given; a chunk
         found invalid here is reported, moved aside and missing, so ``n`` rows raise
-        :class:`IncompleteStore`). Each chunk is verified on the bytes it is parsed from."""
-        pa, pq = _pa()
+        :class:`IncompleteStore`). Each chunk is verified on the bytes it is parsed from. Holds
+        every sample in memory: :meth:`iter_chunks` reads one chunk at a time."""
         parts = []
         for a, b in self.chunks():
-            path = self.root / f"chunk_{a:09d}_{b:09d}.parquet"
-            try:
-                data = self._payload(path)
-            except integrity.InvalidRecord as err:
-                integrity.discard(err, "chunk", "recomputing it")
-                continue
-            t = pq.read_table(pa.BufferReader(data))
-            cols = {}
-            for name in t.column_names:
-                col = t.column(name).combine_chunks()
-                if pa.types.is_fixed_size_list(col.type):
-                    cols[name] = col.values.to_numpy(zero_copy_only=False).reshape(len(col), -1)
-                else:
-                    cols[name] = col.to_numpy(zero_copy_only=False)
-            parts.append((a, b, cols))
+            cols = self._load(a, b)
+            if cols is not None:
+                parts.append((a, b, cols))
         if not parts:
             if n:
                 raise IncompleteStore(f"store {self.root} does not cover samples 0..{n - 1}")
@@ -161,6 +169,33 @@ class ChunkStore:
                 raise IncompleteStore(f"store {self.root} does not cover samples 0..{n - 1}")
             order = order[:n]
         return {k: np.concatenate([c[k] for _, _, c in parts])[order] for k in parts[0][2]}
+
+    def iter_chunks(self, n: int | None = None, columns=None):
+        """``(start, stop, columns)`` of each valid chunk in sample order, one chunk in memory at a
+        time (the streaming form of :meth:`read`: the same rows, cut at the chunks). With ``n``,
+        rows [0, n) exactly: a gap (a chunk missing, or found invalid here: reported and moved
+        aside) raises :class:`IncompleteStore` when the iteration reaches it, rows at or past ``n``
+        are dropped. ``columns``: read only these (default: every column)."""
+        covered = 0
+        for a, b in self.chunks():
+            if n is not None and a >= n:
+                break
+            if n is not None and a > covered:
+                raise IncompleteStore(f"store {self.root} does not cover samples {covered}..{a - 1}")
+            cols = self._load(a, b, columns)
+            if cols is None:
+                if n is not None:
+                    raise IncompleteStore(f"store {self.root} does not cover samples {a}..{b - 1}")
+                continue
+            lo, hi = max(a, covered) - a, (b if n is None else min(b, n)) - a
+            if lo >= hi:
+                continue
+            if (lo, hi) != (0, b - a):
+                cols = {k: v[lo:hi] for k, v in cols.items()}
+            covered = a + hi
+            yield a + lo, a + hi, cols
+        if n is not None and covered < n:
+            raise IncompleteStore(f"store {self.root} does not cover samples {covered}..{n - 1}")
 
 
 class IncompleteStore(ValueError):
