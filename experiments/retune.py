@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 import re
 import tomllib
 from pathlib import Path
@@ -32,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from qftjax.config.toml_write import dumps, set_dotted
-from qftjax.errors import QFTInputError
+from qftjax.errors import QFTInputError, finite_number
 
 DEFAULT_TUNE = {"integrators": 1, "real_zeros": 2}      # as `qftjax sweep`: the paper structure
 FIGURE_KEYS = ("min_phase_margin_deg", "min_gain_margin_db", "min_disk_gain_margin_db",
@@ -322,7 +321,7 @@ def key_figures(design: dict | None, ver: dict | None) -> dict:
 
 
 def _num(v):
-    return v if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
+    return v if finite_number(v) else None
 
 
 def figures_diff(prev: dict, new: dict) -> dict:

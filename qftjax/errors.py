@@ -1,6 +1,8 @@
 """Error types raised on bad input; the CLI maps them to exit code 2."""
 from __future__ import annotations
 
+import math
+
 _MAX_VALUE_CHARS = 200
 
 
@@ -34,6 +36,17 @@ class QFTInputError(ValueError):
         """``file: key: got value; allowed`` on one line (the CLI's last line of stderr)."""
         text = " ".join(str(self).split())
         return f"{self.source}: {text}" if self.source else text
+
+
+def finite_number(v) -> bool:
+    """``v`` is a real number (int or float, not bool) whose float value is finite; an integer
+    beyond the float range (TOML integers are unbounded) is not."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
 
 
 def require(cond: bool, field: str, value, allowed: str) -> None:

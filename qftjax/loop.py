@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from qftjax.errors import require
+from qftjax.errors import finite_number, require
 
 FILTER_MODES = ("derivative", "error")
 
@@ -29,7 +29,7 @@ class SampledLoop:
 
     def __post_init__(self):
         def finite_pos(v):
-            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+            return finite_number(v) and v > 0
         require(finite_pos(self.rate_hz), "loop.rate_hz", self.rate_hz, "a sample rate > 0 Hz")
         nyq_hz = self.rate_hz / 2
         if self.derivative_filter_hz is not None:

@@ -12,6 +12,7 @@ validated without JAX; JAX is imported when a plant is first evaluated (:meth:`U
 from __future__ import annotations
 
 import ast
+import math
 import operator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Callable
@@ -52,9 +53,13 @@ def parse_expression(text, allowed_names, field_name: str = "expression") -> Exp
     if isinstance(text, bool):
         raise QFTInputError(field_name, text, "a number or an arithmetic expression string")
     if isinstance(text, (int, float)):
-        if not np.isfinite(text):
+        try:
+            value = float(text)             # an integer beyond the float range overflows here
+        except OverflowError:
+            value = math.inf
+        if not math.isfinite(value):
             raise QFTInputError(field_name, text, "coefficients must be finite")
-        text = repr(float(text))
+        text = repr(value)
     if not isinstance(text, str) or not text.strip():
         raise QFTInputError(field_name, text, "a number or an arithmetic expression string")
     if len(text) > MAX_EXPRESSION_CHARS:

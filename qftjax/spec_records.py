@@ -22,6 +22,22 @@ def coefficients(num, den) -> NpTF:
                 np.zeros(()), None)
 
 
+def require_normalisable(num, den, field: str, shown) -> None:
+    """Refuse coefficients that overflow when divided by their leading nonzero coefficient (a
+    leading coefficient far below the others, e.g. 1e-320: roots and the monic form need it)."""
+    for name, c in (("den", np.asarray(den, float)), ("num", np.asarray(num, float))):
+        nz = np.flatnonzero(c)
+        if not nz.size:
+            continue
+        with np.errstate(all="ignore"):
+            ok = bool(np.all(np.isfinite(c / c[nz[0]])))
+        if not ok:
+            got = shown[name] if isinstance(shown, dict) and name in shown else c.tolist()
+            raise QFTInputError(f"{field}.{name}", got,
+                                "coefficients that stay finite divided by the leading nonzero one (this leading "
+                                "coefficient is too small against the others: rescale)")
+
+
 def weight_value(spec, field: str) -> float | NpTF:
     """A weight's value from its table: ``1.2`` (abs), ``{db = 1.6}``, ``{abs = 1.2}`` (a number
     > 0) or ``{num = [...], den = [...]}`` (coefficients, finite, neither all zero)."""
@@ -45,6 +61,7 @@ def weight_value(spec, field: str) -> float | NpTF:
             if not np.any(num != 0) or not np.any(den != 0):
                 raise QFTInputError(field, spec, "a weight's num and den must not be all zero "
                                     "(a zero weight allows nothing)")
+            require_normalisable(num, den, field, spec)
             return coefficients(num, den)     # passes TransferFunction's own checks
         else:
             raise QFTInputError(field, spec, "a number, {db = x}, {abs = x} or {num = [...], den = [...]}")

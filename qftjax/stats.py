@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import math
 
-from qftjax.errors import require
+from qftjax.errors import finite_number, require
 
 
 def _check_prob(name: str, v: float) -> None:
-    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    ok = finite_number(v)
     require(ok and 0.0 < v < 1.0, name, v, "a probability strictly between 0 and 1")
 
 

@@ -6,10 +6,13 @@ import math
 from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING
 
-from qftjax.errors import require
+from qftjax.errors import finite_number, require
 
 if TYPE_CHECKING:
     from sims.navigation import NavigationModel
+
+
+MAX_VALUE = {"tau": 1e9, "other": 1e6}    # largest accepted value: time constants (s), the rest
 
 
 @dataclass(frozen=True)
@@ -76,13 +79,15 @@ class NavigationConfig:
             if f.name == "enabled":
                 continue
             v = getattr(self, f.name)
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            ok = finite_number(v)
             strict = f.name in positive
-            require(ok and (v > 0 if strict else v >= 0), f"navigation.{f.name}", v,
-                    f"a finite number {'> 0' if strict else '>= 0'}")
+            top = MAX_VALUE["tau" if f.name.endswith("_tau_s") else "other"]
+            require(ok and (v > 0 if strict else v >= 0) and v <= top, f"navigation.{f.name}", v,
+                    f"a finite number {'> 0' if strict else '>= 0'} and <= {top:g} (the filter squares "
+                    "noises and sigmas: their squares must stay finite in float32)")
         for k in ("gps_rate_hz", "baro_rate_hz"):
             r = self.rate_hz / getattr(self, k)
-            require(abs(r - round(r)) < 1e-9 and round(r) >= 1, f"navigation.{k}",
+            require(math.isfinite(r) and abs(r - round(r)) < 1e-9 and round(r) >= 1, f"navigation.{k}",
                     getattr(self, k), f"a divisor of navigation.rate_hz = {self.rate_hz}")
         require(self.gps_h_noise_m ** 2 + self.gps_bias_h_m ** 2 > 0, "navigation.gps_h_noise_m",
                 self.gps_h_noise_m, "> 0 (or gps_bias_h_m > 0): the filter needs R > 0")

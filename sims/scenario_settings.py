@@ -5,14 +5,14 @@
 flies them (and re-exports these names)."""
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 
-from qftjax.errors import QFTInputError, require
+from qftjax.config.schema import MAX_INTEGER
+from qftjax.errors import QFTInputError, finite_number, require
 from sims.controllers.arducopter_config import parse_param_text
 from sims.scurve_plan import square_plan
 
@@ -157,9 +157,10 @@ def scenario_settings(name: str, table: dict | None = None, **override) -> Scena
             nonneg = k in _NONNEG_KEYS
             require(isinstance(v, int) and not isinstance(v, bool) and v >= (0 if nonneg else 1),
                     f, v, "a positive integer" if not nonneg else "an integer >= 0")
+            require(v <= MAX_INTEGER, f, v, f"an integer of at most 2**53 = {MAX_INTEGER}")
         elif isinstance(d, float):
             nonneg = k in _NONNEG_KEYS
-            require(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            require(finite_number(v)
                     and (v >= 0 if nonneg else v > 0), f, v,
                     "a finite number >= 0" if nonneg else "a finite number > 0")
             v = float(v)
@@ -174,7 +175,7 @@ def scenario_settings(name: str, table: dict | None = None, **override) -> Scena
     if name == "step":
         require(out["axis"] in ("roll", "pitch"), "scenarios.step.axis", out["axis"], "roll or pitch")
         for a in out["amplitudes_deg"]:
-            require(isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a)
+            require(finite_number(a)
                     and 0 < abs(a) < 45, "scenarios.step.amplitudes_deg",
                     a, "angles with 0 < |a| < 45 deg (the gimbal's range)")
         require(0 < out["band"] < 1, "scenarios.step.band", out["band"], "a fraction in (0, 1)")

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from qftjax.errors import require
+from qftjax.errors import finite_number, require
 
 # ArduCopter 4.x library defaults (AC_WPNav, AC_AttitudeControl) as plain constants here (not read
 # from ArduCopterParams, sims/controllers/ardu_params.py).
@@ -340,7 +340,7 @@ class Leg:
 
 
 def _check_pos(name, v):
-    require(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0,
+    require(finite_number(v) and v > 0,
             f"scurve.{name}", v, "a finite number > 0")
 
 
@@ -365,10 +365,10 @@ def plan_legs(start, waypoints, speed: float, accel: float, jerk: float = WPNAV_
     sm = scurve_snap(jerk) if snap is None else snap
     _check_pos("snap", sm)
     require(corner in ("blend", "stop"), "scurve.corner", corner, '"blend" or "stop"')
-    require(isinstance(radius, (int, float)) and math.isfinite(radius) and radius >= 0,
+    require(finite_number(radius) and radius >= 0,
             "scurve.radius", radius, "a finite number >= 0 (m)")
     for k, v in (("start_hold_s", start_hold_s), ("end_hold_s", end_hold_s)):
-        require(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, f"scurve.{k}", v,
+        require(finite_number(v) and v >= 0, f"scurve.{k}", v,
                 "a finite number >= 0 (s)")
     su = speed if speed_up is None else speed_up
     sd = speed if speed_down is None else speed_down

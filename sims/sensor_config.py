@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from qftjax.errors import require
+from qftjax.errors import finite_number, require
 
 
 @dataclass(frozen=True)
@@ -31,7 +31,7 @@ class SensorConfig:
     def validate(self):
         for k in self.__dataclass_fields__:
             v = getattr(self, k)
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            ok = finite_number(v)
             ok = ok and (v > 0 if k == "lowpass_hz" else v >= 0)
             require(ok, f"sensors.{k}", v, "a finite number " + ("> 0" if k == "lowpass_hz" else ">= 0")
                     + (" (0 = off)" if k.endswith("_filter_hz") else ""))

@@ -5,7 +5,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from qftjax.errors import require
+from qftjax.config.schema import MAX_INTEGER
+from qftjax.errors import finite_number, require
+
+INTEGRATORS = ("rk4", "rk2", "euler")     # sims.vehicle.integrators.STEPS (checked there)
 
 
 @dataclass(frozen=True)
@@ -16,6 +19,7 @@ class SimConfig:
     att_rate_hz: float = 400.0
     pos_rate_hz: float = 100.0
     substeps: int = 4
+    integrator: str = "rk4"            # plant integrator over a substep: "rk4" | "rk2" | "euler"
     duration_s: float = 10.0
     dtype: str = "float32"
     mode: str = "free"                 # "free" | "gimbal"
@@ -44,7 +48,7 @@ class SimConfig:
     def validate(self) -> "SimConfig":
         def num(k, lo=0.0, strict=True):
             v = getattr(self, k)
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            ok = finite_number(v)
             require(ok and (v > lo if strict else v >= lo), f"sim.{k}", v,
                     f"a finite number {'>' if strict else '>='} {lo}")
         for k in ("att_rate_hz", "pos_rate_hz", "duration_s", "max_tilt_deg", "max_pos_err_m"):
@@ -56,20 +60,23 @@ class SimConfig:
             lo = 0 if k in ("record_every", "workers") else 1
             require(isinstance(v, int) and not isinstance(v, bool) and v >= lo,
                     f"sim.{k}", v, f"an integer >= {lo}")
+            require(v <= MAX_INTEGER, f"sim.{k}", v, f"an integer of at most 2**53 = {MAX_INTEGER}")
         for k in ("turbulence", "sensor_noise", "remat_tick", "unroll"):
             require(isinstance(getattr(self, k), bool), f"sim.{k}", getattr(self, k), "true or false")
         r = self.att_rate_hz / self.pos_rate_hz
-        require(abs(r - round(r)) < 1e-9 and round(r) >= 1, "sim.pos_rate_hz", self.pos_rate_hz,
+        require(math.isfinite(r) and abs(r - round(r)) < 1e-9 and round(r) >= 1, "sim.pos_rate_hz", self.pos_rate_hz,
                 f"a divisor of the attitude rate ([loop] rate_hz = {self.att_rate_hz:g} Hz; integer ratio)")
         n = self.duration_s * self.pos_rate_hz
         require(abs(n - round(n)) < 1e-6 and round(n) >= 1, "sim.duration_s", self.duration_s,
                 "a whole number of position periods")
         if self.remat_segment_s > 0:
             s = self.remat_segment_s * self.pos_rate_hz
-            require(abs(s - round(s)) < 1e-6 and round(n) % round(s) == 0, "sim.remat_segment_s",
+            require(abs(s - round(s)) < 1e-6 and round(s) >= 1 and round(n) % round(s) == 0, "sim.remat_segment_s",
                     self.remat_segment_s, "a whole number of position periods dividing duration_s")
         require(self.dtype in ("float32", "float64"), "sim.dtype", self.dtype, '"float32" or "float64"')
         require(self.mode in ("free", "gimbal"), "sim.mode", self.mode, '"free" or "gimbal"')
+        require(isinstance(self.integrator, str) and self.integrator in INTEGRATORS, "sim.integrator",
+                self.integrator, " or ".join(f'"{n}"' for n in INTEGRATORS))
         require(self.max_tilt_deg <= 180, "sim.max_tilt_deg", self.max_tilt_deg, "<= 180")
         return self
 
@@ -95,4 +102,4 @@ class SimConfig:
         return jnp.float32 if self.dtype == "float32" else jnp.float64
 
 
-__all__ = ["SimConfig"]
+__all__ = ["INTEGRATORS", "SimConfig"]

@@ -519,3 +519,45 @@ def test_degenerate_weight_transfer_functions_are_input_errors(tf):
     from qftjax.specs import Weight
     with pytest.raises(QFTInputError, match=r"specs\[2\]\.lower"):
         Weight.parse(tf, "specs[2].lower")
+
+
+# Fresh bad inputs found by setting every key of the shipped configs to each of a list of junk
+# values (huge integers, subnormal and huge floats, tables): each crashed with a Python error
+# (TypeError, OverflowError, ZeroDivisionError, LinAlgError) before; now refused at load, naming
+# the key, the same way with and without the JAX objects.
+FRESH_BAD = [
+    ("paper", "wind.turbulence", {"a": 1}, "wind.turbulence"),
+    ("paper", "navigation.gps_v_noise_m", 1e300, "navigation.gps_v_noise_m"),
+    ("paper", "navigation.accel_noise_m_s2", 10 ** 400, "navigation.accel_noise_m_s2"),
+    ("paper", "navigation.gps_rate_hz", 1e-320, "navigation.gps_rate_hz"),
+    ("paper", "sim.pos_rate_hz", 1e-320, "sim.pos_rate_hz"),
+    ("paper", "sim.remat_segment_s", 1e-320, "sim.remat_segment_s"),
+    ("paper", "sim.substeps", 10 ** 30, "sim.substeps"),
+    ("paper", "design.phase_step_deg", 1e-320, "design.phase_step_deg"),
+    ("paper", "design.prefilter.den.0", 1e-320, "design.prefilter.den"),
+    ("paper", "specs.2.lower.den.0", 1e-320, "specs[2].lower.den"),
+    ("paper", "specs.1.weight.den.0", 1e-320, "specs[1].weight.den"),
+    ("paper", "scenarios.step.n_plants", 10 ** 30, "scenarios.step.n_plants"),
+    ("paper", "scenarios.step.amplitudes_deg.0", 10 ** 400, "scenarios.step.amplitudes_deg"),
+    ("paper", "verification.n_random", 10 ** 30, "verification.n_random"),
+    ("paper", "fuzzy.yaw_p", 10 ** 400, "fuzzy.yaw_p"),
+    ("textbook", "template.n", 10 ** 30, "template.n"),
+]
+
+
+@pytest.mark.parametrize("base,path,value,field", FRESH_BAD, ids=[c[1] for c in FRESH_BAD])
+def test_fresh_bad_inputs_refused_naming_the_key(base, path, value, field):
+    raw = edited(PAPER if base == "paper" else TEXTBOOK, path, value)
+    for fn in (validate_study, parse_study):
+        with pytest.raises(QFTInputError) as e:
+            fn(raw)
+        assert e.value.field == field, (fn.__name__, e.value.one_line())
+    assert _verdict(validate_study, raw) == _verdict(parse_study, raw)
+
+
+def test_integer_beyond_the_float_range_is_a_plant_coefficient_error_not_a_crash():
+    raw = edited(TEXTBOOK, "plant.num.0", 10 ** 400)
+    with pytest.raises(QFTInputError) as e:
+        validate_study(raw)
+    assert e.value.field.startswith("plant.num") and "finite" in e.value.one_line()
+    validate_study(edited(TEXTBOOK, "plant.den.0", -2 ** 63 - 1))       # a large but finite coefficient

@@ -43,6 +43,14 @@ def is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def _finite(v) -> bool:
+    """``math.isfinite`` that reads an integer beyond the float range as not finite."""
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
 def number(v, path: str, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
            hi_open: bool = False, unit: str = "") -> float:
     """A finite number within [lo, hi] (``lo_open``/``hi_open``: strict), returned as float."""
@@ -52,7 +60,7 @@ def number(v, path: str, *, lo: float | None = None, hi: float | None = None, lo
     if hi is not None:
         rng.append(f"{'<' if hi_open else '<='} {hi:g}")
     allowed = "a finite number" + (" " + " and ".join(rng) if rng else "") + (f" ({unit})" if unit else "")
-    if not is_number(v) or not math.isfinite(v):
+    if not is_number(v) or not _finite(v):
         raise QFTInputError(path, v, allowed)
     if lo is not None and (v <= lo if lo_open else v < lo):
         raise QFTInputError(path, v, allowed)
@@ -61,12 +69,18 @@ def number(v, path: str, *, lo: float | None = None, hi: float | None = None, lo
     return float(v)
 
 
+MAX_INTEGER = 2 ** 53     # largest count or seed accepted (exact as a float; TOML integers are unbounded)
+
+
 def integer(v, path: str, *, lo: int | None = None, hi: int | None = None) -> int:
+    """An integer within [lo, hi] (and of magnitude at most :data:`MAX_INTEGER`)."""
     ok = isinstance(v, int) and not isinstance(v, bool)
     ok = ok and (lo is None or v >= lo) and (hi is None or v <= hi)
+    rng = f" {lo}..{hi}" if lo is not None and hi is not None else (f" >= {lo}" if lo is not None else "")
     if not ok:
-        rng = f" {lo}..{hi}" if lo is not None and hi is not None else (f" >= {lo}" if lo is not None else "")
         raise QFTInputError(path, v, f"an integer{rng}")
+    if abs(v) > MAX_INTEGER:
+        raise QFTInputError(path, v, f"an integer{rng} of magnitude at most 2**53 = {MAX_INTEGER}")
     return int(v)
 
 

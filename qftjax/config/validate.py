@@ -23,7 +23,7 @@ from qftjax.linear import kernels as K
 from qftjax.linear.margins import NpTF
 from qftjax.loop import FILTER_MODES, SampledLoop
 from qftjax.plants import UncertainPlant
-from qftjax.spec_records import SPEC_KINDS, SpecRecord, coefficients, parse_spec
+from qftjax.spec_records import SPEC_KINDS, SpecRecord, coefficients, parse_spec, require_normalisable
 from qftjax.templates import check_frequencies
 from qftjax.uncertainty import SAMPLING_METHODS, ParameterBox
 
@@ -41,6 +41,8 @@ _MOVED_TO_LOOP = {"rate_hz": "[loop] rate_hz", "derivative_filter_hz": "[loop] d
                   "delay_samples": "[loop] computation_delay_samples",
                   "computation_delay_samples": "[loop] computation_delay_samples",
                   "filter_mode": "[loop] filter_mode", "prewarp_rad_s": "[loop] prewarp_rad_s"}
+
+MIN_PHASE_STEP_DEG = 1e-3      # design.phase_step_deg: smallest bound-phase step (deg)
 
 
 @dataclass(frozen=True)
@@ -129,6 +131,7 @@ def tf_coefficients(d, field_name: str, proper: bool = False, stable: bool = Fal
         raise QFTInputError(f"{field_name}.den", d["den"], "the denominator must not be zero")
     if len(num) > 21 or len(den) > 21:
         raise QFTInputError(field_name, d, "at most 21 coefficients (degree 20) in num and den")
+    require_normalisable(num, den, field_name, d)
     t = coefficients(num, den)         # finite, a nonzero denominator: TransferFunction's checks pass
     if proper:
         n_deg, d_deg = K.degree(t.num), K.degree(t.den)
@@ -406,7 +409,7 @@ def validate_config(raw: dict, *, plant: Any = None, extra_sections=(), text: st
                             "strictly increasing frequencies (rad/s)")
     if freqs.size > 1000:
         raise QFTInputError("design.frequencies_rad_s", f"{freqs.size} frequencies", "at most 1000 design frequencies")
-    step = number(d.get("phase_step_deg", 1.0), "design.phase_step_deg", lo=0, lo_open=True, hi=30, unit="deg")
+    step = number(d.get("phase_step_deg", 1.0), "design.phase_step_deg", lo=MIN_PHASE_STEP_DEG, hi=30, unit="deg")
     ctrl = tf_coefficients(d["controller"], "design.controller") if "controller" in d else None
     pre = (tf_coefficients(d["prefilter"], "design.prefilter", proper=True, stable=True)
            if "prefilter" in d else None)

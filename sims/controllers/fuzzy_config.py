@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from qftjax.errors import require
+from qftjax.errors import finite_number, require
 from qftjax.fuzzy_rules import DEFUZZ_METHODS, N_LABELS, recon_rules, validate_breakpoints, validate_rules
 from sims.vehicle.vehicle_config import GRAVITY
 
@@ -53,12 +53,12 @@ class FuzzyAxisConfig:
         kw: dict[str, Any] = {}
         for k in ("error_range_m", "rate_range_m_s"):
             v = d.get(k, getattr(base, k))
-            require(_is_num(v) and math.isfinite(v) and v > 0, f"{prefix}.{k}", v,
+            require(finite_number(v) and v > 0, f"{prefix}.{k}", v,
                     "a finite number > 0")
             kw[k] = float(v)
         rng = d.get(out_key, base.output_range)
         require(isinstance(rng, (list, tuple)) and len(rng) == 2 and all(_is_num(v) for v in rng)
-                and all(math.isfinite(v) for v in rng) and rng[0] < rng[1], f"{prefix}.{out_key}",
+                and all(finite_number(v) for v in rng) and rng[0] < rng[1], f"{prefix}.{out_key}",
                 rng, "[lo, hi] with lo < hi")
         if axis == "z":
             require(rng[0] > 0, f"{prefix}.{out_key}", rng, "fractions of m·g with lo > 0")
@@ -75,12 +75,12 @@ class FuzzyAxisConfig:
                 f"one of {DEFUZZ_METHODS}")
         for k, strict in (("integral_gain", False), ("integral_limit", True)):
             v = d.get(k, getattr(base, k))
-            require(_is_num(v) and math.isfinite(v) and (v > 0 if strict else v >= 0),
+            require(finite_number(v) and (v > 0 if strict else v >= 0),
                     f"{prefix}.{k}", v, f"a finite number {'>' if strict else '>='} 0 (output "
                     f"units{' per m·s' if k == 'integral_gain' else ''})")
             kw[k] = float(v)
         v = d.get("acceleration_feedforward", base.acceleration_feedforward)
-        require(_is_num(v) and math.isfinite(v) and 0.0 <= v <= 2.0,
+        require(finite_number(v) and 0.0 <= v <= 2.0,
                 f"{prefix}.acceleration_feedforward", v, "a number in [0, 2] (1 = full feedforward)")
         kw["acceleration_feedforward"] = float(v)
         return cls(**kw)
@@ -133,10 +133,10 @@ class FuzzyPositionConfig:
         check_keys(d, ("x", "y", "z", "yaw_p", "mass_kg"), "fuzzy")
         kw = {a: FuzzyAxisConfig.from_dict(d.get(a, {}), a) for a in ("x", "y", "z")}
         yaw_p = d.get("yaw_p", 0.0)
-        require(_is_num(yaw_p) and math.isfinite(yaw_p) and yaw_p >= 0, "fuzzy.yaw_p", yaw_p,
+        require(finite_number(yaw_p) and yaw_p >= 0, "fuzzy.yaw_p", yaw_p,
                 "a finite number >= 0 (1/s)")
         mass = d.get("mass_kg", 1.5)
-        require(_is_num(mass) and math.isfinite(mass) and mass > 0, "fuzzy.mass_kg", mass,
+        require(finite_number(mass) and mass > 0, "fuzzy.mass_kg", mass,
                 "a finite number > 0 (kg)")
         return cls(yaw_p=float(yaw_p), mass_kg=float(mass), **kw)
 

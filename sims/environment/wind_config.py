@@ -3,10 +3,9 @@ parsed and validated without JAX; the wind model is :mod:`sims.environment.wind`
 it)."""
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-from qftjax.errors import require
+from qftjax.errors import finite_number, require
 
 INTENSITY_W20_KT = {"none": 0.0, "light": 15.0, "moderate": 30.0, "severe": 45.0}
 
@@ -50,7 +49,7 @@ class WindConfig:
 
     def validate(self):
         def fin(name, v, lo=None, strict=False):
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            ok = finite_number(v)
             if ok and lo is not None:
                 ok = v > lo if strict else v >= lo
             require(ok, f"wind.{name}", v, "a finite number" + (f" {'>' if strict else '>='} {lo}"
@@ -63,8 +62,8 @@ class WindConfig:
             fin("direction_deg", self.direction_deg)
         fin("shear_exponent", self.shear_exponent, 0.0)
         fin("shear_ref_height_m", self.shear_ref_height_m, 0.0, True)
-        require(self.turbulence in INTENSITY_W20_KT, "wind.turbulence", self.turbulence,
-                f"one of {list(INTENSITY_W20_KT)}")
+        require(isinstance(self.turbulence, str) and self.turbulence in INTENSITY_W20_KT, "wind.turbulence",
+                self.turbulence, f"one of {list(INTENSITY_W20_KT)}")
         if self.w20_m_s is not None:
             fin("w20_m_s", self.w20_m_s, 0.0)
         if self.sigma_m_s is not None:
