@@ -42,7 +42,7 @@ changes in flight, spline neighbours); SCurve's float32 arithmetic (this is floa
 ``vel_dt_scalar`` (pause/terrain; 1 in a plain AUTO flight). The reference here is a pure function
 of its clock; AC_WPNav's closed-loop time scaling (``_track_dt_scalar``: the clock slows when the
 vehicle lags) is the flying stack's: the rollout reads the table at the clock that
-``ArduPositionController.path_clock_rate`` advances (sims/rollout.py ``advance_path``).
+``ArduPositionController.path_clock_rate`` advances (sims/rollout/tick.py ``advance_path``).
 
 Planning is NumPy at build time (static; :mod:`sims.scurve_plan`, no JAX, its names re-exported
 here); :meth:`SCurveTrajectory.at` is pure JAX (one ``searchsorted``, a cubic and K sine/cosine

@@ -224,7 +224,7 @@ def test_bad_sim_config_raises(batch):
 def test_sharded_simulate_equals_one_call(batch, monkeypatch):
     """Shards run concurrently on a thread pool (last one padded) give the same samples as one
     call, noise and turbulence included (per-sample counter-based draws)."""
-    import sims.rollout as ro
+    import sims.rollout.runner as ro
     p, w = batch
     wt = make_wind_cases(WindConfig(), 3, CFG.dt_att, dtype=F64)
     cfg = replace(CFG, duration_s=0.1, sensor_noise=True, turbulence=True, record_every=0)

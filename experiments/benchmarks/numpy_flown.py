@@ -1092,7 +1092,7 @@ class FlownNumpySim:
         wind = self.wind_at(t, self.x[2])
         env = self.dist_terms(t) if self.dist_force or self.dist_mass else None
         xn = self.integrate(self.x, cmd, wind, env)
-        # health (sims.rollout._SampleRun.health)
+        # health (sims.rollout.tick.SampleRun.health)
         eu = np.stack(self._euler(xn))
         finite = np.isfinite(np.sum(xn * 0.0, axis=0))
         tilt_bad = (np.abs(eu[0]) > self.max_tilt) | (np.abs(eu[1]) > self.max_tilt)

@@ -11,7 +11,7 @@ run``), with both stacks as the study flies them after its joint tuning's struct
 
 Same random streams in every setting: the sensor, navigation and turbulence noise are
 counter-based draws indexed by (sample key, attitude or position tick, stream) (sims.rng,
-sims.rollout._single) and the wind cases come from NumPy generators seeded by the scenario seed;
+sims.rollout.single) and the wind cases come from NumPy generators seeded by the scenario seed;
 ``substeps`` enters only ``integrate_tick`` (the RK4 step length dt/substeps, with the rotor
 commands, wind and disturbance held over the tick), so the draws do not depend on it and the
 differences between substep settings are integration error only (float64 vs float32 also

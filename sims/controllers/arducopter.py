@@ -62,7 +62,7 @@ update_U_controller, the order of ModeAuto::wp_run):
   Hover throttle: the learned value m_nominal·g/(4·f_max) (MOT_HOVER_LEARN), not the 0.35 default.
 
 Handled outside this module:
-  * loop rates (sims/rollout.py): ArduCopter runs both controllers in the 400 Hz fast loop; the
+  * loop rates (sims/rollout/): ArduCopter runs both controllers in the 400 Hz fast loop; the
     rollout calls ``ArduAttitudeController.step`` every tick and ``ArduPositionController.step``
     every tick for this stack, with ``dt`` the tick. The rate at which the navigation estimate
     (position, velocity, acceleration in ``Observation``) is updated, and its errors, are the
@@ -338,7 +338,7 @@ def _althold_lean_raw(thr_in):
 class ArduPositionController:
     """ArduCopter AC_PosControl (xy and z). thr_hover, thrust_max_n from the vehicle (see module)."""
 
-    # AC_PosControl runs in update_flight_mode, a 400 Hz fast task: the rollout (sims/rollout.py)
+    # AC_PosControl runs in update_flight_mode, a 400 Hz fast task: the rollout (sims/rollout/)
     # steps a position controller with this flag at every attitude tick
     runs_every_attitude_tick: ClassVar[bool] = True
     reads_acceleration: ClassVar[bool] = True      # Observation.acc (the ACCZ loop)
@@ -373,7 +373,7 @@ class ArduPositionController:
         raw = clamp(0.05 + (v·d - PSC_POSXY_P·e·d) / |v_ref|, 0, 1) (1 while the reference is at
         rest), with e the last tick's limited position error and v this tick's velocity estimate;
         the rate follows raw with the time constant WPNAV_ACCEL/WPNAV_JERK (1 s when the jerk is
-        0). The rollout (sims/rollout.py) reads the reference at the clock it advances by
+        0). The rollout (sims/rollout/) reads the reference at the clock it advances by
         rate·dt; as in the firmware the reference velocity and acceleration are not scaled."""
         P = self.params
         vt = state.vel_desired

@@ -1,7 +1,7 @@
 """External disturbances: constant/windowed force and torque, the paper's hanging mass.
 
 The gimbal mode (translation locked, rotation free, viscous gimbal friction) is a property of the
-simulation (``SimConfig.mode = "gimbal"``, ``SimConfig.gimbal_friction``), see rollout.py.
+simulation (``SimConfig.mode = "gimbal"``, ``SimConfig.gimbal_friction``), see sims/rollout/.
 
 Hanging mass [PAPER structure, RECON numbers]: a mass ``mass`` on a string of length
 ``string_m`` tied under rotor ``rotor`` (1..4), held in the rotor plane and released at

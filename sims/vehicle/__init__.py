@@ -1,9 +1,9 @@
 """Nonlinear quadrotor model: parameters, rigid-body dynamics, mixer, hover linearisation.
 
 Public API: vehicle parameters (``VehicleParams`` pytree, ``VehicleConfig`` section,
-``make_params``), the rigid-body state and RK4 integration (``PlantState``, ``integrate_tick``,
-``derivative``, ...) and the motor mixer (``mix``); :mod:`sims.vehicle.linearise` for the hover
-linearisation.
+``make_params``), the rigid-body state and its integration over a control tick (``PlantState``,
+``integrate_tick`` of :mod:`sims.vehicle.integrators`, ``derivative``, ...) and the motor mixer
+(``mix``); :mod:`sims.vehicle.linearise` for the hover linearisation.
 """
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ _TARGETS = {
     "make_params": "sims.vehicle.params", "validate_params": "sims.vehicle.params",
     "Env": "sims.vehicle.dynamics", "PlantState": "sims.vehicle.dynamics",
     "derivative": "sims.vehicle.dynamics", "euler_from_quat": "sims.vehicle.dynamics",
-    "hover_state": "sims.vehicle.dynamics", "integrate_tick": "sims.vehicle.dynamics",
+    "hover_state": "sims.vehicle.dynamics", "integrate_tick": "sims.vehicle.integrators",
     "quat_from_euler": "sims.vehicle.dynamics", "rk4_step": "sims.vehicle.dynamics",
     "state_to_vec": "sims.vehicle.dynamics", "vec_to_state": "sims.vehicle.dynamics",
     "mix": "sims.vehicle.mixer", "mix_unclipped": "sims.vehicle.mixer",

@@ -1,4 +1,5 @@
-"""6-DOF rigid-body quadrotor with first-order rotor lag, drag and gyroscopic coupling; RK4.
+"""6-DOF rigid-body quadrotor with first-order rotor lag, drag and gyroscopic coupling; its RK4
+step (the integrators over a control tick: :mod:`sims.vehicle.integrators`).
 
 Frames: world "z up" (x forward, y left, z up), body (x nose, y left, z up); attitude is a unit
 quaternion (w, x, y, z) body->world; Euler angles (roll, pitch, yaw; ZYX) are an output. With
@@ -155,7 +156,8 @@ def derivative(p: VehicleParams, x: PlantState, cmd, env: Env, gimbal: bool = Fa
     return PlantState(pos_dot, vel_dot, q_dot, om_dot, rotor_dot)
 
 
-def _axpy(a, dx, x):
+def axpy(a, dx, x):
+    """``x + a·dx`` leaf by leaf (an RK stage state)."""
     return jax.tree_util.tree_map(lambda xi, di: xi + a * di, x, dx)
 
 
@@ -177,9 +179,9 @@ def rk4_step(p: VehicleParams, x: PlantState, cmd, env: Env, h, gimbal: bool = F
     """One classical RK4 step of length ``h`` (s) with inputs held constant."""
     f = lambda s: derivative(p, fusion_fence(s, p), cmd, env, gimbal, gimbal_friction)  # noqa: E731
     k1 = f(x)
-    k2 = f(_axpy(h / 2, k1, x))
-    k3 = f(_axpy(h / 2, k2, x))
-    k4 = f(_axpy(h, k3, x))
+    k2 = f(axpy(h / 2, k1, x))
+    k3 = f(axpy(h / 2, k2, x))
+    k4 = f(axpy(h, k3, x))
     return jax.tree_util.tree_map(
         lambda xi, a, b_, c, d: xi + (h / 6) * (a + 2 * b_ + 2 * c + d), x, k1, k2, k3, k4)
 
@@ -188,23 +190,6 @@ def normalise_quat(x: PlantState) -> PlantState:
     w, a, b, c = x.quat
     n = jax.lax.rsqrt(w * w + a * a + b * b + c * c)
     return PlantState(x.pos, x.vel, (w * n, a * n, b * n, c * n), x.omega, x.rotor)
-
-
-def integrate_tick(p: VehicleParams, x: PlantState, cmd, env: Env, dt, substeps: int,
-                   gimbal: bool = False, gimbal_friction=0.0, normalise: bool = True,
-                   unroll: bool = True):
-    """Advance one control tick of length ``dt`` with ``substeps`` RK4 steps (static count).
-
-    ``unroll``: True = Python-unrolled (fastest run, slower compile), False = ``fori_loop``.
-    """
-    h = dt / substeps
-    if unroll:
-        for _ in range(substeps):
-            x = rk4_step(p, x, cmd, env, h, gimbal, gimbal_friction)
-    else:
-        x = jax.lax.fori_loop(0, substeps,
-                              lambda i, s: rk4_step(p, s, cmd, env, h, gimbal, gimbal_friction), x)
-    return normalise_quat(x) if normalise else x
 
 
 def state_to_vec(x: PlantState):
