@@ -11,9 +11,10 @@ from scipy.integrate import solve_ivp
 
 from qftjax.errors import QFTInputError
 from sims.sim_config import INTEGRATORS, SimConfig
-from sims.vehicle import Env, PlantState, hover_state, make_params, state_to_vec, vec_to_state
+from sims.vehicle import Env, make_params, state_to_vec, vec_to_state
 from sims.vehicle.dynamics import rk4_step, vector_field
 from sims.vehicle.integrators import EVALUATIONS, STEPS, integrate_tick, step_of
+from tests._vehicle_states import tumbling_state
 
 F64 = jnp.float64
 CMD = (600.0, 450.0, 520.0, 480.0)
@@ -25,14 +26,6 @@ ORDER = {"rk4": 4, "rk2": 2, "euler": 1}
 @pytest.fixture(scope="module")
 def p64():
     return make_params({"rotor_inertia": 3e-5}, dtype=F64)
-
-
-def _tumbling(p):
-    x0 = hover_state(p, pos=(1.0, -2.0, 3.0), yaw=0.3, dtype=F64)
-    q = np.array([0.9, 0.2, -0.3, 0.25])
-    q /= np.linalg.norm(q)
-    return PlantState(x0.pos, (0.5, -0.2, 1.0), tuple(jnp.asarray(q)), (1.5, -2.0, 0.7),
-                      tuple(x0.rotor[i] * (1 + 0.05 * i) for i in range(4)))
 
 
 _run = jax.jit(lambda p, x0v, T, n, method: state_to_vec(integrate_tick(
@@ -48,7 +41,7 @@ def test_registry_matches_the_config_names():
 
 @pytest.mark.parametrize("method", INTEGRATORS)
 def test_scheme_matches_solve_ivp_at_its_order(p64, method):
-    x0 = np.asarray(state_to_vec(_tumbling(p64)))
+    x0 = np.asarray(state_to_vec(tumbling_state(p64)))
     T = 0.2
     ref = solve_ivp(vector_field(p64, CMD, ENV), (0, T), x0, method="DOP853", rtol=1e-11,
                     atol=1e-12).y[:, -1]
@@ -62,7 +55,7 @@ def test_scheme_matches_solve_ivp_at_its_order(p64, method):
 
 
 def test_rk4_tick_is_the_rk4_step_repeated(p64):
-    x = _tumbling(p64)
+    x = tumbling_state(p64)
     a = integrate_tick(p64, x, CMD, ENV, 0.0025, 3, unroll=True, normalise=False)
     b = x
     for _ in range(3):

@@ -6,19 +6,21 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from qftjax.errors import QFTInputError
-from sims.vehicle import (Env, PlantState, derivative, hover_state, integrate_tick, make_params,
-                              state_to_vec, vec_to_state, wrench)
+from sims.vehicle import (
+    Env,
+    PlantState,
+    derivative,
+    hover_state,
+    integrate_tick,
+    make_params,
+    state_to_vec,
+    vec_to_state,
+    wrench,
+)
 from sims.vehicle.dynamics import rk4_step, vector_field
+from tests._vehicle_states import tumbling_state
 
 F64 = jnp.float64
-
-
-def _tumbling_state(p):
-    x0 = hover_state(p, pos=(1.0, -2.0, 3.0), yaw=0.3, dtype=F64)
-    q = np.array([0.9, 0.2, -0.3, 0.25])
-    q /= np.linalg.norm(q)
-    return PlantState(x0.pos, (0.5, -0.2, 1.0), tuple(jnp.asarray(q)), (1.5, -2.0, 0.7),
-                      tuple(x0.rotor[i] * (1 + 0.05 * i) for i in range(4)))
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +38,7 @@ _rk4_run = jax.jit(lambda p, x0v, h, n: state_to_vec(jax.lax.fori_loop(
 
 
 def test_rk4_matches_solve_ivp_open_loop_and_is_fourth_order(p64):
-    x0 = np.asarray(state_to_vec(_tumbling_state(p64)))
+    x0 = np.asarray(state_to_vec(tumbling_state(p64)))
     T = 0.4
     ref = solve_ivp(vector_field(p64, CMD, ENV), (0, T), x0, method="DOP853", rtol=1e-10,
                     atol=1e-12).y[:, -1]
@@ -61,7 +63,7 @@ def test_hover_is_equilibrium(p64):
 def test_energy_and_angular_momentum_conserved_without_drag_or_input():
     p = make_params({"drag_lin_xy": 0.0, "drag_lin_z": 0.0, "drag_quad_xy": 0.0,
                      "drag_quad_z": 0.0, "ixx": 0.02, "iyy": 0.035}, dtype=F64)
-    x = _tumbling_state(p)
+    x = tumbling_state(p)
     zero4 = (0.0, 0.0, 0.0, 0.0)
     x = PlantState(x.pos, x.vel, x.quat, x.omega, zero4)   # rotors stopped, no input
     J = np.array([0.02, 0.035, 0.055])
@@ -85,7 +87,7 @@ def test_energy_and_angular_momentum_conserved_without_drag_or_input():
 
 
 def test_gimbal_locks_translation(p64):
-    x = _tumbling_state(p64)
+    x = tumbling_state(p64)
     d = derivative(p64, x, CMD, ENV, gimbal=True, gimbal_friction=0.01)
     assert all(float(c) == 0.0 for c in (*d.pos, *d.vel))
     assert any(abs(float(c)) > 0 for c in d.omega)
@@ -110,11 +112,11 @@ def test_config_sections_parse_to_recon_defaults():
     import tomllib
     from importlib import resources
 
-    from sims.vehicle import VehicleConfig
-    from sims.vehicle.params import RECON_VEHICLE
+    from sims.environment.wind import WindConfig
     from sims.rollout import SimConfig
     from sims.sensors import SensorConfig
-    from sims.environment.wind import WindConfig
+    from sims.vehicle import VehicleConfig
+    from sims.vehicle.params import RECON_VEHICLE
     d = tomllib.loads((resources.files("sims") / "configs" / "paper.toml").read_text())
     assert VehicleConfig.from_dict(d["vehicle"]).box == RECON_VEHICLE
     assert WindConfig.from_dict(d["wind"]) == WindConfig()

@@ -20,12 +20,10 @@ integrator's length, growth along a limit vector stopped by :func:`pid2d_update_
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import TypeVar, dataclass_transform
-
 import jax
 import jax.numpy as jnp
 
+from sims.controllers.base import pytree
 from sims.controllers.discrete import (
     limit_length,
     lowpass_alpha,
@@ -33,16 +31,10 @@ from sims.controllers.discrete import (
     safe_norm,
 )
 
-_T = TypeVar("_T")
 Gain = float | jax.Array   # a gain leaf: a Python float (ArduCopterParams presets), an array or a tracer
 
 
-@dataclass_transform(frozen_default=True)     # lets type checkers see the frozen dataclass
-def _pytree(cls: type[_T]) -> type[_T]:
-    return jax.tree_util.register_dataclass(dataclass(frozen=True)(cls))
-
-
-@_pytree
+@pytree
 class PIDGains:
     """AC_PID gains and filters (FLT* in Hz, 0 = no filter). Every field is a pytree leaf."""
 
@@ -61,7 +53,7 @@ class PIDGains:
         return PIDGains(f(kp), f(ki), f(kd), f(imax), f(fltt_hz), f(flte_hz), f(fltd_hz), f(ff))
 
 
-@_pytree
+@pytree
 class PIDState:
     target: jax.Array
     error: jax.Array
@@ -101,7 +93,7 @@ def pid_step(g: PIDGains, s: PIDState, target, meas, dt: float, limit=False):
 # AC_PID_Basic (libraries/AC_PID/AC_PID_Basic.cpp): no target filter, separate limit directions
 # --------------------------------------------------------------------------------------------
 
-@_pytree
+@pytree
 class PIDBasicGains:
     """AC_PID_Basic (and AC_PID_2D) gains (FLTE/FLTD in Hz, 0 = no filter). Every field is a
     pytree leaf."""
@@ -120,7 +112,7 @@ class PIDBasicGains:
         return PIDBasicGains(f(kp), f(ki), f(kd), f(ff), f(imax), f(flte_hz), f(fltd_hz))
 
 
-@_pytree
+@pytree
 class PIDBasicState:
     error: jax.Array
     deriv: jax.Array
@@ -169,7 +161,7 @@ def pid_basic_step(g: PIDBasicGains, s: PIDBasicState, target, meas, dt: float,
 PID2DGains = PIDBasicGains
 
 
-@_pytree
+@pytree
 class PID2DState:
     error: jax.Array        # (2,)
     deriv: jax.Array        # (2,)

@@ -18,11 +18,12 @@ _T = TypeVar("_T")
 
 
 @dataclass_transform(frozen_default=True)     # lets type checkers see the frozen dataclass
-def _pytree(cls: type[_T]) -> type[_T]:
+def pytree(cls: type[_T]) -> type[_T]:
+    """A frozen dataclass registered as a JAX pytree (every field a child)."""
     return jax.tree_util.register_dataclass(dataclass(frozen=True)(cls))
 
 
-@_pytree
+@pytree
 class Observation:
     """What the controllers see (after sensor noise and filtering)."""
 
@@ -35,7 +36,7 @@ class Observation:
                                   # None when no navigation model runs (static: pytree structure)
 
 
-@_pytree
+@pytree
 class Reference:
     """Reference at the current tick, from the trajectory generator."""
 
@@ -47,7 +48,7 @@ class Reference:
     use_attitude_ref: jax.Array  # () bool: True = gimbal/attitude-step mode (position loop off)
 
 
-@_pytree
+@pytree
 class AttitudeSetpoint:
     """Output of the position loop, input of the attitude loop."""
 

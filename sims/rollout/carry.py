@@ -2,13 +2,12 @@
 status and the running metric sums; :func:`select` freezes a state at a failure."""
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, TypeVar, dataclass_transform
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 
-from sims.controllers.base import AttitudeSetpoint
+from sims.controllers.base import AttitudeSetpoint, pytree
 from sims.navigation import NavState
 from sims.vehicle.dynamics import PlantState
 
@@ -17,14 +16,6 @@ def select(ok, new, old):
     """``new`` where ``ok`` else ``old``, leaf by leaf (a sample's state frozen at its failure)."""
     return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
 
-
-_T = TypeVar("_T")
-
-
-@dataclass_transform(frozen_default=True)     # lets type checkers see the frozen dataclass
-def pytree(cls: type[_T]) -> type[_T]:
-    """A frozen dataclass registered as a JAX pytree (every field a child)."""
-    return jax.tree_util.register_dataclass(dataclass(frozen=True)(cls))
 
 @pytree
 class MetricSums:
