@@ -4,9 +4,8 @@ hint (difflib)."""
 from __future__ import annotations
 
 import difflib
-import math
 
-from qftjax.errors import QFTInputError
+from qftjax.errors import QFTInputError, finite_number
 
 
 def join(path: str, key) -> str:
@@ -43,14 +42,6 @@ def is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
-def _finite(v) -> bool:
-    """``math.isfinite`` that reads an integer beyond the float range as not finite."""
-    try:
-        return math.isfinite(v)
-    except OverflowError:
-        return False
-
-
 def number(v, path: str, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
            hi_open: bool = False, unit: str = "") -> float:
     """A finite number within [lo, hi] (``lo_open``/``hi_open``: strict), returned as float."""
@@ -60,7 +51,7 @@ def number(v, path: str, *, lo: float | None = None, hi: float | None = None, lo
     if hi is not None:
         rng.append(f"{'<' if hi_open else '<='} {hi:g}")
     allowed = "a finite number" + (" " + " and ".join(rng) if rng else "") + (f" ({unit})" if unit else "")
-    if not is_number(v) or not _finite(v):
+    if not finite_number(v):
         raise QFTInputError(path, v, allowed)
     if lo is not None and (v <= lo if lo_open else v < lo):
         raise QFTInputError(path, v, allowed)

@@ -279,15 +279,6 @@ def _stored_failures(store, n: int) -> int:
     return fails
 
 
-def failures_by_requirement(cols: dict, classes) -> dict:
-    out = {}
-    for c in classes:
-        for name in R.REQUIREMENTS[c]:
-            if name in cols:
-                out[name] = int(np.sum(~np.asarray(cols[name], bool)))
-    return out
-
-
 def hanging_mass_histories(study, n: int, seed: int, samples) -> dict:
     """Time histories (t, disturbed-axis attitude error in deg) of the gimbal hanging mass for the
     given global sample indices, re-simulated exactly as in the run (same draws and keys)."""
