@@ -43,10 +43,15 @@ from qftjax.loop import SampledLoop
 from qftjax.uncertainty import bucket_size, concat_samples, n_samples, pad_samples
 from qftjax.verify import verify
 
+# the controller's roots are capped at this multiple of the highest design frequency (issue 27): a zero a
+# decade above the band still shapes the loop's phase there; one six decades above only lowers k_hf
+MAX_ROOT_MULTIPLE = 10.0
+
 _OPTION_KEYS = {"n_starts", "seed", "margin_db", "max_rounds", "n_sobol", "n_dense", "discrete", "rate_hz",
                 "derivative_filter_hz", "delay_samples", "n_outer", "n_inner", "lbfgs_steps", "learning_rate",
                 "n_verify_random", "worst_case_random", "prefilter", "prefilter_plants", "tracking_margin_db",
-                "min_root_rad_s", "search_box_decades", "n_screen", "screen_pad", "n_polish"}
+                "min_root_rad_s", "max_root_multiple", "search_box_decades", "n_screen", "screen_pad",
+                "n_polish"}
 
 
 @dataclass(frozen=True)
@@ -66,6 +71,9 @@ class TuneOptions:
     min_root_rad_s: float | None = None    # lower bound on every tuned root/natural frequency (None: none)
     search_box_decades: float = 6.0        # search box half-width around the problem's scale (decades;
                                            # optimize.structures.search_box)
+    max_root_multiple: float | None = MAX_ROOT_MULTIPLE  # controller roots <= this x the highest design
+                                           # frequency: k_hf is then measured where the loop is shaped
+                                           # (None: only the search box limits them)
     verification: VerificationConfig | None = None  # the config's [verification]: the tuner's own verify call
                                                     # uses its seed, grid and step horizon (None: defaults)
     n_screen: int = 8192                   # Sobol candidates screened against round 1's constraints
@@ -101,6 +109,12 @@ class TuneOptions:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and v > 0):
                 raise QFTInputError(f"{field}.min_root_rad_s", v, "a frequency > 0 rad/s")
             kw["min_root_rad_s"] = float(v)
+        if "max_root_multiple" in d:
+            v = d["max_root_multiple"]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and 1.0 <= v <= 1e6):
+                raise QFTInputError(f"{field}.max_root_multiple", v,
+                                    "a number in [1, 1e6] (times the highest design frequency)")
+            kw["max_root_multiple"] = float(v)
         if "search_box_decades" in d:
             v = d["search_box_decades"]
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0.5 <= v <= 30):
@@ -161,6 +175,7 @@ class TuneResult:
         search_time_s: float = field(init=False)
         verify_time_s: float = field(init=False)
         resumed_from: dict | None = field(init=False)
+        samples: dict = field(init=False)      # the last round's plant set (template + worst-case plants)
 
     def to_json(self) -> dict:
         return {"status": self.status, "passed": self.passed, "hf_gain": self.hf_gain,
@@ -277,12 +292,7 @@ def setup_tuning(plant, specs, design_omegas, structure: Structure, options: Tun
     if pf is not None:
         seeds = np.concatenate([seeds, prefilter_seeds(pf, specs, options.n_starts, options.seed)], -1)
     ref_theta = None if reference is None else reference_theta(structure, pf, *reference, specs, options.seed)
-    bounds = structure.bounds(options.min_root_rad_s, **search_box(structure, plant.nominal(), design_omegas,
-                                                                    options.search_box_decades))
-    if pf is not None:
-        bF = pf.bounds(options.min_root_rad_s, **search_box(pf, plant.nominal(), design_omegas,
-                                                            options.search_box_decades))
-        bounds = (np.concatenate([bounds[0], bF[0]]), np.concatenate([bounds[1], bF[1]]))
+    bounds = tuner_box(structure, pf, plant.nominal(), design_omegas, options)
     seeds = np.clip(seeds, bounds[0], bounds[1])
     if ref_theta is not None and np.all(np.isfinite(ref_theta)):  # the reference replaces the last (jittered) start
         seeds[-1] = np.clip(ref_theta, bounds[0], bounds[1])
@@ -290,6 +300,21 @@ def setup_tuning(plant, specs, design_omegas, structure: Structure, options: Tun
     loops = [None] if disc is None else [None, disc]
     return TuneSetup(plant, specs, design_omegas, structure, options, pf, cfn, solve, evaluate,
                      seeds, ref_theta, bounds, loops)
+
+
+def tuner_box(structure: Structure, pf: Structure | None, plant_nominal, design_omegas,
+              options: TuneOptions) -> tuple[np.ndarray, np.ndarray]:
+    """The box (lo, hi) on θ = [controller, prefilter] the tuner searches: the problem-scaled
+    search box (``search_box_decades``), the controller's roots capped at ``max_root_multiple`` ×
+    the highest design frequency, every root above ``min_root_rad_s``."""
+    lo, hi = structure.bounds(options.min_root_rad_s, **search_box(structure, plant_nominal, design_omegas,
+                                                                   options.search_box_decades,
+                                                                   options.max_root_multiple))
+    if pf is not None:
+        bF = pf.bounds(options.min_root_rad_s, **search_box(pf, plant_nominal, design_omegas,
+                                                            options.search_box_decades))
+        lo, hi = np.concatenate([lo, bF[0]]), np.concatenate([hi, bF[1]])
+    return lo, hi
 
 
 def search_round(S: TuneSetup, st: TuneState, r: int, bar, built=None):
@@ -549,6 +574,7 @@ def tune_result(S: TuneSetup, st: TuneState, t0: float) -> TuneResult:
                      pf if F_theta is not None else None, F_theta, passed, status, per_start, rounds,
                      wall, ver, controller_tf(structure, st.init_theta[:nC]), diag)
     res.proof = proof
+    res.samples = st.samples
     res.advice = _advice(status, diag, proof)
     res.search_time_s = wall - st.t_verify
     res.verify_time_s = st.t_verify

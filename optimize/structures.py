@@ -320,15 +320,22 @@ class Structure:
         return cls(kind=kind, **kw)
 
 
-def search_box(structure: Structure, plant_nominal, design_omegas, decades: float = 6.0) -> dict:
+def search_box(structure: Structure, plant_nominal, design_omegas, decades: float = 6.0,
+               max_root_multiple: float | None = None) -> dict:
     """The tuner's search box scaled from the problem (natural-log ranges for
     :meth:`Structure.bounds`): log-frequencies span the design band widened by ``decades`` either
-    side; the log-gain is centred on the gain that gives |C(jω)·P0(jω)| = 1 for the monic
-    structure with its roots at ω (the geometric mean over the design frequencies) and spans
-    ± ``decades`` around it. A plant 1e-3 times as large moves the gain box up 3 decades."""
+    side, capped above at ``max_root_multiple`` × the highest design frequency when given (the
+    root cap that makes k_hf a well-posed objective: a zero far above the band lowers
+    k_hf = lim s^r·C(s) without changing the loop where the bounds are); the log-gain is centred
+    on the gain that gives |C(jω)·P0(jω)| = 1 for the monic structure with its roots at ω (the
+    geometric mean over the design frequencies) and spans ± ``decades`` around it. A plant 1e-3
+    times as large moves the gain box up 3 decades."""
     w = np.asarray(design_omegas, float)
     d = float(decades) * np.log(10.0)
-    f_rng = (float(np.log(w.min())) - d, float(np.log(w.max())) + d)
+    f_hi = float(np.log(w.max())) + d
+    if max_root_multiple is not None:
+        f_hi = min(f_hi, float(np.log(w.max() * float(max_root_multiple))))
+    f_rng = (float(np.log(w.min())) - d, f_hi)
     num, den = (np.asarray(a, float) for a in (plant_nominal.num, plant_nominal.den))
     s = 1j * w
     p0 = np.abs(np.polyval(num, s) / np.polyval(den, s))

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from qftjax.bounds import compute_bounds, loop_margins_db, phase_grid
+from qftjax.errors import QFTInputError
 from qftjax.linear.tf import TransferFunction as TF
 from qftjax.plants import UncertainPlant
 from qftjax.linear.kernels import zoh_freqresp
@@ -140,6 +141,22 @@ def test_search_box_follows_the_plant_gain(paper):
     assert hi[0] > 12.0 and lo[1] == np.log(0.5) and hi[1] == b2["log_frequency_range"][1]
     # the paper's hand gain 0.38 lies well inside the paper's box
     assert b1["log_gain_range"][0] + 5 < np.log(0.38) < b1["log_gain_range"][1] - 5
+
+
+def test_root_cap_bounds_the_controller_roots(paper):
+    """max_root_multiple caps every controller root frequency at that multiple of the highest
+    design frequency (the gain and the prefilter's roots are not capped); a bad value is refused
+    naming the key."""
+    from optimize.qft_tuner import TuneOptions, tuner_box
+    plant, _ = paper
+    fm = PAPER_CONTROLLER.frequency_mask()
+    lo, hi = tuner_box(PAPER_CONTROLLER, None, plant.nominal(), W, TuneOptions(max_root_multiple=10.0))
+    np.testing.assert_allclose(hi[fm], np.log(10.0 * max(W)), rtol=1e-12)
+    lo2, hi2 = tuner_box(PAPER_CONTROLLER, None, plant.nominal(), W, TuneOptions(max_root_multiple=None))
+    assert np.all(hi2[fm] > hi[fm] + 10) and hi2[0] == hi[0] and np.array_equal(lo, lo2)
+    for bad in (0.5, float("inf"), True, "10"):
+        with pytest.raises(QFTInputError, match="max_root_multiple"):
+            TuneOptions.from_dict({"max_root_multiple": bad})
 
 
 def test_numpy_effective_plant_matches_jax_zoh_response(paper):

@@ -81,7 +81,7 @@ def _round1(cfg, structure, opts, specs):
 
     from qftjax.uncertainty import bucket_size, pad_samples
     from optimize.constraints import build_problem, constraint_fn
-    from optimize.qft_tuner import SPAN_SEEDS, prefilter_seeds, template_samples
+    from optimize.qft_tuner import SPAN_SEEDS, prefilter_seeds, template_samples, tuner_box
     from optimize.seeding import classical_seeds
     pf = opts.prefilter if any(s.kind == "tracking" for s in specs) else None
     samples = template_samples(cfg.plant, opts.n_sobol, opts.seed)
@@ -91,11 +91,10 @@ def _round1(cfg, structure, opts, specs):
     nC = structure.n_params
     cfn = constraint_fn(structure, pf)
     seeds = classical_seeds(structure, cfg.plant.nominal(), cfg.frequencies_rad_s, SPAN_SEEDS, opts.seed)
-    lo, hi = structure.bounds(None)
+    # the tuner's own box (its root cap included): every method optimises the same problem
+    lo, hi = tuner_box(structure, pf, cfg.plant.nominal(), cfg.frequencies_rad_s, opts)
     if pf is not None:
         seeds = np.concatenate([seeds, prefilter_seeds(pf, specs, SPAN_SEEDS, opts.seed)], -1)
-        l2, h2 = pf.bounds(None)
-        lo, hi = np.concatenate([lo, l2]), np.concatenate([hi, h2])
     box = [(max(a, float(s.min()) - 2.0), min(b, float(s.max()) + 2.0)) for a, b, s in zip(lo, hi, seeds.T)]
     box = [(a, b) if b > a else (a - 1.0, a + 1.0) for a, b in box]
     req = jnp.asarray(problem.required)

@@ -33,10 +33,11 @@ QFT_SECTIONS = ("name", "description", "plant", "template", "design", "specs", "
 TUNE_STRUCTURE_KEYS = ("integrators", "real_zeros", "real_poles", "complex_zeros", "complex_poles",
                        "lead_lag", "notch", "proper")
 _TUNE_INT = ("n_starts", "seed", "max_rounds", "n_sobol", "n_dense", "n_verify_random",
-             "worst_case_random", "prefilter_plants", "n_outer", "n_inner", "lbfgs_steps")
+             "worst_case_random", "prefilter_plants", "n_outer", "n_inner", "lbfgs_steps", "n_screen",
+             "n_polish")
 _TUNE_KEYS = TUNE_STRUCTURE_KEYS + _TUNE_INT + ("margin_db", "learning_rate", "min_root_rad_s",
                                                 "tracking_margin_db", "discrete", "prefilter",
-                                                "search_box_decades")
+                                                "search_box_decades", "max_root_multiple", "screen_pad")
 _MOVED_TO_LOOP = {"rate_hz": "[loop] rate_hz", "derivative_filter_hz": "[loop] derivative_filter_hz",
                   "delay_samples": "[loop] computation_delay_samples",
                   "computation_delay_samples": "[loop] computation_delay_samples",
@@ -250,6 +251,10 @@ def _parse_tune(tune, loop: SampledLoop | None) -> dict:
             number(v, f, lo=0.0, hi=6.0, hi_open=True, unit="dB")
         elif k == "search_box_decades":
             number(v, f, lo=0.5, hi=30.0, unit="decades")
+        elif k == "max_root_multiple":
+            number(v, f, lo=1.0, hi=1e6, unit="times the highest design frequency")
+        elif k == "screen_pad":
+            number(v, f, lo=0.0, lo_open=True, hi=10.0, unit="natural-log units")
         elif k == "prefilter":
             check_keys(v, TUNE_STRUCTURE_KEYS, f)
             for kk, vv in v.items():
