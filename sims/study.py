@@ -30,7 +30,7 @@ from qftjax.loop import SampledLoop
 from sims.configs import STUDY_PRESETS, shipped_studies  # the presets (light; re-exported here)
 from sims.controllers.arducopter_config import ArduCopterConfig
 from sims.controllers.attitude_config import AttitudeConfig
-from sims.controllers.fuzzy_config import FuzzyPositionConfig
+from sims.controllers.fuzzy_config import FuzzyPositionConfig, wind_integral_limit_deg
 from sims.environment.wind_config import WindConfig
 from sims.montecarlo.config import CertifyConfig, certify_seeds, check_fresh_seed
 from sims.navigation_config import NavigationConfig
@@ -54,7 +54,9 @@ class StudyConfig:
     """A whole study. ``loop`` is the flown loop: ``problem.loop`` ([loop]), or the SampledLoop
     defaults when the file has none (then the QFT design is checked in continuous time only);
     ``sim.att_rate_hz`` equals ``loop.rate_hz``. ``fuzzy.mass_kg`` is resolved (the [vehicle]
-    nominal mass unless [fuzzy] sets it). ``scenarios``: ((name, settings), ...) for every
+    nominal mass unless [fuzzy] sets it), and so is each unset x/y ``integral_limit`` (2 × the
+    steady lean of the [wind] worst mean wind on the lightest [vehicle]: [RECON],
+    ``sims.controllers.fuzzy_config.wind_integral_limit_deg``). ``scenarios``: ((name, settings), ...) for every
     scenario, defaults filled in."""
 
     problem: ProblemConfig
@@ -269,6 +271,14 @@ def _simulator_sections(raw: dict, vehicle: VehicleConfig, loop: SampledLoop, na
         fuzzy = FuzzyPositionConfig.from_dict(fz)
         if not (isinstance(fz, dict) and "mass_kg" in fz):
             fuzzy = replace(fuzzy, mass_kg=float(vehicle.nominal_dict()["mass"]))
+        # x/y integral clamps the config leaves unset: [RECON] 2 × the steady lean of its worst
+        # mean wind on its lightest vehicle (sims.controllers.fuzzy_config.wind_integral_limit_deg)
+        unset = [a for a in ("x", "y") if not (isinstance(fz, dict) and isinstance(fz.get(a), dict)
+                                                and "integral_limit" in fz[a])]
+        if unset:
+            wind = out["wind"] if "wind" in out else WindConfig.from_dict(raw.get("wind"))
+            lim = wind_integral_limit_deg(vehicle, wind)
+            fuzzy = replace(fuzzy, **{a: replace(getattr(fuzzy, a), integral_limit=lim) for a in unset})
         out["fuzzy"] = fuzzy
     if "arducopter" in names:
         ac = table(raw.get("arducopter", {}), "arducopter")

@@ -137,6 +137,43 @@ def test_integral_template_theta(setup):
     assert math.isclose(vals["integral_gain"], pm.DEFAULT_INTEGRAL_GAIN["x"], rel_tol=1e-12)
 
 
+def test_integral_limit_default_is_the_worst_wind_lean():
+    """[RECON] x/y clamp: 2 × atan(drag(v)/(m g)) at v = (15 + 5) km/h, m = 1.4 kg (box minimum);
+    resolved from the study's own [vehicle] and [wind] where unset; explicit values kept."""
+    from sims.controllers.fuzzy_config import DEFAULT_XY_INTEGRAL_LIMIT_DEG, wind_integral_limit_deg
+    v = 20.0 / 3.6
+    want = 2.0 * math.degrees(math.atan((0.10 * v + 0.03 * v * v) / (1.4 * 9.80665)))
+    assert math.isclose(DEFAULT_XY_INTEGRAL_LIMIT_DEG, want, rel_tol=1e-12) and 12.0 < want < 12.5
+    assert FuzzyPositionConfig().x.integral_limit == DEFAULT_XY_INTEGRAL_LIMIT_DEG
+    assert FuzzyPositionConfig().z.integral_limit == 0.1
+    study = load_study("paper")
+    assert math.isclose(study.fuzzy.x.integral_limit, want, rel_tol=1e-12)
+    assert math.isclose(study.fuzzy.y.integral_limit, want, rel_tol=1e-12) and study.fuzzy.z.integral_limit == 0.1
+    text = study.text.replace("[fuzzy.x]\n", "[fuzzy.x]\nintegral_limit = 3.0\n", 1)
+    text = text.replace("mean_speed_kmh = 15.0", "mean_speed_kmh = 30.0", 1)
+    s2 = parse_study(parse_toml(text, "t.toml"), text=text, source="t.toml")
+    assert s2.fuzzy.x.integral_limit == 3.0                      # set explicitly: kept
+    assert math.isclose(s2.fuzzy.y.integral_limit, wind_integral_limit_deg(s2.vehicle, s2.wind), rel_tol=1e-12)
+    assert s2.fuzzy.y.integral_limit > want                      # a stronger wind needs more lean
+
+
+def test_tuned_integral_limit_theta(setup):
+    study, q, th, T = setup
+    pos = position_with_integral(q.position, study.fuzzy, study.fuzzy.mass_kg)
+    thi, pf = pm.initial_theta(pos, study.problem.controller, study.problem.prefilter, True,
+                               np.asarray(pos.ki), None, np.asarray(pos.i_limit))
+    Ti = pm.JointTemplate(pos, q.attitude, PAPER_CONTROLLER, pf, study.fuzzy.mass_kg, True, False, True)
+    np.testing.assert_allclose(np.asarray(Ti.position_controller(thi).i_limit), np.asarray(pos.i_limit), rtol=1e-12)
+    thi["integral"]["log_i_limit"] = thi["integral"]["log_i_limit"] + math.log(2.0)
+    np.testing.assert_allclose(np.asarray(Ti.position_controller(thi).i_limit), 2 * np.asarray(pos.i_limit),
+                               rtol=1e-12)
+    vals = pm.fuzzy_axis_values(thi, Ti, "y", study.fuzzy.y)
+    assert math.isclose(vals["integral_limit"], 2 * study.fuzzy.y.integral_limit, rel_tol=1e-12)
+    assert TuningConfig.from_dict({"position_integral": True, "tune_integral_limit": True}).tune_integral_limit
+    with pytest.raises(QFTInputError, match="tuning.tune_integral_limit"):
+        TuningConfig.from_dict({"tune_integral_limit": True})
+
+
 def test_tuning_qft_option_is_validated():
     from optimize.joint.config import TuningConfig
     from qftjax.errors import QFTInputError

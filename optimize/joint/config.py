@@ -73,6 +73,8 @@ class TuningConfig:
     position_measure: str = "estimate"  # position loss on |estimate − reference| (what the loop controls and a
                                         # flight log records) or "true" |position − reference|
     position_integral: bool = False
+    tune_integral_limit: bool = False        # with position_integral: tune the integral clamps too (log
+                                             # in θ, from the config's integral_limit); False: kept fixed
     acceleration_feedforward: bool = False   # [RECON] tune a reference-acceleration feedforward too
     checkpoint_every: int = 4
     constraint_margin_db: float = 0.1   # every iterate's QFT margins exceed the tuner's requirement plus this
@@ -118,7 +120,7 @@ class TuningConfig:
                 kw[k] = choice(v, p, QFT_MODES)
             elif k == "position_measure":
                 kw[k] = choice(v, p, ("estimate", "true"))
-            elif k in ("position_integral", "acceleration_feedforward", "fresh_batches"):
+            elif k in ("position_integral", "tune_integral_limit", "acceleration_feedforward", "fresh_batches"):
                 kw[k] = boolean(v, p)
             elif k == "train_scenarios":
                 if not isinstance(v, (list, tuple)) or not v:
@@ -133,6 +135,10 @@ class TuningConfig:
                 w = check_keys(table(v, p), WEIGHT_KEYS, p)
                 kw[k] = Weights(**{n: number(x, f"{p}.{n}", lo=0.0) for n, x in w.items()})
         cfg = cls(**kw)
+        if cfg.tune_integral_limit and not cfg.position_integral:
+            from qftjax.errors import QFTInputError
+            raise QFTInputError("tuning.tune_integral_limit", True, "false unless tuning.position_integral = true "
+                                "(the clamps belong to the integral path)")
         if len(set(cfg.seeds.values())) < 3:
             from qftjax.errors import QFTInputError
             raise QFTInputError("tuning.seeds", cfg.seeds, "three different seeds (train, validation, test)")

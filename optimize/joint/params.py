@@ -11,7 +11,11 @@
   (``optimize.structures.PAPER_CONTROLLER``); ``qft.prefilter``: the prefilter structure's θ
   (DC gain 1, log roots).
 * ``integral.log_ki`` (3,) (only with ``[tuning] position_integral = true``): log of the x/y/z
-  integral gains (rad/(m·s), rad/(m·s), N/(m·s)); the clamps ``i_limit`` are fixed.
+  integral gains (rad/(m·s), rad/(m·s), N/(m·s)). The clamps ``i_limit`` are fixed at the
+  config's ``integral_limit`` (x/y default [RECON]: 2 × the worst mean wind's lean,
+  ``sims.controllers.fuzzy_config.wind_integral_limit_deg``) unless ``[tuning]
+  tune_integral_limit = true``: then ``integral.log_i_limit`` (3,) = log of the clamps (rad, rad,
+  N) is tuned too, starting from those values.
 * ``feedforward.u`` (3,) (only with ``[tuning] acceleration_feedforward = true``): the x/y/z
   reference-acceleration feedforward gains ff = 2·sigmoid(u) ∈ (0, 2) (1 = exact lean/thrust for
   the reference acceleration, u = 0) [RECON structure, not the paper's].
@@ -66,6 +70,7 @@ class JointTemplate:
     mass_kg: float
     integral: bool
     feedforward: bool = False
+    tune_i_limit: bool = False      # the integral clamps are in θ (integral.log_i_limit)
 
     def stack(self, theta) -> ControllerStack:
         """The flown qft_fuzzy stack of θ (differentiable in θ)."""
@@ -79,6 +84,8 @@ class JointTemplate:
         pos = replace(self.position, **axes)
         if self.integral:
             pos = replace(pos, ki=jnp.exp(theta["integral"]["log_ki"]))
+            if self.tune_i_limit:
+                pos = replace(pos, i_limit=jnp.exp(theta["integral"]["log_i_limit"]))
         if self.feedforward:
             pos = replace(pos, ff=ff_of(theta["feedforward"]["u"]))
         return pos
@@ -122,8 +129,9 @@ def prefilter_structure_for(tf, tol: float = 1e-6) -> Structure:
 
 def initial_theta(position: FuzzyPositionController, controller: TransferFunction,
                   prefilter: TransferFunction, integral: bool, integral_gains=None,
-                  feedforward_gains=None):
-    """θ of given controllers (the starting point) and the prefilter structure used."""
+                  feedforward_gains=None, integral_limits=None):
+    """θ of given controllers (the starting point) and the prefilter structure used;
+    ``integral_limits`` (3,) (internal units) puts the integral clamps into θ."""
     pf = prefilter_structure_for(prefilter)
     th = {"fuzzy": {a: {k: v for k, v in to_free(getattr(position, a)).items() if k in FUZZY_KEYS}
                     for a in AXES},
@@ -132,7 +140,10 @@ def initial_theta(position: FuzzyPositionController, controller: TransferFunctio
                   "prefilter": jnp.asarray(pf.from_coefficients(np.asarray(prefilter.num, float),
                                                                 np.asarray(prefilter.den, float)))}}
     if integral:
-        th["integral"] = {"log_ki": jnp.log(jnp.asarray(integral_gains, jnp.float64))}
+        integ = {"log_ki": jnp.log(jnp.asarray(integral_gains, jnp.float64))}
+        if integral_limits is not None:
+            integ["log_i_limit"] = jnp.log(jnp.asarray(integral_limits, jnp.float64))
+        th["integral"] = integ
     if feedforward_gains is not None:
         th["feedforward"] = {"u": jnp.asarray(ff_free(feedforward_gains), jnp.float64)}
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), th), pf
@@ -154,7 +165,8 @@ def fuzzy_axis_values(theta, template: JointTemplate, axis: str, base: FuzzyAxis
     if template.integral:
         i = AXES.index(axis)
         ki = float(np.exp(np.asarray(theta["integral"]["log_ki"])[i]))
-        lim = float(np.asarray(template.position.i_limit)[i])
+        lim = float(np.exp(np.asarray(theta["integral"]["log_i_limit"])[i])) if template.tune_i_limit \
+            else float(np.asarray(template.position.i_limit)[i])
         vals["integral_gain"] = ki / scale
         vals["integral_limit"] = lim / scale
     if template.feedforward:

@@ -66,7 +66,8 @@ def _headline(metrics: dict) -> dict:
 
 def structure_label(tcfg) -> str:
     """What was tuned, in words (the additions to the paper's structure are [RECON])."""
-    extra = [n for n, on in (("position-loop integral", tcfg.position_integral),
+    extra = [n for n, on in (("position-loop integral" + (" (clamps tuned)" if tcfg.tune_integral_limit else ""),
+                              tcfg.position_integral),
                              ("reference-acceleration feedforward", tcfg.acceleration_feedforward)) if on]
     base = "paper structure" + (f" + {' + '.join(extra)} [RECON]" if extra else " (PD-like fuzzy, no integral)")
     qft = {"tune": "QFT controller and prefilter tuned under the bounds",
@@ -186,6 +187,7 @@ def _finish(P, st, out: Path, t0: float, plots: bool) -> dict:
         "config": {"source": study.source, "sha256": study.sha256, "name": study.name},
         "tuning": {k: (v if not hasattr(v, "__dataclass_fields__") else vars(v)) for k, v in vars(tcfg).items()},
         "structure": {"position_integral": tcfg.position_integral,
+                      "tune_integral_limit": tcfg.tune_integral_limit,
                       "acceleration_feedforward": tcfg.acceleration_feedforward,
                       "qft": tcfg.qft,
                       "label": structure_label(tcfg)},

@@ -63,7 +63,8 @@ def optimizer(t: TuningConfig):
 
 def position_with_integral(position, fuzzy_cfg, mass_kg):
     """The fuzzy position controller with the integral path on (config gains, or the
-    [RECON] defaults where the config has none)."""
+    [RECON] defaults where the config has none; the config's clamps, whose x/y default the study
+    resolved from its [vehicle] and [wind])."""
     from sims.controllers.fuzzy_position import FuzzyAxisConfig
     sc = [FuzzyAxisConfig.output_scale(a, mass_kg) for a in pm.AXES]
     axes = [getattr(fuzzy_cfg, a) for a in pm.AXES]
@@ -90,9 +91,11 @@ def build_problem(study, tcfg: TuningConfig, start=None, progress=False) -> Prob
                       ff_mass_kg=jnp.asarray(study.fuzzy.mass_kg, jnp.float64))
     theta0, pf = pm.initial_theta(pos, C, F, tcfg.position_integral,
                                   None if pos.ki is None else np.asarray(pos.ki),
-                                  np.asarray(pos.ff) if tcfg.acceleration_feedforward else None)
+                                  np.asarray(pos.ff) if tcfg.acceleration_feedforward else None,
+                                  np.asarray(pos.i_limit) if tcfg.tune_integral_limit else None)
     template = pm.JointTemplate(pos, q.attitude, PAPER_CONTROLLER, pf, study.fuzzy.mass_kg,
-                                tcfg.position_integral, tcfg.acceleration_feedforward)
+                                tcfg.position_integral, tcfg.acceleration_feedforward,
+                                tcfg.tune_integral_limit)
     con = qf.QFTConstraint.build(study, PAPER_CONTROLLER, pf, samples, tcfg.constraint_margin_db)
     if tcfg.qft != "fixed":      # the start itself inside the bounds with the extra margin
         thq = np.asarray(template.qft_theta(theta0))

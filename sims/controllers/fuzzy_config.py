@@ -13,13 +13,48 @@ import numpy as np
 
 from qftjax.errors import finite_number, require
 from qftjax.fuzzy_rules import DEFUZZ_METHODS, N_LABELS, recon_rules, validate_breakpoints, validate_rules
-from sims.vehicle.vehicle_config import GRAVITY
+from sims.environment.wind_config import WindConfig
+from sims.vehicle.vehicle_config import GRAVITY, VehicleConfig
 
 if TYPE_CHECKING:
     from qftjax.fuzzy import FuzzyController
     from sims.controllers.fuzzy_position import FuzzyPositionController
 
 _EVEN = (-1.0, -0.5, 0.0, 0.5, 1.0)
+
+# [RECON] safety factor of the x/y integral clamp over the steady lean of the worst mean wind
+# (derivation: sims/configs/reconstruction.md 4.6): it covers the slow part of the Dryden
+# turbulence (σ_u = 1.5 m/s, correlation time L_u/V ≈ 7 s, slower than the integral) and the
+# drag of the 1.5 m/s mission legs flown into that wind on top of the mean wind.
+INTEGRAL_LIMIT_SAFETY = 2.0
+
+
+def wind_lean_deg(speed_m_s: float, drag_lin: float, drag_quad: float, mass_kg: float) -> float:
+    """Steady lean (deg) that holds position against a horizontal airspeed: the tilted thrust's
+    horizontal part balances the body drag, tan θ = (c_l·v + c_q·v²)/(m·g)."""
+    v = float(speed_m_s)
+    # a zero coefficient contributes nothing even where v² overflows (0·inf would be NaN)
+    drag = sum(c * x for c, x in ((drag_lin, v), (drag_quad, v * v)) if c != 0.0)
+    return math.degrees(math.atan(drag / (mass_kg * GRAVITY)))   # ≤ 90° for any finite input
+
+
+def wind_integral_limit_deg(vehicle: VehicleConfig | None = None, wind: WindConfig | None = None,
+                            safety: float = INTEGRAL_LIMIT_SAFETY) -> float:
+    """[RECON] default x/y ``integral_limit`` (deg): ``safety`` × the steady lean of the worst
+    mean wind of ``[wind]`` (mean_speed_kmh + mean_speed_spread_kmh) on the lightest, most draggy
+    vehicle of the ``[vehicle]`` box (ends of the mass / drag_lin_xy / drag_quad_xy ranges).
+    Code defaults (None): 2 × 6.16° = 12.3° (20 km/h, 1.4 kg, 0.10 N·s/m, 0.03 N·s²/m²)."""
+    vehicle = VehicleConfig() if vehicle is None else vehicle
+    wind = WindConfig() if wind is None else wind
+
+    def end(k, pick):
+        nom, rng = vehicle.box[k]
+        return float(pick(rng)) if rng is not None else float(nom)
+    v = (wind.mean_speed_kmh + wind.mean_speed_spread_kmh) / 3.6
+    return safety * wind_lean_deg(v, end("drag_lin_xy", max), end("drag_quad_xy", max), end("mass", min))
+
+
+DEFAULT_XY_INTEGRAL_LIMIT_DEG = wind_integral_limit_deg()   # 12.33° of the code-default vehicle and wind
 
 
 @dataclass(frozen=True)
@@ -35,7 +70,10 @@ class FuzzyAxisConfig:
     rules: tuple = field(default_factory=recon_rules)
     defuzz: str = "centroid"
     integral_gain: float = 0.0                 # output units per (m·s); 0 = no integral path
-    integral_limit: float = 5.0                # |integral term| clamp, output units
+    integral_limit: float = DEFAULT_XY_INTEGRAL_LIMIT_DEG   # |integral term| clamp, output units;
+                                               # [RECON] x/y: 2 × the worst mean wind's lean (a study
+                                               # resolves it from its own [vehicle] and [wind] where
+                                               # the key is unset: wind_integral_limit_deg); z: 0.1
     acceleration_feedforward: float = 0.0      # gain on the reference acceleration (1 = exact lean
                                                # / thrust for it); 0 = none [PAPER structure]
 
@@ -161,4 +199,5 @@ class FuzzyPositionConfig:
                                        ki, lim, ff, None if ff is None else jnp.asarray(m, jnp.float64))
 
 
-__all__ = ["FuzzyAxisConfig", "FuzzyPositionConfig"]
+__all__ = ["DEFAULT_XY_INTEGRAL_LIMIT_DEG", "INTEGRAL_LIMIT_SAFETY", "FuzzyAxisConfig", "FuzzyPositionConfig",
+           "wind_integral_limit_deg", "wind_lean_deg"]
