@@ -438,12 +438,33 @@ def set_initial(S: TuneSetup, st: TuneState, f0, c0):
                      else S.seeds[int(np.argmin(np.where(c0 >= 0, f0, np.inf)))])
 
 
+# the winner among a solve's points: every feasible point within this relative k_hf of the least
+# is a tie (rounding and XLA flags move a converged optimum by ~1e-12); ties go to the smallest θ
+SELECT_REL_TOL = 1e-7
+SELECT_DECIMALS = 6     # θ rounded to this many decimals (log units) to merge duplicates and order ties
+
+
+def select_best(theta, f, c, rel_tol: float = SELECT_REL_TOL) -> int:
+    """Index of a solve's winner, independent of the order of its points and of rounding: the
+    feasible point (c >= 0) of least objective f (dB), every point within ``rel_tol`` (relative
+    k_hf) of it counted as tied, ties broken by the smallest θ rounded to ``SELECT_DECIMALS``
+    (lexicographic; duplicates merge); with no feasible point, the least violating."""
+    theta, f, c = np.asarray(theta, float), np.asarray(f, float), np.asarray(c, float)
+    feas = c >= 0
+    if not feas.any():
+        return int(np.argmax(c))
+    fmin = float(np.min(f[feas]))
+    tied = np.flatnonzero(feas & (f <= fmin + 20.0 * np.log10(1.0 + rel_tol)))
+    key = np.round(theta[tied], SELECT_DECIMALS)
+    return int(tied[np.lexsort(key.T[::-1])[0]])
+
+
 def search_record(S: TuneSetup, st: TuneState, r: int, theta, f, c, stats) -> dict:
     """Takes one solve's result (every start's point, objective, min margin): sets
     ``st.theta/f/c/best``, returns the round record."""
     st.theta, st.f, st.c = theta, f, c
     feas = c >= 0
-    i = int(np.argmin(np.where(feas, f, np.inf))) if feas.any() else int(np.argmax(c))
+    i = select_best(theta, f, c)
     st.best = theta[i]
     return {"round": r + 1, "n_template_plants": n_samples(st.samples), "n_feasible_starts": int(feas.sum()),
             "best_hf_gain": float(10 ** (f[i] / 20)), "best_min_margin_db": float(c[i]),
