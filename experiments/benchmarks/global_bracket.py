@@ -9,11 +9,12 @@ The problem bracketed is the tuner's own, relaxed so that every step is exact:
 * the plant set of the tuner's *last* round (its template and the worst-case plants it added);
 * constraints: every spec's QFT bound at every design frequency and every per-plant dense-grid
   spec (|T|, |S|, |P·S|, |C·S|, tracking spread), of the continuous and (if tuned) the sampled
-  loop, each required >= 0 dB, and two necessary conditions of a continuous nominal loop with
-  its roots in the closed left half-plane (coefficient signs, Hurwitz Δ2, Δ3 >= 0). The tuner asks
-  more of a design (a requirement of 0.01 dB, a prefilter that meets TL <= |F·T| <= TU per plant,
-  where this only asks the spread, nominal stability of both loops): the relaxation's optimum is
-  a lower bound on the tuner's.
+  loop, each met with the tuner's acceptance margin (0.01 dB; 0 where its requirement is
+  reduced, the tracking band closing at DC), and two necessary conditions of a continuous
+  nominal loop with its roots in the closed left half-plane (coefficient signs, Hurwitz Δ2,
+  Δ3 >= 0). The tuner asks more of a design (a prefilter that meets TL <= |F·T| <= TU per plant,
+  where this only asks the spread; nominal stability of both loops; its solver aims at 0.05 dB):
+  the relaxation's optimum is a lower bound on any design the tuner accepts.
 
 Branch-and-bound over boxes of θ = [log k, log z_i, log p_j] (real roots; the shipped structures):
 for each box the realised controller C(jω) at every frequency is enclosed exactly factor by
@@ -42,7 +43,7 @@ TOLERANCE = 1.01            # required: tuner k_hf <= TOLERANCE × lower end of 
 GAP = 1e-3                  # stop when upper/lower <= 1 + GAP
 BATCH = 256                 # boxes split per step (2 × BATCH children evaluated at once)
 MAX_BOXES = 400_000         # evaluation budget per problem (children), then the bracket as it stands
-MAX_SECONDS = 900.0         # wall-time budget per problem (s), likewise
+MAX_SECONDS = 600.0         # wall-time budget per problem (s), likewise
 
 
 # ----------------------------------------------------------------------------- enclosures
@@ -528,7 +529,10 @@ def bracket_problem(name: str, quick: bool = False, progress=None) -> dict:
                             opts.discrete, opts.n_dense, prefilter=None, tracking_margin_db=opts.tracking_margin_db)
     lo, hi = tuner_box(structure, None, cfg.plant.nominal(), cfg.frequencies_rad_s, opts)
     th = np.asarray(res.theta, float)
-    margin_db = opts.solver.margin_db
+    # the tuner's acceptance: every entry at least its requirement (optimize.constraints:
+    # REQUIRED_FRACTION_DB / 2 = 0.01 dB; its solver aims at SolverOptions.margin_db = 0.05 dB but
+    # accepts a point from 0.01 dB), so the bracket bounds whatever design the tuner can return
+    margin_db = float(np.max(problem.required))
     req = requirements(problem, margin_db)
     flat_req = np.concatenate([np.concatenate([r["bounds"].ravel(), *r["dense"], [0.0]]) for r in req])
     tuner_margin = float(np.min(np.asarray(constraint_fn(structure, None)(jnp.asarray(th), problem.data)) - flat_req))
