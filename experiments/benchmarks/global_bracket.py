@@ -216,6 +216,12 @@ def requirements(problem, margin_db: float) -> list[dict]:
     return out
 
 
+def flat_requirements(req: list[dict]) -> np.ndarray:
+    """:func:`requirements` as one vector in the entry order of ``constraint_fn`` (nominal
+    stability: 0)."""
+    return np.concatenate([np.concatenate([r["bounds"].ravel(), *r["dense"], [0.0]]) for r in req])
+
+
 def gain_range_db(structure, problem, lo, hi, req=None):
     """The gain's contraction by the QFT bounds: for each box (B, n), the least and greatest
     20·log10 k (dB) that the bounds at the design frequencies leave to some point of the box.
@@ -434,7 +440,7 @@ def branch_and_bound(structure, problem, lo0, hi0, ub_log_gain: float, gap: floa
     data = problem.data
     req = requirements(problem, margin_db)
     # the exact margins of a candidate minus what each entry is asked (nominal stability: >= 0)
-    flat_req = jnp.asarray(np.concatenate([np.concatenate([r["bounds"].ravel(), *r["dense"], [0.0]]) for r in req]))
+    flat_req = jnp.asarray(flat_requirements(req))
 
     @jax.jit
     def evaluate(lo, hi):
@@ -446,7 +452,7 @@ def branch_and_bound(structure, problem, lo0, hi0, ub_log_gain: float, gap: floa
         # candidates for the upper end: the centre, and the centre's shape at the least gain
         cand = jnp.concatenate([centre, centre.at[:, 0].set(g_lo)])
         margin = jax.vmap(lambda th: jnp.min(cfn(th, data) - flat_req))(cand)
-        return bad, g_lo, cand[:, 0], margin
+        return bad, g_lo, cand, margin
 
     t0 = time.perf_counter()
     ub = float(ub_log_gain)
@@ -475,11 +481,10 @@ def branch_and_bound(structure, problem, lo0, hi0, ub_log_gain: float, gap: floa
         pad = 2 * batch - m
         if pad:
             cl, ch = np.concatenate([cl, np.repeat(cl[-1:], pad, 0)]), np.concatenate([ch, np.repeat(ch[-1:], pad, 0)])
-        bad, g_lo, g, marg = (np.asarray(x) for x in evaluate(jnp.asarray(cl), jnp.asarray(ch)))
-        cand = np.concatenate([0.5 * (cl + ch), 0.5 * (cl + ch)])
-        cand[:, 0] = np.concatenate([0.5 * (np.maximum(cl[:, 0], g_lo) + ch[:, 0]), g_lo])
-        sel = np.concatenate([np.arange(m), 2 * batch + np.arange(m)])
-        g, marg, cand = g[sel], marg[sel], cand[sel]
+        bad, g_lo, cand, marg = (np.asarray(x) for x in evaluate(jnp.asarray(cl), jnp.asarray(ch)))
+        sel = np.concatenate([np.arange(m), 2 * batch + np.arange(m)])     # the unpadded rows
+        cand, marg = cand[sel], marg[sel]
+        g = cand[:, 0]
         bad, g_lo, cl, ch = bad[:m], g_lo[:m], cl[:m], ch[:m]
         cl[:, 0] = np.maximum(cl[:, 0], g_lo)
         evaluated += m
@@ -534,7 +539,7 @@ def bracket_problem(name: str, quick: bool = False, progress=None) -> dict:
     # accepts a point from 0.01 dB), so the bracket bounds whatever design the tuner can return
     margin_db = float(np.max(problem.required))
     req = requirements(problem, margin_db)
-    flat_req = np.concatenate([np.concatenate([r["bounds"].ravel(), *r["dense"], [0.0]]) for r in req])
+    flat_req = flat_requirements(req)
     tuner_margin = float(np.min(np.asarray(constraint_fn(structure, None)(jnp.asarray(th), problem.data)) - flat_req))
     ub0 = float(np.log(res.hf_gain)) if tuner_margin >= -1e-9 else float(hi[0])   # (the lower end holds either way)
     bb = branch_and_bound(structure, problem, lo, hi, ub0, max_boxes=40_000 if quick else MAX_BOXES,
