@@ -208,6 +208,7 @@ def tune_family(members, progress: bool = True, verify_result: bool = True, on_d
             stop = qt.finish_round(Ss[i], sts[i], r, problem, n_cap, recs[i],
                                    tuple(t + shift for t in times[i]), verify_result)
             if stop or r + 1 >= Ss[i].options.max_rounds:
+                sts[i].tightened = qt.tighten(Ss[i], sts[i], verify_result)
                 results[i] = qt.tune_result(Ss[i], sts[i], t0)
                 results[i].family_mode = members[i].mode
                 if on_done is not None:

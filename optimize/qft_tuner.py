@@ -13,7 +13,9 @@
 3. the prefilter fit (:mod:`optimize.prefilter`);
 4. the worst-case plant search over the box (:mod:`optimize.worst_plant_search`) and the classical
    verifier ``qftjax.verify.verify``; violating plants are added to the template and the
-   round repeats.
+   round repeats;
+5. once a round verifies, :func:`tighten`: the winner, polished to ``tighten_margin_db`` (below
+   the solve's ``margin_db``), replaces it if it verifies with a lower k_hf.
 
 A design is accepted only when the verifier passes it (``TuneResult.passed``); otherwise the
 result says the problem looks infeasible for the structure and names the blocking bounds.
@@ -43,6 +45,12 @@ from qftjax.loop import SampledLoop
 from qftjax.uncertainty import bucket_size, concat_samples, n_samples, pad_samples
 from qftjax.verify import verify
 
+# the last stage re-polishes the verified winner to this margin (dB): the solve aims at
+# SolverOptions.margin_db (0.05) for the verifier's denser grid, which costs ~1.5 % of k_hf where
+# the verifier would accept less (issue 27); 0.015 = the acceptance margin (0.01) + a third
+TIGHTEN_MARGIN_DB = 0.015
+TIGHTEN_TRIES = 3           # tighten attempts (each adds the plants the last one failed on)
+
 # the controller's roots are capped at this multiple of the highest design frequency (issue 27): a zero a
 # decade above the band still shapes the loop's phase there; one six decades above only lowers k_hf
 MAX_ROOT_MULTIPLE = 10.0
@@ -51,7 +59,7 @@ _OPTION_KEYS = {"n_starts", "seed", "margin_db", "max_rounds", "n_sobol", "n_den
                 "derivative_filter_hz", "delay_samples", "n_outer", "n_inner", "lbfgs_steps", "learning_rate",
                 "n_verify_random", "worst_case_random", "prefilter", "prefilter_plants", "tracking_margin_db",
                 "min_root_rad_s", "max_root_multiple", "search_box_decades", "n_screen", "screen_pad",
-                "n_polish"}
+                "n_polish", "tighten_margin_db"}
 
 
 @dataclass(frozen=True)
@@ -81,6 +89,8 @@ class TuneOptions:
     screen_pad: float = 1.0                # screening box: the classical seeds' span ± this (log units)
     n_polish: int = 4                      # best points of each solve polished by SLSQP (0: off;
                                            # optimize.polish)
+    tighten_margin_db: float | None = TIGHTEN_MARGIN_DB  # the verified winner is re-polished to this
+                                           # margin (dB) and kept if it verifies (None: off; :func:`tighten`)
 
     def __post_init__(self):
         if not (isinstance(self.n_starts, int) and self.n_starts >= 1):
@@ -125,6 +135,14 @@ class TuneOptions:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v <= 10):
                 raise QFTInputError(f"{field}.screen_pad", v, "a width in (0, 10] (natural-log units)")
             kw["screen_pad"] = float(v)
+        if "tighten_margin_db" in d:
+            v = d["tighten_margin_db"]
+            if v is False:
+                kw["tighten_margin_db"] = None
+            elif isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 <= v <= 6):
+                raise QFTInputError(f"{field}.tighten_margin_db", v, "a margin in [0, 6] dB, or false (off)")
+            else:
+                kw["tighten_margin_db"] = float(v)
         if "tracking_margin_db" in d:
             v = d["tracking_margin_db"]
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 <= v < 6):
@@ -176,6 +194,7 @@ class TuneResult:
         verify_time_s: float = field(init=False)
         resumed_from: dict | None = field(init=False)
         samples: dict = field(init=False)      # the last round's plant set (template + worst-case plants)
+        tightened: dict | None = field(init=False)  # the last stage's record (qft_tuner.tighten)
 
     def to_json(self) -> dict:
         return {"status": self.status, "passed": self.passed, "hf_gain": self.hf_gain,
@@ -191,6 +210,7 @@ class TuneResult:
                 "verify_time_s": getattr(self, "verify_time_s", None), "verification": self.verification,
                 "diagnosis": self.diagnosis, "infeasibility_proof": getattr(self, "proof", []),
                 "advice": getattr(self, "advice", None), "resumed_from": getattr(self, "resumed_from", None),
+                "tighten": getattr(self, "tightened", None),
                 "note": "accepted only if the classical verifier passes (verification.passed); never the tuner's loss"}
 
 
@@ -274,6 +294,7 @@ class TuneState:
     t_verify: float = 0.0
     init_theta: np.ndarray | None = None
     margin_fn: Any = None            # optimize.worst_plant_search.MarginFn of the worst-case search, built once
+    tightened: dict | None = None    # the record of the last stage (:func:`tighten`)
 
 
 def setup_tuning(plant, specs, design_omegas, structure: Structure, options: TuneOptions,
@@ -569,6 +590,68 @@ def finish_round(S: TuneSetup, st: TuneState, r: int, problem, n_cap: int, rec: 
     return False
 
 
+def tighten(S: TuneSetup, st: TuneState, verify_result: bool = True) -> dict | None:
+    """The last stage: the verified winner, polished again (SLSQP, :func:`optimize.polish.polish`)
+    to ``tighten_margin_db`` instead of the solve's ``margin_db``, gets its prefilter refitted, the
+    worst-case search and the verifier; it replaces the winner only if it verifies with a lower
+    k_hf. A failed attempt adds the plants it failed on to the plant set and tries again (at most
+    ``TIGHTEN_TRIES``); the state is restored when none verifies. Returns the stage's record
+    (None: off, or no verified winner)."""
+    from optimize.polish import polish
+    o = S.options
+    m = o.tighten_margin_db
+    if m is None or not verify_result or st.ver is None or not st.ver["passed"] or m >= o.solver.margin_db:
+        return None
+    assert st.best is not None
+    t0 = time.perf_counter()
+    nC = S.nC
+    objective = lambda th: 20.0 * jnp.log10(S.structure.hf_gain(th[:nC]))  # noqa: E731
+    k_hf = lambda th: float(np.asarray(jitted(S.structure, "hf_gain")(jnp.asarray(np.asarray(th[:nC], np.float64)))))  # noqa: E731
+    saved = (st.samples, st.best, st.F_theta, st.ver)
+    start = k_hf(st.best)
+    rec: dict[str, Any] = {"margin_db": m, "start_hf_gain": start, "attempts": []}
+    r = len(st.rounds)
+    for _ in range(TIGHTEN_TRIES):
+        problem, n_cap = round_problem(S, st)
+        th, f, c, prec = polish(objective, S.cfn, (S.structure, S.pf), np.asarray(saved[1])[None], problem.data,
+                                problem.required, S.bounds, margin_db=m)
+        att: dict[str, Any] = {"n_template_plants": n_samples(st.samples), "margin_db": m, "polish": prec[0]}
+        rec["attempts"].append(att)
+        if not (c[0] >= 0 and k_hf(th[0]) < start * (1.0 - 1e-9)):
+            break                   # no lower feasible point on this plant set
+        st.best = th[0]
+        C = controller_tf(S.structure, st.best[:nC])
+        if S.pf is not None:
+            _fit_prefilter(S, st, r, n_cap, C, att)
+        bad, worst = _worst_case(S, st, r, st.best[:nC])
+        att.update({"hf_gain": k_hf(st.best), "worst_case_margin_db": worst})
+        st.ver = None
+        if worst >= -1e-4:
+            bad = _verify_design(S, st, C, bad, att)
+        if st.ver is not None and st.ver["passed"]:
+            rec.update({"accepted": True, "hf_gain": att["hf_gain"], "time_s": time.perf_counter() - t0})
+            return rec
+        # the next attempt: the plants it failed on join the plant set, and the margin grows by
+        # twice the verifier's worst deficit (a peak between the tuner's dense-grid frequencies)
+        deficit = _verifier_deficit(st.ver)
+        m = min(m + 2.0 * max(deficit, 1e-3), o.solver.margin_db) if deficit is not None else \
+            0.5 * (m + o.solver.margin_db)
+        if bad and len(next(iter(bad.values()))):
+            st.samples = concat_samples(st.samples, _dedupe(bad, 8))
+    st.samples, st.best, st.F_theta, st.ver = saved
+    rec.update({"accepted": False, "hf_gain": start, "time_s": time.perf_counter() - t0})
+    return rec
+
+
+def _verifier_deficit(ver: dict | None) -> float | None:
+    """How far (dB, > 0) the verifier's worst failing spec margin fell short; None when no
+    failure has a margin in dB (stability, a step envelope) or there was no verification."""
+    if ver is None:
+        return None
+    m = [d["margin_db"] for d in _verifier_failures(ver) if d.get("margin_db") is not None and d["spec"] != "step_envelope"]
+    return float(-min(m)) if m else None
+
+
 def tune_result(S: TuneSetup, st: TuneState, t0: float) -> TuneResult:
     """The TuneResult of the last round (status, diagnosis, timings)."""
     structure, pf, nC, best, F_theta, ver = S.structure, S.pf, S.nC, st.best, st.F_theta, st.ver
@@ -596,6 +679,7 @@ def tune_result(S: TuneSetup, st: TuneState, t0: float) -> TuneResult:
                      wall, ver, controller_tf(structure, st.init_theta[:nC]), diag)
     res.proof = proof
     res.samples = st.samples
+    res.tightened = st.tightened
     res.advice = _advice(status, diag, proof)
     res.search_time_s = wall - st.t_verify
     res.verify_time_s = st.t_verify
@@ -642,6 +726,7 @@ def tune(plant, specs, design_omegas, structure: Structure, options: TuneOptions
         if checkpoint is not None:
             _save_round_checkpoint(checkpoint, checkpoint_key, r + 1, st)
     bar.close()
+    st.tightened = tighten(S, st, verify_result)
     res = tune_result(S, st, t0)
     res.resumed_from = resumed
     return res

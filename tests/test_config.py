@@ -149,6 +149,8 @@ def test_unknown_keys_everywhere_with_hint(path, value, field, hint):
     ("design.tune.n_starts", "64", "design.tune.n_starts"),
     ("design.tune.proper", 1, "design.tune.proper"),
     ("design.tune.tracking_margin_db", 7.0, "design.tune.tracking_margin_db"),
+    ("design.tune.tighten_margin_db", 7.0, "design.tune.tighten_margin_db"),
+    ("design.tune.tighten_margin_db", True, "design.tune.tighten_margin_db"),
     ("design.phase_step_deg", "1", "design.phase_step_deg"),
     ("design.frequencies_rad_s", ["1", 2.0], "design.frequencies_rad_s[0]"),
     ("design.controller", {"num": ["a"], "den": [1, 0]}, "design.controller.num[0]"),

@@ -219,3 +219,68 @@ def test_plant_with_1e_3_gain_gets_a_1e3_times_larger_verified_controller(paper)
     r2 = tune(small, specs[:2], W, PAPER_CONTROLLER, opts, progress=False)
     assert r1.passed and r2.passed and r2.status == "verified"
     assert 0.9e3 < r2.hf_gain / r1.hf_gain < 1.1e3
+
+
+@pytest.fixture(scope="module")
+def integrator_runs():
+    """textbook_integrator tuned with the tighten stage off and on (shipped options)."""
+    import dataclasses
+
+    from optimize.qft_tuner import options_from_config, tune
+    from sims.study import load_study
+    cfg = load_study("textbook_integrator").problem
+    structure, opts = options_from_config(cfg)
+
+    def run(o):
+        return tune(cfg.plant, list(cfg.specs), cfg.frequencies_rad_s, structure, o, progress=False,
+                    reference=(cfg.controller, cfg.prefilter))
+    return cfg, opts, run, run(dataclasses.replace(opts, tighten_margin_db=None)), run(opts)
+
+
+def test_tighten_stage_keeps_a_lower_design_only_when_it_verifies(integrator_runs):
+    """The last stage (qft_tuner.tighten) re-polishes the verified winner to tighten_margin_db:
+    the kept design has a lower k_hf, passes the tuner's verifier and a fresh verification on
+    2000 other random plants (qftjax.verify, itself checked against python-control), and its
+    record names every attempt."""
+    from qftjax.verify import verify
+    cfg, opts, _, off, on = integrator_runs
+    assert off.passed and off.tightened is None
+    t = on.tightened
+    assert on.passed and t["accepted"] and t["start_hf_gain"] == pytest.approx(off.hf_gain, rel=1e-12)
+    assert on.hf_gain < off.hf_gain * (1 - 1e-3) and t["hf_gain"] == on.hf_gain
+    assert 1 <= len(t["attempts"]) <= 3 and all(a["margin_db"] >= opts.tighten_margin_db for a in t["attempts"])
+    fresh = verify(cfg.plant, on.controller, on.prefilter, list(cfg.specs), template_samples=on.samples,
+                   design_omegas=cfg.frequencies_rad_s, n_random=2000, seed=12345, loop=opts.discrete)
+    assert fresh.passed
+
+
+def test_tighten_stage_restores_the_design_when_no_attempt_verifies(integrator_runs, monkeypatch):
+    """Every attempt refused by the verifier: the result is the solve's verified winner, with
+    its plant set, and the record says so."""
+    import optimize.qft_tuner as qt
+    cfg, opts, run, off, _ = integrator_runs
+    real = qt._verify_design
+    calls = []
+
+    def refusing(S, st, C, bad, rec):
+        out = real(S, st, C, bad, rec)
+        calls.append(1)
+        if "margin_db" in rec:          # an attempt of the tighten stage (a round record has none)
+            st.ver = dict(st.ver, passed=False)
+        return out
+    monkeypatch.setattr(qt, "_verify_design", refusing)
+    res = run(opts)
+    assert res.passed and res.tightened is not None and not res.tightened["accepted"]
+    assert res.hf_gain == pytest.approx(off.hf_gain, rel=1e-12)
+    assert {k: np.asarray(v).tolist() for k, v in res.samples.items()} == \
+        {k: np.asarray(v).tolist() for k, v in off.samples.items()}
+    assert len(res.tightened["attempts"]) <= qt.TIGHTEN_TRIES
+
+
+def test_tighten_margin_is_validated():
+    from optimize.qft_tuner import TuneOptions
+    assert TuneOptions.from_dict({"tighten_margin_db": False}).tighten_margin_db is None
+    assert TuneOptions.from_dict({"tighten_margin_db": 0.02}).tighten_margin_db == 0.02
+    for bad in (-0.1, 7.0, True, "0.02", float("nan")):
+        with pytest.raises(QFTInputError, match="tighten_margin_db"):
+            TuneOptions.from_dict({"tighten_margin_db": bad})

@@ -37,7 +37,8 @@ def test_tuner_verifies_its_own_loop(loop, monkeypatch):
     # the search is deterministic (seed 0): this problem gives feasible starts in round 1 (6 of 8
     # for both loops), so the round's design is always verified: an infeasible solve is a failure
     assert res.rounds[0]["n_feasible_starts"] >= 1 and res.status in ("verified", "not_verified"), res.status
-    assert len(seen) == 1 and seen[0] is loop
+    # round 1's verification, then any of the tighten stage's (qft_tuner.tighten): all of this loop
+    assert seen and all(s is loop for s in seen), seen
     d = res.verification["discrete"]
     assert {k: d[k] for k in loop.to_json()} == loop.to_json()
     assert np.isfinite(d["stability"]["max_peak_T"])

@@ -37,7 +37,8 @@ _TUNE_INT = ("n_starts", "seed", "max_rounds", "n_sobol", "n_dense", "n_verify_r
              "n_polish")
 _TUNE_KEYS = TUNE_STRUCTURE_KEYS + _TUNE_INT + ("margin_db", "learning_rate", "min_root_rad_s",
                                                 "tracking_margin_db", "discrete", "prefilter",
-                                                "search_box_decades", "max_root_multiple", "screen_pad")
+                                                "search_box_decades", "max_root_multiple", "screen_pad",
+                                                "tighten_margin_db")
 _MOVED_TO_LOOP = {"rate_hz": "[loop] rate_hz", "derivative_filter_hz": "[loop] derivative_filter_hz",
                   "delay_samples": "[loop] computation_delay_samples",
                   "computation_delay_samples": "[loop] computation_delay_samples",
@@ -255,6 +256,9 @@ def _parse_tune(tune, loop: SampledLoop | None) -> dict:
             number(v, f, lo=1.0, hi=1e6, unit="times the highest design frequency")
         elif k == "screen_pad":
             number(v, f, lo=0.0, lo_open=True, hi=10.0, unit="natural-log units")
+        elif k == "tighten_margin_db":
+            if v is not False:      # false: the stage is off
+                number(v, f, lo=0.0, hi=6.0, unit="dB (or false: off)")
         elif k == "prefilter":
             check_keys(v, TUNE_STRUCTURE_KEYS, f)
             for kk, vv in v.items():
