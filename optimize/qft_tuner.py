@@ -59,7 +59,7 @@ _OPTION_KEYS = {"n_starts", "seed", "margin_db", "max_rounds", "n_sobol", "n_den
                 "derivative_filter_hz", "delay_samples", "n_outer", "n_inner", "lbfgs_steps", "learning_rate",
                 "n_verify_random", "worst_case_random", "prefilter", "prefilter_plants", "tracking_margin_db",
                 "min_root_rad_s", "max_root_multiple", "search_box_decades", "n_screen", "screen_pad",
-                "n_polish", "tighten_margin_db"}
+                "n_polish", "tighten_margin_db", "n_screen_global"}
 
 
 @dataclass(frozen=True)
@@ -87,6 +87,7 @@ class TuneOptions:
     n_screen: int = 8192                   # Sobol candidates screened against round 1's constraints
                                            # (0: off; optimize.screening), the best become starts
     screen_pad: float = 1.0                # screening box: the classical seeds' span ± this (log units)
+    n_screen_global: int = 2048            # ... and this many more over the whole search box (0: off)
     n_polish: int = 4                      # best points of each solve polished by SLSQP (0: off;
                                            # optimize.polish)
     tighten_margin_db: float | None = TIGHTEN_MARGIN_DB  # the verified winner is re-polished to this
@@ -109,7 +110,7 @@ class TuneOptions:
         kw: dict[str, Any] = {}     # keyword arguments of TuneOptions
         sk: dict[str, Any] = {}     # ... and of SolverOptions
         for k in ("n_starts", "seed", "max_rounds", "n_sobol", "n_dense", "n_verify_random", "worst_case_random",
-                  "prefilter_plants", "n_screen", "n_polish"):
+                  "prefilter_plants", "n_screen", "n_screen_global", "n_polish"):
             if k in d:
                 if isinstance(d[k], bool) or not isinstance(d[k], int) or d[k] < 0:
                     raise QFTInputError(f"{field}.{k}", d[k], "a non-negative integer")
@@ -423,10 +424,23 @@ def screened_starts(S: TuneSetup, problem):
     objective = lambda th: 20.0 * jnp.log10(S.structure.hf_gain(th))  # noqa: E731
     span = _seed_span(S)
     box = scr.screening_box(span[:, :nC], (S.bounds[0][:nC], S.bounds[1][:nC]), o.screen_pad)
-    res = scr.screen(S.structure, objective, constraint_fn(S.structure, None), (S.structure, "controller"),
+    cfn_c = constraint_fn(S.structure, None)
+    res = scr.screen(S.structure, objective, cfn_c, (S.structure, "controller"),
                      problem.data, problem.required, box, o.n_screen, o.seed + 101, keep, o.solver.margin_db)
     th = res.pop("theta")
     f, c = res.pop("f"), res.pop("c")
+    if o.n_screen_global:
+        # the seeds' span holds the classical basins; the whole box may hold a better one (a zero
+        # far below the band, say): a coarser screen of it competes for the kept places
+        full = (np.asarray(S.bounds[0][:nC], float), np.asarray(S.bounds[1][:nC], float))
+        g = scr.screen(S.structure, objective, cfn_c, (S.structure, "controller"), problem.data,
+                       problem.required, full, o.n_screen_global, o.seed + 107, keep, o.solver.margin_db)
+        th, f, c = (np.concatenate([a, g[k]]) for a, k in ((th, "theta"), (f, "f"), (c, "c")))
+        idx = scr.select(th, f, c, keep, 0.15)
+        res["global"] = {"n_screened": g["n_screened"], "n_feasible": g["n_feasible"],
+                         "best_feasible_db": g["best_feasible_db"],
+                         "n_kept": int(np.sum(idx >= th.shape[0] - g["theta"].shape[0]))}
+        th, f, c = th[idx], f[idx], c[idx]
     if S.pf is not None:
         box_f = scr.screening_box(span[:, nC:], (S.bounds[0][nC:], S.bounds[1][nC:]), o.screen_pad)
         th = scr.pair_prefilters(S.structure, S.pf, th, S.seeds[:, nC:], problem.data, box_f, 2048, o.seed + 103)

@@ -24,6 +24,9 @@ def test_paper_with_input_disturbance_is_tuned_and_verified():
     assert res.status == "verified" and res.passed, res.diagnosis
     assert len(res.best_per_start) == opts.n_starts
     assert res.hf_gain < 0.38
+    # the whole-box screen (n_screen_global) finds the basin with a zero far below the band: 0.2752
+    # (without it 0.3597; global bracket's certified lower end 0.2691)
+    assert res.hf_gain < 0.28
     # independent check on plants the tuner never saw (other seed, more plants)
     again = verify(cfg.plant, res.controller, res.prefilter, specs, template_samples=cfg.template_samples(),
                    design_omegas=cfg.frequencies_rad_s, n_random=500, seed=11).to_json()

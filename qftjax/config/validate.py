@@ -34,7 +34,7 @@ TUNE_STRUCTURE_KEYS = ("integrators", "real_zeros", "real_poles", "complex_zeros
                        "lead_lag", "notch", "proper")
 _TUNE_INT = ("n_starts", "seed", "max_rounds", "n_sobol", "n_dense", "n_verify_random",
              "worst_case_random", "prefilter_plants", "n_outer", "n_inner", "lbfgs_steps", "n_screen",
-             "n_polish")
+             "n_screen_global", "n_polish")
 _TUNE_KEYS = TUNE_STRUCTURE_KEYS + _TUNE_INT + ("margin_db", "learning_rate", "min_root_rad_s",
                                                 "tracking_margin_db", "discrete", "prefilter",
                                                 "search_box_decades", "max_root_multiple", "screen_pad",
