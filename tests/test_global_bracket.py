@@ -189,3 +189,20 @@ def test_unstable_boxes_hold_only_unstable_loops():
         marg = jax.vmap(lambda th, st=structure: stability_margin(closed_loop_poly(st, th, lp.nP, lp.dP, None), False))
         m = np.asarray(marg(jnp.asarray(pts)))
         assert np.all(m < 0), f"{int(np.sum(m >= 0))} stable loops inside boxes called unstable"
+
+
+def test_split_smear_skips_roots_far_below_every_frequency():
+    """The bisection's side: a real root far below every problem frequency moves no response
+    (smear ~ 0), one inside or above the band moves it fully; other entries keep their width."""
+    structure = Structure(1, 2, 0)                      # gain, two real zeros
+    dims = gb.real_root_dims(structure)
+    assert dims.tolist() == [False, True, True]
+    lo = np.array([[0.0, np.log(1e-6) - 1.0, np.log(1.0) - 1.0]])
+    hi = lo + 2.0
+    s = gb.split_smear(lo, hi, np.ones(3), dims, 1e-3)[0]
+    z_far = np.exp(hi[0, 1])
+    np.testing.assert_allclose(s, [2.0, 2.0 * z_far / np.hypot(1e-3, z_far), 2.0 / np.sqrt(1 + (1e-3 / np.exp(hi[0, 2])) ** 2)],
+                               rtol=1e-12)
+    assert s[1] < 0.01 * s[2] and int(np.argmax(s)) == 0
+    big = gb.split_smear(np.array([[0.0, 500.0, -800.0]]), np.array([[1.0, 900.0, -790.0]]), np.ones(3), dims, 1e-3)
+    assert np.all(np.isfinite(big)) and big[0, 1] == pytest.approx(400.0) and big[0, 2] == pytest.approx(0.0, abs=1e-300)

@@ -423,6 +423,28 @@ def ordered_pairs(structure) -> list[tuple[int, int]]:
     return pairs
 
 
+def real_root_dims(structure) -> np.ndarray:
+    """Bool per θ entry: the log-frequency of a real zero or pole."""
+    out = []
+    for name, c, m in structure.layout():
+        out += [name in ("real_zeros", "real_poles", "hf_poles")] * (c * m)
+    return np.asarray(out, bool)
+
+
+def split_smear(lo: np.ndarray, hi: np.ndarray, scale: np.ndarray, root_dims: np.ndarray,
+                w_min: float) -> np.ndarray:
+    """Per box and side: the side's width (relative to the initial box) times the most that
+    log(jω + z) moves per unit of log z at any problem frequency ω >= ``w_min`` inside the box,
+    |z / (jω + z)| <= z / sqrt(w_min² + z²) at the box's largest z (1 for every other entry). A root
+    far below every frequency moves nothing: the bisection splits where the enclosures widen
+    instead of slicing a continuum of equivalent designs (any choice of side keeps the bracket
+    certified; this one only makes it converge sooner)."""
+    w = (hi - lo) / scale
+    ratio = w_min * np.exp(-np.clip(hi, -700.0, 700.0))        # w_min / z
+    sens = np.where(root_dims[None], 1.0 / np.hypot(1.0, ratio), 1.0)
+    return w * sens
+
+
 def branch_and_bound(structure, problem, lo0, hi0, ub_log_gain: float, gap: float = GAP,
                      max_boxes: int = MAX_BOXES, batch: int = BATCH, progress=None, margin_db: float = 0.0,
                      max_seconds: float = MAX_SECONDS) -> dict:
@@ -462,6 +484,8 @@ def branch_and_bound(structure, problem, lo0, hi0, ub_log_gain: float, gap: floa
     his[:, 0] = min(hi0[0], ub)
     evaluated, steps = 0, 0
     scale = np.maximum(hi0 - lo0, 1e-12)
+    root_dims = real_root_dims(structure)
+    w_min = min(float(np.min(np.concatenate([np.ravel(lp.w_dense), np.ravel(lp.w_design)]))) for lp in data)
     while los.shape[0]:
         lb = float(los[:, 0].min())
         if ub - lb <= np.log1p(gap) or evaluated >= max_boxes or time.perf_counter() - t0 > max_seconds:
@@ -469,8 +493,8 @@ def branch_and_bound(structure, problem, lo0, hi0, ub_log_gain: float, gap: floa
         order = np.argsort(los[:, 0], kind="stable")
         take, rest = order[:batch], order[batch:]
         L, H = los[take], his[take]
-        # split the longest side (relative to the initial box), halving it
-        k = np.argmax((H - L) / scale, 1)
+        # split the side of largest smear (width x how much the loop can move along it), halving it
+        k = np.argmax(split_smear(L, H, scale, root_dims, w_min), 1)
         mid = 0.5 * (L[np.arange(L.shape[0]), k] + H[np.arange(L.shape[0]), k])
         L2, H2 = L.copy(), H.copy()
         H1 = H.copy()
