@@ -178,15 +178,18 @@ def test_unstable_boxes_hold_only_unstable_loops():
     rng = np.random.default_rng(5)
     inertia, tau = 0.029, 0.03
     lp = SimpleNamespace(nP=jnp.asarray([1.0]), dP=jnp.asarray([inertia * tau, inertia, 0.0, 0.0]))
-    for structure, centre in ((PAPER_CONTROLLER, np.log([0.35, 1.3, 3.6])),
-                              (Structure(1, 2, 1, proper=False), np.log([0.35, 1.3, 3.6, 80.0]))):
+    wide = SimpleNamespace(nP=jnp.asarray([60.0]), dP=jnp.asarray([1.0, 11.0, 10.0]))   # textbook_wide_gain, k = 6
+    for structure, centre, plant in ((PAPER_CONTROLLER, np.log([0.35, 1.3, 3.6]), lp),
+                                     (Structure(1, 2, 1, proper=False), np.log([0.35, 1.3, 3.6, 80.0]), lp),
+                                     (Structure(1, 2, 2), np.log([2.7, 0.96, 0.96, 0.4, 24.6]), wide),
+                                     (Structure(1, 2, 2), np.array([-11.5, 4.3, 4.7, -3.0, -1.5]), wide)):
         c = centre + rng.normal(0, 1.2, (400, centre.size))
         w = np.exp(rng.uniform(np.log(1e-3), np.log(0.5), (400, 1))) * rng.random((400, centre.size))
         bl, bh = c - w, c + w
-        bad = np.asarray(gb.unstable_boxes(structure, lp, jnp.asarray(bl), jnp.asarray(bh)))
+        bad = np.asarray(gb.unstable_boxes(structure, plant, jnp.asarray(bl), jnp.asarray(bh)))
         assert 10 < bad.sum() < bad.size
         pts = _inside(rng, bl[bad], bh[bad], 32).reshape(-1, centre.size)
-        marg = jax.vmap(lambda th, st=structure: stability_margin(closed_loop_poly(st, th, lp.nP, lp.dP, None), False))
+        marg = jax.vmap(lambda th, st=structure, q=plant: stability_margin(closed_loop_poly(st, th, q.nP, q.dP, None), False))
         m = np.asarray(marg(jnp.asarray(pts)))
         assert np.all(m < 0), f"{int(np.sum(m >= 0))} stable loops inside boxes called unstable"
 
@@ -206,3 +209,41 @@ def test_split_smear_skips_roots_far_below_every_frequency():
     assert s[1] < 0.01 * s[2] and int(np.argmax(s)) == 0
     big = gb.split_smear(np.array([[0.0, 500.0, -800.0]]), np.array([[1.0, 900.0, -790.0]]), np.ones(3), dims, 1e-3)
     assert np.all(np.isfinite(big)) and big[0, 1] == pytest.approx(400.0) and big[0, 2] == pytest.approx(0.0, abs=1e-300)
+
+
+def _hurwitz_minors(c: np.ndarray) -> list:
+    """Leading principal minors Δ_1..Δ_n of the Hurwitz matrix of c (descending, c[0] > 0)."""
+    n = c.size - 1
+    H = np.array([[c[2 * j - i + 1] if 0 <= 2 * j - i + 1 <= n else 0.0 for j in range(n)] for i in range(n)])
+    return [np.linalg.det(H[:k, :k]) for k in range(1, n + 1)]
+
+
+def test_hurwitz_test_of_point_boxes_matches_numpy_determinants():
+    """On boxes shrunk to points, unstable_boxes says 'unstable' exactly when the characteristic
+    polynomial has a coefficient of the wrong sign or a Hurwitz minor Δ2..Δ4 below zero (numpy
+    determinants of the Hurwitz matrix); every such point has a root in the right half-plane."""
+    from types import SimpleNamespace
+
+    from optimize.loop import closed_loop_poly
+    wide = SimpleNamespace(nP=jnp.asarray([60.0]), dP=jnp.asarray([1.0, 11.0, 10.0]))
+    structure = Structure(1, 2, 2)
+    rng = np.random.default_rng(9)
+    th = np.log([2.7, 0.96, 0.96, 0.4, 24.6]) + rng.normal(0, 2.5, (300, 5))
+    bad = np.asarray(gb.unstable_boxes(structure, wide, jnp.asarray(th), jnp.asarray(th)))
+    n_minor = 0
+    for t, b in zip(th, bad):
+        c = np.asarray(closed_loop_poly(structure, jnp.asarray(t), wide.nP, wide.dP, None), float)
+        c = np.trim_zeros(c, "f")
+        c = c / c[0]
+        D = _hurwitz_minors(c)
+        sign_fail = np.any(c < 0)
+        minor_fail = any(d < -1e-9 * max(1.0, abs(d)) for d in D[1:min(4, c.size - 2)])
+        n_minor += bool(minor_fail and not sign_fail)
+        if b:
+            assert sign_fail or minor_fail
+            assert np.max(np.roots(c).real) > -1e-9
+        elif not (sign_fail or minor_fail):
+            continue
+        else:                       # a point the test keeps must be one within rounding of Δ = 0
+            assert min(D[1:min(4, c.size - 2)]) > -1e-6 * max(1.0, float(np.max(np.abs(c))) ** 2)
+    assert bad.sum() > 20 and n_minor > 5

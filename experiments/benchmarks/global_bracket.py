@@ -30,6 +30,7 @@ design. Required (issue 27): the tuner's verified k_hf <= 1.01 × the lower end.
 """
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import time
@@ -288,9 +289,10 @@ def unstable_boxes(structure, lp, lo, hi):
     right half-plane: the characteristic polynomial c = d + k·n (d = d_C·d_P, n = n_C·n_P with
     the monic controller's coefficients enclosed by interval arithmetic, k the gain) fails a
     necessary condition of roots in the closed left half-plane: every coefficient of the leading
-    one's sign, and the Hurwitz determinants Δ2 = c1·c2 − c0·c3 >= 0 and
-    Δ3 = c1·c2·c3 − c0·c3² − c1²·c4 >= 0 (polynomials in k with interval coefficients, bounded
-    over the box's gain interval term by term)."""
+    one's sign, and (leading coefficient > 0) the Hurwitz determinants Δ2, Δ3, Δ4 >= 0 (the
+    leading minors of H[i, j] = c_{2j−i+1}, c0 the leading coefficient; e.g. Δ2 = c1·c2 − c0·c3,
+    Δ3 = c1·c2·c3 − c0·c3² − c1²·c4 + c0·c1·c5), each expanded over permutations as a polynomial
+    in k with interval coefficients and bounded over the box's gain interval term by term."""
     import jax.numpy as jnp
     lay = {name: (c, m) for name, c, m in structure.layout()}
     B = lo.shape[0]
@@ -338,6 +340,12 @@ def unstable_boxes(structure, lp, lo, hi):
                 out[a + b] = t if out[a + b] is None else (out[a + b][0] + t[0], out[a + b][1] + t[1])
         return out
 
+    def padd(P, Q):
+        n = max(len(P), len(Q))
+        z = (jnp.zeros(B), jnp.zeros(B))
+        P, Q = P + [z] * (n - len(P)), Q + [z] * (n - len(Q))
+        return [(p[0] + q[0], p[1] + q[1]) for p, q in zip(P, Q)]
+
     def psub(P, Q):
         n = max(len(P), len(Q))
         z = (jnp.zeros(B), jnp.zeros(B))
@@ -347,15 +355,34 @@ def unstable_boxes(structure, lp, lo, hi):
     def sup(P):                       # upper bound over k in [k1, k2] (k > 0): each term at its larger end
         a, b = k1[:, 0], k2[:, 0]
         return sum(jnp.maximum(c[1] * a ** j, c[1] * b ** j) for j, c in enumerate(P))
-    if m >= 4:
-        c0, c1, c2, c3 = kp(0), kp(1), kp(2), kp(3)
-        d2 = psub(pmul(c1, c2), pmul(c0, c3))
-        bad = bad | (known & (sup(d2) < 0))
-        if m >= 5:
-            c4 = kp(4)
-            d3 = psub(psub(pmul(pmul(c1, c2), c3), pmul(pmul(c0, c3), c3)), pmul(pmul(c1, c1), c4))
-            bad = bad | (known & (sup(d3) < 0))
+    # leading coefficient > 0: every root in the closed left half-plane needs Δ_k >= 0 (limits of
+    # the strictly stable polynomials' Δ_k > 0), k = 2 .. min(4, degree - 1)
+    zero = [(jnp.zeros(B), jnp.zeros(B))]
+
+    def entry(i, j):                  # Hurwitz matrix H[i, j] = c_{2j - i + 1} (0-based; 0 outside)
+        q = 2 * j - i + 1
+        return kp(q) if 0 <= q < m else zero
+    for order in range(2, min(4, m - 2) + 1):
+        det = None
+        for perm in itertools.permutations(range(order)):
+            term = entry(0, perm[0])
+            for i in range(1, order):
+                term = pmul(term, entry(i, perm[i]))
+            if _perm_sign(perm) < 0:
+                term = psub(zero, term)
+            det = term if det is None else padd(det, term)
+        bad = bad | (pos & (sup(det) < 0))
     return bad
+
+
+def _perm_sign(perm) -> int:
+    s, p = 1, list(perm)
+    for i in range(len(p)):
+        while p[i] != i:
+            j = p[i]
+            p[i], p[j] = p[j], p[i]
+            s = -s
+    return s
 
 
 def infeasible_boxes(structure, problem, lo, hi, req=None):
