@@ -14,7 +14,7 @@
 4. the worst-case plant search over the box (:mod:`optimize.worst_plant_search`) and the classical
    verifier ``qftjax.verify.verify``; violating plants are added to the template and the
    round repeats;
-5. once a round verifies, :func:`tighten`: the winner, polished to ``tighten_margin_db`` (below
+5. once a round verifies, :func:`tighten`: the winner (with its polished prefilter), polished to ``tighten_margin_db`` (below
    the solve's ``margin_db``), replaces it if it verifies with a lower k_hf.
 
 A design is accepted only when the verifier passes it (``TuneResult.passed``); otherwise the
@@ -606,8 +606,9 @@ def finish_round(S: TuneSetup, st: TuneState, r: int, problem, n_cap: int, rec: 
 
 def tighten(S: TuneSetup, st: TuneState, verify_result: bool = True) -> dict | None:
     """The last stage: the verified winner, polished again (SLSQP, :func:`optimize.polish.polish`)
-    to ``tighten_margin_db`` instead of the solve's ``margin_db``, gets its prefilter refitted, the
-    worst-case search and the verifier; it replaces the winner only if it verifies with a lower
+    to ``tighten_margin_db`` instead of the solve's ``margin_db`` (its prefilter entries too, under
+    the joint tracking constraints; not refitted: that cost 2 s a design), gets the worst-case
+    search and the verifier; it replaces the winner only if it verifies with a lower
     k_hf. A failed attempt adds the plants it failed on to the plant set and tries again (at most
     ``TIGHTEN_TRIES``); the state is restored when none verifies. Returns the stage's record
     (None: off, or no verified winner)."""
@@ -636,7 +637,9 @@ def tighten(S: TuneSetup, st: TuneState, verify_result: bool = True) -> dict | N
         st.best = th[0]
         C = controller_tf(S.structure, st.best[:nC])
         if S.pf is not None:
-            _fit_prefilter(S, st, r, n_cap, C, att)
+            # the polished prefilter (the joint solve's tracking constraints on the plant set);
+            # the verifier judges it as it judges a refitted one
+            st.F_theta = st.best[nC:]
         bad, worst = _worst_case(S, st, r, st.best[:nC])
         att.update({"hf_gain": k_hf(st.best), "worst_case_margin_db": worst})
         st.ver = None
