@@ -57,7 +57,7 @@ def test_config_check_imports_neither_jax_nor_matplotlib(target):
 
 
 PAPER_CHECK = ("sims/configs/paper.toml: OK (paper-pitch: 4 specs, 9 design frequencies, plant derived from "
-               "[vehicle], pitch axis, parameters ['iyy', 'tau_m'], loop 400 Hz, sha256 554a5c6215e6)\n")
+               "[vehicle], pitch axis, parameters ['iyy', 'tau_m'], loop 400 Hz, sha256 1b4dbbbb1f98)\n")
 
 
 def test_config_check_of_paper_toml_in_a_fresh_process():
