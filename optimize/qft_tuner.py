@@ -14,7 +14,7 @@
 4. the worst-case plant search over the box (:mod:`optimize.worst_plant_search`) and the classical
    verifier ``qftjax.verify.verify``; violating plants are added to the template and the
    round repeats;
-5. once a round verifies, :func:`tighten`: the winner (with its polished prefilter), polished to ``tighten_margin_db`` (below
+5. once a round verifies, :func:`tighten`: the winner (with its prefilter), polished to ``tighten_margin_db`` (below
    the solve's ``margin_db``), replaces it if it verifies with a lower k_hf.
 
 A design is accepted only when the verifier passes it (``TuneResult.passed``); otherwise the
@@ -665,7 +665,8 @@ def _verifier_deficit(ver: dict | None) -> float | None:
     failure has a margin in dB (stability, a step envelope) or there was no verification."""
     if ver is None:
         return None
-    m = [d["margin_db"] for d in _verifier_failures(ver) if d.get("margin_db") is not None and d["spec"] != "step_envelope"]
+    m = [d["margin_db"] for d in _verifier_failures(ver)
+         if d.get("margin_db") is not None and d["spec"] != "step_envelope"]
     return float(-min(m)) if m else None
 
 

@@ -189,7 +189,8 @@ def test_unstable_boxes_hold_only_unstable_loops():
         bad = np.asarray(gb.unstable_boxes(structure, plant, jnp.asarray(bl), jnp.asarray(bh)))
         assert 10 < bad.sum() < bad.size
         pts = _inside(rng, bl[bad], bh[bad], 32).reshape(-1, centre.size)
-        marg = jax.vmap(lambda th, st=structure, q=plant: stability_margin(closed_loop_poly(st, th, q.nP, q.dP, None), False))
+        marg = jax.vmap(lambda th, st=structure, q=plant:
+                        stability_margin(closed_loop_poly(st, th, q.nP, q.dP, None), False))
         m = np.asarray(marg(jnp.asarray(pts)))
         assert np.all(m < 0), f"{int(np.sum(m >= 0))} stable loops inside boxes called unstable"
 
@@ -204,11 +205,13 @@ def test_split_smear_skips_roots_far_below_every_frequency():
     hi = lo + 2.0
     s = gb.split_smear(lo, hi, np.ones(3), dims, 1e-3)[0]
     z_far = np.exp(hi[0, 1])
-    np.testing.assert_allclose(s, [2.0, 2.0 * z_far / np.hypot(1e-3, z_far), 2.0 / np.sqrt(1 + (1e-3 / np.exp(hi[0, 2])) ** 2)],
+    z_in = np.exp(hi[0, 2])
+    np.testing.assert_allclose(s, [2.0, 2.0 * z_far / np.hypot(1e-3, z_far), 2.0 / np.sqrt(1 + (1e-3 / z_in) ** 2)],
                                rtol=1e-12)
     assert s[1] < 0.01 * s[2] and int(np.argmax(s)) == 0
     big = gb.split_smear(np.array([[0.0, 500.0, -800.0]]), np.array([[1.0, 900.0, -790.0]]), np.ones(3), dims, 1e-3)
-    assert np.all(np.isfinite(big)) and big[0, 1] == pytest.approx(400.0) and big[0, 2] == pytest.approx(0.0, abs=1e-300)
+    assert np.all(np.isfinite(big)) and big[0, 1] == pytest.approx(400.0)
+    assert big[0, 2] == pytest.approx(0.0, abs=1e-300)
 
 
 def _hurwitz_minors(c: np.ndarray) -> list:

@@ -326,7 +326,6 @@ def unstable_boxes(structure, lp, lo, hi):
     c_lo = D_lo + jnp.minimum(k1 * N_lo, k2 * N_lo)
     c_hi = D_hi + jnp.maximum(k1 * N_hi, k2 * N_hi)
     pos, neg = c_lo[:, 0] > 0, c_hi[:, 0] < 0
-    known = pos | neg
     bad = (pos & jnp.any(c_hi < 0, 1)) | (neg & jnp.any(c_lo > 0, 1))
     # Hurwitz determinants as polynomials in k with interval coefficients (k kept as one variable)
     def kp(i):                        # c_i = d_i + k·n_i
