@@ -163,9 +163,13 @@ def screen(structure, objective, constraints, key, data, required, box, n: int, 
     gfn = _gain_fn(structure, data, margin_db)
     xs, oks = [], []
     for i in range(0, pts.shape[0], 4 * CHUNK):
-        x, ok = gfn(jnp.asarray(pts[i:i + 4 * CHUNK]), data)
-        xs.append(np.asarray(x))
-        oks.append(np.asarray(ok))
+        blk = pts[i:i + 4 * CHUNK]
+        k = blk.shape[0]
+        if k < 4 * CHUNK:           # padded: one compiled shape serves every screen size
+            blk = np.concatenate([blk, np.repeat(blk[-1:], 4 * CHUNK - k, 0)])
+        x, ok = gfn(jnp.asarray(blk), data)
+        xs.append(np.asarray(x)[:k])
+        oks.append(np.asarray(ok)[:k])
     x, ok = np.concatenate(xs), np.concatenate(oks)
     logk = np.where(np.isfinite(x), x, 0.0) * np.log(10.0) / 20.0
     ok &= (logk >= lo[0]) & (logk <= hi[0])
